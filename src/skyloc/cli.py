@@ -1,0 +1,164 @@
+"""The `skyloc` command: thin argument parsing over the typed functions of the modules."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+from skyloc import __version__, mapstore
+from skyloc.config import Config, load_config
+from skyloc.errors import SkylocError
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    """Defaults ← the existing map's config (when appending) or --config FILE ← command-line options."""
+    if args.config is None and (args.map / mapstore.MANIFEST).exists():
+        config = Config.from_dict(mapstore.read_manifest(args.map).config, where=str(args.map))
+    else:
+        config = load_config(args.config)
+    overrides = {("search", "method"): args.search, ("estimator", "kind"): args.estimator,
+                 ("submap", "length_m"): args.submap_length, ("submap", "min_frames"): args.min_frames,
+                 ("submap", "keyframes"): args.keyframes, ("descriptor", "backbone"): args.backbone,
+                 ("descriptor", "weights"): args.weights and str(args.weights.resolve()),
+                 ("descriptor", "runtime"): args.runtime}
+    for (part, key), value in overrides.items():
+        if value is not None:
+            setattr(getattr(config, part), key, value)
+    return config.validate()
+
+
+def cmd_learn(args: argparse.Namespace) -> None:
+    from skyloc.learner import learn
+    from skyloc.sources import read_flight
+
+    config = resolve_config(args)
+    flight = read_flight(args.flight, altitude=args.altitude)
+    report = learn(flight, args.map, config, progress=not args.quiet)
+    ids = [r.id for r in report.new_submaps]
+    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m) into {args.map}: "
+          f"{len(ids)} new sub-maps ({ids[0]}–{ids[-1]}), "
+          f"{report.describe_ms:.1f} ms/frame to describe, "
+          f"max {max(report.train_ms):.1f} ms from sub-map close to models on disk")
+    report_skips(report.skipped)
+
+
+def report_skips(skipped: list[tuple[str, str]]) -> None:
+    if skipped:
+        print(f"skipped {len(skipped)} frame(s):", file=sys.stderr)
+        for name, why in skipped:
+            print(f"  {name}: {why}", file=sys.stderr)
+
+
+def cmd_localise(args: argparse.Namespace) -> None:
+    from skyloc.localiser import Localiser
+
+    localiser = Localiser(args.map, search=args.search)
+    fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms"]
+    rows, failed = [], []
+    for path in args.images:
+        try:
+            e = localiser.localise_file(path)
+        except SkylocError as exc:
+            failed.append((str(path), str(exc)))
+            continue
+        rows.append({"file": str(path), "x": f"{e.enu[0]:.2f}", "y": f"{e.enu[1]:.2f}", "z": f"{e.enu[2]:.2f}",
+                     "lat": f"{e.lat:.8f}", "lon": f"{e.lon:.8f}", "alt": f"{e.alt:.2f}",
+                     "submap": "" if e.submap is None else e.submap, "score": f"{e.score:.4g}", "ms": f"{e.ms['total']:.1f}"})
+    out = open(args.csv, "w", newline="") if args.csv else sys.stdout
+    try:
+        writer = csv.DictWriter(out, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    finally:
+        if args.csv:
+            out.close()
+    report_skips(failed)
+    if failed and not rows:
+        raise SkylocError("no image could be localised")
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from skyloc.evaluate import evaluate, format_table, plot
+    from skyloc.localiser import Localiser
+    from skyloc.sources import read_flight
+
+    localiser = Localiser(args.map, search=args.search)
+    test = read_flight(args.test_flight, altitude=args.altitude)
+    results = evaluate(localiser, test, progress=not args.quiet)
+    name = localiser.kind if results["search"] is None else f"{localiser.kind}/{results['search']}"
+    print(format_table([(name, results)]))
+    ms = results["ms_per_frame"]
+    print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
+          f"training path {results['path_length_m']:.0f} m)")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+        print(f"metrics: {args.json}")
+    if args.plot:
+        print(f"plot: {plot(localiser, results, args.plot)}")
+    report_skips([(s["file"], s["reason"]) for s in results["skipped"]])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="skyloc", description="A UAV's position from a single camera image, "
+                                     "learnt in flight from GPS-tagged frames.")
+    parser.add_argument("--version", action="version", version=f"skyloc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p = sub.add_parser("learn", help="learn a flight (CSV manifest or image folder) into a map, in flight order")
+    p.add_argument("flight", type=Path, help="manifest CSV (file,lat,lon,alt[,time]) or a folder of GPS-tagged images")
+    p.add_argument("--map", type=Path, required=True, help="map directory (created, or appended to)")
+    p.add_argument("--config", type=Path, help="TOML file with [submap], [descriptor], [search], [estimator]")
+    p.add_argument("--search", choices=["histogram", "cnn"], help="sub-map search (default histogram)")
+    p.add_argument("--estimator", choices=["svr", "single", "nearest"], help="default svr (one per sub-map)")
+    p.add_argument("--submap-length", type=float, metavar="M", help="close a sub-map after M metres (default 100)")
+    p.add_argument("--min-frames", type=int, metavar="N", help="... and at least N frames (default 5)")
+    p.add_argument("--keyframes", type=int, metavar="K", help="keyframes per sub-map (default 3)")
+    p.add_argument("--backbone", help="CNN backbone: efficientnet-lite0 (default) or resnet18 (needs --weights)")
+    p.add_argument("--weights", type=Path, help="backbone weights file (e.g. torchvision resnet18 state dict)")
+    p.add_argument("--runtime", choices=["auto", "onnx", "torch"], help="backbone runtime (default auto)")
+    p.add_argument("--altitude", choices=["gps", "relative"], default="gps",
+                   help="image folders: EXIF GPS altitude (MSL, default) or DJI take-off-relative altitude")
+    common(p)
+    p.set_defaults(func=cmd_learn)
+
+    p = sub.add_parser("localise", aliases=["localize"], help="position of each image from the map (CSV out)")
+    p.add_argument("map", type=Path)
+    p.add_argument("images", type=Path, nargs="+")
+    p.add_argument("--csv", type=Path, help="write rows here instead of stdout")
+    p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
+    common(p)
+    p.set_defaults(func=cmd_localise)
+
+    p = sub.add_parser("evaluate", help="localise a test flight with GPS and report the errors")
+    p.add_argument("map", type=Path)
+    p.add_argument("test_flight", type=Path)
+    p.add_argument("--json", type=Path, help="write all metrics and per-frame results here")
+    p.add_argument("--plot", type=Path, help="write a trajectory plot (PNG) here")
+    p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
+    p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
+    common(p)
+    p.set_defaults(func=cmd_evaluate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except SkylocError as exc:
+        print(f"skyloc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("skyloc: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Typed configuration, one dataclass per stage, with the papers' values (or ours, said why) as defaults.
+
+Loadable from TOML (`[submap]`, `[descriptor]`, `[search]`, `[estimator]` tables) and printed in full with
+every result so that a run can be repeated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from skyloc.errors import SkylocError
+
+
+@dataclass
+class SubmapConfig:
+    """When a sub-map closes and which frames represent it.
+
+    A sub-map closes once the path flown since its first frame exceeds `length_m` *and* it holds at least
+    `min_frames` frames. 100 m is the top of the papers' 50–100 m. `min_frames` = 5 because the real flights
+    here are sparse (Seneca: one training frame every ~45 m, so 100 m alone would give sub-maps of 2–3 frames,
+    too few for an SVR); with 5, Seneca gives ~25 sub-maps of 5 frames (~200 m) and Brighton (one frame every
+    ~15 m) 2–3 sub-maps of 5–7 frames, close to the papers' "about ten sub-maps, 5–20 coordinates each".
+    """
+
+    length_m: float = 100.0
+    min_frames: int = 5
+    keyframes: int = 3  # first, middle, last (METHOD.md; 5 on long trajectories)
+
+
+@dataclass
+class DescriptorConfig:
+    """The one CNN pass per frame (feeds both sub-map search and pose) and the colour histogram."""
+
+    backbone: str = "efficientnet-lite0"
+    weights: str | None = None  # None: the weights the backbone's package ships
+    runtime: str = "auto"  # "auto" (onnxruntime, torch fallback) | "onnx" | "torch"
+    input_size: int = 224
+    histogram_bins: tuple[int, int, int] = (8, 12, 3)
+
+
+@dataclass
+class SearchConfig:
+    """How a query finds its sub-map: nearest keyframe by χ² over histograms (the papers) or cosine over CNN features."""
+
+    method: str = "histogram"  # "histogram" | "cnn"
+
+
+@dataclass
+class EstimatorConfig:
+    """Per-sub-map position estimator: `svr` (three RBF SVRs, C = 100, the headline method) or a baseline."""
+
+    kind: str = "svr"  # "svr" | "single" | "nearest"
+    C: float = 100.0
+    epsilon_m: float = 0.1
+
+
+@dataclass
+class Config:
+    submap: SubmapConfig = field(default_factory=SubmapConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def validate(self) -> Config:
+        """Raise SkylocError for values no stage can use; return self."""
+        s, d = self.submap, self.descriptor
+        if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1:
+            raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1 (got {s})")
+        if self.search.method not in ("histogram", "cnn"):
+            raise SkylocError(f"config: search.method must be 'histogram' or 'cnn', not {self.search.method!r}")
+        if self.estimator.kind not in ("svr", "single", "nearest"):
+            raise SkylocError(f"config: estimator.kind must be 'svr', 'single' or 'nearest', not {self.estimator.kind!r}")
+        if d.runtime not in ("auto", "onnx", "torch"):
+            raise SkylocError(f"config: descriptor.runtime must be 'auto', 'onnx' or 'torch', not {d.runtime!r}")
+        if len(d.histogram_bins) != 3 or min(d.histogram_bins) < 1:
+            raise SkylocError(f"config: descriptor.histogram_bins must be three positive integers, not {d.histogram_bins!r}")
+        if not self.estimator.C > 0 or self.estimator.epsilon_m < 0:
+            raise SkylocError("config: estimator needs C > 0 and epsilon_m >= 0")
+        return self
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "config") -> Config:
+        """Build from nested dicts (TOML tables, a map's manifest); unknown keys are errors, missing ones defaults."""
+        parts: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            table = data.get(f.name, {})
+            if not isinstance(table, dict):
+                raise SkylocError(f"{where}: [{f.name}] must be a table")
+            stage = f.default_factory()
+            known = {g.name for g in dataclasses.fields(stage)}
+            for key, value in table.items():
+                if key not in known:
+                    raise SkylocError(f"{where}: unknown key {f.name}.{key} (known: {', '.join(sorted(known))})")
+                default = getattr(stage, key)
+                if isinstance(default, tuple):
+                    value = tuple(value)
+                elif isinstance(default, float) and isinstance(value, int):
+                    value = float(value)
+                setattr(stage, key, value)
+            parts[f.name] = stage
+        unknown = set(data) - set(parts)
+        if unknown:
+            raise SkylocError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}")
+        return cls(**parts).validate()
+
+
+def load_config(path: Path | None) -> Config:
+    """The defaults, overridden by a TOML file when given."""
+    if path is None:
+        return Config()
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SkylocError(f"{path}: config file not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SkylocError(f"{path}: not valid TOML ({exc})") from None
+    return Config.from_dict(data, where=str(path))

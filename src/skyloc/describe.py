@@ -1,0 +1,55 @@
+"""One frame → its descriptors: one backbone pass (feeds search and pose) and, when asked, the colour histogram."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from skyloc.backbone import Backbone, make_backbone
+from skyloc.config import DescriptorConfig
+from skyloc.descriptor import colour_histogram
+from skyloc.image import image_size, load_image, pick_reduce
+
+
+@dataclass
+class Description:
+    feature: np.ndarray  # (D,) backbone feature, raw (estimators normalise)
+    histogram: np.ndarray | None  # (5·prod(bins),) or None when not asked for
+    ms: dict[str, float] = field(default_factory=dict)  # load, backbone, histogram
+
+
+@dataclass
+class Describer:
+    backbone: Backbone
+    bins: tuple[int, int, int] = (8, 12, 3)
+
+    def load(self, path: Path) -> np.ndarray:
+        """Decode a frame at the smallest size that still feeds the backbone and the 128-px histogram at full detail."""
+        width, height = image_size(path)
+        reduce = pick_reduce(min(width, height), max(self.backbone.input_size, 128))
+        return load_image(path, reduce)
+
+    def describe(self, image: np.ndarray, histogram: bool = True) -> Description:
+        t0 = time.perf_counter()
+        feature = self.backbone.describe([image])[0]
+        t1 = time.perf_counter()
+        hist = colour_histogram(image, self.bins) if histogram else None
+        t2 = time.perf_counter()
+        return Description(feature, hist, {"backbone": (t1 - t0) * 1e3, "histogram": (t2 - t1) * 1e3})
+
+    def describe_file(self, path: Path, histogram: bool = True) -> Description:
+        t0 = time.perf_counter()
+        image = self.load(path)
+        load_ms = (time.perf_counter() - t0) * 1e3
+        description = self.describe(image, histogram)
+        description.ms["load"] = load_ms
+        return description
+
+
+def make_describer(config: DescriptorConfig) -> Describer:
+    weights = Path(config.weights) if config.weights else None
+    backbone = make_backbone(config.backbone, weights_path=weights, runtime=config.runtime, input_size=config.input_size)
+    return Describer(backbone, tuple(config.histogram_bins))

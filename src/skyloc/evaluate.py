@@ -1,0 +1,118 @@
+"""The papers' metrics on a test flight with known GPS, as a table, JSON and a trajectory plot.
+
+Definitions (the papers leave them open, these are ours):
+- true sub-map of a test frame: the sub-map of the training frame nearest to it by GPS (3-D ENU distance);
+  `submap_accuracy` = share of test frames whose searched sub-map is that one.
+- error: Euclidean distance in metres between estimate and GPS in the map's ENU frame.
+- `percent_of_path` = mean error / length of the training path (sum of the map's flights) × 100.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from skyloc.errors import SkylocError
+from skyloc.flight import Flight, flight_enu
+from skyloc.localiser import Localiser
+
+
+def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[str, Any]:
+    """Localise every frame of a test flight and compare with its GPS."""
+    if not test.frames:
+        raise SkylocError(f"{test.source}: test flight has no frames")
+    truth_all = flight_enu(test, localiser.manifest.anchor)
+    train_positions = np.concatenate([s.positions for s in localiser.submaps])
+    train_owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
+    rows, skipped = [], list(test.skipped)
+    for frame, truth in tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress):
+        try:
+            estimate = localiser.localise_file(frame.path)
+        except SkylocError as exc:
+            skipped.append((frame.path.name, str(exc)))
+            continue
+        nearest = int(np.argmin(np.linalg.norm(train_positions - truth, axis=1)))
+        rows.append({"file": frame.path.name, "truth": truth.tolist(), "estimate": estimate.enu.tolist(),
+                     "lat": estimate.lat, "lon": estimate.lon, "alt": estimate.alt,
+                     "submap": estimate.submap, "true_submap": int(train_owner[nearest]),
+                     "score": estimate.score, "ms": estimate.ms})
+    if not rows:
+        raise SkylocError(f"{test.source}: no test frame could be read")
+    truth = np.array([r["truth"] for r in rows])
+    estimate = np.array([r["estimate"] for r in rows])
+    error = np.linalg.norm(estimate - truth, axis=1)
+    path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
+    searched = [r["submap"] is not None for r in rows]
+    ms = {k: float(np.mean([r["ms"][k] for r in rows])) for k in ("load", "describe", "search", "estimate", "total")}
+    return {
+        "n": len(rows),
+        "skipped": [{"file": f, "reason": why} for f, why in skipped],
+        "estimator": localiser.kind,
+        "search": localiser.config.search.method if localiser.kind == "svr" else None,
+        "submap_accuracy": float(np.mean([r["submap"] == r["true_submap"] for r in rows])) if all(searched) else None,
+        "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
+                    "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
+                    "max": float(error.max())},
+        "axis_mae_m": np.abs(estimate - truth).mean(0).tolist(),
+        "path_length_m": path_m,
+        "percent_of_path": float(error.mean() / path_m * 100) if path_m > 0 else None,
+        "ms_per_frame": ms,
+        "n_submaps": len(localiser.submaps),
+        "map": str(localiser.map_dir),
+        "test_flight": str(test.source),
+        "config": localiser.config.to_dict(),
+        "frames": rows,
+    }
+
+
+def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
+    """One row per evaluated method: the figures a user compares first."""
+    header = (f"{'method':<26}{'n':>5}{'submap acc':>11}{'mean m':>9}{'median m':>9}{'rmse m':>9}{'p90 m':>8}"
+              f"{'x/y/z mae m':>20}{'% path':>8}{'ms/frame':>10}")
+    lines = [header, "-" * len(header)]
+    for name, r in results:
+        acc = "-" if r["submap_accuracy"] is None else f"{r['submap_accuracy']:.2f}"
+        pct = "-" if r["percent_of_path"] is None else f"{r['percent_of_path']:.2f}"
+        e, axis = r["error_m"], "/".join(f"{v:.1f}" for v in r["axis_mae_m"])
+        lines.append(f"{name:<26}{r['n']:>5}{acc:>11}{e['mean']:>9.1f}{e['median']:>9.1f}{e['rmse']:>9.1f}{e['p90']:>8.1f}"
+                     f"{axis:>20}{pct:>8}{r['ms_per_frame']['total']:>10.1f}")
+    return "\n".join(lines)
+
+
+def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "") -> Path:
+    """Training track coloured by sub-map, test truth vs estimate joined by error lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    cmap = plt.get_cmap("tab10")
+    for s in localiser.submaps:
+        p = s.positions
+        ax.plot(p[:, 0], p[:, 1], "-o", color=cmap(s.id % 10), ms=3, lw=1.5, alpha=0.8)
+        ax.annotate(str(s.id), p[len(p) // 2, :2], fontsize=7, color=cmap(s.id % 10))
+    truth = np.array([r["truth"] for r in results["frames"]])
+    estimate = np.array([r["estimate"] for r in results["frames"]])
+    for t, e in zip(truth, estimate):
+        ax.plot([t[0], e[0]], [t[1], e[1]], "-", color="0.6", lw=0.6)
+    ax.plot(truth[:, 0], truth[:, 1], "k^", ms=5, label="test GPS (truth)")
+    ax.plot(estimate[:, 0], estimate[:, 1], "rx", ms=6, label="estimate")
+    ax.plot([], [], "-o", color=cmap(0), label="training track (colour = sub-map)")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    e = results["error_m"]
+    ax.set_title(title or f"{results['estimator']} / {results['search'] or '-'}: mean {e['mean']:.1f} m, "
+                          f"median {e['median']:.1f} m, n = {results['n']}")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

@@ -1,0 +1,153 @@
+"""The online loop: frames in flight order → sub-maps closed → models trained and stored at once.
+
+Nothing is retrained: each sub-map's models are fitted the moment it closes and never touched again, so
+learning a second flight into the same map only appends. The `single` baseline is the exception by
+definition: its one model is refitted on every frame of the map at the end of each `learn`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from skyloc import mapstore
+from skyloc.config import Config
+from skyloc.describe import Describer, make_describer
+from skyloc.errors import SkylocError
+from skyloc.estimator import Estimator, SvrEstimator
+from skyloc.flight import Anchor, Flight, Frame, path_length
+from skyloc.submap import Segmenter, keyframe_indices
+
+
+@dataclass
+class LearnReport:
+    map_dir: Path
+    frames_used: int
+    skipped: list[tuple[str, str]]
+    new_submaps: list[mapstore.SubmapRecord]
+    path_length_m: float
+    describe_ms: float  # mean per frame
+    train_ms: list[float] = field(default_factory=list)  # per new sub-map: close → models on disk
+
+
+def submap_estimator(config: Config) -> Estimator | None:
+    """The per-sub-map estimator, or None for baselines that keep no per-sub-map model."""
+    if config.estimator.kind == "svr":
+        return SvrEstimator(config.estimator.C, config.estimator.epsilon_m)
+    return None
+
+
+def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
+    """A map's sub-maps must all share one descriptor and estimator: refuse to append with others."""
+    old = Config.from_dict(manifest.config, where=str(map_dir / mapstore.MANIFEST))
+    for part in ("descriptor", "estimator"):
+        if getattr(old, part) != getattr(config, part):
+            raise SkylocError(f"{map_dir}: map was learnt with {part} {dataclasses.asdict(getattr(old, part))}, "
+                              f"not {dataclasses.asdict(getattr(config, part))}; learn into a new map instead")
+
+
+class Learner:
+    """Feed frames one at a time (`add`); call `finish` at the end of the flight to close the last sub-map."""
+
+    def __init__(self, map_dir: Path, config: Config, describer: Describer, first: Frame, altitude_datum: str) -> None:
+        self.map_dir = Path(map_dir)
+        self.config = config
+        self.describer = describer
+        self.estimator = submap_estimator(config)
+        if (self.map_dir / mapstore.MANIFEST).exists():
+            self.manifest = mapstore.read_manifest(self.map_dir)
+            check_compatible(self.manifest, config, self.map_dir)
+            known = {self.manifest.altitude_datum, altitude_datum} - {"unknown"}
+            if len(known) > 1:
+                raise SkylocError(f"{map_dir}: map altitudes are {self.manifest.altitude_datum}, "
+                                  f"the flight's are {altitude_datum}; they cannot be mixed")
+            self.manifest.config["submap"] = dataclasses.asdict(config.submap)
+        else:
+            self.manifest = mapstore.Manifest(
+                config=config.to_dict(), anchor=Anchor(first.lat, first.lon, first.alt), altitude_datum=altitude_datum,
+                backbone={"name": describer.backbone.name, "dim": describer.backbone.dim})
+        self.anchor = self.manifest.anchor
+        self.segmenter = Segmenter(config.submap.length_m, config.submap.min_frames)
+        self.next_id = max((s.id for s in self.manifest.submaps), default=-1) + 1
+        self.new_submaps: list[mapstore.SubmapRecord] = []
+        self._names: list[str] = []
+        self._positions: list[np.ndarray] = []
+        self._features: list[np.ndarray] = []
+        self._histograms: list[np.ndarray] = []
+
+    def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
+        """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
+        description = self.describer.describe(image)
+        enu = self.anchor.to_enu(frame.lat, frame.lon, frame.alt)
+        self._names.append(frame.path.name)
+        self._positions.append(enu)
+        self._features.append(description.feature)
+        self._histograms.append(description.histogram)
+        return self._close() if self.segmenter.add(enu) else None
+
+    def _close(self) -> mapstore.SubmapRecord:
+        t0 = time.perf_counter()
+        positions = np.array(self._positions)
+        features = np.array(self._features, np.float32)
+        keyframes = np.array(keyframe_indices(len(positions), self.config.submap.keyframes))
+        model = self.estimator.fit(features, positions).to_arrays() if self.estimator else {}
+        submap = mapstore.Submap(self.next_id, features, positions, keyframes,
+                                 np.array(self._histograms, np.float32)[keyframes], model)
+        record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names, path_length(positions),
+                                      train_ms=(time.perf_counter() - t0) * 1e3)
+        self.new_submaps.append(record)
+        self.next_id += 1
+        self._names, self._positions, self._features, self._histograms = [], [], [], []
+        return record
+
+    def finish(self, flight_entry: dict) -> None:
+        """Close the open sub-map (whatever its length: its frames would be lost otherwise) and record the flight."""
+        if self._names:
+            self._close()
+        self.manifest.flights.append(flight_entry)
+        if self.config.estimator.kind == "single":
+            submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+            features = np.concatenate([s.features for s in submaps])
+            positions = np.concatenate([s.positions for s in submaps])
+            model = SvrEstimator(self.config.estimator.C, self.config.estimator.epsilon_m).fit(features, positions)
+            mapstore.save_global_model(self.map_dir, self.manifest, "svr", model.to_arrays())
+        else:
+            mapstore.write_manifest(self.map_dir, self.manifest)
+
+
+def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | None = None,
+          progress: bool = True) -> LearnReport:
+    """Learn a flight into a map (created, or appended to), frame by frame in flight order."""
+    if not flight.frames:
+        raise SkylocError(f"{flight.source}: flight has no frames")
+    describer = describer or make_describer(config.descriptor)
+    skipped = list(flight.skipped)
+    used: list[np.ndarray] = []
+    describe_ms: list[float] = []
+    with mapstore.locked(map_dir):
+        learner = Learner(map_dir, config, describer, flight.frames[0], flight.altitude_datum)
+        for frame in tqdm(flight.frames, desc="learn", unit="frame", disable=not progress):
+            t0 = time.perf_counter()
+            try:
+                image = describer.load(frame.path)
+            except SkylocError as exc:  # one bad frame in a long flight: skip it, count it, say so at the end
+                skipped.append((frame.path.name, str(exc)))
+                continue
+            learner.add(frame, image)
+            describe_ms.append((time.perf_counter() - t0) * 1e3)
+            used.append(learner.anchor.to_enu(frame.lat, frame.lon, frame.alt))
+        if not used:
+            raise SkylocError(f"{flight.source}: no frame of the flight could be read")
+        length = path_length(np.array(used))
+        learner.finish({"source": str(flight.source), "frames": len(used), "skipped": len(skipped),
+                        "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
+                        "submaps": [r.id for r in learner.new_submaps],
+                        "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+    return LearnReport(Path(map_dir), len(used), skipped, learner.new_submaps, length,
+                       float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps])

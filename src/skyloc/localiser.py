@@ -1,0 +1,92 @@
+"""A single image → its position: describe once, find the sub-map, estimate x, y, z in that sub-map's model."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from skyloc import mapstore
+from skyloc.config import Config
+from skyloc.describe import Describer, make_describer
+from skyloc.errors import SkylocError
+from skyloc.estimator import Model, NearestModel, SvrEstimator, fit_nearest
+from skyloc.recognise import Recogniser
+
+
+@dataclass
+class Estimate:
+    enu: np.ndarray  # (3,) metres in the map's ENU frame
+    lat: float
+    lon: float
+    alt: float
+    submap: int | None  # the sub-map used (None for the single whole-flight model)
+    score: float  # distance to the nearest keyframe (search) or nan
+    ms: dict[str, float] = field(default_factory=dict)  # load, describe, search, estimate, total
+
+
+class Localiser:
+    """Holds a map in memory (models are small) and localises images one at a time."""
+
+    def __init__(self, map_dir: Path, describer: Describer | None = None, search: str | None = None) -> None:
+        self.map_dir = Path(map_dir)
+        self.manifest = mapstore.read_manifest(self.map_dir)
+        if not self.manifest.submaps:
+            raise SkylocError(f"{map_dir}: map has no sub-maps yet")
+        self.config = Config.from_dict(self.manifest.config, where=str(self.map_dir / mapstore.MANIFEST))
+        if search is not None:
+            self.config.search.method = search
+            self.config.validate()
+        self.kind = self.config.estimator.kind
+        self.describer = describer or make_describer(self.config.descriptor)
+        if self.describer.backbone.name != self.manifest.backbone["name"]:
+            raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
+                              f"not {self.describer.backbone.name}")
+        self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+        self.recogniser = Recogniser(self.config.search.method)
+        estimator = SvrEstimator()
+        self.models: dict[int, Model] = {}
+        for s in self.submaps:
+            self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
+            if self.kind == "svr":
+                self.models[s.id] = estimator.load(s.model)
+        self.global_model: Model | None = None
+        if self.kind == "single":
+            self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
+        elif self.kind == "nearest":
+            self.global_model = fit_nearest(np.concatenate([s.features for s in self.submaps]),
+                                            np.concatenate([s.positions for s in self.submaps]))
+            self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
+
+    def localise(self, image: np.ndarray) -> Estimate:
+        """Position of one RGB image (H, W, 3) uint8."""
+        t0 = time.perf_counter()
+        description = self.describer.describe(image, histogram=self.kind == "svr" and self.config.search.method == "histogram")
+        t1 = time.perf_counter()
+        submap, score = None, float("nan")
+        if self.kind == "svr":
+            match = self.recogniser.search(description.histogram, description.feature)
+            submap, score = match.submap, match.distance
+            model = self.models[submap]
+        else:
+            model = self.global_model
+        t2 = time.perf_counter()
+        enu = model.predict(description.feature)[0]
+        if isinstance(model, NearestModel):
+            submap = int(self._frame_submap[model.nearest(description.feature)[0]])
+        t3 = time.perf_counter()
+        lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
+        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3}
+        ms["total"] = sum(ms.values())
+        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms)
+
+    def localise_file(self, path: Path) -> Estimate:
+        t0 = time.perf_counter()
+        image = self.describer.load(Path(path))
+        load_ms = (time.perf_counter() - t0) * 1e3
+        estimate = self.localise(image)
+        estimate.ms["load"] = load_ms
+        estimate.ms["total"] += load_ms
+        return estimate

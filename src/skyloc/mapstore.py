@@ -1,0 +1,200 @@
+"""The learnt map on disk: a directory with a versioned JSON manifest and one .npz of plain arrays per sub-map.
+
+    MAP/manifest.json        format, version, config, ENU anchor, backbone, flights, sub-maps (file + sha256)
+    MAP/submaps/000000.npz   features, positions, keyframes, keyframe histograms, model arrays ("model.*")
+    MAP/global.npz           the whole-flight model of the `single` baseline, when there is one
+
+Every file is written to a temporary name, fsynced and renamed, and the manifest is rewritten only after the
+files it names are complete: killing the process at any moment leaves a map that opens with every sub-map
+that was closed before the kill. Nothing is pickled; arrays load with allow_pickle=False.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import io
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from skyloc.errors import SkylocError
+from skyloc.flight import Anchor
+
+FORMAT = "skyloc-map"
+VERSION = 1
+MANIFEST = "manifest.json"
+
+
+@dataclass
+class SubmapRecord:
+    """What the manifest says of one closed sub-map."""
+
+    id: int
+    file: str
+    sha256: str
+    n_frames: int
+    keyframes: list[int]
+    frames: list[str]
+    path_length_m: float
+    train_ms: float
+
+
+@dataclass
+class Manifest:
+    config: dict[str, Any]
+    anchor: Anchor
+    altitude_datum: str
+    backbone: dict[str, Any]
+    submaps: list[SubmapRecord] = field(default_factory=list)
+    flights: list[dict[str, Any]] = field(default_factory=list)
+    global_model: dict[str, Any] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": FORMAT, "version": VERSION, "config": self.config, "anchor": asdict(self.anchor),
+                "altitude_datum": self.altitude_datum, "backbone": self.backbone, "flights": self.flights,
+                "submaps": [asdict(s) for s in self.submaps], "global_model": self.global_model}
+
+
+@dataclass
+class Submap:
+    """One sub-map's arrays, as loaded from its file."""
+
+    id: int
+    features: np.ndarray  # (n, D) backbone features of every frame
+    positions: np.ndarray  # (n, 3) ENU metres
+    keyframes: np.ndarray  # (k,) indices into the frames
+    keyframe_histograms: np.ndarray  # (k, H)
+    model: dict[str, np.ndarray]  # the estimator's arrays, empty for estimators without per-sub-map models
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write bytes so that `path` holds either its old content or all of `data`, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def read_npz(path: Path, sha256: str | None = None) -> dict[str, np.ndarray]:
+    """Load plain arrays, checking the file's hash against the manifest's when given."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SkylocError(f"{path}: cannot read map file ({exc.strerror})") from None
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise SkylocError(f"{path}: map file does not match its manifest hash (corrupted or replaced)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            return {k: npz[k] for k in npz.files}
+    except (ValueError, OSError) as exc:
+        raise SkylocError(f"{path}: not a valid map array file ({exc})") from None
+
+
+def write_manifest(map_dir: Path, manifest: Manifest) -> None:
+    atomic_write(map_dir / MANIFEST, json.dumps(manifest.to_json(), indent=1).encode())
+
+
+def read_manifest(map_dir: Path) -> Manifest:
+    path = Path(map_dir) / MANIFEST
+    if not path.exists():
+        raise SkylocError(f"{map_dir}: not a skyloc map (no {MANIFEST}); create one with `skyloc learn FLIGHT --map {map_dir}`")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SkylocError(f"{path}: manifest is not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise SkylocError(f"{path}: not a skyloc map manifest")
+    if data.get("version") != VERSION:
+        raise SkylocError(f"{path}: map format version {data.get('version')} is not supported (this skyloc reads {VERSION})")
+    try:
+        return Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
+                        backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
+                        flights=data["flights"], global_model=data["global_model"])
+    except (KeyError, TypeError) as exc:
+        raise SkylocError(f"{path}: manifest is missing or has malformed fields ({exc})") from None
+
+
+def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[str],
+                path_length_m: float, train_ms: float) -> SubmapRecord:
+    """Write a closed sub-map's file, then the manifest that names it."""
+    arrays = {"features": submap.features.astype(np.float32), "positions": submap.positions,
+              "keyframes": submap.keyframes, "keyframe_histograms": submap.keyframe_histograms.astype(np.float32)}
+    arrays.update({f"model.{k}": v for k, v in submap.model.items()})
+    data = npz_bytes(arrays)
+    name = f"submaps/{submap.id:06d}.npz"
+    atomic_write(map_dir / name, data)
+    record = SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
+                          keyframes=[int(k) for k in submap.keyframes], frames=frames,
+                          path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3))
+    manifest.submaps.append(record)
+    write_manifest(map_dir, manifest)
+    return record
+
+
+def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
+    a = read_npz(Path(map_dir) / record.file, record.sha256)
+    try:
+        model = {k[len("model."):]: v for k, v in a.items() if k.startswith("model.")}
+        return Submap(record.id, a["features"], a["positions"], a["keyframes"], a["keyframe_histograms"], model)
+    except KeyError as exc:
+        raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
+
+
+def save_global_model(map_dir: Path, manifest: Manifest, kind: str, arrays: dict[str, np.ndarray]) -> None:
+    data = npz_bytes(arrays)
+    atomic_write(map_dir / "global.npz", data)
+    manifest.global_model = {"kind": kind, "file": "global.npz", "sha256": hashlib.sha256(data).hexdigest()}
+    write_manifest(map_dir, manifest)
+
+
+def load_global_model(map_dir: Path, manifest: Manifest) -> dict[str, np.ndarray]:
+    if manifest.global_model is None:
+        raise SkylocError(f"{map_dir}: map has no whole-flight model (learn it with --estimator single)")
+    return read_npz(Path(map_dir) / manifest.global_model["file"], manifest.global_model["sha256"])
+
+
+def map_bytes(map_dir: Path) -> int:
+    """Bytes of every file in the map."""
+    return sum(p.stat().st_size for p in Path(map_dir).rglob("*") if p.is_file())
+
+
+@contextlib.contextmanager
+def locked(map_dir: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the map so that two `learn` runs never interleave their writes."""
+    Path(map_dir).mkdir(parents=True, exist_ok=True)
+    with open(Path(map_dir) / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SkylocError(f"{map_dir}: map is being written by another skyloc process") from None
+        yield

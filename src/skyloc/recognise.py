@@ -1,0 +1,46 @@
+"""Which sub-map a query image belongs to: nearest keyframe, by χ² over colour histograms or cosine over CNN features."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skyloc.descriptor import chi2_distances, cosine_distances
+
+
+@dataclass
+class Match:
+    submap: int
+    distance: float  # to the nearest keyframe (χ² or 1 − cosine): lower is more similar
+
+
+@dataclass
+class Recogniser:
+    """Keyframe descriptors of every sub-map, grown as sub-maps close."""
+
+    method: str  # "histogram" | "cnn"
+    _refs: list[np.ndarray] = field(default_factory=list, init=False)
+    _owners: list[int] = field(default_factory=list, init=False)
+    _matrix: np.ndarray | None = field(default=None, init=False)
+
+    def add(self, submap: int, keyframe_histograms: np.ndarray, keyframe_features: np.ndarray) -> None:
+        refs = keyframe_histograms if self.method == "histogram" else keyframe_features
+        self._refs.extend(np.asarray(refs, np.float32))
+        self._owners.extend([submap] * len(refs))
+        self._matrix = None
+
+    def __len__(self) -> int:
+        return len(self._owners)
+
+    def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match:
+        if not self._owners:
+            raise ValueError("no sub-map to search")
+        if self._matrix is None:
+            self._matrix = np.stack(self._refs)
+        if self.method == "histogram":
+            distances = chi2_distances(histogram, self._matrix)
+        else:
+            distances = cosine_distances(feature, self._matrix)
+        best = int(np.argmin(distances))
+        return Match(self._owners[best], float(distances[best]))

@@ -1,0 +1,77 @@
+"""Shared fixtures: a synthetic ground texture flown along a line, and a tiny stand-in backbone."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from skyloc.describe import Describer
+from skyloc.flight import Anchor
+
+ANCHOR = Anchor(46.0, 7.0, 500.0)
+
+
+@dataclass
+class TinyBackbone:
+    """Downsampled pixels as a 'CNN feature': similar views give similar features, and it is instant."""
+
+    name: str = "tiny"
+    dim: int = 192
+    input_size: int = 32
+
+    def preprocess(self, images) -> np.ndarray:
+        return np.stack([cv2.resize(i, (8, 8), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
+                         for i in images])
+
+    def forward_batch(self, x: np.ndarray) -> np.ndarray:
+        return x - x.mean(1, keepdims=True)
+
+    def describe(self, images) -> np.ndarray:
+        return self.forward_batch(self.preprocess(images))
+
+
+@pytest.fixture
+def describer() -> Describer:
+    return Describer(TinyBackbone())
+
+
+def ground_texture(seed: int = 0, width: int = 1400, height: int = 300) -> np.ndarray:
+    """Smooth random colour blobs, 1 px = 1 m: every place looks different."""
+    rng = np.random.default_rng(seed)
+    noise = rng.random((height // 10, width // 10, 3)).astype(np.float32)
+    img = cv2.resize(noise, (width, height), interpolation=cv2.INTER_CUBIC)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def write_line_flight(folder: Path, xs: list[float], name: str = "flight.csv", texture: np.ndarray | None = None,
+                      anchor: Anchor = ANCHOR) -> Path:
+    """Frames of 128 m × 128 m centred at (x, 150) of the texture, flown east; writes images and a manifest."""
+    texture = ground_texture() if texture is None else texture
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i, x in enumerate(xs):
+        x0 = int(round(x)) - 64 + 100
+        crop = texture[86:214, x0:x0 + 128]
+        file = f"{name[:-4]}_{i:04d}.jpg"
+        cv2.imwrite(str(folder / "images" / file), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+        lat, lon, alt = anchor.to_geodetic(np.array([x, 0.0, 0.0]))
+        rows.append([file, f"{lat:.9f}", f"{lon:.9f}", f"{alt:.3f}", f"{1000 + i}"])
+    path = folder / name
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["file", "lat", "lon", "alt", "time"])
+        w.writerows(rows)
+    return path
+
+
+@pytest.fixture
+def line_flight(tmp_path: Path) -> tuple[Path, Path]:
+    """A 1 km line: training frames every 10 m, test frames half-way between them."""
+    train = write_line_flight(tmp_path, [10.0 * i for i in range(100)], "train.csv")
+    test = write_line_flight(tmp_path, [10.0 * i + 5 for i in range(0, 99, 7)], "test.csv")
+    return train, test

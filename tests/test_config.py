@@ -1,0 +1,43 @@
+from pathlib import Path
+
+import pytest
+
+from skyloc.config import Config, load_config
+from skyloc.errors import SkylocError
+
+
+def test_defaults_are_the_papers():
+    c = Config()
+    assert c.estimator.kind == "svr" and c.estimator.C == 100.0
+    assert c.descriptor.histogram_bins == (8, 12, 3) and c.submap.keyframes == 3
+    assert c.search.method == "histogram"
+
+
+def test_toml_overrides_and_round_trip(tmp_path: Path):
+    p = tmp_path / "c.toml"
+    p.write_text("[submap]\nlength_m = 50\nmin_frames = 3\n[search]\nmethod = 'cnn'\n"
+                 "[descriptor]\nhistogram_bins = [12, 16, 3]\n")
+    c = load_config(p)
+    assert c.submap.length_m == 50.0 and isinstance(c.submap.length_m, float)
+    assert c.search.method == "cnn" and c.descriptor.histogram_bins == (12, 16, 3)
+    assert Config.from_dict(c.to_dict()) == c
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[submap]\nlenght_m = 5\n", "unknown key submap.lenght_m"),
+    ("[search]\nmethod = 'sift'\n", "search.method"),
+    ("[submap]\nlength_m = -1\n", "length_m > 0"),
+    ("[bogus]\nx = 1\n", "unknown table"),
+    ("not toml [", "not valid TOML"),
+])
+def test_bad_config_names_file_and_problem(tmp_path: Path, text: str, message: str):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(SkylocError, match=message) as info:
+        load_config(p)
+    assert "bad.toml" in str(info.value) or "config" in str(info.value)
+
+
+def test_missing_config_file(tmp_path: Path):
+    with pytest.raises(SkylocError, match="not found"):
+        load_config(tmp_path / "none.toml")

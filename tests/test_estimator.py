@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+from sklearn.svm import SVR
+
+from skyloc.estimator import NearestEstimator, SvrEstimator, normalise
+
+
+@pytest.fixture
+def data():
+    rng = np.random.default_rng(1)
+    positions = np.c_[np.linspace(0, 100, 30), np.linspace(50, -50, 30), np.full(30, 80.0)]
+    basis = rng.normal(size=(3, 40))
+    features = np.tanh(positions / 60 @ basis) + 0.01 * rng.normal(size=(30, 40))
+    return features.astype(np.float32), positions
+
+
+def test_numpy_prediction_matches_sklearn(data):
+    features, positions = data
+    model = SvrEstimator().fit(features, positions)
+    x = normalise(features).astype(np.float64)
+    for axis in range(3):
+        ref = SVR(kernel="rbf", C=100, epsilon=0.1, gamma=model.gamma).fit(x, positions[:, axis] - positions[:, axis].mean())
+        np.testing.assert_allclose(model.predict(features)[:, axis], ref.predict(x) + positions[:, axis].mean(), atol=1e-3)
+
+
+def test_svr_interpolates_between_training_frames(data):
+    features, positions = data
+    model = SvrEstimator().fit(features[::2], positions[::2])
+    error = np.linalg.norm(model.predict(features[1::2]) - positions[1::2], axis=1)
+    assert error.mean() < 5.0  # frames are ~5 m apart along a 110 m line
+
+
+def test_round_trip_through_arrays(data):
+    features, positions = data
+    est = SvrEstimator()
+    model = est.fit(features, positions)
+    again = est.load({k: np.array(v) for k, v in model.to_arrays().items()})
+    np.testing.assert_allclose(again.predict(features), model.predict(features), atol=1e-6)
+    assert all(v.dtype != object for v in model.to_arrays().values())
+
+
+def test_one_frame_predicts_its_own_position():
+    model = SvrEstimator().fit(np.ones((1, 8)), np.array([[1.0, 2.0, 3.0]]))
+    np.testing.assert_allclose(model.predict(np.zeros((2, 8)))[0], [1, 2, 3])
+
+
+def test_nearest_returns_the_most_similar_frame(data):
+    features, positions = data
+    model = NearestEstimator().fit(features, positions)
+    np.testing.assert_allclose(model.predict(features[7] * 3.0), positions[7:8])

@@ -1,0 +1,146 @@
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skyloc import mapstore
+from skyloc.config import Config
+from skyloc.errors import SkylocError
+from skyloc.evaluate import evaluate, format_table, plot
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from skyloc.sources import read_manifest
+
+from conftest import write_line_flight
+
+
+def config(kind: str = "svr", search: str = "histogram") -> Config:
+    c = Config()
+    c.estimator.kind, c.search.method = kind, search
+    return c
+
+
+def test_learn_closes_sub_maps_and_stores_models(tmp_path, line_flight, describer):
+    train, _ = line_flight
+    c = config()
+    c.submap.length_m = 95.0
+    report = learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
+    manifest = mapstore.read_manifest(tmp_path / "map")
+    assert report.frames_used == 100 and abs(report.path_length_m - 990) < 1
+    # a sub-map closes on the frame 100 m from its first (11 frames); the last frame closes at the end of the flight
+    assert [s.n_frames for s in manifest.submaps] == [11] * 9 + [1]
+    assert manifest.submaps[0].keyframes == [0, 5, 10]
+    sub = mapstore.load_submap(tmp_path / "map", manifest.submaps[0])
+    assert sub.features.shape == (11, 192) and sub.keyframe_histograms.shape == (3, 1440)
+    assert {"support", "dual", "intercept", "centre", "gamma"} <= set(sub.model)
+    assert all(ms < 1000 for ms in report.train_ms)
+
+
+@pytest.mark.parametrize("kind, search", [("svr", "histogram"), ("svr", "cnn"), ("nearest", "histogram")])
+def test_localises_held_out_frames(tmp_path, line_flight, describer, kind, search):
+    train, test = line_flight
+    learn(read_manifest(train), tmp_path / "map", config(kind, search), describer, progress=False)
+    localiser = Localiser(tmp_path / "map", describer)
+    results = evaluate(localiser, read_manifest(test), progress=False)
+    assert results["n"] == 15
+    assert results["error_m"]["median"] < 10.0  # test frames lie 5 m from the nearest training frame
+    if kind == "svr":  # test frames near a sub-map's ends can match the neighbour's keyframe just as well
+        assert results["submap_accuracy"] >= (0.8 if search == "histogram" else 0.6)
+    assert "mean" in format_table([(kind, results)])
+    assert plot(localiser, results, tmp_path / "p.png").stat().st_size > 1000
+    e = localiser.localise_file(read_manifest(test).frames[3].path)
+    lat, lon, alt = localiser.manifest.anchor.to_geodetic(e.enu)
+    assert (e.lat, e.lon, e.alt) == pytest.approx((lat, lon, alt))
+
+
+def test_single_model_is_the_weaker_baseline_on_a_long_line(tmp_path, line_flight, describer):
+    """One SVR set over 1 km cannot follow the whole line (C = 100 bounds each dual coefficient): the papers' finding."""
+    train, test = line_flight
+    errors = {}
+    for kind in ("svr", "single"):
+        learn(read_manifest(train), tmp_path / kind, config(kind), describer, progress=False)
+        results = evaluate(Localiser(tmp_path / kind, describer), read_manifest(test), progress=False)
+        assert results["submap_accuracy"] is None or kind == "svr"
+        errors[kind] = results["error_m"]["mean"]
+    assert errors["svr"] < errors["single"] / 3
+
+
+def file_hashes(map_dir: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (map_dir / "submaps").iterdir()}
+
+
+def test_learning_again_appends_and_never_retrains(tmp_path, describer):
+    texture_flight = write_line_flight(tmp_path, [10.0 * i for i in range(50)], "a.csv")
+    second = write_line_flight(tmp_path, [10.0 * i for i in range(50, 100)], "b.csv")
+    learn(read_manifest(texture_flight), tmp_path / "map", config(), describer, progress=False)
+    before = file_hashes(tmp_path / "map")
+    report = learn(read_manifest(second), tmp_path / "map", config(), describer, progress=False)
+    after = file_hashes(tmp_path / "map")
+    assert all(after[name] == h for name, h in before.items())
+    assert report.new_submaps[0].id == len(before)
+    manifest = mapstore.read_manifest(tmp_path / "map")
+    assert len(manifest.flights) == 2
+    np.testing.assert_allclose(mapstore.load_submap(tmp_path / "map", manifest.submaps[-1]).positions[-1, 0], 990, atol=0.5)
+
+
+def test_appending_with_another_estimator_is_refused(tmp_path, line_flight, describer):
+    train, _ = line_flight
+    learn(read_manifest(train), tmp_path / "map", config("svr"), describer, progress=False)
+    with pytest.raises(SkylocError, match="learnt with estimator"):
+        learn(read_manifest(train), tmp_path / "map", config("nearest"), describer, progress=False)
+
+
+def test_bad_frame_is_skipped_and_counted(tmp_path, line_flight, describer):
+    train, _ = line_flight
+    flight = read_manifest(train)
+    flight.frames[5].path.write_bytes(b"not an image at all")
+    report = learn(flight, tmp_path / "map", config(), describer, progress=False)
+    assert report.frames_used == 99
+    assert report.skipped[0][0] == flight.frames[5].path.name
+
+
+def test_flight_with_no_readable_frame_is_an_error(tmp_path, line_flight, describer):
+    train, _ = line_flight
+    flight = read_manifest(train)
+    flight.frames = flight.frames[:3]
+    for f in flight.frames:
+        f.path.write_bytes(b"")
+    with pytest.raises(SkylocError, match="no frame"):
+        learn(flight, tmp_path / "map", config(), describer, progress=False)
+
+
+def test_crash_mid_learn_leaves_a_map_with_every_closed_sub_map(tmp_path, line_flight, describer, monkeypatch):
+    train, _ = line_flight
+    real_replace, calls = os.replace, []
+
+    def crashing_replace(src, dst):
+        calls.append(dst)
+        if len(calls) == 9:  # sub-map 0: npz + manifest, … — die while writing sub-map 4's manifest
+            raise KeyboardInterrupt
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", crashing_replace)
+    with pytest.raises(KeyboardInterrupt):
+        learn(read_manifest(train), tmp_path / "map", config(), describer, progress=False)
+    monkeypatch.setattr(os, "replace", real_replace)
+    manifest = mapstore.read_manifest(tmp_path / "map")
+    assert [s.id for s in manifest.submaps] == [0, 1, 2, 3]
+    assert not [p for p in (tmp_path / "map").rglob("*.tmp")]
+    Localiser(tmp_path / "map", describer).localise_file(read_manifest(train).frames[0].path)
+    learn(read_manifest(train), tmp_path / "map", config(), describer, progress=False)  # and learning goes on
+
+
+def test_corrupted_model_file_is_reported(tmp_path, line_flight, describer):
+    train, _ = line_flight
+    learn(read_manifest(train), tmp_path / "map", config(), describer, progress=False)
+    victim = tmp_path / "map" / "submaps" / "000002.npz"
+    victim.write_bytes(victim.read_bytes()[:-10])
+    with pytest.raises(SkylocError, match="000002.npz.*hash"):
+        Localiser(tmp_path / "map", describer)
+
+
+def test_not_a_map(tmp_path):
+    with pytest.raises(SkylocError, match="not a skyloc map"):
+        Localiser(tmp_path)
