@@ -18,14 +18,14 @@ ANCHOR = Anchor(46.0, 7.0, 500.0)
 
 @dataclass
 class TinyBackbone:
-    """Downsampled pixels as a 'CNN feature': similar views give similar features, and it is instant."""
+    """4 × 4 colour thumbnail as a 'CNN feature': similar views give similar features, and it is instant."""
 
     name: str = "tiny"
-    dim: int = 192
-    input_size: int = 32
+    dim: int = 48
+    input_size: int = 128
 
     def preprocess(self, images) -> np.ndarray:
-        return np.stack([cv2.resize(i, (8, 8), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
+        return np.stack([cv2.resize(i, (4, 4), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
                          for i in images])
 
     def forward_batch(self, x: np.ndarray) -> np.ndarray:

@@ -1,3 +1,4 @@
+import csv
 import importlib.util
 import os
 import sys
@@ -11,6 +12,7 @@ from safetensors.torch import save_file
 
 import skyloc.backbone as bb
 from skyloc.backbone import Backbone, ResNet18Features, make_backbone
+from skyloc.descriptor import cosine_distances
 from skyloc.errors import SkylocError
 
 _MPL = importlib.util.find_spec("matplotlib")
@@ -206,3 +208,28 @@ def test_bad_arguments():
         make_backbone(runtime="tensorrt")
     with pytest.raises(SkylocError, match="input size"):
         make_backbone(input_size=8)
+
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def load_split(root: Path, split: str) -> tuple[list[np.ndarray], np.ndarray]:
+    """RGB frames and their (north, east) metres from a flight folder's manifest."""
+    with open(root / f"{split}.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    frames = [cv2.cvtColor(cv2.imread(str(root / "images" / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
+    lat = np.array([float(r["lat"]) for r in rows])
+    lon = np.array([float(r["lon"]) for r in rows])
+    return frames, np.stack([lat * 111_320.0, lon * 111_320.0 * np.cos(np.radians(lat.mean()))], axis=1)
+
+
+@pytest.mark.slow
+def test_lite0_finds_nearby_frames_on_seneca(lite_onnx):
+    """The nearest training frame by feature cosine lies far closer to a test frame than a random one."""
+    train, train_xy = load_split(DATA / "seneca", "train")
+    test, test_xy = load_split(DATA / "seneca", "test")
+    refs = lite_onnx.describe(train)
+    nearest = [int(np.argmin(cosine_distances(q, refs))) for q in lite_onnx.describe(test)]
+    error = np.linalg.norm(test_xy - train_xy[nearest], axis=1)
+    chance = np.linalg.norm(test_xy[:, None] - train_xy[None], axis=2)
+    assert np.median(error) < 0.3 * np.median(chance)  # measured: 26 m against 168 m

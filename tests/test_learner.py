@@ -33,7 +33,7 @@ def test_learn_closes_sub_maps_and_stores_models(tmp_path, line_flight, describe
     assert [s.n_frames for s in manifest.submaps] == [11] * 9 + [1]
     assert manifest.submaps[0].keyframes == [0, 5, 10]
     sub = mapstore.load_submap(tmp_path / "map", manifest.submaps[0])
-    assert sub.features.shape == (11, 192) and sub.keyframe_histograms.shape == (3, 1440)
+    assert sub.features.shape == (11, 48) and sub.keyframe_histograms.shape == (3, 1440)
     assert {"support", "dual", "intercept", "centre", "gamma"} <= set(sub.model)
     assert all(ms < 1000 for ms in report.train_ms)
 

@@ -119,9 +119,9 @@ class BackboneSpec:
     build: Callable[[int], nn.Module]  # input size -> randomly initialised feature network
     mean: tuple[float, float, float]  # per RGB channel, on the 0..255 scale
     std: tuple[float, float, float]
-    default_weights: Callable[[], Path] | None  # None: the user must give a weights file
-    needs_weights: str  # the message when no weights file is given and there is no default
     ignore_keys: tuple[str, ...]  # state-dict key prefixes the features do not use (the classifier)
+    default_weights: Callable[[], Path] | None  # None: the user must give a weights file
+    needs_weights: str = ""  # the message when no weights file is given and there is no default
 
 
 BACKBONES: dict[str, BackboneSpec] = {
@@ -130,18 +130,17 @@ BACKBONES: dict[str, BackboneSpec] = {
         build=lambda size: _EfficientNetFeatures.from_name("efficientnet-lite0", image_size=size),
         mean=INCEPTION_MEAN,
         std=INCEPTION_STD,
-        default_weights=_efficientnet_lite0_weights,
-        needs_weights="",
         ignore_keys=("_fc.",),
+        default_weights=_efficientnet_lite0_weights,
     ),
     "resnet18": BackboneSpec(
         dim=512,
         build=lambda size: ResNet18Features(),
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
+        ignore_keys=("fc.",),
         default_weights=None,
         needs_weights="resnet18 needs --weights PATH (a torchvision resnet18 state dict)",
-        ignore_keys=("fc.",),
     ),
 }
 
@@ -225,6 +224,7 @@ def export_onnx(module: nn.Module, path: Path, input_size: int) -> None:
                               input_names=["input"], output_names=["features"],
                               dynamic_axes={"input": {0: "batch"}, "features": {0: "batch"}},
                               opset_version=_OPSET, dynamo=False)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a cache may be shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

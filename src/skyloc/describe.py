@@ -6,11 +6,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from skyloc.backbone import Backbone, make_backbone
 from skyloc.config import DescriptorConfig
-from skyloc.descriptor import colour_histogram
+from skyloc.descriptor import check_rgb, colour_histogram
 from skyloc.image import image_size, load_image, pick_reduce
 
 
@@ -27,13 +28,17 @@ class Describer:
     bins: tuple[int, int, int] = (8, 12, 3)
 
     def load(self, path: Path) -> np.ndarray:
-        """Decode a frame at the smallest size that still feeds the backbone and the 128-px histogram at full detail."""
+        """Decode a frame at the smallest size whose longer side still covers the CNN input (JPEG decodes reduced)."""
         width, height = image_size(path)
-        reduce = pick_reduce(min(width, height), max(self.backbone.input_size, 128))
-        return load_image(path, reduce)
+        return load_image(path, pick_reduce(max(width, height), self.backbone.input_size))
 
     def describe(self, image: np.ndarray, histogram: bool = True) -> Description:
+        """Squash the frame to the CNN's square input once; the backbone and the histogram both read that."""
         t0 = time.perf_counter()
+        check_rgb(image)
+        size = self.backbone.input_size
+        if image.shape[:2] != (size, size):
+            image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
         feature = self.backbone.describe([image])[0]
         t1 = time.perf_counter()
         hist = colour_histogram(image, self.bins) if histogram else None

@@ -38,14 +38,15 @@ def check_rgb(rgb: np.ndarray, where: str = "image") -> None:
 def colour_histogram(rgb: np.ndarray, bins: tuple[int, int, int] = (8, 12, 3)) -> np.ndarray:
     """The 5-region HSV histogram of an RGB uint8 image: float32 of 5 * prod(bins) values in 0..255.
 
-    The image is resized to 128x128 (INTER_AREA) unless it already is; each region's 3-D
+    The image is resized to 128x128 unless it already is (bilinear: a colour count needs no anti-aliasing, and
+    INTER_AREA at a non-integer ratio costs ~15x more, a quarter of the CNN's own time); each region's 3-D
     histogram (hue-major, flattened) is min-max scaled so that its largest bin is 255.
     """
     check_rgb(rgb)
     if len(bins) != 3 or any(int(b) < 1 for b in bins):
         raise SkylocError(f"histogram bins must be three positive integers, got {bins}")
     if rgb.shape[:2] != (HIST_SIZE, HIST_SIZE):
-        rgb = cv2.resize(rgb, (HIST_SIZE, HIST_SIZE), interpolation=cv2.INTER_AREA)
+        rgb = cv2.resize(rgb, (HIST_SIZE, HIST_SIZE), interpolation=cv2.INTER_LINEAR)
     hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
     sizes = [int(b) for b in bins]
     hists = np.stack([
@@ -59,9 +60,9 @@ def colour_histogram(rgb: np.ndarray, bins: tuple[int, int, int] = (8, 12, 3)) -
 
 
 def _as_pair(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Query as (D,) and refs as (K, D), both float64, or SkylocError on a shape mismatch."""
-    q = np.asarray(query, dtype=np.float64).ravel()
-    r = np.asarray(refs, dtype=np.float64)
+    """Query as (D,) and refs as (K, D), both float32 (no copy of float32 refs), or SkylocError on a shape mismatch."""
+    q = np.asarray(query, dtype=np.float32).ravel()
+    r = np.asarray(refs, dtype=np.float32)
     if r.ndim == 1:
         r = r[None, :]
     if r.ndim != 2 or r.shape[1] != q.shape[0]:

@@ -76,6 +76,8 @@ class Learner:
         self.segmenter = Segmenter(config.submap.length_m, config.submap.min_frames)
         self.next_id = max((s.id for s in self.manifest.submaps), default=-1) + 1
         self.new_submaps: list[mapstore.SubmapRecord] = []
+        self.path_length_m = 0.0  # of the frames added so far, across sub-maps
+        self._previous: np.ndarray | None = None
         self._names: list[str] = []
         self._positions: list[np.ndarray] = []
         self._features: list[np.ndarray] = []
@@ -85,6 +87,9 @@ class Learner:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
         description = self.describer.describe(image)
         enu = self.anchor.to_enu(frame.lat, frame.lon, frame.alt)
+        if self._previous is not None:
+            self.path_length_m += float(np.linalg.norm(enu - self._previous))
+        self._previous = enu
         self._names.append(frame.path.name)
         self._positions.append(enu)
         self._features.append(description.feature)
@@ -128,7 +133,6 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
         raise SkylocError(f"{flight.source}: flight has no frames")
     describer = describer or make_describer(config.descriptor)
     skipped = list(flight.skipped)
-    used: list[np.ndarray] = []
     describe_ms: list[float] = []
     with mapstore.locked(map_dir):
         learner = Learner(map_dir, config, describer, flight.frames[0], flight.altitude_datum)
@@ -141,13 +145,12 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
                 continue
             learner.add(frame, image)
             describe_ms.append((time.perf_counter() - t0) * 1e3)
-            used.append(learner.anchor.to_enu(frame.lat, frame.lon, frame.alt))
-        if not used:
+        if not describe_ms:
             raise SkylocError(f"{flight.source}: no frame of the flight could be read")
-        length = path_length(np.array(used))
-        learner.finish({"source": str(flight.source), "frames": len(used), "skipped": len(skipped),
+        length = learner.path_length_m
+        learner.finish({"source": str(flight.source), "frames": len(describe_ms), "skipped": len(skipped),
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
                         "submaps": [r.id for r in learner.new_submaps],
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-    return LearnReport(Path(map_dir), len(used), skipped, learner.new_submaps, length,
+    return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
                        float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps])

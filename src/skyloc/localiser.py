@@ -73,9 +73,11 @@ class Localiser:
         else:
             model = self.global_model
         t2 = time.perf_counter()
-        enu = model.predict(description.feature)[0]
         if isinstance(model, NearestModel):
-            submap = int(self._frame_submap[model.nearest(description.feature)[0]])
+            index = int(model.nearest(description.feature)[0])
+            enu, submap = model.positions[index], int(self._frame_submap[index])
+        else:
+            enu = model.predict(description.feature)[0]
         t3 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3}

@@ -1,0 +1,688 @@
+"""Fly a virtual nadir camera over a geo-referenced orthophoto: frames plus a manifest with the true pose.
+
+Why: skyloc learns places from GPS-tagged frames; a simulator gives flights of any length, altitude and
+return offset over real orthophotos (or the generated world), with exact ground truth.
+
+Model and conventions
+- Ground: a flat plane at altitude `ground_alt` (same datum as the manifest's `alt`), textured by the ortho.
+- Geometry is done in true ground metres: every frame uses the local East-North-Up frame at the camera's
+  nadir point and the CRS's local Jacobian d(x, y)/d(east, north) (computed with rasterio's transform), so any
+  CRS works: UTM, EPSG:3857 (whose metres are 1/cos(lat) ground metres) and geographic EPSG:4326 alike.
+- Camera: pinhole, `fov_deg` horizontal, principal point at the image centre, no distortion; mounted on the
+  body looking straight down, image "up" = the body's nose. Attitude roll/pitch/yaw is the body's, aerospace
+  ZYX convention in North-East-Down: yaw is the compass azimuth of the nose (clockwise from true north),
+  pitch > 0 is nose up, roll > 0 is right wing down. `heading_deg` is the direction of travel; `yaw_deg` is
+  heading plus the yaw jitter.
+- Each frame is rendered by one homography (ortho pixel → image pixel) and cv2.warpPerspective from the
+  pyramid level of the ortho just finer than the frame's ground sample distance (no aliasing).
+- A frame is dropped when more than `max_invalid_fraction` of its pixels fall outside the ortho's valid area
+  (nodata, alpha = 0 or off the raster), or when its view reaches the horizon.
+
+Output (in `out/`): images/000000.jpg …, flight.csv (`file,lat,lon,alt,time` + `true_lat,true_lon,true_alt,
+roll_deg,pitch_deg,yaw_deg,heading_deg`, and `leg` for out-and-back, whose legs also go to out.csv and
+back.csv), sim.json (config, counts, ortho). The manifest is written last, atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pymap3d
+import rasterio
+from rasterio.crs import CRS
+from rasterio.errors import RasterioError
+from rasterio.transform import Affine
+from rasterio.warp import transform as warp_transform
+from tqdm import tqdm
+
+from skyloc import __version__
+from skyloc.errors import SkylocError
+from skyloc.flight import Anchor, check_position
+
+WGS84 = CRS.from_epsg(4326)
+TRAJECTORIES = ("out-and-back", "lawnmower", "waypoints")
+COLUMNS = ["file", "lat", "lon", "alt", "time", "true_lat", "true_lon", "true_alt",
+           "roll_deg", "pitch_deg", "yaw_deg", "heading_deg"]
+
+
+@dataclass
+class SimConfig:
+    """Every option of a simulated flight; the defaults make a 512×384, 60° nadir flight at 80 m, 10 m/s, 1 Hz."""
+
+    trajectory: str = "out-and-back"  # "out-and-back", "lawnmower" or "waypoints" (fly the waypoints once)
+    waypoints: Path | None = None  # CSV with columns lat,lon[,alt] (WGS-84 degrees; alt in metres, same datum as
+    # the output alt, i.e. ground_alt + height above ground); None: out-and-back plans a gentle S across the valid area
+    region: tuple[float, float, float, float] | None = None  # lawnmower area (lon_min, lat_min, lon_max, lat_max);
+    # None: the valid area shrunk so footprints stay inside
+    line_spacing_m: float | None = None  # lawnmower line spacing; None: 70 % of the footprint width
+    lateral_offset_m: float = 15.0  # out-and-back: the back leg is this far to the right of the out leg
+    altitude_m: float = 80.0  # camera height above the ground plane
+    ground_alt: float = 0.0  # altitude of the ground plane; alt = ground_alt + altitude_m
+    speed_mps: float = 10.0
+    frame_rate_hz: float = 1.0
+    fov_deg: float = 60.0  # horizontal field of view
+    image_size: tuple[int, int] = (512, 384)  # width, height in pixels
+    attitude_jitter_deg: float = 1.0  # std of per-frame gaussian roll, pitch and yaw-about-heading (a gimbal-less
+    # multirotor in calm air; 0 gives exact nadir frames)
+    gps_noise_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # std of the GPS error (east, north, up), per frame
+    brightness: float = 0.0  # added to every pixel (0-255 scale)
+    contrast: float = 1.0  # pixel values scaled about the frame's mean
+    hue_shift_deg: float = 0.0  # hue rotation
+    blur_sigma_px: float = 0.0  # gaussian blur (defocus, motion)
+    noise_std: float = 0.0  # gaussian pixel noise (0-255 scale)
+    brightness_std: float = 0.0  # per-frame random variation of brightness,
+    contrast_std: float = 0.0  # of contrast (a factor exp(N(0, std))),
+    hue_std_deg: float = 0.0  # and of the hue shift
+    max_invalid_fraction: float = 0.0  # share of invalid pixels a frame may show (filled black) before it is dropped
+    jpeg_quality: int = 90
+    start_time: float = 1_700_000_000.0  # POSIX time of the first frame
+    seed: int = 0  # numpy default_rng seed: the same config and seed give byte-identical output
+
+
+@dataclass
+class SimReport:
+    """What a simulation wrote."""
+
+    out: Path
+    csv: Path  # flight.csv
+    leg_csvs: dict[str, Path]  # {"out": out.csv, "back": back.csv} for out-and-back, else empty
+    n_written: int
+    n_dropped: int
+    path_length_m: float  # planned flight path, all legs
+    gsd_m: float  # ground sample distance of a nadir frame, metres per pixel
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera, horizontal field of view, principal point at the image centre."""
+
+    width: int = 512
+    height: int = 384
+    fov_deg: float = 60.0
+
+    @property
+    def focal_px(self) -> float:
+        return self.width / 2.0 / math.tan(math.radians(self.fov_deg) / 2.0)
+
+    def matrix(self) -> np.ndarray:
+        """K, with OpenCV's convention that integer coordinates are pixel centres."""
+        f = self.focal_px
+        return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Camera position (WGS-84, height above the ground plane) and body attitude in degrees."""
+
+    lat: float
+    lon: float
+    height_m: float
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+
+@dataclass
+class Ortho:
+    """An orthophoto in memory: image (H, W, C), valid (H, W), its CRS and rasterio affine (pixel corner → CRS)."""
+
+    image: np.ndarray
+    valid: np.ndarray
+    crs: CRS
+    transform: Affine
+    path: Path | None = None
+    gsd_m: float = field(init=False)  # ground metres per pixel at the centre
+    centre: tuple[float, float] = field(init=False)  # (lat, lon) of the central pixel
+    px_to_crs: np.ndarray = field(init=False, repr=False)  # 3×3: OpenCV pixel (centre = integer) → CRS
+    _levels: list = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.valid = np.ascontiguousarray(self.valid, dtype=np.uint8)
+        self._levels = [(self.image, self.valid)]
+        self.px_to_crs = np.array(self.transform, float).reshape(3, 3) @ _translation(0.5, 0.5)
+        h, w = self.valid.shape
+        cx, cy, _ = self.px_to_crs @ [(w - 1) / 2.0, (h - 1) / 2.0, 1.0]
+        lon, lat = warp_transform(self.crs, WGS84, [cx], [cy])
+        self.centre = (float(lat[0]), float(lon[0]))
+        _, _, jac = local_jacobian(self.crs, lat, lon)
+        self.gsd_m = math.sqrt(abs(np.linalg.det(np.linalg.inv(jac[0]) @ self.px_to_crs[:2, :2])))
+
+    def level(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pyramid level k (halved k times, INTER_AREA): image, valid, and the 3×3 map level pixel → full pixel."""
+        while len(self._levels) <= k:
+            image, valid = self._levels[-1]
+            size = (max(1, (valid.shape[1] + 1) // 2), max(1, (valid.shape[0] + 1) // 2))
+            small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            if image.ndim == 3 and small.ndim == 2:
+                small = small[:, :, None]
+            # a coarse pixel is valid only if every pixel under it is
+            ok = (cv2.resize(valid * 255, size, interpolation=cv2.INTER_AREA) == 255).astype(np.uint8)
+            self._levels.append((small, ok))
+        image, valid = self._levels[k]
+        fx = self.valid.shape[1] / valid.shape[1]
+        fy = self.valid.shape[0] / valid.shape[0]
+        to_full = np.array([[fx, 0.0, 0.5 * fx - 0.5], [0.0, fy, 0.5 * fy - 0.5], [0.0, 0.0, 1.0]])
+        return image, valid, to_full
+
+    def level_for(self, gsd_m: float) -> int:
+        """The coarsest pyramid level still at least as fine as `gsd_m` metres per pixel."""
+        if gsd_m <= self.gsd_m:
+            return 0
+        k = int(math.floor(math.log2(gsd_m / self.gsd_m) + 1e-9))
+        return max(0, min(k, int(math.log2(max(1, min(self.valid.shape)))) - 1))
+
+
+def _translation(tx: float, ty: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, tx], [0.0, 1.0, ty], [0.0, 0.0, 1.0]])
+
+
+def local_jacobian(crs: CRS, lat, lon) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CRS coordinates x, y (N,) of WGS-84 points and the Jacobian d(x, y)/d(east, north) (N, 2, 2), CRS units per metre."""
+    lat = np.atleast_1d(np.asarray(lat, float))[:, None]
+    lon = np.atleast_1d(np.asarray(lon, float))[:, None]
+    d = 5.0
+    de = np.array([[0.0, d, -d, 0.0, 0.0]])
+    dn = np.array([[0.0, 0.0, 0.0, d, -d]])
+    la, lo, _ = pymap3d.enu2geodetic(de, dn, 0.0, lat, lon, 0.0)
+    xs, ys = warp_transform(WGS84, crs, np.ravel(lo).tolist(), np.ravel(la).tolist())
+    x = np.asarray(xs).reshape(-1, 5)
+    y = np.asarray(ys).reshape(-1, 5)
+    jac = np.stack([np.stack([x[:, 1] - x[:, 2], x[:, 3] - x[:, 4]], -1),
+                    np.stack([y[:, 1] - y[:, 2], y[:, 3] - y[:, 4]], -1)], -2) / (2 * d)
+    return x[:, 0], y[:, 0], jac
+
+
+def camera_rotation(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """Rotation camera → local ENU (columns: the camera's x right, y down, z optical axis, in ENU)."""
+    r, p, y = np.radians([roll_deg, pitch_deg, yaw_deg])
+    rz = np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[math.cos(p), 0.0, math.sin(p)], [0.0, 1.0, 0.0], [-math.sin(p), 0.0, math.cos(p)]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(r), -math.sin(r)], [0.0, math.sin(r), math.cos(r)]])
+    body_to_camera = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # x right, y aft, z down
+    ned_to_enu = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    return ned_to_enu @ rz @ ry @ rx @ body_to_camera
+
+
+def ground_homography(pose: Pose, camera: Camera) -> np.ndarray:
+    """3×3 map from ground (east, north, 1) in metres about the camera's nadir point to image pixels."""
+    rot = camera_rotation(pose.roll_deg, pose.pitch_deg, pose.yaw_deg)
+    return camera.matrix() @ rot.T @ np.diag([1.0, 1.0, -pose.height_m])
+
+
+def ground_to_image(pose: Pose, camera: Camera, lat, lon) -> np.ndarray:
+    """Image pixel (u, v), shape (N, 2), where ground points (WGS-84, on the ground plane) appear."""
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, 0.0, pose.lat, pose.lon, 0.0)
+    g = np.stack([np.atleast_1d(e), np.atleast_1d(n), np.ones(np.size(e))])
+    p = ground_homography(pose, camera) @ g
+    return (p[:2] / p[2]).T
+
+
+def _sees_only_ground(pose: Pose, camera: Camera) -> bool:
+    """True when every corner ray points at least ~6° below the horizon."""
+    rot = camera_rotation(pose.roll_deg, pose.pitch_deg, pose.yaw_deg)
+    kinv = np.linalg.inv(camera.matrix())
+    w, h = camera.width - 1, camera.height - 1
+    rays = rot @ kinv @ np.array([[0, w, w, 0], [0, 0, h, h], [1, 1, 1, 1]], float)
+    return bool(np.all(rays[2] < -0.1 * np.linalg.norm(rays, axis=0)))
+
+
+def render_frame(ortho: Ortho, pose: Pose, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """The frame the camera sees and its per-pixel validity (bool); all-invalid when it sees the horizon."""
+    channels = ortho.image.shape[2] if ortho.image.ndim == 3 else 1
+    shape = (camera.height, camera.width, channels) if ortho.image.ndim == 3 else (camera.height, camera.width)
+    blank = np.zeros(shape, ortho.image.dtype), np.zeros((camera.height, camera.width), bool)
+    if pose.height_m <= 0 or not _sees_only_ground(pose, camera):
+        return blank
+    x0, y0, jac = local_jacobian(ortho.crs, pose.lat, pose.lon)
+    jinv = np.linalg.inv(jac[0])
+    crs_to_ground = np.eye(3)
+    crs_to_ground[:2, :2] = jinv
+    crs_to_ground[:2, 2] = -jinv @ [x0[0], y0[0]]
+    k = ortho.level_for(pose.height_m / camera.focal_px)
+    image, valid, to_full = ortho.level(k)
+    homography = ground_homography(pose, camera) @ crs_to_ground @ ortho.px_to_crs @ to_full
+    # crop the source to the footprint: cheaper, and keeps remap's coordinates small on huge rasters
+    corners = np.linalg.inv(homography) @ np.array(
+        [[-1, camera.width, camera.width, -1], [-1, -1, camera.height, camera.height], [1, 1, 1, 1]], float)
+    corners = corners[:2] / corners[2]
+    c0, r0 = np.floor(corners.min(axis=1)).astype(int) - 2
+    c1, r1 = np.ceil(corners.max(axis=1)).astype(int) + 3
+    c0, r0 = max(c0, 0), max(r0, 0)
+    c1, r1 = min(c1, valid.shape[1]), min(r1, valid.shape[0])
+    if c1 <= c0 or r1 <= r0:
+        return blank
+    homography = homography @ _translation(c0, r0)
+    size = (camera.width, camera.height)
+    src = np.ascontiguousarray(image[r0:r1, c0:c1])
+    frame = cv2.warpPerspective(src, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    if frame.ndim == 2 and ortho.image.ndim == 3:
+        frame = frame[:, :, None]
+    ok = cv2.warpPerspective(np.ascontiguousarray(valid[r0:r1, c0:c1]), homography, size,
+                             flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+    return frame, ok
+
+
+def load_ortho(path: Path) -> Ortho:
+    """Read a GeoTIFF once: RGB (bands 1-3, or the red/green/blue ones; grey replicated) and its validity mask."""
+    path = Path(path)
+    if not path.is_file():
+        raise SkylocError(f"{path}: no such orthophoto file")
+    try:
+        with rasterio.open(path) as ds:
+            if ds.crs is None:
+                raise SkylocError(f"{path}: the raster has no coordinate reference system")
+            if ds.transform == Affine.identity():
+                raise SkylocError(f"{path}: the raster is not geo-referenced (identity transform)")
+            interp = {c.name: i + 1 for i, c in enumerate(ds.colorinterp)}
+            if all(c in interp for c in ("red", "green", "blue")):
+                bands = [interp["red"], interp["green"], interp["blue"]]
+            elif ds.count >= 3:
+                bands = [1, 2, 3]
+            else:
+                bands = [1, 1, 1]
+            data = ds.read(bands)
+            valid = ds.dataset_mask() > 0
+            crs, transform = ds.crs, ds.transform
+    except RasterioError as e:
+        raise SkylocError(f"{path}: cannot read as a GeoTIFF ({e})") from None
+    if not valid.any():
+        raise SkylocError(f"{path}: the raster has no valid pixel (all nodata or transparent)")
+    if data.dtype != np.uint8:
+        lo, hi = np.percentile(data[:, valid], [0.5, 99.5])
+        data = np.clip((data.astype(np.float32) - lo) * (255.0 / max(hi - lo, 1e-9)), 0, 255).astype(np.uint8)
+    return Ortho(np.ascontiguousarray(data.transpose(1, 2, 0)), valid, crs, transform, path)
+
+
+def photometric(image: np.ndarray, brightness: float = 0.0, contrast: float = 1.0, hue_shift_deg: float = 0.0,
+                blur_sigma_px: float = 0.0, noise_std: float = 0.0,
+                rng: np.random.Generator | None = None) -> np.ndarray:
+    """Lighting and sensor change on an RGB uint8 frame: hue rotation, contrast about the mean, brightness, blur, noise."""
+    if hue_shift_deg == 0 and brightness == 0 and contrast == 1 and blur_sigma_px <= 0 and noise_std <= 0:
+        return image
+    x = image.astype(np.float32)
+    if hue_shift_deg:
+        hsv = cv2.cvtColor(x / 255.0, cv2.COLOR_RGB2HSV)
+        hsv[:, :, 0] = np.mod(hsv[:, :, 0] + hue_shift_deg, 360.0)
+        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
+    if contrast != 1 or brightness:
+        x = (x - x.mean()) * contrast + x.mean() + brightness
+    if blur_sigma_px > 0:
+        x = cv2.GaussianBlur(x, (0, 0), blur_sigma_px)
+    if noise_std > 0:
+        x = x + (rng or np.random.default_rng(0)).normal(0.0, noise_std, x.shape).astype(np.float32)
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+# ---- trajectories: polylines in the ENU frame of the ortho's centre (metres), with heights above ground
+
+
+def read_waypoints(path: Path, ground_alt: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """Waypoints CSV (header lat,lon[,alt]) → (N, 2) lat/lon degrees and heights above ground (or None)."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise SkylocError(f"{path}: cannot read waypoints ({e.strerror})") from None
+    if not rows or not {"lat", "lon"} <= {k.strip().lower() for k in rows[0] if k}:
+        raise SkylocError(f"{path}: waypoints need a header with columns lat,lon[,alt] and at least two rows")
+    latlon, alts = [], []
+    for i, row in enumerate(rows, start=2):
+        row = {k.strip().lower(): (v or "").strip() for k, v in row.items() if k}
+        try:
+            lat, lon = float(row["lat"]), float(row["lon"])
+            alt = float(row["alt"]) if row.get("alt") else None
+        except ValueError:
+            raise SkylocError(f"{path}:{i}: lat/lon/alt is not a number") from None
+        check_position(lat, lon, alt if alt is not None else 0.0, f"{path}:{i}")
+        latlon.append((lat, lon))
+        alts.append(alt)
+    if len(latlon) < 2:
+        raise SkylocError(f"{path}: at least two waypoints are needed, found {len(latlon)}")
+    if all(a is None for a in alts):
+        return np.array(latlon), None
+    if any(a is None for a in alts):
+        raise SkylocError(f"{path}: alt is given for some waypoints but not all")
+    heights = np.array(alts) - ground_alt
+    if np.any(heights <= 1.0):
+        raise SkylocError(f"{path}: a waypoint alt is not above the ground (ground_alt {ground_alt} m)")
+    return np.array(latlon), heights
+
+
+@dataclass
+class _Grid:
+    """Approximate affine map between the ortho's full-res pixels and the ENU frame at its centre (for planning)."""
+
+    px_to_enu: np.ndarray
+    enu_to_px: np.ndarray
+    safe: np.ndarray  # coarse mask: a footprint centred there stays in the valid area
+    to_full: np.ndarray  # coarse pixel → full pixel
+
+    def is_safe(self, en: np.ndarray) -> np.ndarray:
+        p = np.linalg.inv(self.to_full) @ self.enu_to_px @ np.vstack([en.T, np.ones(len(en))])
+        c, r = np.rint(p[0]).astype(int), np.rint(p[1]).astype(int)
+        inside = (c >= 0) & (r >= 0) & (c < self.safe.shape[1]) & (r < self.safe.shape[0])
+        out = np.zeros(len(en), bool)
+        out[inside] = self.safe[r[inside], c[inside]] > 0
+        return out
+
+    def safe_points(self) -> np.ndarray:
+        r, c = np.nonzero(self.safe)
+        step = max(1, len(r) // 200_000)
+        p = self.px_to_enu @ self.to_full @ np.vstack([c[::step], r[::step], np.ones(len(r[::step]))])
+        return p[:2].T
+
+
+def _grid(ortho: Ortho, margin_m: float) -> _Grid:
+    lat, lon = ortho.centre
+    x0, y0, jac = local_jacobian(ortho.crs, lat, lon)
+    crs_to_enu = np.eye(3)
+    crs_to_enu[:2, :2] = np.linalg.inv(jac[0])
+    crs_to_enu[:2, 2] = -crs_to_enu[:2, :2] @ [x0[0], y0[0]]
+    px_to_enu = crs_to_enu @ ortho.px_to_crs
+    k = 0
+    while max(ortho.valid.shape) / 2**k > 1024:
+        k += 1
+    _, valid, to_full = ortho.level(k)
+    padded = np.pad(valid, 1)  # off the raster is invalid too
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1] * ortho.gsd_m * to_full[0, 0]
+    return _Grid(px_to_enu, np.linalg.inv(px_to_enu), (dist >= margin_m).astype(np.uint8), to_full)
+
+
+def _lawnmower(grid: _Grid, region: np.ndarray | None, spacing: float) -> np.ndarray:
+    """Back-and-forth lines along the long side of the region (ENU bbox e0, n0, e1, n1), clipped to the safe area."""
+    if region is None:
+        pts = grid.safe_points()
+        if len(pts) == 0:
+            raise SkylocError("lawnmower: the valid area is too small for one footprint")
+        region = np.concatenate([pts.min(axis=0), pts.max(axis=0)])
+    e0, n0, e1, n1 = region
+    along_east = (e1 - e0) >= (n1 - n0)
+    a0, a1, b0, b1 = (n0, n1, e0, e1) if along_east else (e0, e1, n0, n1)
+    n_lines = int((a1 - a0) // spacing) + 1
+    offsets = (a0 + a1) / 2 + (np.arange(n_lines) - (n_lines - 1) / 2) * spacing
+    b = np.append(np.arange(b0, b1, 2.0), b1)
+    vertices = []
+    for a in offsets:
+        line = np.stack([b, np.full_like(b, a)], -1) if along_east else np.stack([np.full_like(b, a), b], -1)
+        ok = np.nonzero(grid.is_safe(line))[0]
+        if len(ok) < 2:
+            continue
+        start, end = line[ok[0]], line[ok[-1]]
+        vertices += [end, start] if len(vertices) % 4 == 2 else [start, end]
+    if len(vertices) < 2:
+        raise SkylocError("lawnmower: no survey line fits inside the valid area")
+    return np.array(vertices)
+
+
+def _gentle_s(grid: _Grid) -> np.ndarray:
+    """A gentle S along the safe area's long axis, following its centre line."""
+    pts = grid.safe_points()
+    if len(pts) < 10:
+        raise SkylocError("out-and-back: the valid area is too small for the footprint and lateral offset")
+    mean = pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((pts - mean).T))
+    u = vecs[:, -1] if (vecs[0, -1], vecs[1, -1]) >= (0.0, 0.0) else -vecs[:, -1]  # a fixed direction: eastwards
+    v = np.array([u[1], -u[0]])  # right of u
+    s, q = (pts - mean) @ u, (pts - mean) @ v
+    bins = np.floor((s - s.min()) / 10.0).astype(int)
+    nb = bins.max() + 1
+    qmin, qmax = np.full(nb, np.inf), np.full(nb, -np.inf)
+    np.minimum.at(qmin, bins, q)
+    np.maximum.at(qmax, bins, q)
+    full = np.isfinite(qmin)
+    runs = np.split(np.arange(nb), np.nonzero(np.diff(full.astype(int)))[0] + 1)
+    run = max((r for r in runs if full[r[0]]), key=len)
+    if len(run) < 3:
+        raise SkylocError("out-and-back: the valid area is too small for a flight line")
+    kernel = np.ones(min(9, len(run))) / min(9, len(run))
+    centre = np.convolve(np.pad((qmin[run] + qmax[run]) / 2, len(kernel) // 2, mode="edge"), kernel, "valid")
+    half = np.convolve(np.pad((qmax[run] - qmin[run]) / 2, len(kernel) // 2, mode="edge"), kernel, "valid")
+    station = s.min() + (run + 0.5) * 10.0
+    length = station[-1] - station[0]
+    amp = np.minimum(0.5 * half, 0.08 * length) * np.sin(2 * np.pi * (station - station[0]) / max(length, 1e-9))
+    line = mean + station[:, None] * u + (centre + amp)[:, None] * v
+    ok = grid.is_safe(line)
+    runs = np.split(np.arange(len(line)), np.nonzero(np.diff(ok.astype(int)))[0] + 1)
+    run = max((r for r in runs if ok[r[0]]), key=len, default=np.array([], int))
+    if len(run) < 2:
+        raise SkylocError("out-and-back: no flight line fits inside the valid area")
+    return line[run]
+
+
+def _offset_reversed(line: np.ndarray, heights: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """The polyline flown backwards, `offset` metres to the right of its original direction."""
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    s = np.append(np.arange(0.0, cum[-1], 2.0), cum[-1])
+    dense = np.stack([np.interp(s, cum, line[:, 0]), np.interp(s, cum, line[:, 1])], -1)
+    tangent = np.gradient(dense, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    right = np.stack([tangent[:, 1], -tangent[:, 0]], -1)
+    return (dense + offset * right)[::-1], np.interp(s, cum, heights)[::-1]
+
+
+def _sample(line: np.ndarray, heights: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Positions every `step` metres along a polyline, heights, headings (deg from north) and its length."""
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    line, heights = line[keep], heights[keep]
+    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
+    length = float(cum[-1])
+    if length <= 0:
+        raise SkylocError("trajectory: the flight path has zero length")
+    s = np.arange(0.0, length + 1e-9, step)
+
+    def at(t):
+        return np.stack([np.interp(t, cum, line[:, 0]), np.interp(t, cum, line[:, 1])], -1)
+
+    delta = min(5.0, length / 2)  # heading from ±5 m: turns are smoothed over ~10 m
+    d = at(np.minimum(s + delta, length)) - at(np.maximum(s - delta, 0.0))
+    heading = np.mod(np.degrees(np.arctan2(d[:, 0], d[:, 1])), 360.0)
+    return at(s), np.interp(s, cum, heights), heading, length
+
+
+def _plan(ortho: Ortho, config: SimConfig, camera: Camera, anchor: Anchor) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Legs as (name, ENU polyline (N, 2), heights above ground (N,))."""
+    h = config.altitude_m
+    half_diag = h * math.tan(math.radians(config.fov_deg) / 2) * math.hypot(1, camera.height / camera.width)
+    margin = half_diag + h * math.tan(math.radians(min(3 * config.attitude_jitter_deg, 30))) + 2.0
+    if config.waypoints is not None:
+        latlon, heights = read_waypoints(config.waypoints, config.ground_alt)
+        line = anchor.to_enu(latlon[:, 0], latlon[:, 1], config.ground_alt)[:, :2]
+        heights = heights if heights is not None else np.full(len(line), h)
+    if config.trajectory == "lawnmower":
+        region = None
+        if config.region is not None:
+            lon0, lat0, lon1, lat1 = config.region
+            corners = anchor.to_enu([lat0, lat0, lat1, lat1], [lon0, lon1, lon0, lon1], config.ground_alt)
+            region = np.concatenate([corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)])
+        spacing = config.line_spacing_m or 0.7 * 2 * h * math.tan(math.radians(config.fov_deg) / 2)
+        line = _lawnmower(_grid(ortho, margin), region, spacing)
+        return [("survey", line, np.full(len(line), h))]
+    if config.trajectory == "waypoints":
+        return [("out", line, heights)]
+    if config.waypoints is None:
+        line = _gentle_s(_grid(ortho, margin + abs(config.lateral_offset_m)))
+        heights = np.full(len(line), h)
+    back, back_heights = _offset_reversed(line, heights, config.lateral_offset_m)
+    return [("out", line, heights), ("back", back, back_heights)]
+
+
+def _check_config(c: SimConfig) -> None:
+    def bad(name, why):
+        raise SkylocError(f"simulation config: {name} {why}, got {getattr(c, name)!r}")
+
+    if c.trajectory not in TRAJECTORIES:
+        bad("trajectory", f"must be one of {', '.join(TRAJECTORIES)}")
+    if c.trajectory == "waypoints" and c.waypoints is None:
+        bad("waypoints", "must name a CSV file for the waypoints trajectory")
+    for name in ("altitude_m", "speed_mps", "frame_rate_hz", "contrast"):
+        if not getattr(c, name) > 0:
+            bad(name, "must be > 0")
+    for name in ("attitude_jitter_deg", "blur_sigma_px", "noise_std", "brightness_std", "contrast_std", "hue_std_deg"):
+        if not getattr(c, name) >= 0:
+            bad(name, "must be >= 0")
+    if not 1 <= c.fov_deg <= 150:
+        bad("fov_deg", "must be in [1, 150]")
+    if len(c.image_size) != 2 or min(c.image_size) < 8:
+        bad("image_size", "must be (width, height), each >= 8")
+    if len(c.gps_noise_m) != 3 or min(c.gps_noise_m) < 0:
+        bad("gps_noise_m", "must be three stds >= 0 (east, north, up)")
+    if c.line_spacing_m is not None and not c.line_spacing_m > 0:
+        bad("line_spacing_m", "must be > 0")
+    if c.region is not None and (len(c.region) != 4 or c.region[0] >= c.region[2] or c.region[1] >= c.region[3]):
+        bad("region", "must be (lon_min, lat_min, lon_max, lat_max)")
+    if not 0 <= c.max_invalid_fraction < 1:
+        bad("max_invalid_fraction", "must be in [0, 1)")
+    if not 1 <= c.jpeg_quality <= 100:
+        bad("jpeg_quality", "must be in [1, 100]")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _csv_text(rows: list[dict], columns: list[str]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, columns, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def split_legs(csv_path: Path) -> tuple[Path, Path]:
+    """Write out.csv and back.csv beside an out-and-back flight.csv (same format, rows of one leg each)."""
+    csv_path = Path(csv_path)
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        rows, columns = list(reader), list(reader.fieldnames or [])
+    if "leg" not in columns:
+        raise SkylocError(f"{csv_path}: no leg column (not an out-and-back flight)")
+    paths = []
+    for leg in ("out", "back"):
+        path = csv_path.with_name(f"{leg}.csv")
+        _write_atomic(path, _csv_text([r for r in rows if r["leg"] == leg], columns))
+        paths.append(path)
+    return paths[0], paths[1]
+
+
+def _clear_outputs(out: Path) -> None:
+    """Remove what an earlier simulation left in `out` (its manifest first), so nothing stale survives."""
+    for name in ("flight.csv", "out.csv", "back.csv", "sim.json"):
+        (out / name).unlink(missing_ok=True)
+    for p in (out / "images").glob("*.jpg"):
+        if re.fullmatch(r"\d{6}\.jpg", p.name):
+            p.unlink()
+
+
+def simulate(ortho: Path, out: Path, config: SimConfig, progress: bool = True) -> SimReport:
+    """Fly `config` over the orthophoto `ortho`, writing frames and the manifest to `out`."""
+    started = time.perf_counter()
+    _check_config(config)
+    ortho, out = Path(ortho), Path(out)
+    scene = load_ortho(ortho)
+    camera = Camera(config.image_size[0], config.image_size[1], config.fov_deg)
+    anchor = Anchor(scene.centre[0], scene.centre[1], config.ground_alt)
+    step = config.speed_mps / config.frame_rate_hz
+
+    frames, t, path_length = [], config.start_time, 0.0
+    for leg, line, heights in _plan(scene, config, camera, anchor):
+        if frames:  # transit to the next leg's start
+            t += max(float(np.linalg.norm(line[0] - frames[-1][1])), step) / config.speed_mps
+        en, hs, headings, length = _sample(line, heights, step)
+        for i in range(len(en)):
+            frames.append((leg, en[i], hs[i], headings[i], t + i / config.frame_rate_hz))
+        t = frames[-1][4]
+        path_length += length
+
+    n = len(frames)
+    rng = np.random.default_rng(config.seed)
+    attitude = rng.normal(0.0, 1.0, (n, 3)) * config.attitude_jitter_deg
+    gps = rng.normal(0.0, 1.0, (n, 3)) * np.asarray(config.gps_noise_m, float)
+    light = rng.normal(0.0, 1.0, (n, 3)) * [config.brightness_std, config.contrast_std, config.hue_std_deg]
+    pixel_seeds = rng.integers(0, 2**63 - 1, n)
+    en = np.array([f[1] for f in frames])
+    hs = np.array([f[2] for f in frames])
+    zero = np.zeros(n)
+    true = anchor.to_geodetic(np.stack([en[:, 0], en[:, 1], zero], -1))
+    noisy = anchor.to_geodetic(np.stack([en[:, 0] + gps[:, 0], en[:, 1] + gps[:, 1], zero], -1))
+
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    _clear_outputs(out)
+    rows, dropped = [], {"outside": 0, "horizon": 0}
+    encode = [cv2.IMWRITE_JPEG_QUALITY, int(config.jpeg_quality)]
+    for i in tqdm(range(n), desc="simulate", unit="frame", disable=not progress):
+        leg, _, _, heading, t = frames[i]
+        roll, pitch, yaw_jitter = attitude[i]
+        pose = Pose(true[i, 0], true[i, 1], hs[i], roll, pitch, float(np.mod(heading + yaw_jitter, 360.0)))
+        if not _sees_only_ground(pose, camera):
+            dropped["horizon"] += 1
+            continue
+        image, valid = render_frame(scene, pose, camera)
+        if 1.0 - valid.mean() > config.max_invalid_fraction:
+            dropped["outside"] += 1
+            continue
+        image[~valid] = 0
+        image = photometric(image, config.brightness + light[i, 0], config.contrast * math.exp(light[i, 1]),
+                            config.hue_shift_deg + light[i, 2], config.blur_sigma_px, config.noise_std,
+                            np.random.default_rng(pixel_seeds[i]))
+        name = f"images/{len(rows):06d}.jpg"
+        _, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), encode)
+        (out / name).write_bytes(jpeg.tobytes())
+        row = {"file": name, "lat": f"{noisy[i, 0]:.9f}", "lon": f"{noisy[i, 1]:.9f}",
+               "alt": f"{config.ground_alt + hs[i] + gps[i, 2]:.3f}", "time": f"{t:.3f}",
+               "true_lat": f"{true[i, 0]:.9f}", "true_lon": f"{true[i, 1]:.9f}",
+               "true_alt": f"{config.ground_alt + hs[i]:.3f}", "roll_deg": f"{roll:.4f}",
+               "pitch_deg": f"{pitch:.4f}", "yaw_deg": f"{pose.yaw_deg:.4f}", "heading_deg": f"{heading:.4f}"}
+        if config.trajectory == "out-and-back":
+            row["leg"] = leg
+        rows.append(row)
+    n_dropped = n - len(rows)
+    if not rows:
+        raise SkylocError(f"{ortho}: all {n} planned frames left the valid area of the orthophoto")
+
+    columns = COLUMNS + (["leg"] if config.trajectory == "out-and-back" else [])
+    gsd = config.altitude_m / camera.focal_px
+    meta = {"skyloc_version": __version__, "ortho": str(ortho.resolve()), "ortho_crs": scene.crs.to_string(),
+            "ortho_gsd_m": scene.gsd_m, "config": _jsonable(asdict(config)), "seed": config.seed,
+            "n_planned": n, "n_written": len(rows), "n_dropped": n_dropped, "dropped": dropped,
+            "path_length_m": path_length, "gsd_m": gsd,
+            "anchor": {"lat": anchor.lat, "lon": anchor.lon, "alt": anchor.alt}}
+    _write_atomic(out / "sim.json", json.dumps(meta, indent=2) + "\n")
+    leg_csvs = {}
+    if config.trajectory == "out-and-back":
+        for leg in ("out", "back"):
+            leg_csvs[leg] = out / f"{leg}.csv"
+            _write_atomic(leg_csvs[leg], _csv_text([r for r in rows if r["leg"] == leg], columns))
+    _write_atomic(out / "flight.csv", _csv_text(rows, columns))
+    return SimReport(out, out / "flight.csv", leg_csvs, len(rows), n_dropped, path_length, gsd,
+                     time.perf_counter() - started)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value

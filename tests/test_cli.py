@@ -1,0 +1,96 @@
+"""The command line: clear one-line errors for bad input, and the whole job end to end on a real flight."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from skyloc.cli import main
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "skyloc.cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def one_line_error(capsys, code: int, *parts: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert err.startswith("skyloc: error:") and "\n" not in err and "Traceback" not in err
+    for part in parts:
+        assert part in err
+    return err
+
+
+def test_missing_flight(tmp_path, capsys):
+    code = main(["learn", str(tmp_path / "nope.csv"), "--map", str(tmp_path / "m"), "--quiet"])
+    one_line_error(capsys, code, "nope.csv")
+
+
+def test_manifest_naming_a_missing_file(tmp_path, capsys):
+    (tmp_path / "f.csv").write_text("file,lat,lon,alt\nghost.jpg,46.0,7.0,500\n")
+    code = main(["learn", str(tmp_path / "f.csv"), "--map", str(tmp_path / "m"), "--quiet"])
+    one_line_error(capsys, code, "ghost.jpg")
+    assert not (tmp_path / "m" / "manifest.json").exists()
+
+
+def test_nan_coordinates(tmp_path, capsys, line_flight):
+    train, _ = line_flight
+    rows = train.read_text().splitlines()
+    rows[3] = ",".join(rows[3].split(",")[:1] + ["nan"] + rows[3].split(",")[2:])
+    train.write_text("\n".join(rows) + "\n")
+    code = main(["learn", str(train), "--map", str(tmp_path / "m"), "--quiet"])
+    one_line_error(capsys, code, "train.csv", "lat")
+
+
+def test_empty_flight(tmp_path, capsys):
+    (tmp_path / "f.csv").write_text("file,lat,lon,alt\n")
+    one_line_error(capsys, main(["learn", str(tmp_path / "f.csv"), "--map", str(tmp_path / "m")]), "no frames")
+
+
+def test_not_a_map(tmp_path, capsys):
+    one_line_error(capsys, main(["localise", str(tmp_path), str(tmp_path / "x.jpg")]), "not a skyloc map")
+
+
+def test_bad_config(tmp_path, capsys, line_flight):
+    (tmp_path / "c.toml").write_text("[estimator]\nkind = 'posenet'\n")
+    code = main(["learn", str(line_flight[0]), "--map", str(tmp_path / "m"), "--config", str(tmp_path / "c.toml")])
+    one_line_error(capsys, code, "estimator.kind")
+
+
+@pytest.mark.slow
+def test_brighton_end_to_end(tmp_path):
+    """learn on train.csv, localise and evaluate test.csv, through the real command and the real backbone."""
+    data = DATA / "brighton"
+    map_dir = tmp_path / "map"
+    learnt = run_cli("learn", str(data / "train.csv"), "--map", str(map_dir), "--quiet")
+    assert learnt.returncode == 0, learnt.stderr
+    assert "learnt 14 frames" in learnt.stdout
+
+    out = tmp_path / "pos.csv"
+    images = sorted((data / "images").glob("*.JPG"))[:3]
+    located = run_cli("localise", str(map_dir), *map(str, images), "--csv", str(out))
+    assert located.returncode == 0, located.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert [r["file"] for r in rows] == list(map(str, images))
+    assert all(abs(float(r["lat"]) - 46.8428) < 0.002 and abs(float(r["lon"]) + 91.9943) < 0.003 for r in rows)
+
+    metrics, plot = tmp_path / "m.json", tmp_path / "p.png"
+    evaluated = run_cli("evaluate", str(map_dir), str(data / "test.csv"), "--json", str(metrics), "--plot", str(plot),
+                        "--quiet")
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "svr/histogram" in evaluated.stdout
+    r = json.loads(metrics.read_text())
+    assert r["n"] == 4 and 0 <= r["submap_accuracy"] <= 1
+    assert {"mean", "median", "rmse", "p90"} <= set(r["error_m"]) and len(r["axis_mae_m"]) == 3
+    assert r["error_m"]["mean"] < 60  # the flight covers 84 × 84 m; a broken pipeline lands anywhere
+    assert 200 < r["path_length_m"] < 300 and r["percent_of_path"] > 0
+    assert {"describe", "search", "estimate", "total"} <= set(r["ms_per_frame"])
+    assert r["config"]["estimator"]["C"] == 100.0
+    assert plot.stat().st_size > 10_000
