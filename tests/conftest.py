@@ -75,3 +75,18 @@ def line_flight(tmp_path: Path) -> tuple[Path, Path]:
     train = write_line_flight(tmp_path, [10.0 * i for i in range(100)], "train.csv")
     test = write_line_flight(tmp_path, [10.0 * i + 5 for i in range(0, 99, 7)], "test.csv")
     return train, test
+
+
+@pytest.fixture(autouse=True, scope="session")
+def private_cache(tmp_path_factory) -> Path:
+    """Exported ONNX models and generated worlds go to a per-session folder, not the user's cache."""
+    import os
+
+    folder = tmp_path_factory.mktemp("skyloc-cache")
+    old = os.environ.get("SKYLOC_CACHE")
+    os.environ["SKYLOC_CACHE"] = str(folder)
+    yield folder
+    if old is None:
+        os.environ.pop("SKYLOC_CACHE", None)
+    else:
+        os.environ["SKYLOC_CACHE"] = old

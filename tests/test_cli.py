@@ -85,7 +85,7 @@ def test_brighton_end_to_end(tmp_path):
     evaluated = run_cli("evaluate", str(map_dir), str(data / "test.csv"), "--json", str(metrics), "--plot", str(plot),
                         "--quiet")
     assert evaluated.returncode == 0, evaluated.stderr
-    assert "svr/histogram" in evaluated.stdout
+    assert "svr/cnn" in evaluated.stdout
     r = json.loads(metrics.read_text())
     assert r["n"] == 4 and 0 <= r["submap_accuracy"] <= 1
     assert {"mean", "median", "rmse", "p90"} <= set(r["error_m"]) and len(r["axis_mae_m"]) == 3
@@ -94,3 +94,39 @@ def test_brighton_end_to_end(tmp_path):
     assert {"describe", "search", "estimate", "total"} <= set(r["ms_per_frame"])
     assert r["config"]["estimator"]["C"] == 100.0
     assert plot.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_kill_minus_nine_mid_learn_leaves_a_usable_map(tmp_path):
+    """SIGKILL a real `skyloc learn` once sub-maps are on disk: the map opens, verifies and takes more learning."""
+    import os
+    import signal
+    import time
+
+    from conftest import write_line_flight
+    from skyloc import mapstore
+    from skyloc.localiser import Localiser
+
+    train = write_line_flight(tmp_path, [5.0 * i for i in range(240)], "train.csv")
+    map_dir = tmp_path / "map"
+    proc = subprocess.Popen([sys.executable, "-m", "skyloc.cli", "learn", str(train), "--map", str(map_dir),
+                             "--submap-length", "30", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if len(mapstore.read_manifest(map_dir).submaps) >= 3:
+                break
+        except Exception:
+            pass
+        time.sleep(0.05)
+    assert proc.poll() is None, "learn finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    manifest = mapstore.read_manifest(map_dir)
+    closed = len(manifest.submaps)
+    assert closed >= 3
+    localiser = Localiser(map_dir)  # every sub-map file is read and checked against its hash
+    assert len(localiser.submaps) == closed
+    again = run_cli("learn", str(train), "--map", str(map_dir), "--quiet")
+    assert again.returncode == 0, again.stderr
+    assert len(mapstore.read_manifest(map_dir).submaps) > closed

@@ -10,7 +10,7 @@ def test_defaults_are_the_papers():
     c = Config()
     assert c.estimator.kind == "svr" and c.estimator.C == 100.0
     assert c.descriptor.histogram_bins == (8, 12, 3) and c.submap.keyframes == 3
-    assert c.search.method == "histogram"
+    assert c.search.method == "cnn"
 
 
 def test_toml_overrides_and_round_trip(tmp_path: Path):

@@ -36,7 +36,7 @@ def _lonlat(crs: CRS, x, y) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _coord_ortho(crs: CRS, res: float, n: int = 600) -> tuple[Ortho, float, float]:
-    """An ortho whose pixels hold their own CRS coordinates (offsets from the upper-left corner), centred on LAT0, LON0."""
+    """An ortho whose pixels hold their CRS coordinates (offsets from the upper-left corner), centred on LAT0, LON0."""
     cx, cy = _origin(crs)
     x0, y0 = cx - n / 2 * res, cy + n / 2 * res
     cols, rows = np.meshgrid(np.arange(n), np.arange(n))
@@ -192,17 +192,19 @@ def test_manifest_positions_are_where_the_camera_was(tmp_path):
     gsd = 40.0 / Camera(128, 96, 60.0).focal_px
     with rasterio.open(tif) as ds:
         ortho = ds.read([1, 2, 3]).transpose(1, 2, 0)
-        for r in rows[::5]:  # each frame is the ortho around the manifest's position, found with rasterio's index
+        for r in rows[::5]:  # each frame is the ortho around the manifest's position, found with rasterio
             x, y = warp_transform(GEO, ds.crs, [float(r["lon"])], [float(r["lat"])])
-            row, col = ds.index(x[0], y[0], op=float)
-            k = gsd / ds.res[0]  # heading north at the central meridian: frame axes are the ortho's
+            col, row = ~ds.transform @ (x[0], y[0])
+            # heading north on the central meridian: frame axes are the ortho's; UTM's scale there is 0.9996
+            k = gsd * 0.9996 / ds.res[0]
             to_ortho = np.array([[k, 0, col - 0.5 - 63.5 * k], [0, k, row - 0.5 - 47.5 * k]])
             expect = cv2.warpAffine(ortho, to_ortho, (128, 96), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
             frame = cv2.cvtColor(cv2.imread(str(report.out / r["file"])), cv2.COLOR_BGR2RGB)
             ncc = np.corrcoef(frame.astype(float).ravel(), expect.astype(float).ravel())[0, 1]
-            assert ncc > 0.98
+            assert ncc > 0.99
     meta = json.loads((report.out / "sim.json").read_text())
-    assert meta["n_written"] == 21 and meta["config"]["trajectory"] == "waypoints" and meta["ortho"] == str(tif)
+    assert meta["n_written"] == 21 and meta["config"]["trajectory"] == "waypoints"
+    assert Path(meta["ortho"]) == tif.resolve()
 
 
 def test_frames_outside_the_valid_area_are_dropped(tmp_path):
@@ -296,8 +298,16 @@ def test_default_plans_stay_inside_the_valid_area(tmp_path):
                       for r in rows if float(r["heading_deg"]) in (90.0, 270.0)])
     lines = np.unique(np.round(north, 1))
     assert len(lines) >= 5 and np.allclose(np.diff(lines), 60.0, atol=0.2)  # true ground metres in EPSG:3857
+    (lat0, lon0, _), (lat1, lon1, _) = (pymap3d.enu2geodetic(e, n, 0, LAT0, LON0, 0) for e, n in ((-80, -50), (80, 50)))
+    report = simulate(tif, tmp_path / "box", _small(trajectory="lawnmower", region=(lon0, lat0, lon1, lat1),
+                                                    line_spacing_m=25.0), progress=False)
+    rows = _rows(report.csv)
+    assert all(lat0 - 1e-7 < float(r["lat"]) < lat1 + 1e-7 and lon0 - 1e-7 < float(r["lon"]) < lon1 + 1e-7
+               for r in rows)
+    assert len({r["heading_deg"] for r in rows if float(r["heading_deg"]) in (90.0, 270.0)}) == 2
 
 
+@pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")
 def test_bad_inputs_raise_skyloc_error(tmp_path):
     with pytest.raises(SkylocError, match="no such"):
         simulate(tmp_path / "missing.tif", tmp_path / "o", SimConfig(), progress=False)

@@ -101,6 +101,44 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     report_skips([(s["file"], s["reason"]) for s in results["skipped"]])
 
 
+def floats(n: int):
+    """argparse type: 'a,b,c' (or one value for all n) → a tuple of n floats."""
+    def parse(text: str) -> tuple[float, ...]:
+        values = [float(v) for v in text.split(",")]
+        if len(values) == 1:
+            values *= n
+        if len(values) != n:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}")
+        return tuple(values)
+    return parse
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    from skyloc.simulate import SimConfig, simulate
+
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    config = SimConfig(trajectory=args.trajectory, waypoints=args.waypoints, lateral_offset_m=args.offset,
+                       altitude_m=args.altitude, speed_mps=args.speed, frame_rate_hz=args.fps, fov_deg=args.fov,
+                       image_size=size, attitude_jitter_deg=args.jitter, gps_noise_m=args.gps_noise,
+                       brightness=args.brightness, contrast=args.contrast, hue_shift_deg=args.hue,
+                       blur_sigma_px=args.blur, noise_std=args.noise, line_spacing_m=args.line_spacing,
+                       seed=args.seed)
+    report = simulate(args.ortho, args.out, config, progress=not args.quiet)
+    legs = "".join(f", {leg} leg: {path}" for leg, path in report.leg_csvs.items())
+    print(f"wrote {report.n_written} frames ({report.path_length_m:.0f} m planned, {report.gsd_m:.2f} m/px) to "
+          f"{report.csv}{legs}; dropped {report.n_dropped} whose view left the orthophoto's valid area")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from skyloc.demo import run_demo
+
+    report = run_demo(args.out, quick=args.quick, progress=not args.quiet)
+    print(f"\nlearnt {report.n_out} frames on the way out with GPS; localised {report.n_back} frames "
+          f"on the way back from the image alone:\n")
+    print(report.table)
+    print(f"\ntrajectory plot: {report.plot}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="skyloc", description="A UAV's position from a single camera image, "
                                      "learnt in flight from GPS-tagged frames.")
@@ -144,6 +182,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
     common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("simulate", help="fly a virtual camera over a GeoTIFF orthophoto: frames + manifest")
+    p.add_argument("ortho", type=Path, help="GeoTIFF in any CRS")
+    p.add_argument("--out", type=Path, required=True, help="output folder (images/, flight.csv, sim.json)")
+    p.add_argument("--trajectory", choices=["out-and-back", "lawnmower", "waypoints"], default="out-and-back")
+    p.add_argument("--waypoints", type=Path, help="CSV lat,lon[,alt] (the path for waypoints and out-and-back)")
+    p.add_argument("--offset", type=float, default=15.0, help="out-and-back: return leg offset, m (default 15)")
+    p.add_argument("--line-spacing", type=float, help="lawnmower line spacing, m (default 70%% of the footprint)")
+    p.add_argument("--altitude", type=float, default=80.0, help="height above ground, m (default 80)")
+    p.add_argument("--speed", type=float, default=10.0, help="m/s (default 10)")
+    p.add_argument("--fps", type=float, default=1.0, help="frames per second (default 1)")
+    p.add_argument("--fov", type=float, default=60.0, help="horizontal field of view, degrees (default 60)")
+    p.add_argument("--size", default="512x384", help="image WIDTHxHEIGHT (default 512x384)")
+    p.add_argument("--jitter", type=float, default=1.0, help="roll/pitch/yaw jitter std, degrees (default 1)")
+    p.add_argument("--gps-noise", type=floats(3), default=(0.0, 0.0, 0.0), metavar="M[,M,M]",
+                   help="GPS noise std east,north,up in m (default 0)")
+    p.add_argument("--brightness", type=float, default=0.0, help="added to pixel values (0-255)")
+    p.add_argument("--contrast", type=float, default=1.0, help="contrast factor")
+    p.add_argument("--hue", type=float, default=0.0, help="hue shift, degrees")
+    p.add_argument("--blur", type=float, default=0.0, help="gaussian blur sigma, px")
+    p.add_argument("--noise", type=float, default=0.0, help="pixel noise std (0-255)")
+    p.add_argument("--seed", type=int, default=0)
+    common(p)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("demo", help="learn a flight out over the bundled synthetic world, fly home on vision alone")
+    p.add_argument("--out", type=Path, default=Path("skyloc-demo"), help="working folder (default ./skyloc-demo)")
+    p.add_argument("--quick", action="store_true", help="half the frames (for tests)")
+    common(p)
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

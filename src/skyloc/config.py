@@ -48,9 +48,14 @@ class DescriptorConfig:
 
 @dataclass
 class SearchConfig:
-    """How a query finds its sub-map: nearest keyframe by χ² over histograms (the papers) or cosine over CNN features."""
+    """How a query finds its sub-map: nearest keyframe by cosine over CNN features, or by χ² over colour histograms.
 
-    method: str = "histogram"  # "histogram" | "cnn"
+    The papers search by histogram. CNN is our default because it found the right sub-map as often on the real
+    flights (Seneca 0.36 vs 0.38, Brighton 0.50 vs 0.50) and twice as often on the simulated return flight of
+    `skyloc demo` (0.82 vs 0.40), where fields of one crop share one colour palette.
+    """
+
+    method: str = "cnn"  # "cnn" | "histogram"
 
 
 @dataclass

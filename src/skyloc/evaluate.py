@@ -89,14 +89,16 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 8))
+    truth = np.array([r["truth"] for r in results["frames"]])
+    estimate = np.array([r["estimate"] for r in results["frames"]])
+    track = np.concatenate([s.positions for s in localiser.submaps] + [truth])
+    span = np.ptp(track[:, :2], axis=0) + 20.0
+    fig, ax = plt.subplots(figsize=(10, float(np.clip(10 * span[1] / span[0], 4, 10)) + 1))
     cmap = plt.get_cmap("tab10")
     for s in localiser.submaps:
         p = s.positions
         ax.plot(p[:, 0], p[:, 1], "-o", color=cmap(s.id % 10), ms=3, lw=1.5, alpha=0.8)
         ax.annotate(str(s.id), p[len(p) // 2, :2], fontsize=7, color=cmap(s.id % 10))
-    truth = np.array([r["truth"] for r in results["frames"]])
-    estimate = np.array([r["estimate"] for r in results["frames"]])
     for t, e in zip(truth, estimate):
         ax.plot([t[0], e[0]], [t[1], e[1]], "-", color="0.6", lw=0.6)
     ax.plot(truth[:, 0], truth[:, 1], "k^", ms=5, label="test GPS (truth)")
@@ -105,6 +107,8 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlim(track[:, 0].min() - 10, track[:, 0].max() + 10)
+    ax.set_ylim(track[:, 1].min() - 10, track[:, 1].max() + 10)
     e = results["error_m"]
     ax.set_title(title or f"{results['estimator']} / {results['search'] or '-'}: mean {e['mean']:.1f} m, "
                           f"median {e['median']:.1f} m, n = {results['n']}")

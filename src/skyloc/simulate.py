@@ -31,8 +31,8 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -41,7 +41,7 @@ import numpy as np
 import pymap3d
 import rasterio
 from rasterio.crs import CRS
-from rasterio.errors import RasterioError
+from rasterio.errors import NodataShadowWarning, NotGeoreferencedWarning, RasterioError
 from rasterio.transform import Affine
 from rasterio.warp import transform as warp_transform
 from tqdm import tqdm
@@ -189,7 +189,7 @@ def _translation(tx: float, ty: float) -> np.ndarray:
 
 
 def local_jacobian(crs: CRS, lat, lon) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """CRS coordinates x, y (N,) of WGS-84 points and the Jacobian d(x, y)/d(east, north) (N, 2, 2), CRS units per metre."""
+    """CRS x, y (N,) of WGS-84 points and the Jacobian d(x, y)/d(east, north) (N, 2, 2) in CRS units per metre."""
     lat = np.atleast_1d(np.asarray(lat, float))[:, None]
     lon = np.atleast_1d(np.asarray(lon, float))[:, None]
     d = 5.0
@@ -280,21 +280,11 @@ def load_ortho(path: Path) -> Ortho:
     if not path.is_file():
         raise SkylocError(f"{path}: no such orthophoto file")
     try:
-        with rasterio.open(path) as ds:
-            if ds.crs is None:
-                raise SkylocError(f"{path}: the raster has no coordinate reference system")
-            if ds.transform == Affine.identity():
-                raise SkylocError(f"{path}: the raster is not geo-referenced (identity transform)")
-            interp = {c.name: i + 1 for i, c in enumerate(ds.colorinterp)}
-            if all(c in interp for c in ("red", "green", "blue")):
-                bands = [interp["red"], interp["green"], interp["blue"]]
-            elif ds.count >= 3:
-                bands = [1, 2, 3]
-            else:
-                bands = [1, 1, 1]
-            data = ds.read(bands)
-            valid = ds.dataset_mask() > 0
-            crs, transform = ds.crs, ds.transform
+        with warnings.catch_warnings():
+            # nodata outranks an alpha band (GDAL's rule); an ungeoreferenced raster is reported below
+            warnings.simplefilter("ignore", NodataShadowWarning)
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            data, valid, crs, transform = _read_raster(path)
     except RasterioError as e:
         raise SkylocError(f"{path}: cannot read as a GeoTIFF ({e})") from None
     if not valid.any():
@@ -305,10 +295,24 @@ def load_ortho(path: Path) -> Ortho:
     return Ortho(np.ascontiguousarray(data.transpose(1, 2, 0)), valid, crs, transform, path)
 
 
+def _read_raster(path: Path) -> tuple[np.ndarray, np.ndarray, CRS, Affine]:
+    with rasterio.open(path) as ds:
+        if ds.crs is None:
+            raise SkylocError(f"{path}: the raster has no coordinate reference system")
+        if ds.transform == Affine.identity():
+            raise SkylocError(f"{path}: the raster is not geo-referenced (identity transform)")
+        interp = {c.name: i + 1 for i, c in enumerate(ds.colorinterp)}
+        if all(c in interp for c in ("red", "green", "blue")):
+            bands = [interp["red"], interp["green"], interp["blue"]]
+        else:
+            bands = [1, 2, 3] if ds.count >= 3 else [1, 1, 1]
+        return ds.read(bands), ds.dataset_mask() > 0, ds.crs, ds.transform
+
+
 def photometric(image: np.ndarray, brightness: float = 0.0, contrast: float = 1.0, hue_shift_deg: float = 0.0,
                 blur_sigma_px: float = 0.0, noise_std: float = 0.0,
                 rng: np.random.Generator | None = None) -> np.ndarray:
-    """Lighting and sensor change on an RGB uint8 frame: hue rotation, contrast about the mean, brightness, blur, noise."""
+    """Lighting and sensor change on an RGB uint8 frame (hue, contrast about the mean, brightness, blur, noise)."""
     if hue_shift_deg == 0 and brightness == 0 and contrast == 1 and blur_sigma_px <= 0 and noise_std <= 0:
         return image
     x = image.astype(np.float32)
@@ -498,10 +502,6 @@ def _plan(ortho: Ortho, config: SimConfig, camera: Camera, anchor: Anchor) -> li
     h = config.altitude_m
     half_diag = h * math.tan(math.radians(config.fov_deg) / 2) * math.hypot(1, camera.height / camera.width)
     margin = half_diag + h * math.tan(math.radians(min(3 * config.attitude_jitter_deg, 30))) + 2.0
-    if config.waypoints is not None:
-        latlon, heights = read_waypoints(config.waypoints, config.ground_alt)
-        line = anchor.to_enu(latlon[:, 0], latlon[:, 1], config.ground_alt)[:, :2]
-        heights = heights if heights is not None else np.full(len(line), h)
     if config.trajectory == "lawnmower":
         region = None
         if config.region is not None:
@@ -511,11 +511,15 @@ def _plan(ortho: Ortho, config: SimConfig, camera: Camera, anchor: Anchor) -> li
         spacing = config.line_spacing_m or 0.7 * 2 * h * math.tan(math.radians(config.fov_deg) / 2)
         line = _lawnmower(_grid(ortho, margin), region, spacing)
         return [("survey", line, np.full(len(line), h))]
-    if config.trajectory == "waypoints":
-        return [("out", line, heights)]
-    if config.waypoints is None:
+    if config.waypoints is not None:
+        latlon, heights = read_waypoints(config.waypoints, config.ground_alt)
+        line = anchor.to_enu(latlon[:, 0], latlon[:, 1], config.ground_alt)[:, :2]
+        heights = heights if heights is not None else np.full(len(line), h)
+    else:
         line = _gentle_s(_grid(ortho, margin + abs(config.lateral_offset_m)))
         heights = np.full(len(line), h)
+    if config.trajectory == "waypoints":
+        return [("out", line, heights)]
     back, back_heights = _offset_reversed(line, heights, config.lateral_offset_m)
     return [("out", line, heights), ("back", back, back_heights)]
 
@@ -551,14 +555,14 @@ def _check_config(c: SimConfig) -> None:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    """Write a file under a temporary name and rename it: readers see the old file or the whole new one."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
+        tmp.write_text(text, newline="")
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def _csv_text(rows: list[dict], columns: list[str]) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 import rasterio
 from rasterio.crs import CRS
 from rasterio.errors import RasterioError
-from rasterio.transform import from_origin
+from rasterio.transform import Affine
 
 from skyloc.errors import SkylocError
 
@@ -77,7 +77,8 @@ def ensure_world(cache_dir: Path | None = None) -> Path:
     except (OSError, RasterioError) as e:
         raise SkylocError(f"{folder}: cannot write the generated world there ({e})") from None
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp.exists():
+            tmp.unlink()
     return path
 
 
@@ -86,7 +87,7 @@ def generate_world(path: Path, size_px: tuple[int, int] = DEFAULT_SIZE_PX, gsd_m
     """Write a world GeoTIFF (RGB uint8, EPSG:32631, upper-left at ORIGIN) of size_px (width, height) pixels."""
     image = world_image(size_px, gsd_m, seed)
     profile = {"driver": "GTiff", "width": size_px[0], "height": size_px[1], "count": 3, "dtype": "uint8",
-               "crs": CRS_WORLD, "transform": from_origin(ORIGIN[0], ORIGIN[1], gsd_m, gsd_m),
+               "crs": CRS_WORLD, "transform": Affine(gsd_m, 0.0, ORIGIN[0], 0.0, -gsd_m, ORIGIN[1]),
                "tiled": True, "blockxsize": 512, "blockysize": 512, "compress": "deflate", "zlevel": 1,
                "predictor": 2, "photometric": "RGB"}
     with rasterio.open(path, "w", **profile) as ds:
@@ -101,7 +102,7 @@ def world_image(size_px: tuple[int, int] = DEFAULT_SIZE_PX, gsd_m: float = DEFAU
     """The world's pixels, (height, width, 3) RGB uint8; same arguments, same pixels."""
     w, h = int(size_px[0]), int(size_px[1])
     if w < 16 or h < 16 or not gsd_m > 0:
-        raise ValueError(f"world size {size_px} px at {gsd_m} m/px is too small")
+        raise SkylocError(f"world: {size_px} px at {gsd_m} m/px is too small (at least 16 × 16 px, gsd > 0)")
     rng = np.random.default_rng(seed)
     px = 1.0 / gsd_m  # pixels per metre
     km2 = w * h * gsd_m**2 / 1e6
@@ -128,9 +129,13 @@ def world_image(size_px: tuple[int, int] = DEFAULT_SIZE_PX, gsd_m: float = DEFAU
         g = rng.uniform(0.75, 1.15)
         _circle(image, x, y, r, (40 * g, 62 * g, 34 * g))
         _circle(image, x + 0.3 * r, y + 0.3 * r, 0.55 * r, (58 * g, 84 * g, 44 * g))
-    image += _noise(rng, w, h, 1.5 * px)[:, :, None] * 6.0 + rng.standard_normal((h, w, 1), np.float32) * 3.0
-    image = cv2.GaussianBlur(image, (0, 0), 0.6)
-    return np.clip(image + 0.5, 0, 255).astype(np.uint8)
+    grain = _noise(rng, w, h, 1.5 * px) * 6.0
+    grain += rng.standard_normal((h, w), np.float32) * 3.0 + 0.5  # + 0.5: round, not truncate, below
+    image += grain[:, :, None]
+    del grain
+    cv2.GaussianBlur(image, (0, 0), 0.6, dst=image)
+    np.clip(image, 0, 255, out=image)
+    return image.astype(np.uint8)
 
 
 def _noise(rng: np.random.Generator, w: int, h: int, scale_px: float) -> np.ndarray:

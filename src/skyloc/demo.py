@@ -1,0 +1,73 @@
+"""`skyloc demo`: the whole job on the bundled synthetic world, with no data of the user's.
+
+Fly out over the generated world with GPS while learning online, lose GPS, fly back on a leg offset to the
+side with the heading reversed, localise every return frame from its image alone, and compare SVR-multiple
+(histogram and CNN sub-map search) with the SVR-single and nearest-frame baselines.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from skyloc.config import Config
+from skyloc.describe import Describer, make_describer
+from skyloc.evaluate import evaluate, format_table, plot
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from skyloc.flight import Flight
+from skyloc.simulate import SimConfig, simulate
+from skyloc.sources import read_manifest
+from skyloc.world import ensure_world
+
+
+@dataclass
+class DemoReport:
+    table: str
+    plot: Path
+    results: dict[str, dict]
+    n_out: int
+    n_back: int
+
+
+def demo_flight(quick: bool = False) -> SimConfig:
+    """Out and back across the world at 80 m, 10 m/s, a frame a second; the way back 15 m to the side.
+
+    Light varies a little from frame to frame; `quick` flies twice as fast (half the frames) for tests.
+    """
+    return SimConfig(trajectory="out-and-back", altitude_m=80.0, lateral_offset_m=15.0,
+                     speed_mps=20.0 if quick else 10.0, brightness_std=4.0, contrast_std=0.03, seed=1)
+
+
+def compare_methods(train: Flight, test: Flight, out: Path, progress: bool = True,
+                    describer: Describer | None = None) -> tuple[dict[str, dict], dict[str, Localiser]]:
+    """Learn `train` with each estimator (one map each in `out`) and evaluate on `test`: SVR-multiple with both
+    sub-map searches, SVR-single, nearest. Returns results and localisers by method name."""
+    config = Config()
+    describer = describer or make_describer(config.descriptor)
+    results: dict[str, dict] = {}
+    localisers: dict[str, Localiser] = {}
+    for kind in ("svr", "single", "nearest"):
+        config.estimator.kind = kind
+        map_dir = Path(out) / f"{kind}.map"
+        if (map_dir / "manifest.json").exists():  # a rerun learns afresh: a map only ever appends
+            shutil.rmtree(map_dir)
+        learn(train, map_dir, config, describer, progress=progress)
+        for search in (("cnn", "histogram") if kind == "svr" else (None,)):
+            name = f"svr-multiple/{search}" if kind == "svr" else kind
+            localisers[name] = Localiser(map_dir, describer, search=search)
+            results[name] = evaluate(localisers[name], test, progress=progress)
+    return results, localisers
+
+
+def run_demo(out: Path, quick: bool = False, progress: bool = True, world: Path | None = None) -> DemoReport:
+    out = Path(out)
+    world = world or ensure_world()
+    sim = simulate(world, out / "flight", demo_flight(quick), progress=progress)
+    outbound, back = read_manifest(sim.leg_csvs["out"]), read_manifest(sim.leg_csvs["back"])
+    results, localisers = compare_methods(outbound, back, out, progress)
+    best = f"svr-multiple/{Config().search.method}"
+    figure = plot(localisers[best], results[best], out / "demo.png",
+                  title=f"skyloc demo: return leg without GPS, SVR-multiple ({results[best]['error_m']['mean']:.1f} m mean)")
+    return DemoReport(format_table(list(results.items())), figure, results, len(outbound.frames), len(back.frames))
