@@ -106,7 +106,7 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     ax.plot([], [], "-o", color=cmap(0), label="training track (colour = sub-map)")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlim(track[:, 0].min() - 10, track[:, 0].max() + 10)
     ax.set_ylim(track[:, 1].min() - 10, track[:, 1].max() + 10)
     e = results["error_m"]

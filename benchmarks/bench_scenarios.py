@@ -1,0 +1,98 @@
+"""Accuracy at scale on simulated flights over real orthophotos (run on demand, not in CI).
+
+    .venv/bin/python benchmarks/bench_scenarios.py [callas] [naip] [--out DIR]
+
+- callas: the real quarry orthomosaic (0.3 m/px): an out-and-back of ~3 km at 60 m along a zig-zag through
+  the quarry; learn on the way out, localise the way back (20 m to the side, heading reversed).
+- naip: NAIP imagery of one place in North Dakota (5 m/px), a ~15 km out-and-back (two long lines each way) at 1,100 m with 256 × 192
+  frames (frame GSD 5 m: no blurrier than the imagery). Learned on the 2012 image, localised on the way back
+  over the 2018 image (the scene changed since the map was made), and, as a control, over 2012 again.
+Each prints the evaluate table for SVR-multiple (CNN and histogram search), SVR-single and nearest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+from pathlib import Path
+
+import rasterio
+from rasterio.warp import transform as warp_transform
+
+from skyloc.demo import compare_methods
+from skyloc.evaluate import format_table, plot
+from skyloc.simulate import SimConfig, simulate
+from skyloc.sources import read_manifest
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# zig-zag through the quarry's valid area, as fractions (x, y) of the raster's width and height
+NAIP_PATH = [(0.18, 0.3), (0.82, 0.3), (0.82, 0.7), (0.18, 0.7)]
+CALLAS_PATH = [(0.117, 0.425), (0.469, 0.225), (0.820, 0.188), (0.918, 0.400), (0.586, 0.413),
+               (0.293, 0.538), (0.215, 0.725)]
+
+
+def waypoints_csv(ortho: Path, fractions: list[tuple[float, float]], out: Path) -> Path:
+    """Write a lat,lon waypoint file from positions given as fractions of the raster."""
+    with rasterio.open(ortho) as ds:
+        xs, ys = zip(*[ds.transform * (fx * ds.width, fy * ds.height) for fx, fy in fractions])
+        lons, lats = warp_transform(ds.crs, "EPSG:4326", list(xs), list(ys))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["lat", "lon"])
+        w.writerows(zip(lats, lons))
+    return out
+
+
+def report(title: str, results: dict[str, dict], n_train: int, path_m: float) -> None:
+    print(f"\n== {title}: learnt {n_train} frames over {path_m:.0f} m ==")
+    print(format_table(list(results.items())))
+
+
+def callas(out: Path) -> None:
+    ortho = DATA / "ortho" / "callas.tif"
+    config = SimConfig(trajectory="out-and-back", waypoints=waypoints_csv(ortho, CALLAS_PATH, out / "callas-wp.csv"),
+                       altitude_m=60.0, lateral_offset_m=20.0, speed_mps=8.0, brightness_std=4.0, seed=3)
+    sim = simulate(ortho, out / "callas", config, progress=False)
+    print(f"callas: {sim.n_written} frames written, {sim.n_dropped} dropped, {sim.path_length_m:.0f} m planned")
+    train, test = read_manifest(sim.leg_csvs["out"]), read_manifest(sim.leg_csvs["back"])
+    results, localisers = compare_methods(train, test, out / "callas-maps", progress=False)
+    report("callas quarry, 60 m, back leg 20 m aside", results, len(train.frames), results["single"]["path_length_m"])
+    print("plot:", plot(localisers["svr-multiple/cnn"], results["svr-multiple/cnn"], out / "callas.png"))
+
+
+def naip(out: Path) -> None:
+    years = {"2012": DATA / "naip" / "m_4709963_se_14_1_20120731.tif",
+             "2018": DATA / "naip" / "m_4709963_se_14_1_20180716.tif"}
+    wp = waypoints_csv(years["2012"], NAIP_PATH, out / "naip-wp.csv")
+    config = SimConfig(trajectory="out-and-back", waypoints=wp, altitude_m=1100.0, lateral_offset_m=100.0, speed_mps=25.0,
+                       image_size=(256, 192), fov_deg=60.0, attitude_jitter_deg=0.5, seed=5)
+    flights = {year: simulate(path, out / f"naip-{year}", config, progress=False) for year, path in years.items()}
+    sim = flights["2012"]
+    print(f"naip: {sim.n_written} frames a year, {sim.n_dropped} dropped, {sim.path_length_m:.0f} m planned, "
+          f"frame GSD {sim.gsd_m:.2f} m/px")
+    train = read_manifest(sim.leg_csvs["out"])
+    for year in ("2018", "2012"):
+        test = read_manifest(flights[year].leg_csvs["back"])
+        results, localisers = compare_methods(train, test, out / f"naip-maps-{year}", progress=False)
+        report(f"NAIP, learnt on 2012, localised over {year}", results, len(train.frames),
+               results["single"]["path_length_m"])
+        print("plot:", plot(localisers["svr-multiple/cnn"], results["svr-multiple/cnn"], out / f"naip-{year}.png"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenarios", nargs="*", help="callas and/or naip (default both)")
+    parser.add_argument("--out", type=Path, help="keep flights, maps and plots here (default: a temporary folder)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.out or Path(tmp)
+        for name in args.scenarios or ["callas", "naip"]:
+            if name not in ("callas", "naip"):
+                parser.error(f"unknown scenario {name!r}: choose callas or naip")
+            {"callas": callas, "naip": naip}[name](out)
+
+
+if __name__ == "__main__":
+    main()
