@@ -83,4 +83,4 @@ def cosine_distances(query: np.ndarray, refs: np.ndarray) -> np.ndarray:
     norms = np.linalg.norm(r, axis=1) * np.linalg.norm(q)
     dots = r @ q
     sims = np.divide(dots, norms, out=np.zeros_like(dots), where=norms > 0)
-    return 1.0 - sims
+    return np.clip(1.0 - sims, 0.0, 2.0)  # float32 rounding must not give a negative distance
