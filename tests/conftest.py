@@ -49,14 +49,16 @@ def ground_texture(seed: int = 0, width: int = 1400, height: int = 300) -> np.nd
 
 
 def write_line_flight(folder: Path, xs: list[float], name: str = "flight.csv", texture: np.ndarray | None = None,
-                      anchor: Anchor = ANCHOR) -> Path:
-    """Frames of 128 m × 128 m centred at (x, 150) of the texture, flown east; writes images and a manifest."""
+                      anchor: Anchor = ANCHOR, westward: bool = False) -> Path:
+    """Frames of 128 m × 128 m centred at (x, 150) of the texture, flown east (or west: the view turned 180°)."""
     texture = ground_texture() if texture is None else texture
     (folder / "images").mkdir(parents=True, exist_ok=True)
     rows = []
     for i, x in enumerate(xs):
         x0 = int(round(x)) - 64 + 100
         crop = texture[86:214, x0:x0 + 128]
+        if westward:
+            crop = crop[::-1, ::-1]
         file = f"{name[:-4]}_{i:04d}.jpg"
         cv2.imwrite(str(folder / "images" / file), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
         lat, lon, alt = anchor.to_geodetic(np.array([x, 0.0, 0.0]))

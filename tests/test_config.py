@@ -28,6 +28,7 @@ def test_toml_overrides_and_round_trip(tmp_path: Path):
     ("[search]\nmethod = 'sift'\n", "search.method"),
     ("[submap]\nlength_m = -1\n", "length_m > 0"),
     ("[bogus]\nx = 1\n", "unknown table"),
+    ("[descriptor]\nlearn_rotations = [90]\n", "learn_rotations"),
     ("not toml [", "not valid TOML"),
 ])
 def test_bad_config_names_file_and_problem(tmp_path: Path, text: str, message: str):

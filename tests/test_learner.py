@@ -33,7 +33,9 @@ def test_learn_closes_sub_maps_and_stores_models(tmp_path, line_flight, describe
     assert [s.n_frames for s in manifest.submaps] == [11] * 9 + [1]
     assert manifest.submaps[0].keyframes == [0, 5, 10]
     sub = mapstore.load_submap(tmp_path / "map", manifest.submaps[0])
-    assert sub.features.shape == (11, 48) and sub.keyframe_histograms.shape == (3, 1440)
+    assert sub.features.shape == (22, 48) and sub.keyframe_histograms.shape == (6, 1440)  # at 0° and 180°
+    np.testing.assert_array_equal(sub.rotations, [0] * 11 + [180] * 11)
+    np.testing.assert_allclose(sub.positions[11:], sub.positions[:11])
     assert {"support", "dual", "intercept", "centre", "gamma"} <= set(sub.model)
     assert all(ms < 1000 for ms in report.train_ms)
 
@@ -65,6 +67,20 @@ def test_single_model_is_the_weaker_baseline_on_a_long_line(tmp_path, line_fligh
         assert results["submap_accuracy"] is None or kind == "svr"
         errors[kind] = results["error_m"]["mean"]
     assert errors["svr"] < errors["single"] / 3
+
+
+def test_learning_turned_frames_finds_the_way_home(tmp_path, describer):
+    """Flying back over the outbound track the view is turned 180°: learning frames turned too recovers it."""
+    train = write_line_flight(tmp_path, [10.0 * i for i in range(100)], "train.csv")
+    home = read_manifest(write_line_flight(tmp_path, [10.0 * i + 5 for i in range(98, 0, -7)], "home.csv", westward=True))
+    errors = {}
+    for rotations in ((0,), (0, 180)):
+        c = config()
+        c.descriptor.learn_rotations = rotations
+        learn(read_manifest(train), tmp_path / str(rotations), c, describer, progress=False)
+        errors[rotations] = evaluate(Localiser(tmp_path / str(rotations), describer), home, progress=False)["error_m"]
+    assert errors[(0, 180)]["median"] < 10.0
+    assert errors[(0,)]["median"] > 3 * errors[(0, 180)]["median"]
 
 
 def file_hashes(map_dir: Path) -> dict[str, str]:

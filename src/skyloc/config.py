@@ -44,6 +44,11 @@ class DescriptorConfig:
     runtime: str = "auto"  # "auto" (onnxruntime, torch fallback) | "onnx" | "torch"
     input_size: int = 224
     histogram_bins: tuple[int, int, int] = (8, 12, 3)
+    # Each training frame is also learnt turned by these angles (degrees; 0 must be one). A UAV flying home
+    # over its outbound track sees the ground turned by 180°, which a CNN feature is not invariant to: on the
+    # return legs of `skyloc demo` learning (0, 180) cut SVR-multiple's mean error from 52 to 34 m (callas 51 → 46).
+    # (0,) is the papers' method. Costs one more backbone pass per training frame, none per query.
+    learn_rotations: tuple[int, ...] = (0, 180)
 
 
 @dataclass
@@ -88,6 +93,10 @@ class Config:
             raise SkylocError(f"config: estimator.kind must be 'svr', 'single' or 'nearest', not {self.estimator.kind!r}")
         if d.runtime not in ("auto", "onnx", "torch"):
             raise SkylocError(f"config: descriptor.runtime must be 'auto', 'onnx' or 'torch', not {d.runtime!r}")
+        if 0 not in d.learn_rotations or len(set(d.learn_rotations)) != len(d.learn_rotations) \
+                or not set(d.learn_rotations) <= {0, 90, 180, 270}:
+            raise SkylocError(f"config: descriptor.learn_rotations must be distinct values of 0, 90, 180, 270 "
+                              f"including 0, not {d.learn_rotations!r}")
         if len(d.histogram_bins) != 3 or min(d.histogram_bins) < 1:
             raise SkylocError(f"config: descriptor.histogram_bins must be three positive integers, not {d.histogram_bins!r}")
         if not self.estimator.C > 0 or self.estimator.epsilon_m < 0:

@@ -15,6 +15,9 @@ from skyloc.descriptor import check_rgb, colour_histogram
 from skyloc.image import image_size, load_image, pick_reduce
 
 
+ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+
+
 @dataclass
 class Description:
     feature: np.ndarray  # (D,) backbone feature, raw (estimators normalise)
@@ -44,6 +47,10 @@ class Describer:
         hist = colour_histogram(image, self.bins) if histogram else None
         t2 = time.perf_counter()
         return Description(feature, hist, {"backbone": (t1 - t0) * 1e3, "histogram": (t2 - t1) * 1e3})
+
+    def describe_turned(self, image: np.ndarray, rotations: tuple[int, ...]) -> list[Description]:
+        """Descriptions of the frame turned clockwise by each angle (0, 90, 180, 270 degrees)."""
+        return [self.describe(image if r == 0 else cv2.rotate(image, ROTATE[r])) for r in rotations]
 
     def describe_file(self, path: Path, histogram: bool = True) -> Description:
         t0 = time.perf_counter()

@@ -91,12 +91,12 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
 
     truth = np.array([r["truth"] for r in results["frames"]])
     estimate = np.array([r["estimate"] for r in results["frames"]])
-    track = np.concatenate([s.positions for s in localiser.submaps] + [truth])
+    track = np.concatenate([s.track for s in localiser.submaps] + [truth])
     span = np.ptp(track[:, :2], axis=0) + 20.0
     fig, ax = plt.subplots(figsize=(10, float(np.clip(10 * span[1] / span[0], 4, 10)) + 1))
     cmap = plt.get_cmap("tab10")
     for s in localiser.submaps:
-        p = s.positions
+        p = s.track
         ax.plot(p[:, 0], p[:, 1], "-o", color=cmap(s.id % 10), ms=3, lw=1.5, alpha=0.8)
         ax.annotate(str(s.id), p[len(p) // 2, :2], fontsize=7, color=cmap(s.id % 10))
     for t, e in zip(truth, estimate):

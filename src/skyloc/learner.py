@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from skyloc import mapstore
 from skyloc.config import Config
-from skyloc.describe import Describer, make_describer
+from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimator import Estimator, SvrEstimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
@@ -78,37 +78,38 @@ class Learner:
         self.new_submaps: list[mapstore.SubmapRecord] = []
         self.path_length_m = 0.0  # of the frames added so far, across sub-maps
         self._previous: np.ndarray | None = None
+        self._rotations = tuple(config.descriptor.learn_rotations)
         self._names: list[str] = []
         self._positions: list[np.ndarray] = []
-        self._features: list[np.ndarray] = []
-        self._histograms: list[np.ndarray] = []
+        self._descriptions: list[list[Description]] = []  # per frame, one per rotation
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
-        description = self.describer.describe(image)
+        descriptions = self.describer.describe_turned(image, self._rotations)
         enu = self.anchor.to_enu(frame.lat, frame.lon, frame.alt)
         if self._previous is not None:
             self.path_length_m += float(np.linalg.norm(enu - self._previous))
         self._previous = enu
         self._names.append(frame.path.name)
         self._positions.append(enu)
-        self._features.append(description.feature)
-        self._histograms.append(description.histogram)
+        self._descriptions.append(descriptions)
         return self._close() if self.segmenter.add(enu) else None
 
     def _close(self) -> mapstore.SubmapRecord:
         t0 = time.perf_counter()
-        positions = np.array(self._positions)
-        features = np.array(self._features, np.float32)
-        keyframes = np.array(keyframe_indices(len(positions), self.config.submap.keyframes))
+        n, turns = len(self._positions), len(self._rotations)
+        samples = [frame[r] for r in range(turns) for frame in self._descriptions]  # rotation-major
+        features = np.array([d.feature for d in samples], np.float32)
+        positions = np.tile(np.array(self._positions), (turns, 1))
+        keyframes = np.array([r * n + k for r in range(turns) for k in keyframe_indices(n, self.config.submap.keyframes)])
         model = self.estimator.fit(features, positions).to_arrays() if self.estimator else {}
-        submap = mapstore.Submap(self.next_id, features, positions, keyframes,
-                                 np.array(self._histograms, np.float32)[keyframes], model)
-        record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names, path_length(positions),
-                                      train_ms=(time.perf_counter() - t0) * 1e3)
+        submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
+                                 np.array([samples[k].histogram for k in keyframes], np.float32), model)
+        record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names,
+                                      path_length(np.array(self._positions)), train_ms=(time.perf_counter() - t0) * 1e3)
         self.new_submaps.append(record)
         self.next_id += 1
-        self._names, self._positions, self._features, self._histograms = [], [], [], []
+        self._names, self._positions, self._descriptions = [], [], []
         return record
 
     def finish(self, flight_entry: dict) -> None:

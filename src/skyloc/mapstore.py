@@ -1,7 +1,8 @@
 """The learnt map on disk: a directory with a versioned JSON manifest and one .npz of plain arrays per sub-map.
 
     MAP/manifest.json        format, version, config, ENU anchor, backbone, flights, sub-maps (file + sha256)
-    MAP/submaps/000000.npz   features, positions, keyframes, keyframe histograms, model arrays ("model.*")
+    MAP/submaps/000000.npz   samples (features, positions, rotations), keyframes, keyframe histograms,
+                             model arrays ("model.*")
     MAP/global.npz           the whole-flight model of the `single` baseline, when there is one
 
 Every file is written to a temporary name, fsynced and renamed, and the manifest is rewritten only after the
@@ -40,7 +41,7 @@ class SubmapRecord:
     file: str
     sha256: str
     n_frames: int
-    keyframes: list[int]
+    keyframes: list[int]  # frame indices
     frames: list[str]
     path_length_m: float
     train_ms: float
@@ -64,14 +65,24 @@ class Manifest:
 
 @dataclass
 class Submap:
-    """One sub-map's arrays, as loaded from its file."""
+    """One sub-map's arrays, as loaded from its file.
+
+    A sample is a frame as learnt at one rotation: samples are rotation-major (every frame at 0°, then every
+    frame at the next angle …), so `positions[rotations == 0]` is the track in flight order.
+    """
 
     id: int
-    features: np.ndarray  # (n, D) backbone features of every frame
-    positions: np.ndarray  # (n, 3) ENU metres
-    keyframes: np.ndarray  # (k,) indices into the frames
+    features: np.ndarray  # (m, D) backbone features of every sample
+    positions: np.ndarray  # (m, 3) ENU metres of each sample's frame
+    rotations: np.ndarray  # (m,) degrees the sample's frame was turned by
+    keyframes: np.ndarray  # (k,) sample indices of the keyframes (at every rotation)
     keyframe_histograms: np.ndarray  # (k, H)
     model: dict[str, np.ndarray]  # the estimator's arrays, empty for estimators without per-sub-map models
+
+    @property
+    def track(self) -> np.ndarray:
+        """Positions of the frames in flight order, (n, 3)."""
+        return self.positions[self.rotations == 0]
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -148,13 +159,14 @@ def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[
                 path_length_m: float, train_ms: float) -> SubmapRecord:
     """Write a closed sub-map's file, then the manifest that names it."""
     arrays = {"features": submap.features.astype(np.float32), "positions": submap.positions,
-              "keyframes": submap.keyframes, "keyframe_histograms": submap.keyframe_histograms.astype(np.float32)}
+              "rotations": submap.rotations, "keyframes": submap.keyframes,
+              "keyframe_histograms": submap.keyframe_histograms.astype(np.float32)}
     arrays.update({f"model.{k}": v for k, v in submap.model.items()})
     data = npz_bytes(arrays)
     name = f"submaps/{submap.id:06d}.npz"
     atomic_write(map_dir / name, data)
     record = SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
-                          keyframes=[int(k) for k in submap.keyframes], frames=frames,
+                          keyframes=[int(k) for k in submap.keyframes if submap.rotations[k] == 0], frames=frames,
                           path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3))
     manifest.submaps.append(record)
     write_manifest(map_dir, manifest)
@@ -165,7 +177,8 @@ def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
     a = read_npz(Path(map_dir) / record.file, record.sha256)
     try:
         model = {k[len("model."):]: v for k, v in a.items() if k.startswith("model.")}
-        return Submap(record.id, a["features"], a["positions"], a["keyframes"], a["keyframe_histograms"], model)
+        return Submap(record.id, a["features"], a["positions"], a["rotations"], a["keyframes"],
+                      a["keyframe_histograms"], model)
     except KeyError as exc:
         raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
 
