@@ -15,8 +15,8 @@ from rasterio.transform import Affine
 from rasterio.warp import transform as warp_transform
 
 from skyloc.errors import SkylocError
-from skyloc.simulate import (Camera, Ortho, Pose, SimConfig, ground_to_image, load_ortho, render_frame, simulate,
-                             split_legs)
+from skyloc.render import Camera, Ortho, Pose, ground_to_image, load_ortho, render_frame
+from skyloc.simulate import SimConfig, simulate, split_legs
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 UTM = CRS.from_epsg(32631)

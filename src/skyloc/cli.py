@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from skyloc import __version__, mapstore
 from skyloc.config import Config, load_config
 from skyloc.errors import SkylocError
@@ -58,7 +60,7 @@ def cmd_localise(args: argparse.Namespace) -> None:
     localiser = Localiser(args.map, search=args.search)
     fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms"]
     rows, failed = [], []
-    for path in args.images:
+    for path in tqdm(args.images, desc="localise", unit="image", disable=args.quiet or len(args.images) < 2):
         try:
             e = localiser.localise_file(path)
         except SkylocError as exc:

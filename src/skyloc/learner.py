@@ -112,11 +112,12 @@ class Learner:
         self._names, self._positions, self._descriptions = [], [], []
         return record
 
-    def finish(self, flight_entry: dict) -> None:
+    def finish(self, flight_entry: dict | None = None) -> None:
         """Close the open sub-map (whatever its length: its frames would be lost otherwise) and record the flight."""
         if self._names:
             self._close()
-        self.manifest.flights.append(flight_entry)
+        self.manifest.flights.append(flight_entry or {"path_length_m": round(self.path_length_m, 3),
+                                                      "submaps": [r.id for r in self.new_submaps]})
         if self.config.estimator.kind == "single":
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
             features = np.concatenate([s.features for s in submaps])
@@ -151,7 +152,7 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
         length = learner.path_length_m
         learner.finish({"source": str(flight.source), "frames": len(describe_ms), "skipped": len(skipped),
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
-                        "submaps": [r.id for r in learner.new_submaps],
+                        "submaps": [r.id for r in learner.new_submaps], "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
                        float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps])
