@@ -14,6 +14,8 @@ from typing import Protocol
 import numpy as np
 from sklearn.svm import SVR
 
+from skyloc.config import EstimatorConfig
+
 
 class Model(Protocol):
     """A fitted estimator: features (N, D) → ENU positions (N, 3)."""
@@ -133,3 +135,10 @@ class NearestEstimator:
 
     def load(self, arrays: dict[str, np.ndarray]) -> NearestModel:
         return NearestModel.from_arrays(arrays)
+
+
+def make_estimator(config: EstimatorConfig) -> Estimator:
+    """The estimator of a configured kind: `svr` per sub-map, `single` the same SVRs on the whole flight."""
+    if config.kind in ("svr", "single"):
+        return SvrEstimator(config.C, config.epsilon_m)
+    return NearestEstimator()

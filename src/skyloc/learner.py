@@ -20,7 +20,7 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
-from skyloc.estimator import Estimator, SvrEstimator
+from skyloc.estimator import make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
 from skyloc.submap import Segmenter, keyframe_indices
 
@@ -34,13 +34,6 @@ class LearnReport:
     path_length_m: float
     describe_ms: float  # mean per frame
     train_ms: list[float] = field(default_factory=list)  # per new sub-map: close → models on disk
-
-
-def submap_estimator(config: Config) -> Estimator | None:
-    """The per-sub-map estimator, or None for baselines that keep no per-sub-map model."""
-    if config.estimator.kind == "svr":
-        return SvrEstimator(config.estimator.C, config.estimator.epsilon_m)
-    return None
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
@@ -59,7 +52,8 @@ class Learner:
         self.map_dir = Path(map_dir)
         self.config = config
         self.describer = describer
-        self.estimator = submap_estimator(config)
+        self.estimator = make_estimator(config.estimator)
+        self.per_submap = config.estimator.kind == "svr"  # the baselines keep no per-sub-map model
         if (self.map_dir / mapstore.MANIFEST).exists():
             self.manifest = mapstore.read_manifest(self.map_dir)
             check_compatible(self.manifest, config, self.map_dir)
@@ -102,7 +96,7 @@ class Learner:
         features = np.array([d.feature for d in samples], np.float32)
         positions = np.tile(np.array(self._positions), (turns, 1))
         keyframes = np.array([r * n + k for r in range(turns) for k in keyframe_indices(n, self.config.submap.keyframes)])
-        model = self.estimator.fit(features, positions).to_arrays() if self.estimator else {}
+        model = self.estimator.fit(features, positions).to_arrays() if self.per_submap else {}
         submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model)
         record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names,
@@ -122,7 +116,7 @@ class Learner:
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
             features = np.concatenate([s.features for s in submaps])
             positions = np.concatenate([s.positions for s in submaps])
-            model = SvrEstimator(self.config.estimator.C, self.config.estimator.epsilon_m).fit(features, positions)
+            model = self.estimator.fit(features, positions)
             mapstore.save_global_model(self.map_dir, self.manifest, "svr", model.to_arrays())
         else:
             mapstore.write_manifest(self.map_dir, self.manifest)

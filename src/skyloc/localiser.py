@@ -12,7 +12,7 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
-from skyloc.estimator import Model, NearestModel, SvrEstimator, fit_nearest
+from skyloc.estimator import Model, NearestModel, make_estimator
 from skyloc.recognise import Recogniser
 
 
@@ -46,7 +46,7 @@ class Localiser:
                               f"not {self.describer.backbone.name}")
         self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
         self.recogniser = Recogniser(self.config.search.method)
-        estimator = SvrEstimator()
+        estimator = make_estimator(self.config.estimator)
         self.models: dict[int, Model] = {}
         for s in self.submaps:
             self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
@@ -56,17 +56,18 @@ class Localiser:
         if self.kind == "single":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
         elif self.kind == "nearest":
-            self.global_model = fit_nearest(np.concatenate([s.features for s in self.submaps]),
-                                            np.concatenate([s.positions for s in self.submaps]))
+            self.global_model = estimator.fit(np.concatenate([s.features for s in self.submaps]),
+                                              np.concatenate([s.positions for s in self.submaps]))
             self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
 
     def localise(self, image: np.ndarray) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8."""
         t0 = time.perf_counter()
-        description = self.describer.describe(image, histogram=self.kind == "svr" and self.config.search.method == "histogram")
+        searching = self.kind == "svr"
+        description = self.describer.describe(image, histogram=searching and self.config.search.method == "histogram")
         t1 = time.perf_counter()
         submap, score = None, float("nan")
-        if self.kind == "svr":
+        if searching:
             match = self.recogniser.search(description.histogram, description.feature)
             submap, score = match.submap, match.distance
             model = self.models[submap]
