@@ -85,7 +85,7 @@ def test_brighton_end_to_end(tmp_path):
     evaluated = run_cli("evaluate", str(map_dir), str(data / "test.csv"), "--json", str(metrics), "--plot", str(plot),
                         "--quiet")
     assert evaluated.returncode == 0, evaluated.stderr
-    assert "svr/cnn" in evaluated.stdout
+    assert "svr-multiple/cnn" in evaluated.stdout
     r = json.loads(metrics.read_text())
     assert r["n"] == 4 and 0 <= r["submap_accuracy"] <= 1
     assert {"mean", "median", "rmse", "p90"} <= set(r["error_m"]) and len(r["axis_mae_m"]) == 3

@@ -83,15 +83,14 @@ def cmd_localise(args: argparse.Namespace) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
-    from skyloc.evaluate import evaluate, format_table, plot
+    from skyloc.evaluate import evaluate, format_table, method_name, plot
     from skyloc.localiser import Localiser
     from skyloc.sources import read_flight
 
     localiser = Localiser(args.map, search=args.search)
     test = read_flight(args.test_flight, altitude=args.altitude)
     results = evaluate(localiser, test, progress=not args.quiet)
-    name = localiser.kind if results["search"] is None else f"{localiser.kind}/{results['search']}"
-    print(format_table([(name, results)]))
+    print(format_table([(method_name(results), results)]))
     ms = results["ms_per_frame"]
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
           f"training path {results['path_length_m']:.0f} m)")

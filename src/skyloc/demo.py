@@ -13,7 +13,7 @@ from pathlib import Path
 
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
-from skyloc.evaluate import evaluate, format_table, plot
+from skyloc.evaluate import evaluate, format_table, method_name, plot
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.flight import Flight
@@ -55,9 +55,9 @@ def compare_methods(train: Flight, test: Flight, out: Path, progress: bool = Tru
             shutil.rmtree(map_dir)
         learn(train, map_dir, config, describer, progress=progress)
         for search in (("cnn", "histogram") if kind == "svr" else (None,)):
-            name = f"svr-multiple/{search}" if kind == "svr" else kind
-            localisers[name] = Localiser(map_dir, describer, search=search)
-            results[name] = evaluate(localisers[name], test, progress=progress)
+            localiser = Localiser(map_dir, describer, search=search)
+            result = evaluate(localiser, test, progress=progress)
+            results[method_name(result)], localisers[method_name(result)] = result, localiser
     return results, localisers
 
 

@@ -68,6 +68,11 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
     }
 
 
+def method_name(results: dict[str, Any]) -> str:
+    """How tables name a result: svr-multiple/<search>, single or nearest."""
+    return f"svr-multiple/{results['search']}" if results["estimator"] == "svr" else results["estimator"]
+
+
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
     """One row per evaluated method: the figures a user compares first."""
     header = (f"{'method':<26}{'n':>5}{'submap acc':>11}{'mean m':>9}{'median m':>9}{'rmse m':>9}{'p90 m':>8}"
