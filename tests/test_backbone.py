@@ -12,7 +12,7 @@ from safetensors.torch import save_file
 
 import skyloc.backbone as bb
 from skyloc.backbone import Backbone, ResNet18Features, make_backbone
-from skyloc.descriptor import cosine_distances
+from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 
 _MPL = importlib.util.find_spec("matplotlib")
@@ -229,7 +229,7 @@ def test_lite0_finds_nearby_frames_on_seneca(lite_onnx):
     train, train_xy = load_split(DATA / "seneca", "train")
     test, test_xy = load_split(DATA / "seneca", "test")
     refs = lite_onnx.describe(train)
-    nearest = [int(np.argmin(cosine_distances(q, refs))) for q in lite_onnx.describe(test)]
+    nearest = np.argmax(normalise(lite_onnx.describe(test)) @ normalise(refs).T, axis=1)
     error = np.linalg.norm(test_xy - train_xy[nearest], axis=1)
     chance = np.linalg.norm(test_xy[:, None] - train_xy[None], axis=2)
     assert np.median(error) < 0.3 * np.median(chance)  # measured: 26 m against 168 m

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from skyloc.descriptor import chi2_distances, colour_histogram, cosine_distances
+from skyloc.descriptor import chi2_distances, colour_histogram, normalise
 from skyloc.errors import SkylocError
 
 RED = (255, 0, 0)  # HSV (0, 255, 255)
@@ -118,11 +118,10 @@ def test_chi2_properties():
     assert chi2_distances(np.zeros(4), np.zeros((2, 4))).tolist() == [0.0, 0.0]
 
 
-def test_cosine_distances():
-    q = np.array([1.0, 0.0])
-    refs = np.array([[2.0, 0.0], [0.0, 3.0], [-1.0, 0.0], [0.0, 0.0]])
-    np.testing.assert_allclose(cosine_distances(q, refs), [0.0, 1.0, 2.0, 1.0], atol=1e-12)
-    assert cosine_distances(np.zeros(2), refs).tolist() == [1.0, 1.0, 1.0, 1.0]
+def test_normalise_makes_cosine_a_dot_product():
+    refs = normalise(np.array([[2.0, 0.0], [0.0, 3.0], [-1.0, 0.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(refs @ normalise(np.array([1.0, 0.0])), [1.0, 0.0, -1.0, 0.0], atol=1e-7)
+    assert refs.dtype == np.float32 and np.all(np.isfinite(refs))
 
 
 def test_distance_size_mismatch_raises():

@@ -77,10 +77,9 @@ def chi2_distances(query: np.ndarray, refs: np.ndarray, eps: float = 1e-10) -> n
     return 0.5 * np.sum(diff * diff / (r + q + eps), axis=1)
 
 
-def cosine_distances(query: np.ndarray, refs: np.ndarray) -> np.ndarray:
-    """1 - cosine similarity from query (D,) to each row of refs (K, D); a zero vector is at distance 1."""
-    q, r = _as_pair(query, refs)
-    norms = np.linalg.norm(r, axis=1) * np.linalg.norm(q)
-    dots = r @ q
-    sims = np.divide(dots, norms, out=np.zeros_like(dots), where=norms > 0)
-    return np.clip(1.0 - sims, 0.0, 2.0)  # float32 rounding must not give a negative distance
+def normalise(features: np.ndarray) -> np.ndarray:
+    """Row-wise L2 normalisation (float32): cosine similarity becomes a dot product, and the SVRs' RBF width
+    independent of the backbone's activation scale."""
+    features = np.asarray(features, np.float32)
+    norms = np.linalg.norm(features, axis=-1, keepdims=True)
+    return features / np.maximum(norms, 1e-12)

@@ -15,6 +15,7 @@ import numpy as np
 from sklearn.svm import SVR
 
 from skyloc.config import EstimatorConfig
+from skyloc.descriptor import normalise
 
 
 class Model(Protocol):
@@ -33,13 +34,6 @@ class Estimator(Protocol):
     def fit(self, features: np.ndarray, positions: np.ndarray) -> Model: ...
 
     def load(self, arrays: dict[str, np.ndarray]) -> Model: ...
-
-
-def normalise(features: np.ndarray) -> np.ndarray:
-    """Row-wise L2 normalisation: makes the RBF width independent of the backbone's activation scale."""
-    features = np.asarray(features, np.float32)
-    norms = np.linalg.norm(features, axis=-1, keepdims=True)
-    return features / np.maximum(norms, 1e-12)
 
 
 @dataclass

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skyloc.descriptor import chi2_distances, cosine_distances
+from skyloc.descriptor import chi2_distances, normalise
 
 
 @dataclass
@@ -36,11 +36,11 @@ class Recogniser:
     def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match:
         if not self._owners:
             raise ValueError("no sub-map to search")
-        if self._matrix is None:
-            self._matrix = np.stack(self._refs)
+        if self._matrix is None:  # CNN features are stored normalised: a query costs one matrix-vector product
+            self._matrix = np.stack(self._refs) if self.method == "histogram" else normalise(np.stack(self._refs))
         if self.method == "histogram":
             distances = chi2_distances(histogram, self._matrix)
         else:
-            distances = cosine_distances(feature, self._matrix)
+            distances = np.clip(1.0 - self._matrix @ normalise(feature), 0.0, 2.0)
         best = int(np.argmin(distances))
         return Match(self._owners[best], float(distances[best]))
