@@ -46,7 +46,7 @@ class DescriptorConfig:
     histogram_bins: tuple[int, int, int] = (8, 12, 3)
     # Each training frame is also learnt turned by these angles (degrees; 0 must be one). A UAV flying home
     # over its outbound track sees the ground turned by 180°, which a CNN feature is not invariant to: on the
-    # return legs of `skyloc demo` learning (0, 180) cut SVR-multiple's mean error from 52 to 34 m (callas 51 → 46).
+    # return legs of `skyloc demo` learning (0, 180) cut SVR-multiple's mean error from 47 to 36 m (Callas 51 → 46).
     # (0,) is the papers' method. Costs one more backbone pass per training frame, none per query.
     learn_rotations: tuple[int, ...] = (0, 180)
 

@@ -115,7 +115,7 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     ax.set_xlim(track[:, 0].min() - 10, track[:, 0].max() + 10)
     ax.set_ylim(track[:, 1].min() - 10, track[:, 1].max() + 10)
     e = results["error_m"]
-    ax.set_title(title or f"{results['estimator']} / {results['search'] or '-'}: mean {e['mean']:.1f} m, "
+    ax.set_title(title or f"{method_name(results)}: mean {e['mean']:.1f} m, "
                           f"median {e['median']:.1f} m, n = {results['n']}")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
