@@ -55,9 +55,10 @@ class DescriptorConfig:
 class SearchConfig:
     """How a query finds its sub-map: nearest keyframe by cosine over CNN features, or by χ² over colour histograms.
 
-    The papers search by histogram. CNN is our default because it found the right sub-map as often on the real
-    flights (Seneca 0.36 vs 0.38, Brighton 0.50 vs 0.50) and twice as often on the simulated return flight of
-    `skyloc demo` (0.82 vs 0.40), where fields of one crop share one colour palette.
+    The papers search by histogram. CNN is our default: on the real flights it found the right sub-map about as
+    often (Seneca 0.36 vs 0.43, Brighton 0.50 vs 0.50) with lower errors (Seneca mean 50 vs 60 m), and far more
+    often on simulated return legs (`skyloc demo` 0.88 vs 0.69, Callas quarry 0.79 vs 0.46), where fields of one
+    crop share one colour palette.
     """
 
     method: str = "cnn"  # "cnn" | "histogram"
