@@ -14,6 +14,17 @@ from skyloc.describe import Describer
 from skyloc.flight import Anchor
 
 ANCHOR = Anchor(46.0, 7.0, 500.0)
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def load_split(root: Path, split: str) -> tuple[list[np.ndarray], np.ndarray]:
+    """RGB frames and their (north, east) metres from a flight folder's manifest."""
+    with open(root / f"{split}.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    frames = [cv2.cvtColor(cv2.imread(str(root / "images" / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
+    lat = np.array([float(r["lat"]) for r in rows])
+    lon = np.array([float(r["lon"]) for r in rows])
+    return frames, np.stack([lat * 111_320.0, lon * 111_320.0 * np.cos(np.radians(lat.mean()))], axis=1)
 
 
 @dataclass

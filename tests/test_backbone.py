@@ -1,4 +1,3 @@
-import csv
 import importlib.util
 import os
 import sys
@@ -14,6 +13,8 @@ import skyloc.backbone as bb
 from skyloc.backbone import Backbone, ResNet18Features, make_backbone
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
+
+from conftest import DATA, load_split
 
 _MPL = importlib.util.find_spec("matplotlib")
 HOPPER = Path(_MPL.origin).parent / "mpl-data" / "sample_data" / "grace_hopper.jpg" if _MPL else Path("missing")
@@ -208,19 +209,6 @@ def test_bad_arguments():
         make_backbone(runtime="tensorrt")
     with pytest.raises(SkylocError, match="input size"):
         make_backbone(input_size=8)
-
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def load_split(root: Path, split: str) -> tuple[list[np.ndarray], np.ndarray]:
-    """RGB frames and their (north, east) metres from a flight folder's manifest."""
-    with open(root / f"{split}.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    frames = [cv2.cvtColor(cv2.imread(str(root / "images" / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
-    lat = np.array([float(r["lat"]) for r in rows])
-    lon = np.array([float(r["lon"]) for r in rows])
-    return frames, np.stack([lat * 111_320.0, lon * 111_320.0 * np.cos(np.radians(lat.mean()))], axis=1)
 
 
 @pytest.mark.slow

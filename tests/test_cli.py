@@ -6,13 +6,13 @@ import csv
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from skyloc.cli import main
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from conftest import DATA
+
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:

@@ -1,5 +1,3 @@
-import csv
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -7,6 +5,8 @@ import pytest
 
 from skyloc.descriptor import chi2_distances, colour_histogram, normalise
 from skyloc.errors import SkylocError
+
+from conftest import DATA, load_split
 
 RED = (255, 0, 0)  # HSV (0, 255, 255)
 BLUE = (0, 0, 255)  # HSV (120, 255, 255)
@@ -127,19 +127,6 @@ def test_normalise_makes_cosine_a_dot_product():
 def test_distance_size_mismatch_raises():
     with pytest.raises(SkylocError):
         chi2_distances(np.zeros(3), np.zeros((2, 4)))
-
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def load_split(root: Path, split: str) -> tuple[list[np.ndarray], np.ndarray]:
-    """RGB frames and their (north, east) metres from a flight folder's manifest."""
-    with open(root / f"{split}.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    frames = [cv2.cvtColor(cv2.imread(str(root / "images" / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
-    lat = np.array([float(r["lat"]) for r in rows])
-    lon = np.array([float(r["lon"]) for r in rows])
-    return frames, np.stack([lat * 111_320.0, lon * 111_320.0 * np.cos(np.radians(lat.mean()))], axis=1)
 
 
 @pytest.mark.slow

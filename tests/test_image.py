@@ -11,7 +11,8 @@ from PIL import Image
 from skyloc.errors import SkylocError
 from skyloc.image import image_size, load_image, pick_reduce
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from conftest import DATA
+
 
 
 def _colour_image(h: int = 48, w: int = 64) -> np.ndarray:

@@ -18,7 +18,8 @@ from skyloc.errors import SkylocError
 from skyloc.render import Camera, Ortho, Pose, ground_to_image, load_ortho, render_frame
 from skyloc.simulate import SimConfig, simulate, split_legs
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from conftest import DATA
+
 UTM = CRS.from_epsg(32631)
 MERC = CRS.from_epsg(3857)
 GEO = CRS.from_epsg(4326)

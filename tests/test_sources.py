@@ -13,7 +13,8 @@ from PIL.TiffImagePlugin import IFDRational
 from skyloc.errors import SkylocError
 from skyloc.sources import parse_time, read_flight, read_image_folder, read_manifest
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from conftest import DATA
+
 XMP_HEADER = b"http://ns.adobe.com/xap/1.0/\x00"
 
 
