@@ -130,3 +130,18 @@ def test_kill_minus_nine_mid_learn_leaves_a_usable_map(tmp_path):
     again = run_cli("learn", str(train), "--map", str(map_dir), "--quiet")
     assert again.returncode == 0, again.stderr
     assert len(mapstore.read_manifest(map_dir).submaps) > closed
+
+
+def test_localise_reports_a_broken_image_and_goes_on(tmp_path, capsys, line_flight):
+    train, test = line_flight
+    assert main(["learn", str(train), "--map", str(tmp_path / "m"), "--quiet"]) == 0
+    good = sorted((train.parent / "images").glob("test_*.jpg"))[0]
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(good.read_bytes()[:2000])
+    capsys.readouterr()
+    assert main(["localise", str(tmp_path / "m"), str(good), str(broken), "--quiet"]) == 0
+    captured = capsys.readouterr()
+    rows = list(csv.DictReader(captured.out.splitlines()))
+    assert [r["file"] for r in rows] == [str(good)] and rows[0]["submap"] != ""
+    assert "broken.jpg" in captured.err and "truncated" in captured.err
+    one_line_error(capsys, main(["localise", str(tmp_path / "m"), str(broken), "--quiet"]), "broken.jpg", "truncated")

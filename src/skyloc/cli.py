@@ -51,7 +51,7 @@ def report_skips(skipped: list[tuple[str, str]]) -> None:
     if skipped:
         print(f"skipped {len(skipped)} frame(s):", file=sys.stderr)
         for name, why in skipped:
-            print(f"  {name}: {why}", file=sys.stderr)
+            print(f"  {why}" if name in why else f"  {name}: {why}", file=sys.stderr)
 
 
 def cmd_localise(args: argparse.Namespace) -> None:
@@ -69,6 +69,9 @@ def cmd_localise(args: argparse.Namespace) -> None:
         rows.append({"file": str(path), "x": f"{e.enu[0]:.2f}", "y": f"{e.enu[1]:.2f}", "z": f"{e.enu[2]:.2f}",
                      "lat": f"{e.lat:.8f}", "lon": f"{e.lon:.8f}", "alt": f"{e.alt:.2f}",
                      "submap": "" if e.submap is None else e.submap, "score": f"{e.score:.4g}", "ms": f"{e.ms['total']:.1f}"})
+    if not rows:
+        more = f" (and {len(failed) - 1} more images)" if len(failed) > 1 else ""
+        raise SkylocError(failed[0][1] + more)
     out = open(args.csv, "w", newline="") if args.csv else sys.stdout
     try:
         writer = csv.DictWriter(out, fieldnames=fields)
@@ -78,8 +81,6 @@ def cmd_localise(args: argparse.Namespace) -> None:
         if args.csv:
             out.close()
     report_skips(failed)
-    if failed and not rows:
-        raise SkylocError("no image could be localised")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
