@@ -37,12 +37,17 @@ class LearnReport:
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
-    """A map's sub-maps must all share one descriptor and estimator: refuse to append with others."""
+    """A map's sub-maps must all share one descriptor and estimator: refuse to append with others.
+
+    The runtime that runs the backbone does not change its features, so it may differ.
+    """
     old = Config.from_dict(manifest.config, where=str(map_dir / mapstore.MANIFEST))
     for part in ("descriptor", "estimator"):
-        if getattr(old, part) != getattr(config, part):
-            raise SkylocError(f"{map_dir}: map was learnt with {part} {dataclasses.asdict(getattr(old, part))}, "
-                              f"not {dataclasses.asdict(getattr(config, part))}; learn into a new map instead")
+        was, now = dataclasses.asdict(getattr(old, part)), dataclasses.asdict(getattr(config, part))
+        for settings in (was, now):
+            settings.pop("runtime", None)
+        if was != now:
+            raise SkylocError(f"{map_dir}: map was learnt with {part} {was}, not {now}; learn into a new map instead")
 
 
 class Learner:
@@ -61,7 +66,8 @@ class Learner:
             if len(known) > 1:
                 raise SkylocError(f"{map_dir}: map altitudes are {self.manifest.altitude_datum}, "
                                   f"the flight's are {altitude_datum}; they cannot be mixed")
-            self.manifest.config["submap"] = dataclasses.asdict(config.submap)
+            for part in ("submap", "search"):  # may change from one flight to the next
+                self.manifest.config[part] = dataclasses.asdict(getattr(config, part))
         else:
             self.manifest = mapstore.Manifest(
                 config=config.to_dict(), anchor=Anchor(first.lat, first.lon, first.alt), altitude_datum=altitude_datum,
