@@ -68,6 +68,14 @@ def main() -> None:
         model_bytes = np.mean([sum(a.nbytes for a in mapstore.load_submap(map_dir, r).model.values())
                                for r in localisers["cnn"].manifest.submaps])
 
+        refining = Config()  # the optional registration stage, on its own map
+        refining.estimator.refine = True
+        refine_report = learn(read_manifest(args.data / "train.csv"), Path(tmp) / "refine", refining, describer,
+                              progress=False)
+        refiner = Localiser(Path(tmp) / "refine", describer)
+        refine_ms = [refiner.localise_file(f.path).ms for _ in range(args.repeat) for f in frames]
+        refine_bytes = mapstore.map_bytes(Path(tmp) / "refine") / len(refine_report.new_submaps)
+
     print(f"data {args.data.name}: {len(frames)} test frames × {args.repeat}, backbone {backbone.name} "
           f"({getattr(backbone, 'runtime', '?')}), {n_sub} sub-maps")
     for search, times in stages.items():
@@ -84,6 +92,11 @@ def main() -> None:
     print(f"\nsub-map close → SVRs trained and on disk: median {np.median(train):.1f} ms, max {train.max():.1f} ms "
           f"(target ≤ 100 ms)")
     print(f"map bytes per sub-map: {bytes_per:.0f} (all files), of which model arrays {model_bytes:.0f}")
+    r = {k: float(np.median([m[k] for m in refine_ms])) for k in refine_ms[0]}
+    print(f"\noptional refine (--refine, frames decoded at ≥ {refining.estimator.refine_image_px} px): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in r.items())
+          + f" ms; registration = {r['refine'] / r['describe']:.2f} × describe; "
+          f"sub-map close → on disk max {max(refine_report.train_ms):.1f} ms; {refine_bytes:.0f} bytes per sub-map")
 
 
 if __name__ == "__main__":

@@ -52,27 +52,30 @@ def describer() -> Describer:
 
 
 def ground_texture(seed: int = 0, width: int = 1400, height: int = 300) -> np.ndarray:
-    """Smooth random colour blobs, 1 px = 1 m: every place looks different."""
+    """Smooth random colour blobs plus fine grain, 1 px = 1 m: every place looks different and has corners."""
     rng = np.random.default_rng(seed)
-    noise = rng.random((height // 10, width // 10, 3)).astype(np.float32)
-    img = cv2.resize(noise, (width, height), interpolation=cv2.INTER_CUBIC)
-    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+    blobs = cv2.resize(rng.random((height // 10, width // 10, 3)).astype(np.float32), (width, height),
+                       interpolation=cv2.INTER_CUBIC)
+    grain = cv2.resize(rng.random((height // 3, width // 3, 3)).astype(np.float32), (width, height),
+                       interpolation=cv2.INTER_LINEAR)
+    return (np.clip(0.6 * blobs + 0.4 * grain, 0, 1) * 255).astype(np.uint8)
 
 
 def write_line_flight(folder: Path, xs: list[float], name: str = "flight.csv", texture: np.ndarray | None = None,
-                      anchor: Anchor = ANCHOR, westward: bool = False) -> Path:
-    """Frames of 128 m × 128 m centred at (x, 150) of the texture, flown east (or west: the view turned 180°)."""
+                      anchor: Anchor = ANCHOR, westward: bool = False, north: int = 0) -> Path:
+    """Frames of 128 m × 128 m centred at (x, 150 − north) of the texture (image up = north), flown east (or west:
+    the view turned 180°)."""
     texture = ground_texture() if texture is None else texture
     (folder / "images").mkdir(parents=True, exist_ok=True)
     rows = []
     for i, x in enumerate(xs):
         x0 = int(round(x)) - 64 + 100
-        crop = texture[86:214, x0:x0 + 128]
+        crop = texture[86 - north:214 - north, x0:x0 + 128]
         if westward:
             crop = crop[::-1, ::-1]
         file = f"{name[:-4]}_{i:04d}.jpg"
         cv2.imwrite(str(folder / "images" / file), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
-        lat, lon, alt = anchor.to_geodetic(np.array([x, 0.0, 0.0]))
+        lat, lon, alt = anchor.to_geodetic(np.array([x, float(north), 0.0]))
         rows.append([file, f"{lat:.9f}", f"{lon:.9f}", f"{alt:.3f}", f"{1000 + i}"])
     path = folder / name
     with open(path, "w", newline="") as f:

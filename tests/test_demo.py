@@ -31,6 +31,6 @@ def test_demo_learns_on_the_way_out_and_localises_on_the_way_back(tmp_path: Path
     out, back = read_manifest(report.leg_csvs["out"]), read_manifest(report.leg_csvs["back"])
     assert len(out.frames) > 10 and len(back.frames) > 10
     results, _ = compare_methods(out, back, tmp_path, progress=False)
-    assert set(results) == {"svr-multiple/cnn", "svr-multiple/histogram", "single", "nearest"}
+    assert set(results) == {"svr-multiple/cnn", "svr-multiple/histogram", "single", "nearest", "svr-multiple/cnn+refine"}
     path = results["nearest"]["path_length_m"]
     assert results["svr-multiple/cnn"]["error_m"]["median"] < path / 10

@@ -25,7 +25,7 @@ def resolve_config(args: argparse.Namespace) -> Config:
                  ("submap", "length_m"): args.submap_length, ("submap", "min_frames"): args.min_frames,
                  ("submap", "keyframes"): args.keyframes, ("descriptor", "backbone"): args.backbone,
                  ("descriptor", "weights"): args.weights and str(args.weights.resolve()),
-                 ("descriptor", "runtime"): args.runtime}
+                 ("descriptor", "runtime"): args.runtime, ("estimator", "refine"): args.refine}
     for (part, key), value in overrides.items():
         if value is not None:
             setattr(getattr(config, part), key, value)
@@ -93,8 +93,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     results = evaluate(localiser, test, progress=not args.quiet)
     print(format_table([(method_name(results), results)]))
     ms = results["ms_per_frame"]
+    refined = "" if results["refined_share"] is None else f", {results['refined_share']:.0%} of frames refined"
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
-          f"training path {results['path_length_m']:.0f} m)")
+          f"training path {results['path_length_m']:.0f} m{refined})")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
         print(f"metrics: {args.json}")
@@ -162,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", help="CNN backbone: efficientnet-lite0 (default) or resnet18 (needs --weights)")
     p.add_argument("--weights", type=Path, help="backbone weights file (e.g. torchvision resnet18 state dict)")
     p.add_argument("--runtime", choices=["auto", "onnx", "torch"], help="backbone runtime (default auto)")
+    p.add_argument("--refine", action="store_true", default=None,
+                   help="keep keypoints and refine each position by registering the image to a training frame")
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps",
                    help="image folders: EXIF GPS altitude (MSL, default) or DJI take-off-relative altitude")
     common(p)

@@ -71,6 +71,12 @@ class EstimatorConfig:
     kind: str = "svr"  # "svr" | "single" | "nearest"
     C: float = 100.0
     epsilon_m: float = 0.1
+    # Beyond the papers, off by default: keep ORB keypoints of every training frame and move each estimate by
+    # registering the query to its most similar frame of the sub-map (`skyloc.register`). It places frames off
+    # the learnt track (a return leg flown to the side), at ~2 ms per query and ~20 kB per training frame.
+    refine: bool = False
+    refine_features: int = 1000  # ORB keypoints per frame
+    refine_image_px: int = 512  # frames are decoded with at least this longer side for registration
 
 
 @dataclass
@@ -100,8 +106,10 @@ class Config:
                               f"including 0, not {d.learn_rotations!r}")
         if len(d.histogram_bins) != 3 or min(d.histogram_bins) < 1:
             raise SkylocError(f"config: descriptor.histogram_bins must be three positive integers, not {d.histogram_bins!r}")
-        if not self.estimator.C > 0 or self.estimator.epsilon_m < 0:
-            raise SkylocError("config: estimator needs C > 0 and epsilon_m >= 0")
+        e = self.estimator
+        if not e.C > 0 or e.epsilon_m < 0 or e.refine_features < 20 or e.refine_image_px < 64:
+            raise SkylocError("config: estimator needs C > 0, epsilon_m >= 0, refine_features >= 20 "
+                              "and refine_image_px >= 64")
         return self
 
     @classmethod

@@ -43,18 +43,19 @@ def demo_flight(quick: bool = False) -> SimConfig:
 def compare_methods(train: Flight, test: Flight, out: Path, progress: bool = True,
                     describer: Describer | None = None) -> tuple[dict[str, dict], dict[str, Localiser]]:
     """Learn `train` with each estimator (one map each in `out`) and evaluate on `test`: SVR-multiple with both
-    sub-map searches, SVR-single, nearest. Returns results and localisers by method name."""
+    sub-map searches, SVR-single, nearest, and SVR-multiple refined by registration. Returns results and
+    localisers by method name."""
     config = Config()
     describer = describer or make_describer(config.descriptor)
     results: dict[str, dict] = {}
     localisers: dict[str, Localiser] = {}
-    for kind in ("svr", "single", "nearest"):
-        config.estimator.kind = kind
-        map_dir = Path(out) / f"{kind}.map"
+    for kind, refine in (("svr", False), ("single", False), ("nearest", False), ("svr", True)):
+        config.estimator.kind, config.estimator.refine = kind, refine
+        map_dir = Path(out) / f"{kind}{'-refine' if refine else ''}.map"
         if (map_dir / "manifest.json").exists():  # a rerun learns afresh: a map only ever appends
             shutil.rmtree(map_dir)
         learn(train, map_dir, config, describer, progress=progress)
-        for search in (("cnn", "histogram") if kind == "svr" else (None,)):
+        for search in (("cnn", "histogram") if kind == "svr" and not refine else (None,)):
             localiser = Localiser(map_dir, describer, search=search)
             result = evaluate(localiser, test, progress=progress)
             results[method_name(result)], localisers[method_name(result)] = result, localiser

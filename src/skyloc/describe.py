@@ -30,10 +30,11 @@ class Describer:
     backbone: Backbone
     bins: tuple[int, int, int] = (8, 12, 3)
 
-    def load(self, path: Path) -> np.ndarray:
-        """Decode a frame at the smallest size whose longer side still covers the CNN input (JPEG decodes reduced)."""
+    def load(self, path: Path, longer_side: int = 0) -> np.ndarray:
+        """Decode a frame at the smallest size whose longer side still covers the CNN input and `longer_side`
+        (JPEG decodes reduced: several times faster than decoding in full)."""
         width, height = image_size(path)
-        return load_image(path, pick_reduce(max(width, height), self.backbone.input_size))
+        return load_image(path, pick_reduce(max(width, height), max(self.backbone.input_size, longer_side)))
 
     def describe(self, image: np.ndarray, histogram: bool = True) -> Description:
         """Squash the frame to the CNN's square input once; the backbone and the histogram both read that."""

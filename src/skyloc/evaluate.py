@@ -37,7 +37,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         nearest = int(np.argmin(np.linalg.norm(train_positions - truth, axis=1)))
         rows.append({"file": frame.path.name, "truth": truth.tolist(), "estimate": estimate.enu.tolist(),
                      "lat": estimate.lat, "lon": estimate.lon, "alt": estimate.alt,
-                     "submap": estimate.submap, "true_submap": int(train_owner[nearest]),
+                     "submap": estimate.submap, "true_submap": int(train_owner[nearest]), "refined": estimate.refined,
                      "score": estimate.score, "ms": estimate.ms})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
@@ -46,7 +46,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
     error = np.linalg.norm(estimate - truth, axis=1)
     path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
     searched = [r["submap"] is not None for r in rows]
-    ms = {k: float(np.mean([r["ms"][k] for r in rows])) for k in ("load", "describe", "search", "estimate", "total")}
+    ms = {k: float(np.mean([r["ms"][k] for r in rows]))
+          for k in ("load", "describe", "search", "estimate", "refine", "total")}
     return {
         "n": len(rows),
         "skipped": [{"file": f, "reason": why} for f, why in skipped],
@@ -57,6 +58,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
                     "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
                     "max": float(error.max())},
         "axis_mae_m": np.abs(estimate - truth).mean(0).tolist(),
+        "refined_share": float(np.mean([r["refined"] for r in rows])) if localiser.refine else None,
         "path_length_m": path_m,
         "percent_of_path": float(error.mean() / path_m * 100) if path_m > 0 else None,
         "ms_per_frame": ms,
@@ -69,8 +71,9 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
 
 
 def method_name(results: dict[str, Any]) -> str:
-    """How tables name a result: svr-multiple/<search>, single or nearest."""
-    return f"svr-multiple/{results['search']}" if results["estimator"] == "svr" else results["estimator"]
+    """How tables name a result: svr-multiple/<search>, single or nearest, +refine when registering."""
+    name = f"svr-multiple/{results['search']}" if results["estimator"] == "svr" else results["estimator"]
+    return name + ("+refine" if results.get("refined_share") is not None else "")
 
 
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:

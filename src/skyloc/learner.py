@@ -16,13 +16,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from skyloc import mapstore
+from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimator import make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
 from skyloc.submap import Segmenter, keyframe_indices
+
+
+REFINE_REACH = 2  # each frame is registered with this many frames before it (and so as many after)
 
 
 @dataclass
@@ -82,6 +85,8 @@ class Learner:
         self._names: list[str] = []
         self._positions: list[np.ndarray] = []
         self._descriptions: list[list[Description]] = []  # per frame, one per rotation
+        self._keypoints: list[register.Keypoints] = []  # per frame, when refining
+        self._offsets: dict[tuple[int, int], complex] = {}  # (i, j): frame j's centre in frame i, in pixels
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
@@ -93,6 +98,14 @@ class Learner:
         self._names.append(frame.path.name)
         self._positions.append(enu)
         self._descriptions.append(descriptions)
+        if self.config.estimator.refine:  # register with the last frames now, so closing the sub-map stays quick
+            new = register.detect(image, self.config.estimator.refine_features)
+            j = len(self._keypoints)
+            for i in range(max(0, j - REFINE_REACH), j):
+                pair = register.pair_offsets(new, self._keypoints[i])
+                if pair is not None:
+                    self._offsets[i, j], self._offsets[j, i] = pair
+            self._keypoints.append(new)
         return self._close() if self.segmenter.add(enu) else None
 
     def _close(self) -> mapstore.SubmapRecord:
@@ -103,13 +116,17 @@ class Learner:
         positions = np.tile(np.array(self._positions), (turns, 1))
         keyframes = np.array([r * n + k for r in range(turns) for k in keyframe_indices(n, self.config.submap.keyframes)])
         model = self.estimator.fit(features, positions).to_arrays() if self.per_submap else {}
+        refine = {}
+        if self._keypoints:
+            track = np.array(self._positions)
+            refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets))
         submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
-                                 np.array([samples[k].histogram for k in keyframes], np.float32), model)
+                                 np.array([samples[k].histogram for k in keyframes], np.float32), model, refine)
         record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names,
                                       path_length(np.array(self._positions)), train_ms=(time.perf_counter() - t0) * 1e3)
         self.new_submaps.append(record)
         self.next_id += 1
-        self._names, self._positions, self._descriptions = [], [], []
+        self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
         return record
 
     def finish(self, flight_entry: dict | None = None) -> None:
@@ -134,6 +151,7 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
     if not flight.frames:
         raise SkylocError(f"{flight.source}: flight has no frames")
     describer = describer or make_describer(config.descriptor)
+    longer_side = config.estimator.refine_image_px if config.estimator.refine else 0
     skipped = list(flight.skipped)
     describe_ms: list[float] = []
     with mapstore.locked(map_dir):
@@ -141,7 +159,7 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
         for frame in tqdm(flight.frames, desc="learn", unit="frame", disable=not progress):
             t0 = time.perf_counter()
             try:
-                image = describer.load(frame.path)
+                image = describer.load(frame.path, longer_side)
             except SkylocError as exc:  # one bad frame in a long flight: skip it, count it, say so at the end
                 skipped.append((frame.path.name, str(exc)))
                 continue

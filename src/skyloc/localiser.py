@@ -8,9 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import mapstore
+from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
+from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 from skyloc.estimator import Model, NearestModel, make_estimator
 from skyloc.recognise import Recogniser
@@ -24,7 +25,8 @@ class Estimate:
     alt: float
     submap: int | None  # the sub-map used (None for the single whole-flight model)
     score: float  # distance to the nearest keyframe (search) or nan
-    ms: dict[str, float] = field(default_factory=dict)  # load, describe, search, estimate, total
+    ms: dict[str, float] = field(default_factory=dict)  # load, describe, search, estimate, refine, total
+    refined: bool = False  # east/north come from registering the image to a training frame
 
 
 class Localiser:
@@ -45,6 +47,7 @@ class Localiser:
             raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
                               f"not {self.describer.backbone.name}")
         self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+        self._by_id = {s.id: s for s in self.submaps}
         self.recogniser = Recogniser(self.config.search.method)
         estimator = make_estimator(self.config.estimator)
         self.models: dict[int, Model] = {}
@@ -52,6 +55,9 @@ class Localiser:
             self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
             if self.kind == "svr":
                 self.models[s.id] = estimator.load(s.model)
+        self.refine = self.config.estimator.refine
+        self.registration = {s.id: (*register.unpack(s.refine), normalise(s.features))
+                             for s in self.submaps if self.refine}
         self.global_model: Model | None = None
         if self.kind == "single":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
@@ -80,14 +86,29 @@ class Localiser:
         else:
             enu = model.predict(description.feature)[0]
         t3 = time.perf_counter()
+        refined = None
+        if self.refine and submap is not None:
+            refined = self._register(image, submap, description.feature)
+            if refined is not None:
+                enu = np.array([refined[0], refined[1], enu[2]])
+        t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
-        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3}
+        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3,
+              "refine": (t4 - t3) * 1e3}
         ms["total"] = sum(ms.values())
-        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms)
+        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, refined is not None)
+
+    def _register(self, image: np.ndarray, submap: int, feature: np.ndarray) -> np.ndarray | None:
+        """East, north from registering the image to the sub-map's frame most like it, or None."""
+        keypoints, factors, features = self.registration[submap]
+        track = self._by_id[submap].track
+        frame = int(np.argmax(features @ normalise(feature))) % len(track)  # samples are rotation-major
+        query = register.detect(image, self.config.estimator.refine_features)
+        return register.refine(query, keypoints[frame], factors[frame], track[frame])
 
     def localise_file(self, path: Path) -> Estimate:
         t0 = time.perf_counter()
-        image = self.describer.load(Path(path))
+        image = self.describer.load(Path(path), self.config.estimator.refine_image_px if self.refine else 0)
         load_ms = (time.perf_counter() - t0) * 1e3
         estimate = self.localise(image)
         estimate.ms["load"] = load_ms

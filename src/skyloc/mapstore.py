@@ -78,6 +78,7 @@ class Submap:
     keyframes: np.ndarray  # (k,) sample indices of the keyframes (at every rotation)
     keyframe_histograms: np.ndarray  # (k, H)
     model: dict[str, np.ndarray]  # the estimator's arrays, empty for estimators without per-sub-map models
+    refine: dict[str, np.ndarray] = field(default_factory=dict)  # keypoints for registration (skyloc.register)
 
     @property
     def track(self) -> np.ndarray:
@@ -162,6 +163,7 @@ def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[
               "rotations": submap.rotations, "keyframes": submap.keyframes,
               "keyframe_histograms": submap.keyframe_histograms.astype(np.float32)}
     arrays.update({f"model.{k}": v for k, v in submap.model.items()})
+    arrays.update({f"refine.{k}": v for k, v in submap.refine.items()})
     data = npz_bytes(arrays)
     name = f"submaps/{submap.id:06d}.npz"
     atomic_write(map_dir / name, data)
@@ -177,8 +179,9 @@ def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
     a = read_npz(Path(map_dir) / record.file, record.sha256)
     try:
         model = {k[len("model."):]: v for k, v in a.items() if k.startswith("model.")}
+        refine = {k[len("refine."):]: v for k, v in a.items() if k.startswith("refine.")}
         return Submap(record.id, a["features"], a["positions"], a["rotations"], a["keyframes"],
-                      a["keyframe_histograms"], model)
+                      a["keyframe_histograms"], model, refine)
     except KeyError as exc:
         raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
 
