@@ -25,7 +25,7 @@ class SubmapConfig:
 
     A sub-map closes once the path flown since its first frame exceeds `length_m` *and* it holds at least
     `min_frames` frames. 100 m is the top of the papers' 50–100 m. `min_frames` = 5 because the real flights
-    here are sparse (Seneca: one training frame every ~45 m, so 100 m alone would give sub-maps of 2–3 frames,
+    here are sparse (Seneca: one training frame every ~50 m, so 100 m alone would give sub-maps of 2–3 frames,
     too few for an SVR); with 5, Seneca gives ~25 sub-maps of 5 frames (~200 m) and Brighton (one frame every
     ~15 m) 2–3 sub-maps of 5–7 frames, close to the papers' "about ten sub-maps, 5–20 coordinates each".
     """
@@ -73,7 +73,7 @@ class EstimatorConfig:
     epsilon_m: float = 0.1
     # Beyond the papers, off by default: keep ORB keypoints of every training frame and move each estimate by
     # registering the query to its most similar frame of the sub-map (`skyloc.register`). It places frames off
-    # the learnt track (a return leg flown to the side), at ~2 ms per query and ~20 kB per training frame.
+    # the learnt track (a return leg flown to the side), at ~5 ms per query and ~20 kB per training frame.
     refine: bool = False
     refine_features: int = 1000  # ORB keypoints per frame
     refine_image_px: int = 512  # frames are decoded with at least this longer side for registration
