@@ -2,7 +2,8 @@
 
 Fly out over the generated world with GPS while learning online, lose GPS, fly back on a leg offset to the
 side with the heading reversed, localise every return frame from its image alone, and compare SVR-multiple
-(histogram and CNN sub-map search) with the SVR-single and nearest-frame baselines.
+(CNN and histogram sub-map search, and with refinement by registration) with the SVR-single and nearest-frame
+baselines.
 """
 
 from __future__ import annotations
@@ -14,9 +15,9 @@ from pathlib import Path
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.evaluate import evaluate, format_table, method_name, plot
+from skyloc.flight import Flight
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.flight import Flight
 from skyloc.simulate import SimConfig, simulate
 from skyloc.sources import read_manifest
 from skyloc.world import ensure_world

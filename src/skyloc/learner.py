@@ -24,7 +24,6 @@ from skyloc.estimator import make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
 from skyloc.submap import Segmenter, keyframe_indices
 
-
 REFINE_REACH = 2  # each frame is registered with this many frames before it (and so as many after)
 
 

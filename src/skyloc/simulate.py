@@ -40,6 +40,7 @@ from skyloc import __version__
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, check_position
 from skyloc.render import Camera, Ortho, Pose, load_ortho, local_jacobian, photometric, render_frame, sees_only_ground
+
 TRAJECTORIES = ("out-and-back", "lawnmower", "waypoints")
 COLUMNS = ["file", "lat", "lon", "alt", "time", "true_lat", "true_lon", "true_alt",
            "roll_deg", "pitch_deg", "yaw_deg", "heading_deg"]
