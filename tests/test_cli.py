@@ -145,3 +145,27 @@ def test_localise_reports_a_broken_image_and_goes_on(tmp_path, capsys, line_flig
     assert [r["file"] for r in rows] == [str(good)] and rows[0]["submap"] != ""
     assert "broken.jpg" in captured.err and "truncated" in captured.err
     one_line_error(capsys, main(["localise", str(tmp_path / "m"), str(broken), "--quiet"]), "broken.jpg", "truncated")
+
+
+def test_simulated_flight_loads_in_learn(tmp_path, capsys, describer):
+    """`skyloc simulate` writes a manifest that `skyloc learn` reads, true pose columns and all."""
+    from skyloc.config import Config
+    from skyloc.learner import learn
+    from skyloc.sources import read_manifest
+    from skyloc.world import generate_world
+
+    world = generate_world(tmp_path / "world.tif", size_px=(1000, 600), gsd_m=0.5)
+    code = main(["simulate", str(world), "--out", str(tmp_path / "sim"), "--altitude", "60", "--size", "256x192",
+                 "--speed", "15", "--ground-alt", "200", "--seed", "4", "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    assert "wrote" in capsys.readouterr().out
+    flight = read_manifest(tmp_path / "sim" / "flight.csv")
+    assert len(flight.frames) > 20 and all(abs(f.alt - 260) < 1e-6 for f in flight.frames)
+    report = learn(flight, tmp_path / "map", Config(), describer, progress=False)
+    assert report.frames_used == len(flight.frames) and not report.skipped
+
+
+def test_simulate_rejects_a_bad_size(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["simulate", str(tmp_path / "w.tif"), "--out", str(tmp_path / "o"), "--size", "12x"])
+    assert info.value.code == 2 and "WIDTHxHEIGHT" in capsys.readouterr().err

@@ -116,13 +116,24 @@ def floats(n: int):
     return parse
 
 
+def pixels(text: str) -> tuple[int, int]:
+    """argparse type: 'WIDTHxHEIGHT' → (width, height)."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 512x384, got {text!r}") from None
+    if width < 16 or height < 16:
+        raise argparse.ArgumentTypeError(f"image size {text!r} is too small (at least 16x16)")
+    return width, height
+
+
 def cmd_simulate(args: argparse.Namespace) -> None:
     from skyloc.simulate import SimConfig, simulate
 
-    size = tuple(int(v) for v in args.size.lower().split("x"))
     config = SimConfig(trajectory=args.trajectory, waypoints=args.waypoints, lateral_offset_m=args.offset,
                        altitude_m=args.altitude, speed_mps=args.speed, frame_rate_hz=args.fps, fov_deg=args.fov,
-                       image_size=size, attitude_jitter_deg=args.jitter, gps_noise_m=args.gps_noise,
+                       image_size=args.size, attitude_jitter_deg=args.jitter, ground_alt=args.ground_alt,
+                       brightness_std=args.brightness_std, hue_std_deg=args.hue_std, gps_noise_m=args.gps_noise,
                        brightness=args.brightness, contrast=args.contrast, hue_shift_deg=args.hue,
                        blur_sigma_px=args.blur, noise_std=args.noise, line_spacing_m=args.line_spacing,
                        seed=args.seed)
@@ -199,13 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=10.0, help="m/s (default 10)")
     p.add_argument("--fps", type=float, default=1.0, help="frames per second (default 1)")
     p.add_argument("--fov", type=float, default=60.0, help="horizontal field of view, degrees (default 60)")
-    p.add_argument("--size", default="512x384", help="image WIDTHxHEIGHT (default 512x384)")
+    p.add_argument("--size", type=pixels, default=(512, 384), metavar="WxH", help="image size (default 512x384)")
+    p.add_argument("--ground-alt", type=float, default=0.0, help="altitude of the flat ground, m (default 0)")
     p.add_argument("--jitter", type=float, default=1.0, help="roll/pitch/yaw jitter std, degrees (default 1)")
     p.add_argument("--gps-noise", type=floats(3), default=(0.0, 0.0, 0.0), metavar="M[,M,M]",
                    help="GPS noise std east,north,up in m (default 0)")
     p.add_argument("--brightness", type=float, default=0.0, help="added to pixel values (0-255)")
     p.add_argument("--contrast", type=float, default=1.0, help="contrast factor")
     p.add_argument("--hue", type=float, default=0.0, help="hue shift, degrees")
+    p.add_argument("--brightness-std", type=float, default=0.0, help="per-frame random brightness change, std")
+    p.add_argument("--hue-std", type=float, default=0.0, help="per-frame random hue change, std in degrees")
     p.add_argument("--blur", type=float, default=0.0, help="gaussian blur sigma, px")
     p.add_argument("--noise", type=float, default=0.0, help="pixel noise std (0-255)")
     p.add_argument("--seed", type=int, default=0)
