@@ -14,7 +14,6 @@ from skyloc.cli import main
 from conftest import DATA
 
 
-
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "skyloc.cli", *args], capture_output=True, text=True, timeout=600)
 
@@ -103,9 +102,10 @@ def test_kill_minus_nine_mid_learn_leaves_a_usable_map(tmp_path):
     import signal
     import time
 
-    from conftest import write_line_flight
     from skyloc import mapstore
     from skyloc.localiser import Localiser
+
+    from conftest import write_line_flight
 
     train = write_line_flight(tmp_path, [5.0 * i for i in range(240)], "train.csv")
     map_dir = tmp_path / "map"

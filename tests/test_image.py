@@ -1,7 +1,7 @@
 """load_image on every kind of pixel file a flight may hold, and on broken ones."""
 
-from pathlib import Path
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,7 +12,6 @@ from skyloc.errors import SkylocError
 from skyloc.image import image_size, load_image, pick_reduce
 
 from conftest import DATA
-
 
 
 def _colour_image(h: int = 48, w: int = 64) -> np.ndarray:
