@@ -109,20 +109,21 @@ class Learner:
 
     def _close(self) -> mapstore.SubmapRecord:
         t0 = time.perf_counter()
-        n, turns = len(self._positions), len(self._rotations)
+        track = np.array(self._positions)
+        n, turns = len(track), len(self._rotations)
         samples = [frame[r] for r in range(turns) for frame in self._descriptions]  # rotation-major
         features = np.array([d.feature for d in samples], np.float32)
-        positions = np.tile(np.array(self._positions), (turns, 1))
-        keyframes = np.array([r * n + k for r in range(turns) for k in keyframe_indices(n, self.config.submap.keyframes)])
+        positions = np.tile(track, (turns, 1))
+        keyframes = np.array([r * n + k for r in range(turns)
+                              for k in keyframe_indices(n, self.config.submap.keyframes)])
         model = self.estimator.fit(features, positions).to_arrays() if self.per_submap else {}
         refine = {}
         if self._keypoints:
-            track = np.array(self._positions)
             refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets))
         submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model, refine)
-        record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names,
-                                      path_length(np.array(self._positions)), train_ms=(time.perf_counter() - t0) * 1e3)
+        record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names, path_length(track),
+                                      train_ms=(time.perf_counter() - t0) * 1e3)
         self.new_submaps.append(record)
         self.next_id += 1
         self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
@@ -169,7 +170,8 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
         length = learner.path_length_m
         learner.finish({"source": str(flight.source), "frames": len(describe_ms), "skipped": len(skipped),
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
-                        "submaps": [r.id for r in learner.new_submaps], "submap_config": dataclasses.asdict(config.submap),
+                        "submaps": [r.id for r in learner.new_submaps],
+                        "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
                        float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps])
