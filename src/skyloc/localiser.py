@@ -47,7 +47,6 @@ class Localiser:
             raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
                               f"not {self.describer.backbone.name}")
         self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
-        self._by_id = {s.id: s for s in self.submaps}
         self.recogniser = Recogniser(self.config.search.method)
         estimator = make_estimator(self.config.estimator)
         self.models: dict[int, Model] = {}
@@ -56,7 +55,7 @@ class Localiser:
             if self.kind == "svr":
                 self.models[s.id] = estimator.load(s.model)
         self.refine = self.config.estimator.refine
-        self.registration = {s.id: (*register.unpack(s.refine), normalise(s.features))
+        self.registration = {s.id: (*register.unpack(s.refine), normalise(s.features), s.track)
                              for s in self.submaps if self.refine}
         self.global_model: Model | None = None
         if self.kind == "single":
@@ -100,8 +99,7 @@ class Localiser:
 
     def _register(self, image: np.ndarray, submap: int, feature: np.ndarray) -> np.ndarray | None:
         """East, north from registering the image to the sub-map's frame most like it, or None."""
-        keypoints, factors, features = self.registration[submap]
-        track = self._by_id[submap].track
+        keypoints, factors, features, track = self.registration[submap]
         frame = int(np.argmax(features @ normalise(feature))) % len(track)  # samples are rotation-major
         query = register.detect(image, self.config.estimator.refine_features)
         return register.refine(query, keypoints[frame], factors[frame], track[frame])
