@@ -21,7 +21,7 @@ ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_C
 class Description:
     feature: np.ndarray  # (D,) backbone feature, raw (estimators normalise)
     histogram: np.ndarray | None  # (5·prod(bins),) or None when not asked for
-    ms: dict[str, float] = field(default_factory=dict)  # load, backbone, histogram
+    ms: dict[str, float] = field(default_factory=dict)  # backbone, histogram
 
 
 @dataclass
@@ -51,14 +51,6 @@ class Describer:
     def describe_turned(self, image: np.ndarray, rotations: tuple[int, ...]) -> list[Description]:
         """Descriptions of the frame turned clockwise by each angle (0, 90, 180, 270 degrees)."""
         return [self.describe(image if r == 0 else cv2.rotate(image, ROTATE[r])) for r in rotations]
-
-    def describe_file(self, path: Path, histogram: bool = True) -> Description:
-        t0 = time.perf_counter()
-        image = self.load(path)
-        load_ms = (time.perf_counter() - t0) * 1e3
-        description = self.describe(image, histogram)
-        description.ms["load"] = load_ms
-        return description
 
 
 def make_describer(config: DescriptorConfig) -> Describer:

@@ -73,7 +73,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
 def method_name(results: dict[str, Any]) -> str:
     """How tables name a result: svr-multiple/<search>, single or nearest, +refine when registering."""
     name = f"svr-multiple/{results['search']}" if results["estimator"] == "svr" else results["estimator"]
-    return name + ("+refine" if results.get("refined_share") is not None else "")
+    return name + ("+refine" if results["refined_share"] is not None else "")
 
 
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:

@@ -2,7 +2,7 @@
 
     MAP/manifest.json        format, version, config, ENU anchor, backbone, flights, sub-maps (file + sha256)
     MAP/submaps/000000.npz   samples (features, positions, rotations), keyframes, keyframe histograms,
-                             model arrays ("model.*")
+                             model arrays ("model.*"), keypoints when refining ("refine.*")
     MAP/global.npz           the whole-flight model of the `single` baseline, when there is one
 
 Every file is written to a temporary name, fsynced and renamed, and the manifest is rewritten only after the
