@@ -24,7 +24,7 @@ from skyloc.config import Config
 from skyloc.descriptor import colour_histogram
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.sources import read_manifest
+from skyloc.io.sources import read_manifest
 
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 

@@ -22,8 +22,8 @@ from rasterio.warp import transform as warp_transform
 
 from skyloc.demo import compare_methods
 from skyloc.evaluate import format_table, plot
-from skyloc.simulate import SimConfig, simulate
-from skyloc.sources import read_manifest
+from skyloc.sim.simulate import SimConfig, simulate
+from skyloc.io.sources import read_manifest
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 # zig-zag through the quarry's valid area, as fractions (x, y) of the raster's width and height

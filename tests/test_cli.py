@@ -151,8 +151,8 @@ def test_simulated_flight_loads_in_learn(tmp_path, capsys, describer):
     """`skyloc simulate` writes a manifest that `skyloc learn` reads, true pose columns and all."""
     from skyloc.config import Config
     from skyloc.learner import learn
-    from skyloc.sources import read_manifest
-    from skyloc.world import generate_world
+    from skyloc.io.sources import read_manifest
+    from skyloc.sim.world import generate_world
 
     world = generate_world(tmp_path / "world.tif", size_px=(1000, 600), gsd_m=0.5)
     code = main(["simulate", str(world), "--out", str(tmp_path / "sim"), "--altitude", "60", "--size", "256x192",

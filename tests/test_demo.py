@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from skyloc.cli import main
-from skyloc.world import generate_world
+from skyloc.sim.world import generate_world
 
 
 @pytest.mark.slow
@@ -22,8 +22,8 @@ def test_quick_demo_runs_end_to_end(tmp_path: Path, capsys, monkeypatch):
 def test_demo_learns_on_the_way_out_and_localises_on_the_way_back(tmp_path: Path):
     """On a small world: the return leg's frames are localised, with SVR-multiple far better than chance."""
     from skyloc.demo import compare_methods, demo_flight
-    from skyloc.simulate import simulate
-    from skyloc.sources import read_manifest
+    from skyloc.sim.simulate import simulate
+    from skyloc.io.sources import read_manifest
 
     world = generate_world(tmp_path / "world.tif", size_px=(1400, 700), gsd_m=0.5)
     config = demo_flight(quick=True)

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 from sklearn.svm import SVR
 
-from skyloc.estimator import NearestEstimator, SvrEstimator, normalise
+from skyloc.descriptor import normalise
+from skyloc.estimators import NearestEstimator, SvrEstimator
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from skyloc.errors import SkylocError
-from skyloc.image import image_size, load_image, pick_reduce
+from skyloc.io.image import image_size, load_image, pick_reduce
 
 from conftest import DATA
 

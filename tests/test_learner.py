@@ -11,7 +11,7 @@ from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate, format_table, plot
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.sources import read_manifest
+from skyloc.io.sources import read_manifest
 
 from conftest import write_line_flight
 

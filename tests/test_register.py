@@ -8,7 +8,7 @@ from skyloc.config import Config
 from skyloc.evaluate import evaluate
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.sources import read_manifest
+from skyloc.io.sources import read_manifest
 
 from conftest import ground_texture, write_line_flight
 

@@ -15,8 +15,8 @@ from rasterio.transform import Affine
 from rasterio.warp import transform as warp_transform
 
 from skyloc.errors import SkylocError
-from skyloc.render import Camera, Ortho, Pose, ground_to_image, load_ortho, render_frame
-from skyloc.simulate import SimConfig, simulate, split_legs
+from skyloc.sim.render import Camera, Ortho, Pose, ground_to_image, load_ortho, render_frame
+from skyloc.sim.simulate import SimConfig, simulate, split_legs
 
 from conftest import DATA
 

@@ -11,7 +11,7 @@ from PIL import ExifTags, Image
 from PIL.TiffImagePlugin import IFDRational
 
 from skyloc.errors import SkylocError
-from skyloc.sources import parse_time, read_flight, read_image_folder, read_manifest
+from skyloc.io.sources import parse_time, read_flight, read_image_folder, read_manifest
 
 from conftest import DATA
 

@@ -13,6 +13,7 @@ from tqdm import tqdm
 from skyloc import __version__, mapstore
 from skyloc.config import Config, load_config
 from skyloc.errors import SkylocError
+from skyloc.estimators import ESTIMATORS
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
@@ -34,7 +35,7 @@ def resolve_config(args: argparse.Namespace) -> Config:
 
 def cmd_learn(args: argparse.Namespace) -> None:
     from skyloc.learner import learn
-    from skyloc.sources import read_flight
+    from skyloc.io.sources import read_flight
 
     config = resolve_config(args)
     flight = read_flight(args.flight, altitude=args.altitude)
@@ -86,7 +87,7 @@ def cmd_localise(args: argparse.Namespace) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from skyloc.evaluate import evaluate, format_table, method_name, plot
     from skyloc.localiser import Localiser
-    from skyloc.sources import read_flight
+    from skyloc.io.sources import read_flight
 
     localiser = Localiser(args.map, search=args.search)
     test = read_flight(args.test_flight, altitude=args.altitude)
@@ -128,7 +129,7 @@ def pixels(text: str) -> tuple[int, int]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
-    from skyloc.simulate import SimConfig, simulate
+    from skyloc.sim.simulate import SimConfig, simulate
 
     config = SimConfig(trajectory=args.trajectory, waypoints=args.waypoints, lateral_offset_m=args.offset,
                        altitude_m=args.altitude, speed_mps=args.speed, frame_rate_hz=args.fps, fov_deg=args.fov,
@@ -167,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", type=Path, required=True, help="map directory (created, or appended to)")
     p.add_argument("--config", type=Path, help="TOML file with [submap], [descriptor], [search], [estimator]")
     p.add_argument("--search", choices=["histogram", "cnn"], help="sub-map search (default histogram)")
-    p.add_argument("--estimator", choices=["svr", "single", "nearest"], help="default svr (one per sub-map)")
+    p.add_argument("--estimator", choices=list(ESTIMATORS), help="position estimator (default svr, one per sub-map): "
+                   + "; ".join(f"{name}: {about}" for name, (_, about) in ESTIMATORS.items()))
     p.add_argument("--submap-length", type=float, metavar="M", help="close a sub-map after M metres (default 100)")
     p.add_argument("--min-frames", type=int, metavar="N", help="... and at least N frames (default 5)")
     p.add_argument("--keyframes", type=int, metavar="K", help="keyframes per sub-map (default 3)")

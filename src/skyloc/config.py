@@ -68,7 +68,7 @@ class SearchConfig:
 class EstimatorConfig:
     """Per-sub-map position estimator: `svr` (three RBF SVRs, C = 100, the headline method) or a baseline."""
 
-    kind: str = "svr"  # "svr" | "single" | "nearest"
+    kind: str = "svr"  # a name of skyloc.estimators.ESTIMATORS: "svr" | "single" | "nearest" | …
     C: float = 100.0
     epsilon_m: float = 0.1
     # Beyond the papers, off by default: keep ORB keypoints of every training frame and move each estimate by
@@ -96,8 +96,11 @@ class Config:
             raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1 (got {s})")
         if self.search.method not in ("histogram", "cnn"):
             raise SkylocError(f"config: search.method must be 'histogram' or 'cnn', not {self.search.method!r}")
-        if self.estimator.kind not in ("svr", "single", "nearest"):
-            raise SkylocError(f"config: estimator.kind must be 'svr', 'single' or 'nearest', not {self.estimator.kind!r}")
+        from skyloc.estimators import ESTIMATORS
+
+        if self.estimator.kind not in ESTIMATORS:
+            raise SkylocError(f"config: estimator.kind must be one of {', '.join(ESTIMATORS)}, "
+                              f"not {self.estimator.kind!r}")
         if d.runtime not in ("auto", "onnx", "torch"):
             raise SkylocError(f"config: descriptor.runtime must be 'auto', 'onnx' or 'torch', not {d.runtime!r}")
         if 0 not in d.learn_rotations or len(set(d.learn_rotations)) != len(d.learn_rotations) \

@@ -18,9 +18,9 @@ from skyloc.evaluate import evaluate, format_table, method_name, plot
 from skyloc.flight import Flight
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.simulate import SimConfig, simulate
-from skyloc.sources import read_manifest
-from skyloc.world import ensure_world
+from skyloc.sim.simulate import SimConfig, simulate
+from skyloc.io.sources import read_manifest
+from skyloc.sim.world import ensure_world
 
 
 @dataclass

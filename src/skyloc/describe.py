@@ -12,7 +12,7 @@ import numpy as np
 from skyloc.backbone import Backbone, make_backbone
 from skyloc.config import DescriptorConfig
 from skyloc.descriptor import check_rgb, colour_histogram
-from skyloc.image import image_size, load_image, pick_reduce
+from skyloc.io.image import image_size, load_image, pick_reduce
 
 ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
 

@@ -52,7 +52,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         "n": len(rows),
         "skipped": [{"file": f, "reason": why} for f, why in skipped],
         "estimator": localiser.kind,
-        "search": localiser.config.search.method if localiser.kind == "svr" else None,
+        "search": localiser.config.search.method if localiser.scope == "submap" else None,
         "submap_accuracy": float(np.mean([r["submap"] == r["true_submap"] for r in rows])) if all(searched) else None,
         "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
                     "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
@@ -71,8 +71,11 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
 
 
 def method_name(results: dict[str, Any]) -> str:
-    """How tables name a result: svr-multiple/<search>, single or nearest, +refine when registering."""
-    name = f"svr-multiple/{results['search']}" if results["estimator"] == "svr" else results["estimator"]
+    """How tables name a result: <estimator>/<search> for per-sub-map estimators (the SVRs are "svr-multiple",
+    as in the papers), the bare name for whole-map ones, +refine when registering."""
+    name = "svr-multiple" if results["estimator"] == "svr" else results["estimator"]
+    if results["search"] is not None:
+        name += f"/{results['search']}"
     return name + ("+refine" if results["refined_share"] is not None else "")
 
 

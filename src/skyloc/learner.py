@@ -1,8 +1,9 @@
 """The online loop: frames in flight order → sub-maps closed → models trained and stored at once.
 
 Nothing is retrained: each sub-map's models are fitted the moment it closes and never touched again, so
-learning a second flight into the same map only appends. The `single` baseline is the exception by
-definition: its one model is refitted on every frame of the map at the end of each `learn`.
+learning a second flight into the same map only appends. Whole-map baselines (estimator scope "map", e.g.
+`single`) are the exception by definition: their one model is refitted on every frame of the map at the end
+of each `learn`.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
-from skyloc.estimator import make_estimator
+from skyloc.estimators import make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
 from skyloc.submap import Segmenter, keyframe_indices
 
@@ -60,7 +61,7 @@ class Learner:
         self.config = config
         self.describer = describer
         self.estimator = make_estimator(config.estimator)
-        self.per_submap = config.estimator.kind == "svr"  # the baselines keep no per-sub-map model
+        self.per_submap = self.estimator.scope == "submap"
         if (self.map_dir / mapstore.MANIFEST).exists():
             self.manifest = mapstore.read_manifest(self.map_dir)
             check_compatible(self.manifest, config, self.map_dir)
@@ -135,12 +136,12 @@ class Learner:
             self._close()
         self.manifest.flights.append(flight_entry or {"path_length_m": round(self.path_length_m, 3),
                                                       "submaps": [r.id for r in self.new_submaps]})
-        if self.config.estimator.kind == "single":
+        if self.estimator.scope == "map":
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
             features = np.concatenate([s.features for s in submaps])
             positions = np.concatenate([s.positions for s in submaps])
             model = self.estimator.fit(features, positions)
-            mapstore.save_global_model(self.map_dir, self.manifest, "svr", model.to_arrays())
+            mapstore.save_global_model(self.map_dir, self.manifest, self.estimator.kind, model.to_arrays())
         else:
             mapstore.write_manifest(self.map_dir, self.manifest)
 

@@ -13,8 +13,8 @@ from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
-from skyloc.estimator import Model, NearestModel, make_estimator
-from skyloc.recognise import Recogniser
+from skyloc.estimators import Model, NearestModel, make_estimator
+from skyloc.search.keyframe import Recogniser
 
 
 @dataclass
@@ -42,33 +42,31 @@ class Localiser:
             self.config.search.method = search
             self.config.validate()
         self.kind = self.config.estimator.kind
+        estimator = make_estimator(self.config.estimator)
+        self.scope = estimator.scope
         self.describer = describer or make_describer(self.config.descriptor)
         if self.describer.backbone.name != self.manifest.backbone["name"]:
             raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
                               f"not {self.describer.backbone.name}")
         self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
         self.recogniser = Recogniser(self.config.search.method)
-        estimator = make_estimator(self.config.estimator)
         self.models: dict[int, Model] = {}
         for s in self.submaps:
             self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
-            if self.kind == "svr":
+            if self.scope == "submap":
                 self.models[s.id] = estimator.load(s.model)
         self.refine = self.config.estimator.refine
         self.registration = {s.id: (*register.unpack(s.refine), normalise(s.features), s.track)
                              for s in self.submaps if self.refine}
         self.global_model: Model | None = None
-        if self.kind == "single":
+        if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
-        elif self.kind == "nearest":
-            self.global_model = estimator.fit(np.concatenate([s.features for s in self.submaps]),
-                                              np.concatenate([s.positions for s in self.submaps]))
-            self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
+        self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
 
     def localise(self, image: np.ndarray) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8."""
         t0 = time.perf_counter()
-        searching = self.kind == "svr"
+        searching = self.scope == "submap"
         description = self.describer.describe(image, histogram=searching and self.config.search.method == "histogram")
         t1 = time.perf_counter()
         submap, score = None, float("nan")

@@ -5,13 +5,13 @@ return offset over real orthophotos (or the generated world), with exact ground 
 
 Model and conventions
 - Ground: a flat plane at altitude `ground_alt` (same datum as the manifest's `alt`), textured by the ortho.
-- Geometry is in true ground metres for any CRS (see `skyloc.render`).
+- Geometry is in true ground metres for any CRS (see `skyloc.sim.render`).
 - Camera: pinhole, `fov_deg` horizontal, principal point at the image centre, no distortion; mounted on the
   body looking straight down, image "up" = the body's nose. Attitude roll/pitch/yaw is the body's, aerospace
   ZYX convention in North-East-Down: yaw is the compass azimuth of the nose (clockwise from true north),
   pitch > 0 is nose up, roll > 0 is right wing down. `heading_deg` is the direction of travel; `yaw_deg` is
   heading plus the yaw jitter.
-- Each frame is rendered by one homography of the ortho (`skyloc.render.render_frame`).
+- Each frame is rendered by one homography of the ortho (`skyloc.sim.render.render_frame`).
 - A frame is dropped when more than `max_invalid_fraction` of its pixels fall outside the ortho's valid area
   (nodata, alpha = 0 or off the raster), or when its view reaches the horizon.
 
@@ -39,7 +39,7 @@ from tqdm import tqdm
 from skyloc import __version__
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, check_position
-from skyloc.render import Camera, Ortho, Pose, load_ortho, local_jacobian, photometric, render_frame, sees_only_ground
+from skyloc.sim.render import Camera, Ortho, Pose, load_ortho, local_jacobian, photometric, render_frame, sees_only_ground
 
 TRAJECTORIES = ("out-and-back", "lawnmower", "waypoints")
 COLUMNS = ["file", "lat", "lon", "alt", "time", "true_lat", "true_lon", "true_alt",

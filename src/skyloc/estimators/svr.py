@@ -1,39 +1,16 @@
-"""Position estimators: descriptor features → x, y, z in the map's ENU frame.
+"""Three RBF SVRs (x, y, z) per sub-map, C = 100, targets centred per sub-map: the papers' headline method.
 
-Every estimator fits on (features, positions) and returns a model that predicts in NumPy and
-turns into plain arrays for the map on disk (no pickle). `svr` is the papers' headline method: three RBF
-SVRs (x, y, z) per sub-map, C = 100, targets centred per sub-map. `nearest` returns the position of the most
-similar training frame. The `single` baseline is `svr` fitted on the whole flight at once.
+The `single` baseline is the same SVRs fitted on the whole map at once.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 from sklearn.svm import SVR
 
-from skyloc.config import EstimatorConfig
 from skyloc.descriptor import normalise
-
-
-class Model(Protocol):
-    """A fitted estimator: features (N, D) → ENU positions (N, 3)."""
-
-    def predict(self, features: np.ndarray) -> np.ndarray: ...
-
-    def to_arrays(self) -> dict[str, np.ndarray]: ...
-
-
-class Estimator(Protocol):
-    """Fits a model on one sub-map's frames (or a whole flight) and rebuilds it from the arrays it saved."""
-
-    kind: str
-
-    def fit(self, features: np.ndarray, positions: np.ndarray) -> Model: ...
-
-    def load(self, arrays: dict[str, np.ndarray]) -> Model: ...
 
 
 @dataclass
@@ -82,57 +59,14 @@ def fit_svr(features: np.ndarray, positions: np.ndarray, C: float = 100.0, epsil
 
 
 @dataclass
-class NearestModel:
-    """The position of the training frame whose features are most similar (cosine)."""
-
-    features: np.ndarray  # (N, D) normalised
-    positions: np.ndarray  # (N, 3)
-
-    def nearest(self, features: np.ndarray) -> np.ndarray:
-        """Index of the most similar training frame for each query row."""
-        return np.argmax(normalise(np.atleast_2d(features)) @ self.features.T, axis=1)
-
-    def predict(self, features: np.ndarray) -> np.ndarray:
-        return self.positions[self.nearest(features)]
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"features": self.features, "positions": self.positions}
-
-    @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> NearestModel:
-        return cls(np.asarray(a["features"], np.float32), np.asarray(a["positions"], float))
-
-
-def fit_nearest(features: np.ndarray, positions: np.ndarray) -> NearestModel:
-    return NearestModel(normalise(features), np.asarray(positions, float))
-
-
-@dataclass
 class SvrEstimator:
     C: float = 100.0
     epsilon: float = 0.1
     kind: str = "svr"
+    scope: str = "submap"
 
     def fit(self, features: np.ndarray, positions: np.ndarray) -> SvrModel:
         return fit_svr(features, positions, self.C, self.epsilon)
 
     def load(self, arrays: dict[str, np.ndarray]) -> SvrModel:
         return SvrModel.from_arrays(arrays)
-
-
-@dataclass
-class NearestEstimator:
-    kind: str = "nearest"
-
-    def fit(self, features: np.ndarray, positions: np.ndarray) -> NearestModel:
-        return fit_nearest(features, positions)
-
-    def load(self, arrays: dict[str, np.ndarray]) -> NearestModel:
-        return NearestModel.from_arrays(arrays)
-
-
-def make_estimator(config: EstimatorConfig) -> Estimator:
-    """The estimator of a configured kind: `svr` per sub-map, `single` the same SVRs on the whole flight."""
-    if config.kind in ("svr", "single"):
-        return SvrEstimator(config.C, config.epsilon_m)
-    return NearestEstimator()

@@ -11,7 +11,7 @@ Altitude datum of what each reader yields (`Flight.altitude_datum`):
 Policies: a manifest is written by the user, so a missing image or a bad value is an error. An image
 folder is what a camera left, so a frame without a usable GPS position (or a corrupt file) is skipped
 and listed in `Flight.skipped`; only a folder with no usable frame at all is an error. Pixels are not
-decoded here (`skyloc.image.load_image` checks them when a frame is used); only headers are read.
+decoded here (`skyloc.io.image.load_image` checks them when a frame is used); only headers are read.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import exifread
 
 from skyloc.errors import SkylocError
 from skyloc.flight import Flight, Frame, check_position
-from skyloc.image import first_scan_offset, image_format, jpeg_is_complete, png_is_complete
+from skyloc.io.image import first_scan_offset, image_format, jpeg_is_complete, png_is_complete
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 ALTITUDES = ("gps", "relative")

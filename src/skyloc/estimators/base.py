@@ -1,0 +1,32 @@
+"""The protocols every position estimator follows: features → x, y, z in the map's ENU frame.
+
+An estimator fits on (features, positions) and returns a model that predicts in NumPy and turns into plain
+arrays for the map on disk (no pickle). Its `scope` says where its models live:
+- "submap": one model per sub-map, fitted the moment the sub-map closes and never touched again;
+- "map": one model for the whole map, refitted on every frame of the map at the end of each `learn`.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class Model(Protocol):
+    """A fitted estimator: features (N, D) → ENU positions (N, 3)."""
+
+    def predict(self, features: np.ndarray) -> np.ndarray: ...
+
+    def to_arrays(self) -> dict[str, np.ndarray]: ...
+
+
+class Estimator(Protocol):
+    """Fits a model on one sub-map's frames (or a whole map) and rebuilds it from the arrays it saved."""
+
+    kind: str
+    scope: str  # "submap" | "map"
+
+    def fit(self, features: np.ndarray, positions: np.ndarray) -> Model: ...
+
+    def load(self, arrays: dict[str, np.ndarray]) -> Model: ...

@@ -1,0 +1,1 @@
+"""Reading flights: manifest CSVs, GPS-tagged image folders, image decoding."""

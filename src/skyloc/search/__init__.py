@@ -1,0 +1,1 @@
+"""Which sub-map a query belongs to."""
