@@ -4,6 +4,11 @@ An estimator fits on (features, positions) and returns a model that predicts in 
 arrays for the map on disk (no pickle). Its `scope` says where its models live:
 - "submap": one model per sub-map, fitted the moment the sub-map closes and never touched again;
 - "map": one model for the whole map, refitted on every frame of the map at the end of each `learn`.
+Its `inputs` say what one row of `fit`'s and `predict`'s first argument is:
+- "features": the describer's backbone feature of a sample (N, D) — the papers' SVRs, nearest;
+- "thumbnails": the frame's pixels as the describer squashed them, (N, S, S, 3) uint8 — networks that read
+  images (BitNet, the 4-layer CNN);
+- "keypoints": a list of `skyloc.register.Keypoints`, one per frame — ORB relocalisation.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ class Estimator(Protocol):
 
     kind: str
     scope: str  # "submap" | "map"
+    inputs: str  # "features" | "thumbnails" | "keypoints"
 
     def fit(self, features: np.ndarray, positions: np.ndarray) -> Model: ...
 

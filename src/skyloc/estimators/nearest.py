@@ -41,6 +41,7 @@ class NearestEstimator:
 
     kind: str = "nearest"
     scope: str = "map"
+    inputs: str = "features"
 
     def fit(self, features: np.ndarray, positions: np.ndarray) -> NearestModel:
         return fit_nearest(features, positions)

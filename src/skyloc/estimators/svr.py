@@ -64,6 +64,7 @@ class SvrEstimator:
     epsilon: float = 0.1
     kind: str = "svr"
     scope: str = "submap"
+    inputs: str = "features"
 
     def fit(self, features: np.ndarray, positions: np.ndarray) -> SvrModel:
         return fit_svr(features, positions, self.C, self.epsilon)
