@@ -169,3 +169,14 @@ def test_simulate_rejects_a_bad_size(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["simulate", str(tmp_path / "w.tif"), "--out", str(tmp_path / "o"), "--size", "12x"])
     assert info.value.code == 2 and "WIDTHxHEIGHT" in capsys.readouterr().err
+
+
+def test_learn_help_states_the_real_defaults(capsys):
+    from skyloc.config import Config
+
+    with pytest.raises(SystemExit):
+        main(["learn", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    c = Config()
+    assert f"sub-map search (default {c.search.method})" in text
+    assert f"(default {c.estimator.kind}," in text and f"after M metres (default {c.submap.length_m:g})" in text

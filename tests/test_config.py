@@ -36,7 +36,14 @@ def test_bad_config_names_file_and_problem(tmp_path: Path, text: str, message: s
     p.write_text(text)
     with pytest.raises(SkylocError, match=message) as info:
         load_config(p)
-    assert "bad.toml" in str(info.value) or "config" in str(info.value)
+    assert str(info.value).startswith(f"{p}: ")  # the file, then the problem (README: "one line naming the file")
+
+
+def test_bad_value_from_the_command_line_names_the_config():
+    c = Config()
+    c.search.method = "sift"
+    with pytest.raises(SkylocError, match="^config: search.method"):
+        c.validate()
 
 
 def test_missing_config_file(tmp_path: Path):

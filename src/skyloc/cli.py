@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("flight", type=Path, help="manifest CSV (file,lat,lon,alt[,time]) or a folder of GPS-tagged images")
     p.add_argument("--map", type=Path, required=True, help="map directory (created, or appended to)")
     p.add_argument("--config", type=Path, help="TOML file with [submap], [descriptor], [search], [estimator]")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="sub-map search (default histogram)")
+    p.add_argument("--search", choices=["histogram", "cnn"], help="sub-map search (default cnn)")
     p.add_argument("--estimator", choices=list(ESTIMATORS), help="position estimator (default svr, one per sub-map): "
                    + "; ".join(f"{name}: {about}" for name, (_, about) in ESTIMATORS.items()))
     p.add_argument("--submap-length", type=float, metavar="M", help="close a sub-map after M metres (default 100)")

@@ -138,7 +138,10 @@ class Config:
         unknown = set(data) - set(parts)
         if unknown:
             raise SkylocError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}")
-        return cls(**parts).validate()
+        try:
+            return cls(**parts).validate()
+        except SkylocError as exc:  # validate() says "config: …"; name the file the values came from
+            raise SkylocError(str(exc).replace("config:", f"{where}:", 1)) from None
 
 
 def load_config(path: Path | None) -> Config:
