@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from skyloc.describe import Describer
 from skyloc.flight import Anchor
 
 ANCHOR = Anchor(46.0, 7.0, 500.0)
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")  # ../shared/data
 
 
 def load_split(root: Path, split: str) -> tuple[list[np.ndarray], np.ndarray]:
@@ -106,3 +107,50 @@ def private_cache(tmp_path_factory) -> Path:
         os.environ.pop("SKYLOC_CACHE", None)
     else:
         os.environ["SKYLOC_CACHE"] = old
+
+
+def trivial_errors(truth: np.ndarray, track: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame errors (m) of the answers a broken pipeline gives: always the centre of the training track, always
+    the map's first frame. Accuracy tests must beat both on the same frames."""
+    return {"centre": np.linalg.norm(truth - track.mean(0), axis=1), "first": np.linalg.norm(truth - track[0], axis=1)}
+
+
+def results_arrays(results: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(truth, estimate) ENU arrays of an `evaluate` result."""
+    return (np.array([r["truth"] for r in results["frames"]]), np.array([r["estimate"] for r in results["frames"]]))
+
+
+def geodetic_distance(lat: float, lon: float, alt: float, lat0: float, lon0: float, alt0: float) -> float:
+    """Metres between two WGS-84 points (pymap3d), for checks that a wrong lat/lon cannot pass."""
+    import pymap3d
+
+    return float(np.linalg.norm(pymap3d.geodetic2enu(lat, lon, alt, lat0, lon0, alt0)))
+
+
+@pytest.fixture
+def figures(monkeypatch) -> list:
+    """Matplotlib figures that code under test closes, kept open so a test can read what was drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kept: list = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: kept.append(fig))
+    yield kept
+    for fig in kept:
+        close(fig)
+
+
+def drawn(fig, points: np.ndarray) -> list:
+    """The lines of a figure whose (x, y) data are exactly these points' first two columns."""
+    points = np.asarray(points, float)[:, :2]
+    return [line for ax in fig.axes for line in ax.lines
+            if np.shape(line.get_xydata()) == points.shape and np.allclose(line.get_xydata(), points, atol=1e-6)]
+
+
+def colour_pixels(png: Path, rgb: tuple[float, float, float], tolerance: int = 12) -> int:
+    """How many pixels of a PNG are this colour (matplotlib RGB in 0–1)."""
+    image = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB).astype(int)
+    return int((np.abs(image - np.array(rgb) * 255).max(axis=2) <= tolerance).sum())

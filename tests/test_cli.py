@@ -7,11 +7,12 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from skyloc.cli import main
 
-from conftest import DATA
+from conftest import DATA, colour_pixels, geodetic_distance, trivial_errors
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -66,33 +67,56 @@ def test_bad_config(tmp_path, capsys, line_flight):
 @pytest.mark.slow
 def test_brighton_end_to_end(tmp_path):
     """learn on train.csv, localise and evaluate test.csv, through the real command and the real backbone."""
+    from skyloc import mapstore
+    from skyloc.io.sources import read_manifest
+
     data = DATA / "brighton"
     map_dir = tmp_path / "map"
     learnt = run_cli("learn", str(data / "train.csv"), "--map", str(map_dir), "--quiet")
     assert learnt.returncode == 0, learnt.stderr
     assert "learnt 14 frames" in learnt.stdout
+    manifest = mapstore.read_manifest(map_dir)
+    track = np.concatenate([mapstore.load_submap(map_dir, r).track for r in manifest.submaps])
 
     out = tmp_path / "pos.csv"
-    images = sorted((data / "images").glob("*.JPG"))[:3]
-    located = run_cli("localise", str(map_dir), *map(str, images), "--csv", str(out))
+    frames = read_manifest(data / "train.csv").frames + read_manifest(data / "test.csv").frames
+    located = run_cli("localise", str(map_dir), *(str(f.path) for f in frames), "--csv", str(out), "--quiet")
     assert located.returncode == 0, located.stderr
     rows = list(csv.DictReader(out.open()))
-    assert [r["file"] for r in rows] == list(map(str, images))
-    assert all(abs(float(r["lat"]) - 46.8428) < 0.002 and abs(float(r["lon"]) + 91.9943) < 0.003 for r in rows)
+    assert [r["file"] for r in rows] == [str(f.path) for f in frames]
+    metres = np.array([geodetic_distance(float(r["lat"]), float(r["lon"]), float(r["alt"]), f.lat, f.lon, f.alt)
+                       for r, f in zip(rows, frames)])
+    # a training image is in the map: measured 0.17 m for 13 of 14 (29 m for one the SVRs cannot fit)
+    assert np.mean(metres[:14] < 1.0) > 0.8
+    truth = np.array([manifest.anchor.to_enu(f.lat, f.lon, f.alt) for f in frames[14:]])
+    trivial = trivial_errors(truth, track)
+    assert metres[14:].mean() < 0.9 * trivial["centre"].mean()  # measured 20.7 m vs 26.6 m
 
     metrics, plot = tmp_path / "m.json", tmp_path / "p.png"
     evaluated = run_cli("evaluate", str(map_dir), str(data / "test.csv"), "--json", str(metrics), "--plot", str(plot),
                         "--quiet")
     assert evaluated.returncode == 0, evaluated.stderr
-    assert "svr-multiple/cnn" in evaluated.stdout
     r = json.loads(metrics.read_text())
-    assert r["n"] == 4 and 0 <= r["submap_accuracy"] <= 1
-    assert {"mean", "median", "rmse", "p90"} <= set(r["error_m"]) and len(r["axis_mae_m"]) == 3
-    assert r["error_m"]["mean"] < 60  # the flight covers 84 × 84 m; a broken pipeline lands anywhere
-    assert 200 < r["path_length_m"] < 300 and r["percent_of_path"] > 0
+    row = next(line for line in evaluated.stdout.splitlines() if line.startswith("svr-multiple/cnn"))
+    assert f"{r['error_m']['mean']:.1f}" in row.split() and f"{r['error_m']['median']:.1f}" in row.split()
+    assert r["n"] == 4 and r["error_m"]["mean"] == pytest.approx(metres[14:].mean(), abs=0.01)
+    # measured: mean 20.7 m; always the track's centre 26.6 m, always the first frame 46.4 m
+    assert r["error_m"]["mean"] < 0.9 * trivial["centre"].mean()
+    assert r["error_m"]["mean"] < 0.6 * trivial["first"].mean()
+    assert r["error_m"]["median"] <= r["error_m"]["p90"] <= r["error_m"]["max"]
+    assert 200 < r["path_length_m"] < 300
+    assert r["percent_of_path"] == pytest.approx(r["error_m"]["mean"] / r["path_length_m"] * 100)
     assert {"describe", "search", "estimate", "total"} <= set(r["ms_per_frame"])
     assert r["config"]["estimator"]["C"] == 100.0
-    assert plot.stat().st_size > 10_000
+    # the plot draws the estimates (red x: measured 76 px) and each sub-map's track in its tab10 colour at alpha 0.8
+    # (measured 1872 and 1673 px; Brighton's third sub-map is one frame, under an estimate)
+    import matplotlib
+
+    assert colour_pixels(plot, (1.0, 0.0, 0.0)) > 20
+    for i, record in enumerate(manifest.submaps):
+        if record.n_frames > 1:
+            colour = 0.8 * np.array(matplotlib.colormaps["tab10"](i)[:3]) + 0.2
+            assert colour_pixels(plot, tuple(colour)) > 300
 
 
 @pytest.mark.slow
@@ -180,3 +204,13 @@ def test_learn_help_states_the_real_defaults(capsys):
     c = Config()
     assert f"sub-map search (default {c.search.method})" in text
     assert f"(default {c.estimator.kind}," in text and f"after M metres (default {c.submap.length_m:g})" in text
+
+
+def test_a_second_learn_is_refused_while_the_map_is_locked(tmp_path, capsys, line_flight):
+    """Two `learn` runs never interleave: while one holds the map's lock, another stops with one line."""
+    from skyloc import mapstore
+
+    with mapstore.locked(tmp_path / "m"):
+        code = main(["learn", str(line_flight[0]), "--map", str(tmp_path / "m"), "--quiet"])
+    one_line_error(capsys, code, str(tmp_path / "m"), "being written by another skyloc process")
+    assert not (tmp_path / "m" / "manifest.json").exists()

@@ -25,10 +25,15 @@ def test_numpy_prediction_matches_sklearn(data):
 
 
 def test_svr_interpolates_between_training_frames(data):
+    """Held-out frames lie half-way between training frames: the SVRs must beat copying the nearest one."""
     features, positions = data
     model = SvrEstimator().fit(features[::2], positions[::2])
     error = np.linalg.norm(model.predict(features[1::2]) - positions[1::2], axis=1)
-    assert error.mean() < 5.0  # frames are ~5 m apart along a 110 m line
+    nearest = NearestEstimator().fit(features[::2], positions[::2])
+    copied = np.linalg.norm(nearest.predict(features[1::2]) - positions[1::2], axis=1)
+    centre = np.linalg.norm(positions[::2].mean(0) - positions[1::2], axis=1)
+    assert error.mean() < 0.75 * copied.mean()  # measured 3.08 m vs 4.88 m (frames ~5 m apart on a 110 m line)
+    assert error.mean() < 0.1 * centre.mean()  # the line's centre: 39 m
 
 
 def test_round_trip_through_arrays(data):
@@ -42,10 +47,14 @@ def test_round_trip_through_arrays(data):
 
 def test_one_frame_predicts_its_own_position():
     model = SvrEstimator().fit(np.ones((1, 8)), np.array([[1.0, 2.0, 3.0]]))
-    np.testing.assert_allclose(model.predict(np.zeros((2, 8)))[0], [1, 2, 3])
+    np.testing.assert_allclose(model.predict(np.random.default_rng(0).normal(size=(2, 8))), [[1, 2, 3], [1, 2, 3]])
 
 
 def test_nearest_returns_the_most_similar_frame(data):
+    """A held-out frame gets the position of a training frame beside it, whatever the feature's scale."""
     features, positions = data
-    model = NearestEstimator().fit(features, positions)
-    np.testing.assert_allclose(model.predict(features[7] * 3.0), positions[7:8])
+    model = NearestEstimator().fit(features[::2], positions[::2])
+    predicted = model.predict(features[1:-1:2] * 3.0)
+    beside = np.linalg.norm(predicted[:, None] - np.stack([positions[0:-2:2], positions[2::2]], 1), axis=2).min(1)
+    np.testing.assert_allclose(beside, 0.0, atol=1e-9)
+    assert len({tuple(p) for p in predicted}) > 10  # not one answer for all

@@ -13,7 +13,7 @@ from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.io.sources import read_manifest
 
-from conftest import write_line_flight
+from conftest import drawn, geodetic_distance, results_arrays, write_line_flight
 
 
 def config(kind: str = "svr", search: str = "histogram") -> Config:
@@ -41,7 +41,7 @@ def test_learn_closes_sub_maps_and_stores_models(tmp_path, line_flight, describe
 
 
 @pytest.mark.parametrize("kind, search", [("svr", "histogram"), ("svr", "cnn"), ("nearest", "histogram")])
-def test_localises_held_out_frames(tmp_path, line_flight, describer, kind, search):
+def test_localises_held_out_frames(tmp_path, line_flight, describer, kind, search, figures):
     train, test = line_flight
     learn(read_manifest(train), tmp_path / "map", config(kind, search), describer, progress=False)
     localiser = Localiser(tmp_path / "map", describer)
@@ -50,11 +50,20 @@ def test_localises_held_out_frames(tmp_path, line_flight, describer, kind, searc
     assert results["error_m"]["median"] < 10.0  # test frames lie 5 m from the nearest training frame
     if kind == "svr":  # test frames near a sub-map's ends can match the neighbour's keyframe just as well
         assert results["submap_accuracy"] >= (0.8 if search == "histogram" else 0.6)
-    assert "mean" in format_table([(kind, results)])
-    assert plot(localiser, results, tmp_path / "p.png").stat().st_size > 1000
-    e = localiser.localise_file(read_manifest(test).frames[3].path)
-    lat, lon, alt = localiser.manifest.anchor.to_geodetic(e.enu)
-    assert (e.lat, e.lon, e.alt) == pytest.approx((lat, lon, alt))
+    row = format_table([(kind, results)]).splitlines()[-1].split()
+    assert row[:2] == [kind, "15"] and f"{results['error_m']['mean']:.1f}" in row
+    assert f"{results['error_m']['median']:.1f}" in row
+    plot(localiser, results, tmp_path / "p.png")
+    truth, estimate = results_arrays(results)
+    fig = figures[-1]
+    assert drawn(fig, truth) and drawn(fig, estimate)  # what is drawn is the evaluated positions
+    lines = [drawn(fig, s.track) for s in localiser.submaps]
+    assert all(lines) and len({tuple(found[0].get_color()) for found in lines[:2]}) == 2  # a colour per sub-map
+    frame = read_manifest(test).frames[3]  # flown at 215 m east, 0 m north of the anchor
+    e = localiser.localise_file(frame.path)
+    metres = geodetic_distance(e.lat, e.lon, e.alt, frame.lat, frame.lon, frame.alt)
+    assert metres == pytest.approx(np.linalg.norm(e.enu - [215.0, 0.0, 0.0]), abs=0.05)  # lat/lon say what enu says
+    assert metres < 25.0  # measured ≤ 11.3 m; lat and lon swapped or a wrong anchor put it hundreds of metres off
 
 
 def test_single_model_is_the_weaker_baseline_on_a_long_line(tmp_path, line_flight, describer):
@@ -160,3 +169,14 @@ def test_corrupted_model_file_is_reported(tmp_path, line_flight, describer):
 def test_not_a_map(tmp_path):
     with pytest.raises(SkylocError, match="not a skyloc map"):
         Localiser(tmp_path)
+
+
+def test_a_map_of_another_backbone_is_refused(tmp_path, line_flight, describer):
+    """Features of two backbones are not comparable: a localiser with another backbone must not open the map."""
+    from conftest import TinyBackbone
+    from skyloc.describe import Describer
+
+    learn(read_manifest(line_flight[0]), tmp_path / "map", config(), describer, progress=False)
+    other = Describer(TinyBackbone(name="tiny-other"))
+    with pytest.raises(SkylocError, match="learnt with backbone tiny, not tiny-other"):
+        Localiser(tmp_path / "map", other)

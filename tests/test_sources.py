@@ -13,7 +13,7 @@ from PIL.TiffImagePlugin import IFDRational
 from skyloc.errors import SkylocError
 from skyloc.io.sources import parse_time, read_flight, read_image_folder, read_manifest
 
-from conftest import DATA
+from conftest import DATA, geodetic_distance
 
 XMP_HEADER = b"http://ns.adobe.com/xap/1.0/\x00"
 
@@ -256,15 +256,12 @@ def test_shared_folders_match_gps_csv(name):
 @pytest.mark.slow
 def test_shared_relative_altitude():
     truth = _gps_csv("brighton")
-    folder = DATA / "brighton" / "images"
-    if b"drone-dji" not in next(folder.glob("*.JPG")).read_bytes()[:131072]:
-        with pytest.raises(SkylocError, match="no DJI RelativeAltitude"):  # the shared copy lost its XMP
-            read_flight(folder, altitude="relative")
-        return
-    flight = read_flight(folder, altitude="relative")
+    flight = read_flight(DATA / "brighton" / "images", altitude="relative")  # the shared frames carry DJI XMP
     assert flight.altitude_datum == "takeoff"
+    assert len(flight.frames) == len(truth) and not flight.skipped
     for frame in flight.frames:
         assert math.isclose(frame.alt, float(truth[frame.path.name]["rel_alt"]), abs_tol=1e-6)
+        assert float(truth[frame.path.name]["alt"]) - frame.alt > 150  # ~40 m above take-off, not ~198 m MSL
 
 
 @pytest.mark.slow
@@ -278,4 +275,5 @@ def test_shared_manifests_agree_with_folder(name):
     assert [n for n in order if n in set(names)] == names  # manifest order is time order
     for frame in train.frames + test.frames:
         assert frame.path == folder[frame.path.name].path and frame.time == folder[frame.path.name].time
-        assert (frame.lat, frame.lon) == pytest.approx((folder[frame.path.name].lat, folder[frame.path.name].lon))
+        same = folder[frame.path.name]
+        assert geodetic_distance(frame.lat, frame.lon, frame.alt, same.lat, same.lon, same.alt) < 0.01  # metres
