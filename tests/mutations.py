@@ -112,8 +112,9 @@ def run_slow_tests(name: str, hook: Path, report: Path) -> tuple[list[str], int]
     """Run `pytest -m slow` with one break applied everywhere; the failed tests and the number run."""
     path = os.pathsep.join(p for p in (str(hook), os.environ.get("PYTHONPATH", "")) if p)
     env = {**os.environ, ENV: name, "PYTHONPATH": path}
-    subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "slow", "-p", "no:cacheprovider", f"--junitxml={report}"],
-                   cwd=TESTS.parent, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "slow", "-p", "no:cacheprovider",
+                    f"--junitxml={report}"], cwd=TESTS.parent, env=env,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     cases = ET.parse(report).getroot().iter("testcase")
     failed, n = [], 0
     for case in cases:

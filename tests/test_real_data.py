@@ -203,8 +203,8 @@ def write_rows(path: Path, frames) -> Path:
     return path
 
 
-@pytest.mark.parametrize("options", [["--estimator", "svr"], ["--estimator", "single"], ["--estimator", "svr", "--refine"]],
-                         ids=["svr", "single", "svr-refine"])
+@pytest.mark.parametrize("options", [["--estimator", "svr"], ["--estimator", "single"],
+                                     ["--estimator", "svr", "--refine"]], ids=["svr", "single", "svr-refine"])
 def test_a_second_flight_grows_the_map(tmp_path, capsys, options):
     """Seneca's training frames as two flights (its west and its east half, each in time order): after the second
     is appended, test frames over the east half are localised there, through the command line."""
