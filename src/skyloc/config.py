@@ -77,6 +77,16 @@ class EstimatorConfig:
     refine: bool = False
     refine_features: int = 1000  # ORB keypoints per frame
     refine_image_px: int = 512  # frames are decoded with at least this longer side for registration
+    # The learnt networks (bitnet, cnn4, posenet, posenet-ewc: Adam; replay: SGD), the papers' values.
+    epochs: int = 100  # Adam epochs per fit (bitnet, cnn4, posenet) or per sub-map (posenet-ewc)
+    lr: float = 1e-3  # learning rate of every network (Adam; SGD for replay)
+    net_input_size: int = 128  # pixels a side of the 4-layer networks' input (001: 128; the describer's is 224)
+    replay_memory: int = 1500  # latent patterns kept by AR1* replay, balanced over classes
+    replay_classes: int = 2  # classes per mini-batch, one mini-batch per sub-map (004: a mini-batch every two classes)
+    replay_epochs: int = 4  # SGD epochs per mini-batch
+    replay_batch: int = 128
+    ewc_lambda: float = 100.0  # weight of the EWC penalty (Fisher-weighted squared change of the weights)
+    seed: int = 0  # initialisation and shuffling of every network: results repeat exactly
 
 
 @dataclass
@@ -113,6 +123,10 @@ class Config:
         if not e.C > 0 or e.epsilon_m < 0 or e.refine_features < 20 or e.refine_image_px < 64:
             raise SkylocError("config: estimator needs C > 0, epsilon_m >= 0, refine_features >= 20 "
                               "and refine_image_px >= 64")
+        if e.epochs < 1 or not e.lr > 0 or e.net_input_size < 16 or e.replay_memory < 0 or e.replay_epochs < 1 \
+                or e.replay_classes < 1 or e.replay_batch < 1 or e.ewc_lambda < 0:
+            raise SkylocError("config: estimator needs epochs >= 1, lr > 0, net_input_size >= 16, replay_memory >= 0, "
+                              "replay_classes >= 1, replay_epochs >= 1, replay_batch >= 1 and ewc_lambda >= 0")
         return self
 
     @classmethod

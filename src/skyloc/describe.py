@@ -22,6 +22,7 @@ class Description:
     feature: np.ndarray  # (D,) backbone feature, raw (estimators normalise)
     histogram: np.ndarray | None  # (5·prod(bins),) or None when not asked for
     ms: dict[str, float] = field(default_factory=dict)  # backbone, histogram
+    thumbnail: np.ndarray | None = None  # (S, S, 3) uint8: the frame as squashed for the CNN (networks on pixels)
 
 
 @dataclass
@@ -46,7 +47,7 @@ class Describer:
         t1 = time.perf_counter()
         hist = colour_histogram(image, self.bins) if histogram else None
         t2 = time.perf_counter()
-        return Description(feature, hist, {"backbone": (t1 - t0) * 1e3, "histogram": (t2 - t1) * 1e3})
+        return Description(feature, hist, {"backbone": (t1 - t0) * 1e3, "histogram": (t2 - t1) * 1e3}, image)
 
     def describe_turned(self, image: np.ndarray, rotations: tuple[int, ...]) -> list[Description]:
         """Descriptions of the frame turned clockwise by each angle (0, 90, 180, 270 degrees)."""

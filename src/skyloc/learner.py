@@ -3,7 +3,9 @@
 Nothing is retrained: each sub-map's models are fitted the moment it closes and never touched again, so
 learning a second flight into the same map only appends. Whole-map baselines (estimator scope "map", e.g.
 `single`) are the exception by definition: their one model is refitted on every frame of the map at the end
-of each `learn`.
+of each `learn`. Continual estimators (scope "continual": AR1* latent replay, PoseNet + EWC) update one model
+at every sub-map close; its state is written atomically each time, and a snapshot goes into the sub-map's
+file when the estimator localises with the model of the searched sub-map.
 """
 
 from __future__ import annotations
@@ -87,6 +89,9 @@ class Learner:
         self._descriptions: list[list[Description]] = []  # per frame, one per rotation
         self._keypoints: list[register.Keypoints] = []  # per frame, when refining
         self._offsets: dict[tuple[int, int], complex] = {}  # (i, j): frame j's centre in frame i, in pixels
+        self._state: dict[str, np.ndarray] | None = None  # a continual estimator's state, as last saved
+        if self.estimator.scope == "continual" and self.manifest.global_model is not None:
+            self._state = mapstore.load_global_model(self.map_dir, self.manifest)
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
@@ -117,14 +122,25 @@ class Learner:
         positions = np.tile(track, (turns, 1))
         keyframes = np.array([r * n + k for r in range(turns)
                               for k in keyframe_indices(n, self.config.submap.keyframes)])
-        model = self.estimator.fit(features, positions).to_arrays() if self.per_submap else {}
+        thumbnails = np.array([d.thumbnail for d in samples]) if self.estimator.inputs == "thumbnails" else None
+        inputs = features if thumbnails is None else thumbnails
+        model = self.estimator.fit(inputs, positions).to_arrays() if self.per_submap else {}
+        replaced = None
+        if self.estimator.scope == "continual":  # state file first, under a new name; the manifest names it below
+            self._state = self.estimator.update(self._state, inputs, positions)
+            model = self.estimator.snapshot(self._state)
+            replaced = mapstore.stage_global_model(self.map_dir, self.manifest, self.estimator.kind, self._state,
+                                                   f"continual-{self.next_id:06d}.npz")
         refine = {}
         if self._keypoints:
             refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets))
         submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
-                                 np.array([samples[k].histogram for k in keyframes], np.float32), model, refine)
+                                 np.array([samples[k].histogram for k in keyframes], np.float32), model, refine,
+                                 thumbnails if self.estimator.scope == "map" else None)
         record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names, path_length(track),
                                       train_ms=(time.perf_counter() - t0) * 1e3)
+        if replaced is not None:
+            (self.map_dir / replaced).unlink(missing_ok=True)
         self.new_submaps.append(record)
         self.next_id += 1
         self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
@@ -138,12 +154,21 @@ class Learner:
                                                       "submaps": [r.id for r in self.new_submaps]})
         if self.estimator.scope == "map":
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
-            features = np.concatenate([s.features for s in submaps])
+            if self.estimator.inputs == "thumbnails":
+                features = np.concatenate([self._thumbnails(s) for s in submaps])
+            else:
+                features = np.concatenate([s.features for s in submaps])
             positions = np.concatenate([s.positions for s in submaps])
             model = self.estimator.fit(features, positions)
             mapstore.save_global_model(self.map_dir, self.manifest, self.estimator.kind, model.to_arrays())
         else:
             mapstore.write_manifest(self.map_dir, self.manifest)
+
+    def _thumbnails(self, submap: mapstore.Submap) -> np.ndarray:
+        if submap.thumbnails is None:
+            raise SkylocError(f"{self.map_dir}: sub-map {submap.id} was learnt without thumbnails; "
+                              f"learn into a new map for estimator {self.estimator.kind}")
+        return submap.thumbnails
 
 
 def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | None = None,

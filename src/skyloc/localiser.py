@@ -44,6 +44,9 @@ class Localiser:
         self.kind = self.config.estimator.kind
         estimator = make_estimator(self.config.estimator)
         self.scope = estimator.scope
+        self.inputs = estimator.inputs
+        if self.scope == "continual":  # multi-model: the searched sub-map's snapshot; single: the latest state
+            self.scope = "submap" if estimator.snapshots else "map"
         self.describer = describer or make_describer(self.config.descriptor)
         if self.describer.backbone.name != self.manifest.backbone["name"]:
             raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
@@ -68,6 +71,7 @@ class Localiser:
         t0 = time.perf_counter()
         searching = self.scope == "submap"
         description = self.describer.describe(image, histogram=searching and self.config.search.method == "histogram")
+        inputs = description.thumbnail[None] if self.inputs == "thumbnails" else description.feature
         t1 = time.perf_counter()
         submap, score = None, float("nan")
         if searching:
@@ -81,7 +85,7 @@ class Localiser:
             index = int(model.nearest(description.feature)[0])
             enu, submap = model.positions[index], int(self._frame_submap[index])
         else:
-            enu = model.predict(description.feature)[0]
+            enu = model.predict(inputs)[0]
         t3 = time.perf_counter()
         refined = None
         if self.refine and submap is not None:

@@ -79,6 +79,7 @@ class Submap:
     keyframe_histograms: np.ndarray  # (k, H)
     model: dict[str, np.ndarray]  # the estimator's arrays, empty for estimators without per-sub-map models
     refine: dict[str, np.ndarray] = field(default_factory=dict)  # keypoints for registration (skyloc.register)
+    thumbnails: np.ndarray | None = None  # (m, S, S, 3) uint8 per sample, kept for whole-map networks on pixels
 
     @property
     def track(self) -> np.ndarray:
@@ -164,6 +165,8 @@ def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[
               "keyframe_histograms": submap.keyframe_histograms.astype(np.float32)}
     arrays.update({f"model.{k}": v for k, v in submap.model.items()})
     arrays.update({f"refine.{k}": v for k, v in submap.refine.items()})
+    if submap.thumbnails is not None:
+        arrays["thumbnails"] = submap.thumbnails
     data = npz_bytes(arrays)
     name = f"submaps/{submap.id:06d}.npz"
     atomic_write(map_dir / name, data)
@@ -181,7 +184,7 @@ def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
         model = {k[len("model."):]: v for k, v in a.items() if k.startswith("model.")}
         refine = {k[len("refine."):]: v for k, v in a.items() if k.startswith("refine.")}
         return Submap(record.id, a["features"], a["positions"], a["rotations"], a["keyframes"],
-                      a["keyframe_histograms"], model, refine)
+                      a["keyframe_histograms"], model, refine, a.get("thumbnails"))
     except KeyError as exc:
         raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
 
@@ -191,6 +194,18 @@ def save_global_model(map_dir: Path, manifest: Manifest, kind: str, arrays: dict
     atomic_write(map_dir / "global.npz", data)
     manifest.global_model = {"kind": kind, "file": "global.npz", "sha256": hashlib.sha256(data).hexdigest()}
     write_manifest(map_dir, manifest)
+
+
+def stage_global_model(map_dir: Path, manifest: Manifest, kind: str, arrays: dict[str, np.ndarray],
+                       file: str) -> str | None:
+    """Write a new whole-map model file under a new name and name it in the manifest, which the caller writes
+    next (a continual model after a sub-map: the old manifest still names the old file, whole, until then).
+    Returns the file it replaces, to delete once the manifest is written."""
+    data = npz_bytes(arrays)
+    atomic_write(map_dir / file, data)
+    old = manifest.global_model["file"] if manifest.global_model else None
+    manifest.global_model = {"kind": kind, "file": file, "sha256": hashlib.sha256(data).hexdigest()}
+    return old if old != file else None
 
 
 def load_global_model(map_dir: Path, manifest: Manifest) -> dict[str, np.ndarray]:

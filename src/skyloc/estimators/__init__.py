@@ -6,15 +6,19 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable
 
-from skyloc.estimators.base import Estimator, Model
+from skyloc.estimators.base import ContinualEstimator, Estimator, Model
+from skyloc.estimators.bitnet import NetEstimator
+from skyloc.estimators.ewc import EwcEstimator
 from skyloc.estimators.nearest import NearestEstimator, NearestModel
+from skyloc.estimators.posenet import PoseNetEstimator
+from skyloc.estimators.replay import ReplayEstimator
 from skyloc.estimators.svr import SvrEstimator, SvrModel
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
 
-__all__ = ["ESTIMATORS", "Estimator", "Model", "NearestEstimator", "NearestModel", "SvrEstimator", "SvrModel",
-           "make_estimator"]
+__all__ = ["ESTIMATORS", "ContinualEstimator", "Estimator", "Model", "NearestEstimator", "NearestModel",
+           "SvrEstimator", "SvrModel", "make_estimator"]
 
 
 def _svr(config: EstimatorConfig) -> Estimator:
@@ -29,11 +33,43 @@ def _nearest(config: EstimatorConfig) -> Estimator:
     return NearestEstimator()
 
 
+def _net(binary: bool, scope: str) -> Callable[[EstimatorConfig], Estimator]:
+    def make(config: EstimatorConfig) -> Estimator:
+        kind = ("bitnet" if binary else "cnn4") + ("-single" if scope == "map" else "")
+        return NetEstimator(binary, config.epochs, config.lr, config.net_input_size, seed=config.seed, kind=kind,
+                            scope=scope)
+    return make
+
+
+def _replay(snapshots: bool) -> Callable[[EstimatorConfig], Estimator]:
+    def make(config: EstimatorConfig) -> Estimator:
+        return ReplayEstimator(snapshots, config.replay_classes, config.replay_memory, config.replay_epochs,
+                               config.lr, config.replay_batch, config.seed,
+                               kind="replay" if snapshots else "replay-single")
+    return make
+
+
+def _posenet(config: EstimatorConfig) -> Estimator:
+    return PoseNetEstimator(config.epochs, config.lr, seed=config.seed)
+
+
+def _ewc(config: EstimatorConfig) -> Estimator:
+    return EwcEstimator(config.epochs, config.lr, ewc_lambda=config.ewc_lambda, seed=config.seed)
+
+
 # name → (factory from the estimator config, one line for --help and the docs)
 ESTIMATORS: dict[str, tuple[Callable[[EstimatorConfig], Estimator], str]] = {
     "svr": (_svr, "three RBF SVRs (x, y, z) per sub-map, the papers' headline method"),
     "single": (_single, "the same SVRs on the whole map (papers' SVR-single baseline)"),
     "nearest": (_nearest, "GPS of the most similar training frame (retrieval baseline)"),
+    "bitnet": (_net(True, "submap"), "BitNet per sub-map: 4 binarised conv layers on the pixels, 8-bit activations (001)"),
+    "bitnet-single": (_net(True, "map"), "the same BitNet on the whole map (001's single-model baseline)"),
+    "cnn4": (_net(False, "submap"), "the unbinarised 4-layer network per sub-map (000/001 NN-multiple)"),
+    "cnn4-single": (_net(False, "map"), "the unbinarised 4-layer network on the whole map (NN-single)"),
+    "replay": (_replay(True), "AR1* latent replay classifier, a snapshot per sub-map picked by the search (002-004)"),
+    "replay-single": (_replay(False), "the same AR1* classifier, one model updated at every sub-map (003/004)"),
+    "posenet": (_posenet, "PoseNet: a regression head on the frozen backbone, trained on the whole map"),
+    "posenet-ewc": (_ewc, "PoseNet's head trained sub-map after sub-map with elastic weight consolidation (003)"),
 }
 
 

@@ -3,7 +3,10 @@
 An estimator fits on (features, positions) and returns a model that predicts in NumPy and turns into plain
 arrays for the map on disk (no pickle). Its `scope` says where its models live:
 - "submap": one model per sub-map, fitted the moment the sub-map closes and never touched again;
-- "map": one model for the whole map, refitted on every frame of the map at the end of each `learn`.
+- "map": one model for the whole map, refitted on every frame of the map at the end of each `learn`;
+- "continual": one model updated at every sub-map close (`ContinualEstimator.update`), its state saved
+  after each update; with `snapshots` the model as it stood after each sub-map is kept in that sub-map and the
+  sub-map search picks one (multi-model), without them the latest state localises every frame.
 Its `inputs` say what one row of `fit`'s and `predict`'s first argument is:
 - "features": the describer's backbone feature of a sample (N, D) — the papers' SVRs, nearest;
 - "thumbnails": the frame's pixels as the describer squashed them, (N, S, S, 3) uint8 — networks that read
@@ -34,5 +37,21 @@ class Estimator(Protocol):
     inputs: str  # "features" | "thumbnails" | "keypoints"
 
     def fit(self, features: np.ndarray, positions: np.ndarray) -> Model: ...
+
+    def load(self, arrays: dict[str, np.ndarray]) -> Model: ...
+
+
+class ContinualEstimator(Protocol):
+    """Updates one model sub-map after sub-map; its state (model and whatever it remembers) is plain arrays."""
+
+    kind: str
+    scope: str  # "continual"
+    inputs: str
+    snapshots: bool  # keep the model after each sub-map in that sub-map, for the search to pick
+
+    def update(self, state: dict[str, np.ndarray] | None, features: np.ndarray,
+               positions: np.ndarray) -> dict[str, np.ndarray]: ...
+
+    def snapshot(self, state: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
     def load(self, arrays: dict[str, np.ndarray]) -> Model: ...
