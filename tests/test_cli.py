@@ -59,7 +59,7 @@ def test_not_a_map(tmp_path, capsys):
 
 
 def test_bad_config(tmp_path, capsys, line_flight):
-    (tmp_path / "c.toml").write_text("[estimator]\nkind = 'posenet'\n")
+    (tmp_path / "c.toml").write_text("[estimator]\nkind = 'no-such-estimator'\n")
     code = main(["learn", str(line_flight[0]), "--map", str(tmp_path / "m"), "--config", str(tmp_path / "c.toml")])
     one_line_error(capsys, code, "estimator.kind")
 
