@@ -85,7 +85,7 @@ class EstimatorConfig:
     replay_classes: int = 2  # classes per mini-batch, one mini-batch per sub-map (004: a mini-batch every two classes)
     replay_epochs: int = 4  # SGD epochs per mini-batch
     replay_batch: int = 128
-    ewc_lambda: float = 100.0  # weight of the EWC penalty (Fisher-weighted squared change of the weights)
+    ewc_lambda: float = 1000.0  # weight of the EWC penalty (Fisher-weighted squared change of the weights)
     seed: int = 0  # initialisation and shuffling of every network: results repeat exactly
 
 

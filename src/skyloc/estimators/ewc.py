@@ -4,7 +4,7 @@ elastic weight consolidation (Kirkpatrick et al. 2017) holding the weights that 
 The head is PoseNet's (`skyloc.estimators.posenet`) on the frozen backbone feature. At each sub-map close it is
 trained on that sub-map alone (Adam, lr 1e-3, `epochs`), its loss plus λ/2 · Σ F_i (θ_i − θ*_i)², where θ* are
 the weights after the previous sub-map and F the diagonal Fisher information summed over the previous
-sub-maps (mean squared gradient of the per-sample loss, the empirical Fisher of a Gaussian likelihood).
+sub-maps (of the head as a unit-variance Gaussian over x, y, z: the mean squared gradient of each output).
 Targets are positions in the map's frame divided by SCALE_M: a continual model cannot centre on a flight it
 has not seen yet. The state (weights, Fisher) is saved after every update; the head localises every frame
 (single model, scope "continual", no search).
@@ -25,14 +25,17 @@ from skyloc.estimators.torchfit import fit_regressor, from_state, seeded, to_sta
 SCALE_M = 100.0  # one sub-map's length: targets of a few units across a flight of kilometres
 
 
-def fisher(head: nn.Module, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Diagonal empirical Fisher: the mean over samples of each weight's squared loss gradient."""
+def fisher(head: nn.Module, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Diagonal Fisher information of the head as a unit-variance Gaussian over x, y, z: the mean over samples of
+    Σ_k (∂f_k/∂θ)². (The loss gradient's square, the "empirical" Fisher, vanishes once a sub-map is fitted.)"""
     total = {n: torch.zeros_like(p) for n, p in head.named_parameters()}
     for i in range(len(x)):
-        head.zero_grad()
-        nn.functional.mse_loss(head(x[i:i + 1]), y[i:i + 1]).backward()
-        for n, p in head.named_parameters():
-            total[n] += p.grad.detach() ** 2
+        out = head(x[i:i + 1])[0]
+        for k in range(len(out)):
+            head.zero_grad()
+            out[k].backward(retain_graph=k < len(out) - 1)
+            for n, p in head.named_parameters():
+                total[n] += p.grad.detach() ** 2
     return {n: t / len(x) for n, t in total.items()}
 
 
@@ -41,7 +44,7 @@ class EwcEstimator:
     epochs: int = 100
     lr: float = 1e-3
     batch: int = 32
-    ewc_lambda: float = 100.0
+    ewc_lambda: float = 1000.0
     seed: int = 0
     snapshots: bool = False
     kind: str = "posenet-ewc"
@@ -66,7 +69,7 @@ class EwcEstimator:
                     return self.ewc_lambda / 2 * sum((weight[n] * (p - anchor[n]) ** 2).sum()
                                                      for n, p in head.named_parameters())
             fit_regressor(head, x, y, self.epochs, self.lr, self.batch, penalty)
-            new = fisher(head, x, y)
+            new = fisher(head, x)
         arrays = {f"head.{k}": v for k, v in to_state(head).items()}
         for n, f in new.items():
             arrays[f"fisher.{n}"] = (f + torch.from_numpy(state[f"fisher.{n}"]) if state else f).numpy()
