@@ -7,8 +7,8 @@ Per method and flight: sub-map search accuracy (searching methods), topological 
 median error, % of path, ms per frame; training ms per sub-map (close → model on disk, median and max; for
 whole-map methods the one refit at the end of learn, timed again on the learnt map) against the sub-map's
 flight time at 10 m/s (its path length / 10 m/s: "in flight" is the share of sub-maps trained within it);
-CPU ms of one sub-map's training (`cpu_ms`); model bytes per sub-map (the model arrays in the sub-map's file; whole-map and continual-single models: the
-one file). A map and its results already under --out are reused, so a table can be rebuilt without relearning.
+CPU ms of one sub-map's training (`cpu_ms`, not inflated by other processes); model bytes per sub-map (the
+model arrays in the sub-map's file; whole-map and continual-single models: the one file). A map and its results already under --out are reused, so a table can be rebuilt without relearning.
 """
 
 from __future__ import annotations
@@ -67,7 +67,8 @@ def run(flight: Path, method: str, out: Path, overrides: dict[str, str]) -> dict
         row["model_bytes"] = (map_dir / manifest.global_model["file"]).stat().st_size
     else:
         row.update(train_ms_median=float(np.median(train_ms)), train_ms_max=float(train_ms.max()),
-                   in_flight=float(np.mean(train_ms <= flight_ms)), cpu_ms=cpu_ms(estimator, map_dir, manifest, submaps))
+                   in_flight=float(np.mean(train_ms <= flight_ms)),
+                   cpu_ms=cpu_ms(estimator, map_dir, manifest, submaps))
         per_submap = [sum(v.nbytes for v in s.model.values()) for s in submaps]
         row["model_bytes"] = (float(np.mean(per_submap)) if any(per_submap)
                               else (map_dir / manifest.global_model["file"]).stat().st_size)
@@ -107,7 +108,8 @@ def table(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['flight']} | {r['method']} | {r['n']} | {fmt(r['search'], '.2f')} | "
-                     f"{fmt(r['topological'], '.2f')} | {r['mean']:.1f} | {r['median']:.1f} | {fmt(r['percent'], '.2f')} | "
+                     f"{fmt(r['topological'], '.2f')} | {r['mean']:.1f} | {r['median']:.1f} | "
+                     f"{fmt(r['percent'], '.2f')} | "
                      f"{r['ms_frame']:.1f} | {r['submaps']} | {r['train_ms_median']:.0f} / {r['train_ms_max']:.0f} | "
                      f"{r['cpu_ms']:.0f} | "
                      f"{r['flight_s_median']:.1f} | {fmt(r['in_flight'], '.0%')} | {r['model_bytes']:,.0f} |")

@@ -62,7 +62,7 @@ ESTIMATORS: dict[str, tuple[Callable[[EstimatorConfig], Estimator], str]] = {
     "svr": (_svr, "three RBF SVRs (x, y, z) per sub-map, the papers' headline method"),
     "single": (_single, "the same SVRs on the whole map (papers' SVR-single baseline)"),
     "nearest": (_nearest, "GPS of the most similar training frame (retrieval baseline)"),
-    "bitnet": (_net(True, "submap"), "BitNet per sub-map: 4 binarised conv layers on the pixels, 8-bit activations (001)"),
+    "bitnet": (_net(True, "submap"), "BitNet per sub-map: 4 binarised conv layers on pixels, 8-bit activations (001)"),
     "bitnet-single": (_net(True, "map"), "the same BitNet on the whole map (001's single-model baseline)"),
     "cnn4": (_net(False, "submap"), "the unbinarised 4-layer network per sub-map (000/001 NN-multiple)"),
     "cnn4-single": (_net(False, "map"), "the unbinarised 4-layer network on the whole map (NN-single)"),

@@ -45,7 +45,7 @@ def binarise(w: torch.Tensor) -> torch.Tensor:
 
 
 class RoundSTE(torch.autograd.Function):
-    """Round to the nearest integer of the signed b-bit range [−Q_b + 1, Q_b − 1]; the gradient passes straight through."""
+    """Round to the nearest integer of the b-bit range [−Q_b + 1, Q_b − 1]; the gradient passes straight through."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, q: float) -> torch.Tensor:
@@ -99,7 +99,8 @@ class FourLayerNet(nn.Module):
         layers: list[nn.Module] = []
         previous = 3
         for channels in CHANNELS:
-            layers += [conv(previous, channels, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(channels), nn.ReLU()]
+            layers += [conv(previous, channels, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(channels),
+                       nn.ReLU()]
             previous = channels
         self.features = nn.Sequential(*layers)
         self.head = nn.Linear(previous, 3)
