@@ -84,17 +84,20 @@ def run(flight: Path, method: str, out: Path, overrides: dict[str, str]) -> dict
 def cpu_ms(estimator, map_dir: Path, manifest: mapstore.Manifest, submaps: list[mapstore.Submap]) -> float:
     """CPU ms of one more sub-map's training (the median-sized sub-map), which the other processes on a shared
     machine do not inflate as they do wall-clock ms. Networks on pixels train on random frames of its size (their
-    cost does not depend on what the pixels show); continual ones update the map's final state."""
+    cost does not depend on what the pixels show); continual ones update the map's final state. Timed on the
+    second of two runs: the first pays torch's one-off start-up (the learner pays it on its first sub-map)."""
     sub = sorted(submaps, key=lambda s: len(s.positions))[len(submaps) // 2]
     inputs = sub.features
     if estimator.inputs == "thumbnails":
         size = Config.from_dict(manifest.config).descriptor.input_size
         inputs = np.random.default_rng(0).integers(0, 256, (len(sub.positions), size, size, 3), dtype=np.uint8)
-    c0 = time.process_time()
-    if estimator.scope == "continual":
-        estimator.update(mapstore.load_global_model(map_dir, manifest), inputs, sub.positions)
-    else:
-        estimator.fit(inputs, sub.positions)
+    state = mapstore.load_global_model(map_dir, manifest) if estimator.scope == "continual" else None
+    for _ in range(2):  # the first call pays torch's one-off start-up; time the second
+        c0 = time.process_time()
+        if estimator.scope == "continual":
+            estimator.update(state, inputs, sub.positions)
+        else:
+            estimator.fit(inputs, sub.positions)
     return (time.process_time() - c0) * 1e3
 
 
