@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from skyloc.estimators.torchfit import fit_regressor, from_state, seeded, to_state
+from skyloc.estimators.torchfit import capped, fit_regressor, from_state, seeded, to_state
 
 CHANNELS = (16, 32, 64, 64)
 BITS = 8
@@ -131,7 +131,7 @@ class NetModel:
     scale: float
 
     def predict(self, thumbnails: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
+        with capped():
             out = self.net.eval()(to_input(thumbnails, self.input_size)).numpy().astype(float)
         return out * self.scale + self.centre
 

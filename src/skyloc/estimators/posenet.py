@@ -19,7 +19,7 @@ from torch import nn
 from skyloc.errors import SkylocError
 from skyloc.estimators.bitnet import target_scaling
 from skyloc.estimators.replay import latent
-from skyloc.estimators.torchfit import fit_regressor, from_state, seeded, to_state
+from skyloc.estimators.torchfit import capped, fit_regressor, from_state, seeded, to_state
 
 HIDDEN = 1024
 
@@ -37,7 +37,7 @@ class PoseModel:
     scale: float
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
+        with capped():
             out = self.head.eval()(torch.from_numpy(latent(features))).numpy().astype(float)
         return out * self.scale + self.centre
 

@@ -11,8 +11,21 @@ from torch import nn
 
 from skyloc.errors import SkylocError
 
-THREADS = 1  # training runs beside the flight's own work (description, search): on 2 busy cores a second
-# torch thread made a training step of the pose head 6 times slower (61 vs 10 ms), not faster
+THREADS = 1  # training and prediction run beside the flight's own work (description, search): on 2 busy cores
+# a second torch thread made a training step of the pose head 6 times slower (61 vs 10 ms), and a 4-layer
+# network's prediction 10-100 times slower (300-800 ms vs 3-50 ms), not faster
+
+
+@contextlib.contextmanager
+def capped() -> Iterator[None]:
+    """Torch capped at THREADS threads (and no autograd) for a prediction."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(min(threads, THREADS))
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 @contextlib.contextmanager
