@@ -141,7 +141,8 @@ class NetModel:
         binarised = {f"{n}.weight": m for n, m in self.net.named_modules() if isinstance(m, BitConv2d) and self.binary}
         for name, value in to_state(self.net).items():
             if name in binarised:  # 1 bit per weight, and β: exactly what the forward pass uses
-                signs, beta = binarised[name].signs_and_beta()
+                with capped():  # the threads a prediction uses: a reduction's last bit depends on them
+                    signs, beta = binarised[name].signs_and_beta()
                 arrays[f"{name}.bits"] = np.packbits(signs.detach().numpy().ravel() > 0)
                 arrays[f"{name}.shape"] = np.array(value.shape)
                 arrays[f"{name}.beta"] = np.array(beta, np.float64)
