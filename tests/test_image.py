@@ -161,6 +161,7 @@ def test_shared_jpegs_load_reduced():
     for path in files:
         img = load_image(path, 4)
         assert img.shape == (192, 256, 3) and img.dtype == np.uint8
-        full = cv2.resize(cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB), (256, 192), interpolation=cv2.INTER_AREA)
+        full = cv2.resize(cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB), (256, 192),
+                          interpolation=cv2.INTER_AREA)
         assert np.abs(img.astype(int) - full).mean() < 3  # the same picture (measured ≤ 0.46 grey levels)
     assert image_size(files[0]) == (1024, 768)
