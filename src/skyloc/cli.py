@@ -14,6 +14,7 @@ from skyloc import __version__, mapstore
 from skyloc.config import Config, load_config
 from skyloc.errors import SkylocError
 from skyloc.estimators import ESTIMATORS
+from skyloc.search import SEARCHES
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
@@ -167,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("flight", type=Path, help="manifest CSV (file,lat,lon,alt[,time]) or a folder of GPS-tagged images")
     p.add_argument("--map", type=Path, required=True, help="map directory (created, or appended to)")
     p.add_argument("--config", type=Path, help="TOML file with [submap], [descriptor], [search], [estimator]")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="sub-map search (default cnn)")
+    p.add_argument("--search", choices=list(SEARCHES), help="sub-map search (default cnn): "
+                   + "; ".join(f"{name}: {about}" for name, (_, _, about) in SEARCHES.items()))
     p.add_argument("--estimator", choices=list(ESTIMATORS), help="position estimator (default svr, one per sub-map): "
                    + "; ".join(f"{name}: {about}" for name, (_, about) in ESTIMATORS.items()))
     p.add_argument("--submap-length", type=float, metavar="M", help="close a sub-map after M metres (default 100)")
@@ -187,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", type=Path)
     p.add_argument("images", type=Path, nargs="+")
     p.add_argument("--csv", type=Path, help="write rows here instead of stdout")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
+    p.add_argument("--search", choices=list(SEARCHES), help="override the map's sub-map search")
     common(p)
     p.set_defaults(func=cmd_localise)
 
@@ -196,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("test_flight", type=Path)
     p.add_argument("--json", type=Path, help="write all metrics and per-frame results here")
     p.add_argument("--plot", type=Path, help="write a trajectory plot (PNG) here")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
+    p.add_argument("--search", choices=list(SEARCHES), help="override the map's sub-map search")
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
     common(p)
     p.set_defaults(func=cmd_evaluate)

@@ -61,7 +61,7 @@ class SearchConfig:
     crop share one colour palette.
     """
 
-    method: str = "cnn"  # "cnn" | "histogram"
+    method: str = "cnn"  # a name of skyloc.search.SEARCHES: "cnn" | "histogram" | "ranges" | "hierarchical"
 
 
 @dataclass
@@ -104,8 +104,10 @@ class Config:
         s, d = self.submap, self.descriptor
         if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1:
             raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1 (got {s})")
-        if self.search.method not in ("histogram", "cnn"):
-            raise SkylocError(f"config: search.method must be 'histogram' or 'cnn', not {self.search.method!r}")
+        from skyloc.search import SEARCHES
+
+        if self.search.method not in SEARCHES:
+            raise SkylocError(f"config: search.method must be one of {', '.join(SEARCHES)}, not {self.search.method!r}")
         from skyloc.estimators import ESTIMATORS
 
         if self.estimator.kind not in ESTIMATORS:

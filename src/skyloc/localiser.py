@@ -14,7 +14,7 @@ from skyloc.describe import Describer, make_describer
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
-from skyloc.search.keyframe import Recogniser
+from skyloc.search import make_search, needs_histogram
 
 
 @dataclass
@@ -52,7 +52,7 @@ class Localiser:
             raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
                               f"not {self.describer.backbone.name}")
         self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
-        self.recogniser = Recogniser(self.config.search.method)
+        self.recogniser = make_search(self.config.search.method)
         self.models: dict[int, Model] = {}
         for s in self.submaps:
             self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
@@ -70,7 +70,7 @@ class Localiser:
         """Position of one RGB image (H, W, 3) uint8."""
         t0 = time.perf_counter()
         searching = self.scope == "submap"
-        description = self.describer.describe(image, histogram=searching and self.config.search.method == "histogram")
+        description = self.describer.describe(image, histogram=searching and needs_histogram(self.config.search.method))
         inputs = description.thumbnail[None] if self.inputs == "thumbnails" else description.feature
         t1 = time.perf_counter()
         submap, score = None, float("nan")

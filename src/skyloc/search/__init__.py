@@ -1,1 +1,40 @@
-"""Which sub-map a query belongs to."""
+"""Which sub-map a query belongs to: every search by name, one registry (`--search`, the config and
+`benchmark` list these same names). Each has `add(submap, keyframe_histograms, keyframe_features)` and
+`search(histogram, feature) -> Match`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+
+from skyloc.search.hierarchical import HierarchicalSearch
+from skyloc.search.keyframe import Match, Recogniser
+from skyloc.search.ranges import RangeSearch
+
+__all__ = ["SEARCHES", "Search", "Match", "make_search", "needs_histogram"]
+
+
+class Search(Protocol):
+    def add(self, submap: int, keyframe_histograms: np.ndarray, keyframe_features: np.ndarray) -> None: ...
+
+    def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match: ...
+
+
+# name → (factory, whether a query needs its colour histogram, one line for --help and the docs)
+SEARCHES: dict[str, tuple[Callable[[], Search], bool, str]] = {
+    "cnn": (lambda: Recogniser("cnn"), False, "nearest keyframe by cosine over CNN features (our default)"),
+    "histogram": (lambda: Recogniser("histogram"), True, "nearest keyframe by χ² over colour histograms (003/004)"),
+    "ranges": (RangeSearch, False, "sub-map whose per-dimension CNN feature ranges fit the query best (000–002)"),
+    "hierarchical": (HierarchicalSearch, True, "histogram shortlist of 3 sub-maps, CNN keyframe decides (002)"),
+}
+
+
+def make_search(name: str) -> Search:
+    """An empty search of the named kind."""
+    return SEARCHES[name][0]()
+
+
+def needs_histogram(name: str) -> bool:
+    return SEARCHES[name][1]

@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+
+from skyloc.config import Config
+from skyloc.errors import SkylocError
+from skyloc.evaluate import evaluate
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from skyloc.search import SEARCHES, make_search
+from skyloc.search.ranges import RangeSearch
+
+
+def test_query_goes_to_the_box_it_fits():
+    s = RangeSearch()
+    s.add(7, np.zeros((3, 1)), np.array([[1.0, 0.0, 0.0], [1.0, 0.2, 0.0]]))
+    s.add(9, np.zeros((3, 1)), np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.3]]))
+    # normalised, the first box spans dim 1 in [0, 0.196], the second dim 2 in [0, 0.287]
+    assert s.search(None, np.array([1.0, 0.1, 0.0])).submap == 7
+    inside = s.search(None, np.array([1.0, 0.1, 0.0]))
+    assert inside.distance == pytest.approx(0.0, abs=1e-4)
+    assert s.search(None, np.array([0.1, 1.0, 0.1])).submap == 9
+    # outside both: the box nearest in Euclidean distance wins, by the amounts outside each range
+    q = np.array([0.6, 0.8, 0.0])
+    d = s.distances(q)
+    low0, high0 = np.array([0.98, 0.0, 0.0]), np.array([1.0, 0.196, 0.0])
+    assert d[0] == pytest.approx(np.linalg.norm(np.maximum(low0 - q, 0) + np.maximum(q - high0, 0)), abs=2e-3)
+    with pytest.raises(ValueError):
+        RangeSearch().search(None, q)
+
+
+def test_registry_names_every_search_and_the_config_checks_them():
+    assert {"cnn", "histogram", "ranges", "hierarchical"} <= set(SEARCHES)
+    assert isinstance(make_search("ranges"), RangeSearch)
+    c = Config()
+    c.search.method = "nope"
+    with pytest.raises(SkylocError, match="ranges"):
+        c.validate()
+
+
+def test_ranges_find_the_sub_map_far_better_than_chance(tmp_path, line_flight, describer):
+    train, test = line_flight
+    c = Config()
+    c.search.method = "ranges"
+    c.submap.keyframes = 5
+    learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
+    localiser = Localiser(tmp_path / "map", describer)
+    results = evaluate(localiser, read_manifest(test), progress=False)
+    first = np.mean([r["true_submap"] == localiser.submaps[0].id for r in results["frames"]])  # trivial answer
+    assert results["search"] == "ranges"
+    assert results["submap_accuracy"] >= 0.6 > first + 0.4
+    assert results["error_m"]["median"] < 10.0
