@@ -5,6 +5,7 @@ Definitions (the papers leave them open, these are ours):
   `submap_accuracy` = share of test frames whose searched sub-map is that one.
 - error: Euclidean distance in metres between estimate and GPS in the map's ENU frame.
 - `percent_of_path` = mean error / length of the training path (sum of the map's flights) × 100.
+- `breaks`: test frames the estimator could not place (ORB not relocalised); errors are over the others.
 """
 
 from __future__ import annotations
@@ -43,7 +44,9 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         raise SkylocError(f"{test.source}: no test frame could be read")
     truth = np.array([r["truth"] for r in rows])
     estimate = np.array([r["estimate"] for r in rows])
-    error = np.linalg.norm(estimate - truth, axis=1)
+    found = np.isfinite(estimate).all(1)  # estimators that can fail to place a frame (ORB) give NaN: a "break"
+    truth, estimate = truth[found], estimate[found]
+    error = np.linalg.norm(estimate - truth, axis=1) if found.any() else np.full(1, np.nan)
     path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
     searched = [r["submap"] is not None for r in rows]
     ms = {k: float(np.mean([r["ms"][k] for r in rows]))
@@ -57,7 +60,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
                     "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
                     "max": float(error.max())},
-        "axis_mae_m": np.abs(estimate - truth).mean(0).tolist(),
+        "axis_mae_m": np.abs(estimate - truth).mean(0).tolist() if found.any() else [float("nan")] * 3,
+        "breaks": int((~found).sum()),
         "refined_share": float(np.mean([r["refined"] for r in rows])) if localiser.refine else None,
         "path_length_m": path_m,
         "percent_of_path": float(error.mean() / path_m * 100) if path_m > 0 else None,

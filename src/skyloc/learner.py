@@ -39,6 +39,7 @@ class LearnReport:
     path_length_m: float
     describe_ms: float  # mean per frame
     train_ms: list[float] = field(default_factory=list)  # per new sub-map: close → models on disk
+    global_train_ms: float | None = None  # whole-map estimators: the refit at the end of the flight
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
@@ -64,6 +65,8 @@ class Learner:
         self.describer = describer
         self.estimator = make_estimator(config.estimator)
         self.per_submap = self.estimator.scope == "submap"
+        self.keep_keypoints = config.estimator.refine or self.estimator.inputs == "keypoints"
+        self.global_train_ms: float | None = None
         if (self.map_dir / mapstore.MANIFEST).exists():
             self.manifest = mapstore.read_manifest(self.map_dir)
             check_compatible(self.manifest, config, self.map_dir)
@@ -103,10 +106,10 @@ class Learner:
         self._names.append(frame.path.name)
         self._positions.append(enu)
         self._descriptions.append(descriptions)
-        if self.config.estimator.refine:  # register with the last frames now, so closing the sub-map stays quick
+        if self.keep_keypoints:  # register with the last frames now, so closing the sub-map stays quick
             new = register.detect(image, self.config.estimator.refine_features)
             j = len(self._keypoints)
-            for i in range(max(0, j - REFINE_REACH), j):
+            for i in range(max(0, j - REFINE_REACH), j if self.config.estimator.refine else 0):
                 pair = register.pair_offsets(new, self._keypoints[i])
                 if pair is not None:
                     self._offsets[i, j], self._offsets[j, i] = pair
@@ -154,12 +157,17 @@ class Learner:
                                                       "submaps": [r.id for r in self.new_submaps]})
         if self.estimator.scope == "map":
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+            t0 = time.perf_counter()
             if self.estimator.inputs == "thumbnails":
                 features = np.concatenate([self._thumbnails(s) for s in submaps])
             else:
                 features = np.concatenate([s.features for s in submaps])
             positions = np.concatenate([s.positions for s in submaps])
+            if self.estimator.inputs == "keypoints":  # one entry per frame, kept in the sub-maps' refine arrays
+                features = [k for s in submaps for k in register.unpack(s.refine)[0]]
+                positions = np.concatenate([s.track for s in submaps])
             model = self.estimator.fit(features, positions)
+            self.global_train_ms = (time.perf_counter() - t0) * 1e3
             mapstore.save_global_model(self.map_dir, self.manifest, self.estimator.kind, model.to_arrays())
         else:
             mapstore.write_manifest(self.map_dir, self.manifest)
@@ -177,7 +185,8 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
     if not flight.frames:
         raise SkylocError(f"{flight.source}: flight has no frames")
     describer = describer or make_describer(config.descriptor)
-    longer_side = config.estimator.refine_image_px if config.estimator.refine else 0
+    keypoints = config.estimator.refine or make_estimator(config.estimator).inputs == "keypoints"
+    longer_side = config.estimator.refine_image_px if keypoints else 0
     skipped = list(flight.skipped)
     describe_ms: list[float] = []
     with mapstore.locked(map_dir):
@@ -200,4 +209,4 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
                         "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
-                       float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps])
+                       float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps], learner.global_train_ms)

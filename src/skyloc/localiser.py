@@ -68,6 +68,8 @@ class Localiser:
 
     def localise(self, image: np.ndarray) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8."""
+        if self.inputs == "keypoints":
+            return self._relocalise(image)
         t0 = time.perf_counter()
         searching = self.scope == "submap"
         description = self.describer.describe(image, histogram=searching and needs_histogram(self.config.search.method))
@@ -99,6 +101,18 @@ class Localiser:
         ms["total"] = sum(ms.values())
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, refined is not None)
 
+    def _relocalise(self, image: np.ndarray) -> Estimate:
+        """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""
+        t0 = time.perf_counter()
+        query = register.detect(image, self.config.estimator.refine_features)
+        t1 = time.perf_counter()
+        enu = self.global_model.predict([query])[0]
+        t2 = time.perf_counter()
+        lat, lon, alt = self.manifest.anchor.to_geodetic(enu) if np.isfinite(enu).all() else (np.nan,) * 3
+        ms = {"describe": (t1 - t0) * 1e3, "search": 0.0, "estimate": (t2 - t1) * 1e3, "refine": 0.0}
+        ms["total"] = sum(ms.values())
+        return Estimate(enu, float(lat), float(lon), float(alt), None, float("nan"), ms)
+
     def _register(self, image: np.ndarray, submap: int, feature: np.ndarray) -> np.ndarray | None:
         """East, north from registering the image to the sub-map's frame most like it, or None."""
         keypoints, factors, features, track = self.registration[submap]
@@ -108,7 +122,8 @@ class Localiser:
 
     def localise_file(self, path: Path) -> Estimate:
         t0 = time.perf_counter()
-        image = self.describer.load(Path(path), self.config.estimator.refine_image_px if self.refine else 0)
+        keypoints = self.refine or self.inputs == "keypoints"
+        image = self.describer.load(Path(path), self.config.estimator.refine_image_px if keypoints else 0)
         load_ms = (time.perf_counter() - t0) * 1e3
         estimate = self.localise(image)
         estimate.ms["load"] = load_ms

@@ -10,6 +10,7 @@ from skyloc.estimators.base import ContinualEstimator, Estimator, Model
 from skyloc.estimators.bitnet import NetEstimator
 from skyloc.estimators.ewc import EwcEstimator
 from skyloc.estimators.nearest import NearestEstimator, NearestModel
+from skyloc.estimators.orb import OrbEstimator, OrbModel
 from skyloc.estimators.posenet import PoseNetEstimator
 from skyloc.estimators.replay import ReplayEstimator
 from skyloc.estimators.svr import SvrEstimator, SvrModel
@@ -18,6 +19,7 @@ if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
 
 __all__ = ["ESTIMATORS", "ContinualEstimator", "Estimator", "Model", "NearestEstimator", "NearestModel",
+           "OrbEstimator", "OrbModel",
            "SvrEstimator", "SvrModel", "make_estimator"]
 
 
@@ -57,6 +59,10 @@ def _ewc(config: EstimatorConfig) -> Estimator:
     return EwcEstimator(config.epochs, config.lr, ewc_lambda=config.ewc_lambda, seed=config.seed)
 
 
+def _orb(config: EstimatorConfig) -> Estimator:
+    return OrbEstimator()
+
+
 # name → (factory from the estimator config, one line for --help and the docs)
 ESTIMATORS: dict[str, tuple[Callable[[EstimatorConfig], Estimator], str]] = {
     "svr": (_svr, "three RBF SVRs (x, y, z) per sub-map, the papers' headline method"),
@@ -70,6 +76,7 @@ ESTIMATORS: dict[str, tuple[Callable[[EstimatorConfig], Estimator], str]] = {
     "replay-single": (_replay(False), "the same AR1* classifier, one model updated at every sub-map (003/004)"),
     "posenet": (_posenet, "PoseNet: a regression head on the frozen backbone, trained on the whole map"),
     "posenet-ewc": (_ewc, "PoseNet's head trained sub-map after sub-map with elastic weight consolidation (003)"),
+    "orb": (_orb, "ORB bag of words + RANSAC relocalisation to a training frame, or a break (ORB-SLAM2 baseline)"),
 }
 
 
