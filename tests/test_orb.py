@@ -55,3 +55,15 @@ def test_model_round_trips_through_plain_arrays(tmp_path):
     assert inliers(query, keypoints[3]) > inliers(query, keypoints[7])
     noise = detect(rng.integers(0, 255, (200, 200, 3), dtype=np.uint8), 500)
     assert np.isnan(model.predict([noise])).all()
+
+
+def test_vocabulary_words_are_bitwise_majorities_of_their_descriptors():
+    from skyloc.estimators.orb import learn_vocabulary
+
+    a, b = np.zeros(32, np.uint8), np.full(32, 255, np.uint8)
+    near_a = [a.copy() for _ in range(3)]
+    near_a[0][0], near_a[1][1] = 1, 1  # one bit set in one descriptor each: the majority keeps them 0
+    near_b = [b.copy() for _ in range(3)]
+    near_b[0][5] = 0
+    vocabulary = learn_vocabulary(np.stack(near_a + near_b), words=2)
+    np.testing.assert_array_equal(sorted(map(bytes, vocabulary)), [bytes(a), bytes(b)])

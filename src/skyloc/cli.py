@@ -106,6 +106,21 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     report_skips([(s["file"], s["reason"]) for s in results["skipped"]])
 
 
+def cmd_benchmark(args: argparse.Namespace) -> None:
+    from skyloc.bench.benchmark import flight_pairs, run_benchmark
+    from skyloc.bench.methods import parse_methods
+
+    if args.workers < 1:
+        raise SkylocError(f"--workers must be at least 1, not {args.workers}")
+    config = load_config(args.config)
+    pairs = flight_pairs(args.flights, args.altitude)
+    report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray)
+    print(report.files["markdown"].read_text())
+    failed = sum(r["status"] != "ok" for r in report.rows)
+    print(f"tables: {report.files['markdown']}, {report.files['json']}; summary figure: {report.files['figure']}; "
+          f"{len(report.plots)} trajectory plots in {args.out / 'plots'}" + (f"; {failed} run(s) failed" if failed else ""))
+
+
 def floats(n: int):
     """argparse type: 'a,b,c' (or one value for all n) → a tuple of n floats."""
     def parse(text: str) -> tuple[float, ...]:
@@ -202,6 +217,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
     common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("benchmark", help="learn and evaluate every method on flight pairs: the papers' tables")
+    p.add_argument("flights", type=Path, nargs="+", metavar="TRAIN TEST | FOLDER",
+                   help="pairs of training and test flights, or folders holding train.csv and test.csv")
+    p.add_argument("--methods", default="all",
+                   help="'all' (default) or a comma-separated list of estimators (each per-sub-map one with every "
+                        "search) and estimator/search, e.g. svr/cnn,single,orb")
+    p.add_argument("--out", type=Path, default=Path("benchmark"), help="output folder (default ./benchmark)")
+    p.add_argument("--config", type=Path, help="TOML base configuration for every method")
+    p.add_argument("--workers", type=int, default=1, help="runs at a time in local processes (default 1)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on the Ray cluster at ADDRESS (pip install 'skyloc[ray]')")
+    p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
+    common(p)
+    p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("simulate", help="fly a virtual camera over a GeoTIFF orthophoto: frames + manifest")
     p.add_argument("ortho", type=Path, help="GeoTIFF in any CRS")

@@ -8,8 +8,9 @@ plane); the query is placed at the GPS position of the candidate with most inlie
 holding `MIN_INLIERS` inliers is not relocalised: its row is NaN, and `evaluate` counts it as a "break" (the
 papers' word for ORB-SLAM2 losing track).
 
-The vocabulary is learnt on the map's own descriptors (k-means on their 256 bits, centres rounded back to
-bits) and weighted by tf-idf, as in DBoW2 but flat: a map here holds hundreds of frames, not millions.
+The vocabulary is learnt on the map's own descriptors by binary k-medians (Hamming assignment, bit-wise
+majority), as DBoW2 builds its tree, but flat: a map here holds hundreds of frames, not millions. Words are
+weighted by tf-idf.
 """
 
 from __future__ import annotations
@@ -18,13 +19,13 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from sklearn.cluster import MiniBatchKMeans
 
 from skyloc import register
 from skyloc.register import Keypoints
 
 WORDS = 500  # vocabulary size
 VOCABULARY_SAMPLE = 20_000  # descriptors the vocabulary is learnt on
+VOCABULARY_ROUNDS = 5  # k-medians iterations
 CANDIDATES = 5  # frames most similar by bag of words that are verified geometrically
 RATIO = 0.8  # Lowe's ratio test on the two nearest descriptors
 MIN_INLIERS = 20  # homography inliers for a relocalisation
@@ -43,6 +44,24 @@ def _words(descriptors: np.ndarray, vocabulary: np.ndarray) -> np.ndarray:
     words = np.zeros(len(descriptors), int)
     words[[m.queryIdx for m in matches]] = [m.trainIdx for m in matches]
     return words
+
+
+def learn_vocabulary(descriptors: np.ndarray, words: int = WORDS, seed: int = 0) -> np.ndarray:
+    """Binary k-medians: `words` centres drawn from the descriptors, then each the bit-wise majority of the
+    descriptors nearest to it (Hamming), VOCABULARY_ROUNDS times."""
+    rng = np.random.default_rng(seed)
+    sample = descriptors[rng.permutation(len(descriptors))[:VOCABULARY_SAMPLE]]
+    distinct = np.unique(sample, axis=0)
+    vocabulary = distinct[rng.choice(len(distinct), min(words, len(distinct)), replace=False)]
+    bits = _bits(sample).astype(np.int32)
+    for _ in range(VOCABULARY_ROUNDS):
+        nearest = _words(sample, vocabulary)
+        counts = np.bincount(nearest, minlength=len(vocabulary))
+        ones = np.zeros((len(vocabulary), bits.shape[1]), np.int32)
+        np.add.at(ones, nearest, bits)
+        used = counts > 0  # a centre nothing is nearest to keeps its bits
+        vocabulary[used] = np.packbits(2 * ones[used] > counts[used, None], axis=1)
+    return vocabulary
 
 
 def _histograms(keypoints: list[Keypoints], vocabulary: np.ndarray) -> np.ndarray:
@@ -116,15 +135,11 @@ class OrbModel:
 
 
 def fit_orb(keypoints: list[Keypoints], positions: np.ndarray, seed: int = 0) -> OrbModel:
-    """Vocabulary by k-means on (a sample of) the frames' descriptor bits, then each frame's tf-idf vector."""
+    """The vocabulary of the frames' descriptors, then each frame's tf-idf vector."""
     descriptors = np.concatenate([k.descriptors for k in keypoints])
     if len(descriptors) < 2:
         raise ValueError("ORB relocalisation needs keypoints in the training frames")
-    rng = np.random.default_rng(seed)
-    sample = descriptors[rng.permutation(len(descriptors))[:VOCABULARY_SAMPLE]]
-    k = min(WORDS, len(np.unique(sample, axis=0)))
-    kmeans = MiniBatchKMeans(k, random_state=seed, n_init=1, batch_size=2048).fit(_bits(sample).astype(np.float32))
-    vocabulary = np.packbits(kmeans.cluster_centers_ > 0.5, axis=1)
+    vocabulary = learn_vocabulary(descriptors, WORDS, seed)
     tf = _histograms(keypoints, vocabulary)
     idf = np.log(len(keypoints) / np.maximum((tf > 0).sum(0), 1)).astype(np.float32)
     return OrbModel(list(keypoints), np.asarray(positions, float), vocabulary, idf, _unit(tf * idf))

@@ -1,0 +1,150 @@
+"""Benchmark runs: one per (flight pair × estimator), independent of each other, so they can run in order, in
+local processes (`workers`) or on a Ray cluster (`ray_address`) with the same results.
+
+A run learns the training flight into a fresh map in a temporary folder, evaluates the test flight with each of
+its searches, draws the trajectory plots, and returns rows and PNG bytes (nothing is written by a worker, so a
+Ray worker on another machine only needs skyloc installed and the flights on a path it can read). A method
+that fails on a flight gives a row saying why; the other runs go on.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from skyloc.bench import metrics
+from skyloc.bench.methods import group_by_estimator
+from skyloc.config import Config
+from skyloc.describe import Describer, make_describer
+from skyloc.errors import SkylocError
+from skyloc.evaluate import evaluate, plot
+from skyloc.io.sources import read_flight
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+
+
+@dataclass
+class FlightPair:
+    """A training flight and the test flight localised against what it learnt."""
+
+    name: str
+    train: Path
+    test: Path
+    altitude: str = "gps"
+
+
+@dataclass
+class Task:
+    pair: FlightPair
+    estimator: str
+    searches: list[str | None]  # [None] for whole-map estimators
+    config: dict[str, Any]  # the base configuration (estimator.kind and search.method are set per run)
+    describer: Describer | None = None  # None: the configured backbone (tests pass a small one)
+    plots: bool = True
+
+
+@dataclass
+class TaskResult:
+    rows: list[dict[str, Any]]
+    plots: dict[str, bytes] = field(default_factory=dict)  # file name under plots/ → PNG
+
+
+def method_name(estimator: str, search: str | None) -> str:
+    return estimator if search is None else f"{estimator}/{search}"
+
+
+def say(text: str) -> None:
+    print(f"benchmark: {text}", file=sys.stderr, flush=True)
+
+
+def _why(exc: BaseException) -> str:
+    return str(exc) if isinstance(exc, SkylocError) else f"{type(exc).__name__}: {exc}"
+
+
+def run_task(task: Task) -> TaskResult:
+    """Learn one estimator on one flight pair and evaluate it with each of its searches."""
+    pair = task.pair
+    names = [method_name(task.estimator, s) for s in task.searches]
+    config = Config.from_dict(task.config)
+    config.estimator.kind = task.estimator
+    config.search.method = task.searches[0] or config.search.method
+    with tempfile.TemporaryDirectory(prefix="skyloc-bench-") as tmp:
+        map_dir = Path(tmp) / "map"
+        try:
+            say(f"{pair.name} {task.estimator}: learning")
+            train = read_flight(pair.train, altitude=pair.altitude)
+            test = read_flight(pair.test, altitude=pair.altitude)
+            describer = task.describer or make_describer(config.descriptor)
+            t0 = time.perf_counter()
+            learnt = learn(train, map_dir, config, describer, progress=False)
+            learn_s = time.perf_counter() - t0
+        except Exception as exc:  # the run goes on: this estimator's rows say why
+            say(f"{pair.name} {task.estimator}: failed to learn: {_why(exc)}")
+            return TaskResult([metrics.failed(pair.name, n, f"learn: {_why(exc)}") for n in names])
+        result = TaskResult([])
+        for search, name in zip(task.searches, names):
+            try:
+                localiser = Localiser(map_dir, describer, search=search)
+                results = evaluate(localiser, test, progress=False)
+                row = metrics.row(pair.name, name, results, localiser, learnt, learn_s)
+                if task.plots:
+                    e = results["error_m"]
+                    png = plot(localiser, results, Path(tmp) / "plot.png",
+                               title=f"{pair.name}, {name}: mean {e['mean']:.1f} m, median {e['median']:.1f} m, "
+                                     f"n = {results['n']}, breaks {results.get('breaks', 0)}")
+                    result.plots[f"{pair.name}/{name.replace('/', '-')}.png"] = png.read_bytes()
+                say(f"{pair.name} {name}: mean {row['error_m']['mean']:.1f} m, {row['total_ms']:.1f} ms/frame")
+            except Exception as exc:
+                row = metrics.failed(pair.name, name, _why(exc))
+                say(f"{pair.name} {name}: failed: {_why(exc)}")
+            result.rows.append(row)
+        return result
+
+
+def tasks_for(pairs: list[FlightPair], methods: list[str], config: Config, describer: Describer | None = None,
+              plots: bool = True) -> list[Task]:
+    groups = group_by_estimator(methods)
+    return [Task(p, e, s, config.to_dict(), describer, plots) for p in pairs for e, s in groups.items()]
+
+
+def run_tasks(tasks: list[Task], workers: int = 1, ray_address: str | None = None) -> list[TaskResult]:
+    """Every task's result, in task order, however they ran."""
+    if ray_address is not None:
+        return _on_ray(tasks, ray_address)
+    if workers <= 1:
+        return [run_task(t) for t in tasks]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(run_task, t) for t in tasks]
+        return [_collect(f.result, t) for f, t in zip(futures, tasks)]
+
+
+def _collect(get, task: Task) -> TaskResult:
+    """A task's result, or failed rows when its worker died (the others go on)."""
+    try:
+        return get()
+    except Exception as exc:
+        return TaskResult([metrics.failed(task.pair.name, method_name(task.estimator, s), f"worker: {_why(exc)}")
+                           for s in task.searches])
+
+
+def _on_ray(tasks: list[Task], address: str) -> list[TaskResult]:
+    try:
+        import ray
+    except ModuleNotFoundError:
+        raise SkylocError("--ray needs Ray: pip install 'skyloc[ray]'") from None
+    try:
+        ray.init(address=address, log_to_driver=True)
+    except Exception as exc:
+        raise SkylocError(f"--ray {address}: cannot connect ({_why(exc)})") from None
+    try:
+        remote = ray.remote(run_task)
+        refs = [remote.remote(t) for t in tasks]
+        return [_collect(lambda r=r: ray.get(r), t) for r, t in zip(refs, tasks)]
+    finally:
+        ray.shutdown()
