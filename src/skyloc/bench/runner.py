@@ -10,6 +10,7 @@ that fails on a flight gives a row saying why; the other runs go on.
 from __future__ import annotations
 
 import multiprocessing
+import socket
 import sys
 import tempfile
 import time
@@ -133,11 +134,25 @@ def _collect(get, task: Task) -> TaskResult:
                            for s in task.searches])
 
 
+def _listening(address: str) -> bool:
+    """False when `address` is host:port and nothing accepts a connection there within 5 s."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return True  # "auto" and the like: Ray resolves those itself
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError:
+        return False
+    return True
+
+
 def _on_ray(tasks: list[Task], address: str) -> list[TaskResult]:
     try:
         import ray
     except ModuleNotFoundError:
         raise SkylocError("--ray needs Ray: pip install 'skyloc[ray]'") from None
+    if not _listening(address):  # ray.init retries an address where nothing listens for minutes
+        raise SkylocError(f"--ray {address}: cannot connect (nothing listens there)")
     try:
         ray.init(address=address, log_to_driver=True)
     except Exception as exc:
