@@ -90,3 +90,16 @@ def test_cli_benchmark(pair, tmp_path, capsys):
     code = cli.main(["benchmark", str(pair), "--methods", "bogus", "--out", str(tmp_path / "o")])
     assert code == 2 and "unknown estimator 'bogus'" in capsys.readouterr().err
     assert cli.main(["benchmark", str(pair), "--workers", "0"]) == 2
+
+
+@pytest.mark.slow
+def test_benchmark_every_method_on_the_real_brighton_flight(tmp_path):
+    from conftest import DATA
+
+    report = run_benchmark(flight_pairs([DATA / "brighton"]), all_methods(), tmp_path / "out")
+    assert [r["status"] for r in report.rows] == ["ok"] * len(all_methods())
+    rows = {r["method"]: r for r in report.rows}
+    truth_centre_m = 26.6  # mean distance of the 4 test frames to the training track's centre
+    assert rows["orb"]["error_m"]["mean"] < truth_centre_m * 0.75 and rows["orb"]["breaks"] < rows["orb"]["n"]
+    assert rows["svr/cnn"]["submap_accuracy"] is not None and rows["single"]["submap_accuracy"] is None
+    assert "| orb |" in report.files["markdown"].read_text()

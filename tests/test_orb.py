@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from skyloc import mapstore
 from skyloc.config import Config
@@ -67,3 +68,18 @@ def test_vocabulary_words_are_bitwise_majorities_of_their_descriptors():
     near_b[0][5] = 0
     vocabulary = learn_vocabulary(np.stack(near_a + near_b), words=2)
     np.testing.assert_array_equal(sorted(map(bytes, vocabulary)), [bytes(a), bytes(b)])
+
+
+@pytest.mark.slow
+def test_orb_relocalises_the_real_seneca_test_flight(tmp_path):
+    from conftest import DATA
+
+    train, test = read_manifest(DATA / "seneca" / "train.csv"), read_manifest(DATA / "seneca" / "test.csv")
+    learn(train, tmp_path / "map", orb_config(), progress=False)
+    localiser = Localiser(tmp_path / "map")
+    results = evaluate(localiser, test, progress=False)
+    truth = np.array([r["truth"] for r in results["frames"]])
+    track = np.concatenate([s.track for s in localiser.submaps])
+    centre = np.linalg.norm(truth - track.mean(0), axis=1).mean()  # ~125 m
+    assert results["breaks"] <= results["n"] // 2
+    assert results["error_m"]["mean"] < centre / 4

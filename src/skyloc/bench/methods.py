@@ -12,14 +12,17 @@ from skyloc.estimators import ESTIMATORS, make_estimator
 from skyloc.search import SEARCHES
 
 
-def scope_of(estimator: str) -> str:
-    return make_estimator(EstimatorConfig(kind=estimator)).scope
+def searches_submaps(estimator: str) -> bool:
+    """Whether a query goes through the sub-map search: per-sub-map models, or continual ones that keep a
+    snapshot per sub-map (multi-model)."""
+    e = make_estimator(EstimatorConfig(kind=estimator))
+    return e.scope == "submap" or (e.scope == "continual" and bool(getattr(e, "snapshots", False)))
 
 
 def all_methods() -> list[str]:
     """Every estimator, per-sub-map ones with every search, in registry order."""
-    return [f"{e}/{s}" if scope_of(e) == "submap" else e for e in ESTIMATORS
-            for s in (SEARCHES if scope_of(e) == "submap" else [None])]
+    return [f"{e}/{s}" if searches_submaps(e) else e for e in ESTIMATORS
+            for s in (SEARCHES if searches_submaps(e) else [None])]
 
 
 def parse_methods(text: str) -> list[str]:
@@ -33,7 +36,7 @@ def parse_methods(text: str) -> list[str]:
         estimator, _, search = item.partition("/")
         if estimator not in ESTIMATORS:
             raise SkylocError(f"--methods: unknown estimator {estimator!r} (known: {', '.join(ESTIMATORS)})")
-        per_submap = scope_of(estimator) == "submap"
+        per_submap = searches_submaps(estimator)
         if search and search not in SEARCHES:
             raise SkylocError(f"--methods: unknown search {search!r} (known: {', '.join(SEARCHES)})")
         if search and not per_submap:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from skyloc import mapstore
+from skyloc.estimators import make_estimator
 from skyloc.learner import LearnReport
 from skyloc.localiser import Localiser
 
@@ -35,7 +36,7 @@ def model_bytes(localiser: Localiser) -> float:
 def training_in_flight(localiser: Localiser, learnt: LearnReport) -> dict[str, Any]:
     """Training ms per sub-map (or of the whole-map refit) against the time to fly it at SPEED_MPS."""
     records = localiser.manifest.submaps
-    if localiser.scope == "submap":
+    if make_estimator(localiser.config.estimator).scope != "map":  # trained at each sub-map close
         train = np.array([r.train_ms for r in records])
         budget = np.array([r.path_length_m / SPEED_MPS * 1e3 for r in records])
         multi = len(records) > 1  # the last sub-map closes at the end of the flight whatever its length
@@ -45,6 +46,22 @@ def training_in_flight(localiser: Localiser, learnt: LearnReport) -> dict[str, A
     budget = learnt.path_length_m / SPEED_MPS * 1e3
     ms = float(learnt.global_train_ms or 0.0)
     return {"train_ms_mean": ms, "train_ms_max": ms, "flight_ms_per_submap": budget, "trains_in_flight": ms <= budget}
+
+
+def topological_accuracy(localiser: Localiser, results: dict[str, Any]) -> float | None:
+    """Classifiers (a model with class `centres`, e.g. replay): share of placed test frames given the class whose
+    mean coordinate is nearest their GPS, among every class learnt; None for other estimators."""
+    models = list(localiser.models.values()) if localiser.scope == "submap" else [localiser.global_model]
+    centres = [np.asarray(m.centres) for m in models if hasattr(m, "centres")]
+    if not centres:
+        return None
+    classes = np.unique(np.concatenate(centres), axis=0)
+    frames = [f for f in results["frames"] if np.isfinite(f["estimate"]).all()]
+    if not frames:
+        return None
+    truth, estimate = np.array([f["truth"] for f in frames]), np.array([f["estimate"] for f in frames])
+    right = classes[np.argmin(np.linalg.norm(truth[:, None] - classes[None], axis=2), axis=1)]
+    return float(np.mean(np.linalg.norm(estimate - right, axis=1) < 1e-6))
 
 
 def row(flight: str, method: str, results: dict[str, Any], localiser: Localiser, learnt: LearnReport,
@@ -58,7 +75,7 @@ def row(flight: str, method: str, results: dict[str, Any], localiser: Localiser,
         "estimator": results["estimator"], "search": results["search"], "scope": localiser.scope,
         "n": results["n"], "breaks": results.get("breaks", 0),
         "submap_accuracy": results["submap_accuracy"],
-        "topological_accuracy": results.get("topological_accuracy"),
+        "topological_accuracy": topological_accuracy(localiser, results),
         "axis_mae_m": axis,
         "axis_pct": [100.0 * a / path_m for a in axis] if path_m > 0 else [None] * 3,
         "total_pct": results["percent_of_path"],
