@@ -25,6 +25,7 @@ def pair(tmp_path):
 def small_config() -> Config:
     c = Config()
     c.submap.length_m = 95.0
+    c.estimator.epochs, c.estimator.replay_epochs = 3, 1  # the networks: their learning is tested in their own files
     return c
 
 
