@@ -14,6 +14,7 @@ from skyloc import __version__, mapstore
 from skyloc.config import Config, load_config
 from skyloc.errors import SkylocError
 from skyloc.estimators import ESTIMATORS
+from skyloc.search import SEARCHES
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
@@ -105,6 +106,21 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     report_skips([(s["file"], s["reason"]) for s in results["skipped"]])
 
 
+def cmd_benchmark(args: argparse.Namespace) -> None:
+    from skyloc.bench.benchmark import flight_pairs, run_benchmark
+    from skyloc.bench.methods import parse_methods
+
+    if args.workers < 1:
+        raise SkylocError(f"--workers must be at least 1, not {args.workers}")
+    config = load_config(args.config)
+    pairs = flight_pairs(args.flights, args.altitude)
+    report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray)
+    print(report.files["markdown"].read_text())
+    failed = sum(r["status"] != "ok" for r in report.rows)
+    print(f"tables: {report.files['markdown']}, {report.files['json']}; summary figure: {report.files['figure']}; "
+          f"{len(report.plots)} trajectory plots in {args.out / 'plots'}" + (f"; {failed} run(s) failed" if failed else ""))
+
+
 def floats(n: int):
     """argparse type: 'a,b,c' (or one value for all n) → a tuple of n floats."""
     def parse(text: str) -> tuple[float, ...]:
@@ -167,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("flight", type=Path, help="manifest CSV (file,lat,lon,alt[,time]) or a folder of GPS-tagged images")
     p.add_argument("--map", type=Path, required=True, help="map directory (created, or appended to)")
     p.add_argument("--config", type=Path, help="TOML file with [submap], [descriptor], [search], [estimator]")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="sub-map search (default cnn)")
+    p.add_argument("--search", choices=list(SEARCHES), help="sub-map search (default cnn): "
+                   + "; ".join(f"{name}: {about}" for name, (_, _, about) in SEARCHES.items()))
     p.add_argument("--estimator", choices=list(ESTIMATORS), help="position estimator (default svr, one per sub-map): "
                    + "; ".join(f"{name}: {about}" for name, (_, about) in ESTIMATORS.items()))
     p.add_argument("--submap-length", type=float, metavar="M", help="close a sub-map after M metres (default 100)")
@@ -187,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", type=Path)
     p.add_argument("images", type=Path, nargs="+")
     p.add_argument("--csv", type=Path, help="write rows here instead of stdout")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
+    p.add_argument("--search", choices=list(SEARCHES), help="override the map's sub-map search")
     common(p)
     p.set_defaults(func=cmd_localise)
 
@@ -196,10 +213,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("test_flight", type=Path)
     p.add_argument("--json", type=Path, help="write all metrics and per-frame results here")
     p.add_argument("--plot", type=Path, help="write a trajectory plot (PNG) here")
-    p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
+    p.add_argument("--search", choices=list(SEARCHES), help="override the map's sub-map search")
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
     common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("benchmark", help="learn and evaluate every method on flight pairs: the papers' tables")
+    p.add_argument("flights", type=Path, nargs="+", metavar="TRAIN TEST | FOLDER",
+                   help="pairs of training and test flights, or folders holding train.csv and test.csv")
+    p.add_argument("--methods", default="all",
+                   help="'all' (default) or a comma-separated list of estimators (each per-sub-map one with every "
+                        "search) and estimator/search, e.g. svr/cnn,single,orb")
+    p.add_argument("--out", type=Path, default=Path("benchmark"), help="output folder (default ./benchmark)")
+    p.add_argument("--config", type=Path, help="TOML base configuration for every method")
+    p.add_argument("--workers", type=int, default=1, help="runs at a time in local processes (default 1)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on the Ray cluster at ADDRESS (pip install 'skyloc[ray]')")
+    p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
+    common(p)
+    p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("simulate", help="fly a virtual camera over a GeoTIFF orthophoto: frames + manifest")
     p.add_argument("ortho", type=Path, help="GeoTIFF in any CRS")
