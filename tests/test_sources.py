@@ -105,9 +105,10 @@ def test_parse_time(text, expected):
 @pytest.mark.parametrize("rows, header, message", [
     ([["a.jpg", 1, 2, 3, ""]], ("file", "lat", "lon"), r"header lacks column\(s\) alt"),
     ([], ("file", "lat", "lon", "alt"), "no frames"),
-    ([["nothere.jpg", 1, 2, 3, ""]], None, r"line 2 \(nothere\.jpg\): image not found .*images/nothere\.jpg"),
+    ([["nothere.jpg", 1, 2, 3, ""]], None, r"no frames \(e\.g\. nothere\.jpg: line 2: image not found .*images/nothere"),
     ([["a.jpg", 1, 2, 3, ""], ["a.jpg", "north", 2, 3, ""]], None, r"line 3 \(a\.jpg\): lat is not a number"),
-    ([["a.jpg", 1, "nan", 3, ""]], None, r"line 2 \(a\.jpg\): lon is not a finite number"),
+    ([["a.jpg", 1, "nan", 3, ""]], None, r"no frames \(e\.g\. a\.jpg: line 2: no GPS fix"),
+    ([["a.jpg", 1, 2, "nan", ""]], None, r"line 2 \(a\.jpg\): alt is not a finite number"),
     ([["a.jpg", 91, 2, 3, ""]], None, r"line 2 \(a\.jpg\): latitude 91.0 is outside"),
     ([["a.jpg", 1, 2, "", ""]], None, "alt is not a number"),
     ([["a.jpg", 1, 2, 3, "soon"]], None, "time 'soon' is neither"),
@@ -119,6 +120,18 @@ def test_manifest_errors(tmp_path, rows, header, message):
     with pytest.raises(SkylocError, match=message) as err:
         read_manifest(path)
     assert str(err.value).startswith(str(path))
+
+
+def test_manifest_rows_without_fix_or_image_are_skipped_and_counted(tmp_path):
+    write_jpeg(tmp_path / "a.jpg")
+    write_jpeg(tmp_path / "b.jpg")
+    path = write_csv(tmp_path / "m.csv", [["a.jpg", 1, 2, 3, ""], ["b.jpg", "", "", "", ""], ["gone.jpg", 1, 2, 3, ""],
+                                          ["b.jpg", "NaN", "nan", 3, ""], ["a.jpg", 1.5, 2, 3, ""]],
+                     ("file", "lat", "lon", "alt", "time"))
+    flight = read_manifest(path)
+    assert [f.lat for f in flight.frames] == [1.0, 1.5]
+    assert [name for name, _ in flight.skipped] == ["b.jpg", "gone.jpg", "b.jpg"]
+    assert "line 3: no GPS fix" in flight.skipped[0][1] and "image not found" in flight.skipped[1][1]
 
 
 def test_manifest_missing_or_empty_file(tmp_path):

@@ -8,7 +8,8 @@ Altitude datum of what each reader yields (`Flight.altitude_datum`):
 - `read_image_folder(altitude="relative")`: "takeoff" — DJI XMP RelativeAltitude, metres above the
   take-off point; every frame with a position must have it.
 
-Policies: a manifest is written by the user, so a missing image or a bad value is an error. An image
+Policies: a manifest is written by the user, so a bad value is an error, but a row with no GPS fix (empty
+or NaN lat/lon) or a missing image is skipped and counted, as a live recording has such rows. An image
 folder is what a camera left, so a frame without a usable GPS position (or a corrupt file) is skipped
 and listed in `Flight.skipped`; only a folder with no usable frame at all is an error. Pixels are not
 decoded here (`skyloc.io.image.load_image` checks them when a frame is used); only headers are read.
@@ -20,8 +21,10 @@ import csv
 import logging
 import math
 import re
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Iterator
 
 import exifread
 
@@ -34,6 +37,7 @@ ALTITUDES = ("gps", "relative")
 _REQUIRED = ("file", "lat", "lon", "alt")
 _XMP_SCAN_BYTES = 256 * 1024  # where to look for an XMP packet in files that are not JPEG
 _TAIL_BYTES = 64 * 1024  # how much of a JPEG's end to search for its EOI marker
+_NO_FIX = {"", "nan", "-nan", "+nan"}  # a lat/lon cell that means "no GPS fix at this frame"
 
 logging.getLogger("exifread").setLevel(logging.ERROR)  # it warns on every odd tag of a long flight
 
@@ -61,7 +65,38 @@ def read_manifest(csv_path: Path) -> Flight:
 
     `file` is relative to the CSV's folder, or else to an images/ folder beside it. `time` is float
     seconds, EXIF style "YYYY:MM:DD HH:MM:SS" or ISO 8601 (naive times read as UTC), or empty.
+    A row with empty or NaN lat/lon (no GPS fix at that frame) or whose image file is missing is skipped
+    and listed in `Flight.skipped`; any other bad value is an error.
     """
+    csv_path = Path(csv_path)
+    frames: list[Frame] = []
+    skipped: list[tuple[str, str]] = []
+    for row in manifest_rows(csv_path):
+        if row.skip:
+            skipped.append((row.name, row.skip))
+        else:
+            frames.append(Frame(path=row.path, lat=row.lat, lon=row.lon, alt=row.alt, time=row.time))
+    if not frames:
+        first = f" (e.g. {skipped[0][0]}: {skipped[0][1]})" if skipped else ""
+        raise SkylocError(f"{csv_path}: no frames{first}")
+    return Flight(frames=frames, source=csv_path, altitude_datum="unknown", skipped=skipped)
+
+
+@dataclass
+class ManifestRow:
+    """One manifest row as read: a frame with or without a GPS fix, or a row to skip and why."""
+
+    name: str
+    path: Path | None  # None when the image file is missing
+    lat: float | None  # None: no fix at this frame
+    lon: float | None
+    alt: float | None
+    time: float | None
+    skip: str = ""  # why `learn` cannot use the row ("" when it can)
+
+
+def manifest_rows(csv_path: Path) -> Iterator[ManifestRow]:
+    """Every row of a manifest, in order (the live replay also needs the rows without a fix)."""
     csv_path = Path(csv_path)
     if not csv_path.is_file():
         raise SkylocError(f"{csv_path}: no such manifest file")
@@ -76,22 +111,17 @@ def read_manifest(csv_path: Path) -> Flight:
             if missing:
                 raise SkylocError(f"{csv_path}: header lacks column(s) {', '.join(missing)} "
                                   f"(needs file, lat, lon, alt; optional time)")
-            frames = []
             for row in reader:
-                if not any(cell.strip() for cell in row):
-                    continue
-                frames.append(_manifest_frame(csv_path, reader.line_num, row, columns))
+                if any(cell.strip() for cell in row):
+                    yield _manifest_row(csv_path, reader.line_num, row, columns)
     except UnicodeDecodeError as exc:
         raise SkylocError(f"{csv_path}: not a UTF-8 text file ({exc.reason})") from None
     except csv.Error as exc:
         raise SkylocError(f"{csv_path}: malformed CSV ({exc})") from None
-    if not frames:
-        raise SkylocError(f"{csv_path}: no frames")
-    return Flight(frames=frames, source=csv_path, altitude_datum="unknown")
 
 
-def _manifest_frame(csv_path: Path, line: int, row: list[str], columns: dict[str, int]) -> Frame:
-    """One manifest row → Frame; SkylocError naming the CSV, the line and the file on any problem."""
+def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, int]) -> ManifestRow:
+    """One manifest row → ManifestRow; SkylocError naming the CSV, the line and the file on a bad value."""
     def cell(name: str) -> str:
         i = columns.get(name)
         return row[i].strip() if i is not None and i < len(row) else ""
@@ -103,8 +133,14 @@ def _manifest_frame(csv_path: Path, line: int, row: list[str], columns: dict[str
     where = f"{where} ({name})"
     candidates = [csv_path.parent / name, csv_path.parent / "images" / name]
     path = next((p for p in candidates if p.is_file()), None)
-    if path is None:
-        raise SkylocError(f"{where}: image not found (looked for {candidates[0]} and {candidates[1]})")
+    text = cell("time")
+    time = None
+    if text:
+        time = parse_time(text)
+        if time is None:
+            raise SkylocError(f"{where}: time {text!r} is neither seconds, 'YYYY:MM:DD HH:MM:SS' nor ISO 8601")
+    if cell("lat").lower() in _NO_FIX or cell("lon").lower() in _NO_FIX:
+        return ManifestRow(name, path, None, None, None, time, f"line {line}: no GPS fix (empty or NaN lat/lon)")
     values = []
     for key in ("lat", "lon", "alt"):
         text = cell(key)
@@ -113,13 +149,8 @@ def _manifest_frame(csv_path: Path, line: int, row: list[str], columns: dict[str
         except ValueError:
             raise SkylocError(f"{where}: {key} is not a number ({text!r})") from None
     check_position(*values, where)
-    text = cell("time")
-    time = None
-    if text:
-        time = parse_time(text)
-        if time is None:
-            raise SkylocError(f"{where}: time {text!r} is neither seconds, 'YYYY:MM:DD HH:MM:SS' nor ISO 8601")
-    return Frame(path=path, lat=values[0], lon=values[1], alt=values[2], time=time)
+    skip = "" if path is not None else f"line {line}: image not found (looked for {candidates[0]} and {candidates[1]})"
+    return ManifestRow(name, path, values[0], values[1], values[2], time, skip)
 
 
 def parse_time(text: str) -> float | None:
