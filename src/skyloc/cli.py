@@ -92,7 +92,14 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     localiser = Localiser(args.map, search=args.search)
     test = read_flight(args.test_flight, altitude=args.altitude)
     results = evaluate(localiser, test, progress=not args.quiet)
-    print(format_table([(method_name(results), results)]))
+    table = [(method_name(results), results)]
+    if args.sequence:
+        filtered = evaluate(localiser, test, progress=not args.quiet, sequence=True)
+        table.append((method_name(filtered), filtered))
+        results["filtered"] = filtered
+    print(format_table(table))
+    print(f"outside the map: {results['outside_map_share']:.0%} of frames "
+          f"(calibration: worst own match {localiser.calibration.worst:.3f})")
     ms = results["ms_per_frame"]
     refined = "" if results["refined_share"] is None else f", {results['refined_share']:.0%} of frames refined"
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
@@ -103,6 +110,28 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     if args.plot:
         print(f"plot: {plot(localiser, results, args.plot)}")
     report_skips([(s["file"], s["reason"]) for s in results["skipped"]])
+
+
+def cmd_fly(args: argparse.Namespace) -> None:
+    from skyloc.io.source import open_source
+    from skyloc.live.fly import FlyOptions, fly, parse_gps_loss
+    from skyloc.live.gps import GpsConfig
+    from skyloc.live.mavlink import MavlinkConfig
+    from skyloc.search.sequence import FilterConfig
+
+    config = resolve_config(args)
+    source = open_source(args.source, camera=args.camera, gps=args.gps, image_topic=args.image_topic,
+                         fix_topic=args.fix_topic, rate_hz=args.fps, altitude=args.altitude)
+    options = FlyOptions(speed=args.speed, gps_loss=parse_gps_loss(args.gps_loss) if args.gps_loss else None,
+                         gps=GpsConfig(timeout_s=args.gps_timeout, max_speed_mps=args.max_speed,
+                                       regain_fixes=args.regain_fixes),
+                         filter=FilterConfig(max_speed_mps=args.max_speed), status=not args.quiet,
+                         mavlink=MavlinkConfig(args.mavlink, rate_hz=args.mavlink_rate) if args.mavlink else None)
+    out = args.out or Path(f"{args.map}.fly")
+    report = fly(source, args.map, out, config, options)
+    print(report.summary())
+    print(f"positions: {out / 'positions.csv'}, track: {out / 'track.geojson'}")
+    report_skips(report.unreadable)
 
 
 def floats(n: int):
@@ -198,8 +227,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", type=Path, help="write a trajectory plot (PNG) here")
     p.add_argument("--search", choices=["histogram", "cnn"], help="override the map's sub-map search")
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
+    p.add_argument("--sequence", action="store_true",
+                   help="also run the flight through the sequence filter (Kalman + sub-map prior) and compare")
     common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("fly", help="live: learn while GPS is good, localise on vision when it is lost")
+    p.add_argument("source", type=Path, nargs="?",
+                   help="manifest CSV, image folder, ROS 1/2 bag, or video with its DJI .SRT beside it")
+    p.add_argument("--map", type=Path, required=True, help="map directory (created, or used and appended to)")
+    p.add_argument("--out", type=Path, help="output folder for positions.csv and track.geojson (default MAP.fly)")
+    p.add_argument("--mavlink", metavar="URL", help="send GPS_INPUT + VISION_POSITION_ESTIMATE here "
+                   "(pymavlink URL: udpout:HOST:PORT, /dev/ttyUSB0, ...)")
+    p.add_argument("--mavlink-rate", type=float, default=5.0, metavar="HZ", help="messages per second (default 5)")
+    p.add_argument("--gps-loss", metavar="T0[:T1]", help="cut GPS from T0 to T1 s after the start (open-ended)")
+    p.add_argument("--speed", choices=["realtime", "max"], default="realtime",
+                   help="replay at the recorded pace (default) or as fast as possible")
+    p.add_argument("--gps", metavar="mavlink:URL", help="GPS from the autopilot over MAVLink (with --camera)")
+    p.add_argument("--camera", metavar="INDEX|FILE|URL", help="frames from an OpenCV camera, file or RTSP stream")
+    p.add_argument("--image-topic", help="ROS bag image topic (default: the only one)")
+    p.add_argument("--fix-topic", help="ROS bag NavSatFix topic (default: the only one)")
+    p.add_argument("--fps", type=float, default=1.0, help="video/camera: frames kept per second (default 1)")
+    p.add_argument("--max-speed", type=float, default=30.0, metavar="M/S",
+                   help="the UAV's top speed: GPS jumps and vision fixes beyond it are rejected (default 30)")
+    p.add_argument("--gps-timeout", type=float, default=2.0, metavar="S", help="a fix older than this is stale")
+    p.add_argument("--regain-fixes", type=int, default=3, metavar="N", help="good fixes in a row to regain GPS")
+    p.add_argument("--config", type=Path, help="TOML config for a new map")
+    p.add_argument("--altitude", choices=["gps", "relative"], default="gps", help="image folders' altitude")
+    common(p)
+    p.set_defaults(func=cmd_fly, search=None, estimator=None, submap_length=None, min_frames=None, keyframes=None,
+                   backbone=None, weights=None, runtime=None, refine=None)
 
     p = sub.add_parser("simulate", help="fly a virtual camera over a GeoTIFF orthophoto: frames + manifest")
     p.add_argument("ortho", type=Path, help="GeoTIFF in any CRS")

@@ -20,17 +20,24 @@ from skyloc.flight import Flight, flight_enu
 from skyloc.localiser import Localiser
 
 
-def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[str, Any]:
-    """Localise every frame of a test flight and compare with its GPS."""
+def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False) -> dict[str, Any]:
+    """Localise every frame of a test flight and compare with its GPS; with `sequence`, through the sequence
+    filter (`skyloc.search.sequence`: frames in order, a second apart where they have no time)."""
     if not test.frames:
         raise SkylocError(f"{test.source}: test flight has no frames")
     truth_all = flight_enu(test, localiser.manifest.anchor)
     train_positions = np.concatenate([s.positions for s in localiser.submaps])
     train_owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
     rows, skipped = [], list(test.skipped)
-    for frame, truth in tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress):
+    track = None
+    if sequence:
+        from skyloc.search.sequence import SequenceFilter
+
+        track = SequenceFilter(localiser)
+    frames = tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress)
+    for i, (frame, truth) in enumerate(frames):
         try:
-            estimate = localiser.localise_file(frame.path)
+            estimate = localiser.localise_file(frame.path) if track is None else _filtered(localiser, track, frame, i)
         except SkylocError as exc:
             skipped.append((frame.path.name, str(exc)))
             continue
@@ -38,7 +45,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         rows.append({"file": frame.path.name, "truth": truth.tolist(), "estimate": estimate.enu.tolist(),
                      "lat": estimate.lat, "lon": estimate.lon, "alt": estimate.alt,
                      "submap": estimate.submap, "true_submap": int(train_owner[nearest]), "refined": estimate.refined,
-                     "score": estimate.score, "ms": estimate.ms})
+                     "score": estimate.score, "ms": estimate.ms, "confidence": estimate.confidence,
+                     "outside_map": estimate.outside_map})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
     truth = np.array([r["truth"] for r in rows])
@@ -63,11 +71,25 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         "percent_of_path": float(error.mean() / path_m * 100) if path_m > 0 else None,
         "ms_per_frame": ms,
         "n_submaps": len(localiser.submaps),
+        "sequence": sequence,
+        "outside_map_share": float(np.mean([r["outside_map"] for r in rows])),
         "map": str(localiser.map_dir),
         "test_flight": str(test.source),
         "config": localiser.config.to_dict(),
         "frames": rows,
     }
+
+
+def _filtered(localiser: Localiser, track, frame, index: int):
+    """One frame through the sequence filter, timed like `localise_file`."""
+    import time
+
+    t0 = time.perf_counter()
+    image = localiser.describer.load(frame.path, localiser.config.estimator.refine_image_px if localiser.refine else 0)
+    load_ms = (time.perf_counter() - t0) * 1e3
+    estimate = track.localise(image, frame.time if frame.time is not None else float(index)).estimate
+    estimate.ms = {**estimate.ms, "load": load_ms, "total": estimate.ms["total"] + load_ms}
+    return estimate
 
 
 def method_name(results: dict[str, Any]) -> str:
@@ -76,7 +98,8 @@ def method_name(results: dict[str, Any]) -> str:
     name = "svr-multiple" if results["estimator"] == "svr" else results["estimator"]
     if results["search"] is not None:
         name += f"/{results['search']}"
-    return name + ("+refine" if results["refined_share"] is not None else "")
+    name += "+refine" if results["refined_share"] is not None else ""
+    return name + ("+sequence" if results.get("sequence") else "")
 
 
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:

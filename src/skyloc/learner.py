@@ -146,6 +146,13 @@ class Learner:
         self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
         return record
 
+    def close(self) -> mapstore.SubmapRecord | None:
+        """Close the open sub-map now, if it holds frames (live: GPS is lost and its frames are needed at once)."""
+        if not self._names:
+            return None
+        self.segmenter = Segmenter(self.config.submap.length_m, self.config.submap.min_frames)
+        return self._close()
+
     def finish(self, flight_entry: dict | None = None) -> None:
         """Close the open sub-map (whatever its length: its frames would be lost otherwise) and record the flight."""
         if self._names:

@@ -14,6 +14,7 @@ from skyloc.describe import Describer, make_describer
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
+from skyloc.search import outside
 from skyloc.search.keyframe import Recogniser
 
 
@@ -27,6 +28,8 @@ class Estimate:
     score: float  # distance to the nearest keyframe (search) or nan
     ms: dict[str, float] = field(default_factory=dict)  # load, describe, search, estimate, refine, total
     refined: bool = False  # east/north come from registering the image to a training frame
+    confidence: float = 1.0  # 0–1: the match against the map's own training matches (skyloc.search.outside)
+    outside_map: bool = False  # the best match is worse than any of the map's own training frames' ever was
 
 
 class Localiser:
@@ -65,9 +68,30 @@ class Localiser:
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
         self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
+        self._own_scores = [outside.own_scores(s.features, s.keyframes) for s in self.submaps]
+        self.calibration = outside.calibrate(self._own_scores)
+        self._keyframe_features = normalise(np.concatenate([s.features[s.keyframes] for s in self.submaps]))
 
-    def localise(self, image: np.ndarray) -> Estimate:
-        """Position of one RGB image (H, W, 3) uint8."""
+    def add_submap(self, record: mapstore.SubmapRecord) -> None:
+        """Take in a sub-map closed since the map was opened (live learning); per-sub-map estimators only."""
+        s = mapstore.load_submap(self.map_dir, record)
+        self.submaps.append(s)
+        self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
+        if self.scope == "submap":
+            self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
+        if self.refine:
+            self.registration[s.id] = (*register.unpack(s.refine), normalise(s.features), s.track)
+        self._frame_submap = np.concatenate([self._frame_submap, [s.id] * len(s.positions)])
+        self._own_scores.append(outside.own_scores(s.features, s.keyframes))
+        self.calibration = outside.calibrate(self._own_scores)
+        self._keyframe_features = np.concatenate([self._keyframe_features, normalise(s.features[s.keyframes])])
+
+    def localise(self, image: np.ndarray, weigh=None) -> Estimate:
+        """Position of one RGB image (H, W, 3) uint8.
+
+        `weigh(owners, distances)` may re-score the keyframe distances of the sub-map search (the sequence
+        filter's prior, `skyloc.search.sequence`); the nearest keyframe after re-scoring picks the sub-map.
+        """
         t0 = time.perf_counter()
         searching = self.scope == "submap"
         description = self.describer.describe(image, histogram=searching and self.config.search.method == "histogram")
@@ -75,7 +99,7 @@ class Localiser:
         t1 = time.perf_counter()
         submap, score = None, float("nan")
         if searching:
-            match = self.recogniser.search(description.histogram, description.feature)
+            match = self.recogniser.search(description.histogram, description.feature, weigh)
             submap, score = match.submap, match.distance
             model = self.models[submap]
         else:
@@ -97,7 +121,9 @@ class Localiser:
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3,
               "refine": (t4 - t3) * 1e3}
         ms["total"] = sum(ms.values())
-        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, refined is not None)
+        nearest = float(np.clip(1.0 - (self._keyframe_features @ normalise(description.feature)).max(), 0.0, 2.0))
+        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, refined is not None,
+                        outside.confidence(nearest, self.calibration), nearest > self.calibration.worst)
 
     def _register(self, image: np.ndarray, submap: int, feature: np.ndarray) -> np.ndarray | None:
         """East, north from registering the image to the sub-map's frame most like it, or None."""

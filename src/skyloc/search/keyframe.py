@@ -33,7 +33,8 @@ class Recogniser:
     def __len__(self) -> int:
         return len(self._owners)
 
-    def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match:
+    def search(self, histogram: np.ndarray | None, feature: np.ndarray, weigh=None) -> Match:
+        """Nearest keyframe's sub-map; `weigh(owners, distances)`, when given, re-scores the distances first."""
         if not self._owners:
             raise ValueError("no sub-map to search")
         if self._matrix is None:  # CNN features are stored normalised: a query costs one matrix-vector product
@@ -42,5 +43,5 @@ class Recogniser:
             distances = chi2_distances(histogram, self._matrix)
         else:
             distances = np.clip(1.0 - self._matrix @ normalise(feature), 0.0, 2.0)
-        best = int(np.argmin(distances))
+        best = int(np.argmin(distances if weigh is None else weigh(np.asarray(self._owners), distances)))
         return Match(self._owners[best], float(distances[best]))

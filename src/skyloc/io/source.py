@@ -1,0 +1,160 @@
+"""One protocol for everything `skyloc fly` reads: frames in time order, each with the GPS fix of its moment.
+
+A source yields `LiveFrame`s: the time (seconds, POSIX where the recording says so), the image (decoded, or
+a file to decode), the GPS `Fix` the UAV had then (None: no fix) and, for recordings, the truth. Readers:
+manifest CSV and image folder (here), ROS bags (`skyloc.io.rosbag`), video + DJI SRT (`skyloc.io.video`),
+camera + MAVLink GPS (`skyloc.io.mavlink_gps`). `paced` replays a recording at its recorded speed.
+"""
+
+from __future__ import annotations
+
+import time as clock
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator, Protocol
+
+import numpy as np
+
+from skyloc.errors import SkylocError
+from skyloc.io.sources import manifest_rows, read_image_folder
+
+VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".ts"}
+
+
+@dataclass(frozen=True)
+class Fix:
+    """A GPS fix: WGS-84 degrees, metres (the source's altitude datum), its time, and its quality."""
+
+    lat: float
+    lon: float
+    alt: float
+    time: float
+    fix_type: int = 3  # 0–1 none, 2 2-D, 3 3-D and better (MAVLink GPS_FIX_TYPE numbering)
+    satellites: int | None = None
+
+
+@dataclass
+class LiveFrame:
+    time: float  # seconds
+    name: str  # a file name, or a made-up one for streams: what the CSV and the map record
+    fix: Fix | None  # what the UAV's GPS said at this frame (None: nothing)
+    image: np.ndarray | None = None  # RGB uint8, or None with `path` set (decoded by the consumer)
+    path: Path | None = None
+    truth: Fix | None = None  # where the frame really was, when a recording knows (replays keep it under --gps-loss)
+
+
+class Source(Protocol):
+    """A live or recorded stream of frames."""
+
+    description: str  # for messages: what is read
+    altitude_datum: str  # "msl", "takeoff", "ellipsoid" or "unknown"
+
+    def frames(self) -> Iterator[LiveFrame]: ...
+
+
+@dataclass
+class ManifestSource:
+    """A manifest CSV replayed: rows with empty/NaN lat/lon are frames without a fix; missing images are skipped.
+
+    Frames without a `time` column are `period_s` apart."""
+
+    path: Path
+    period_s: float = 1.0
+    description: str = ""
+    altitude_datum: str = "unknown"
+    skipped: int = 0
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+        self.description = self.description or f"manifest {self.path}"
+
+    def frames(self) -> Iterator[LiveFrame]:
+        for i, row in enumerate(manifest_rows(self.path)):
+            if row.path is None:
+                self.skipped += 1
+                continue
+            t = row.time if row.time is not None else i * self.period_s
+            fix = None if row.lat is None else Fix(row.lat, row.lon, row.alt, t)
+            yield LiveFrame(t, row.name, fix, path=row.path, truth=fix)
+
+
+@dataclass
+class FolderSource:
+    """A folder of geotagged images replayed in capture order (frames without GPS are skipped by the reader)."""
+
+    folder: Path
+    altitude: str = "gps"
+    period_s: float = 1.0
+    description: str = ""
+    altitude_datum: str = "msl"
+
+    def __post_init__(self) -> None:
+        self.folder = Path(self.folder)
+        self.description = self.description or f"image folder {self.folder}"
+        self.altitude_datum = "takeoff" if self.altitude == "relative" else "msl"
+
+    def frames(self) -> Iterator[LiveFrame]:
+        flight = read_image_folder(self.folder, self.altitude)
+        for i, f in enumerate(flight.frames):
+            t = f.time if f.time is not None else i * self.period_s
+            fix = Fix(f.lat, f.lon, f.alt, t)
+            yield LiveFrame(t, f.path.name, fix, path=f.path, truth=fix)
+
+
+def paced(frames: Iterable[LiveFrame], speed: str = "realtime") -> Iterator[LiveFrame]:
+    """Yield frames no sooner than their recorded times allow ("realtime"), or as fast as they come ("max")."""
+    start_wall = start_time = None
+    for frame in frames:
+        if speed == "realtime":
+            if start_wall is None:
+                start_wall, start_time = clock.monotonic(), frame.time
+            wait = (frame.time - start_time) - (clock.monotonic() - start_wall)
+            if wait > 0:
+                clock.sleep(wait)
+        yield frame
+
+
+def with_gps_loss(frames: Iterable[LiveFrame], start: float, end: float | None = None) -> Iterator[LiveFrame]:
+    """Cut GPS from `start` to `end` seconds after the first frame (open-ended without `end`); truth stays."""
+    first = None
+    for frame in frames:
+        first = frame.time if first is None else first
+        t = frame.time - first
+        if t >= start and (end is None or t < end):
+            frame.fix = None
+        yield frame
+
+
+def open_source(path: Path | None, *, camera: str | None = None, gps: str | None = None,
+                image_topic: str | None = None, fix_topic: str | None = None, rate_hz: float = 1.0,
+                altitude: str = "gps") -> Source:
+    """The reader for what `path` is (manifest .csv, image folder, ROS bag, video), or a camera + MAVLink GPS."""
+    if camera is not None or gps is not None:
+        from skyloc.io.mavlink_gps import CameraSource, MavlinkGps
+
+        if camera is None and path is None:
+            raise SkylocError("--gps mavlink:URL needs frames: a --camera (index, file or URL)")
+        if gps is not None and not gps.startswith("mavlink:"):
+            raise SkylocError(f"--gps: expected mavlink:URL (e.g. mavlink:udpin:0.0.0.0:14550), got {gps!r}")
+        return CameraSource(camera if camera is not None else str(path),
+                            MavlinkGps(gps.removeprefix("mavlink:")) if gps else None, rate_hz)
+    if path is None:
+        raise SkylocError("fly needs a SOURCE (manifest, image folder, ROS bag or video) or --camera")
+    path = Path(path)
+    if not path.exists():
+        raise SkylocError(f"{path}: no such file or folder")
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return ManifestSource(path)
+    if suffix in (".bag", ".db3", ".mcap") or (path / "metadata.yaml").is_file():
+        from skyloc.io.rosbag import BagSource
+
+        return BagSource(path.parent if suffix in (".db3", ".mcap") else path, image_topic, fix_topic)
+    if suffix in VIDEO_SUFFIXES:
+        from skyloc.io.video import VideoSource
+
+        return VideoSource(path, rate_hz=rate_hz)
+    if path.is_dir():
+        return FolderSource(path, altitude)
+    raise SkylocError(f"{path}: not a manifest (.csv), image folder, ROS bag (.bag or ROS 2 folder) "
+                      f"nor video ({', '.join(sorted(VIDEO_SUFFIXES))})")

@@ -1,0 +1,135 @@
+"""The UAV cannot teleport: filter vision positions frame to frame, and let the last position steer the search.
+
+Two filters over a sequence of frames, wrapping `Localiser`:
+- a constant-velocity Kalman filter on ENU position (white-acceleration process noise), whose measurement
+  noise grows as the match's confidence falls; a vision fix farther from the prediction than the UAV could
+  have flown (`max_speed_mps` × time since the last accepted fix, plus `gate_sigma` standard deviations) is
+  rejected, and after `reset_after` rejections in a row the filter restarts on the vision fix (it was the
+  track that was wrong);
+- a forward filter over sub-maps: each sub-map's prior is a Gaussian of its distance from the predicted
+  position (σ from the filter's covariance), floored at `prior_floor` so strong evidence can still jump;
+  the search picks the keyframe minimising distance/τ − log prior (τ: the map's typical own match score).
+When GPS is good, `reset` puts the filter on the GPS position, so vision starts from the last fix.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from skyloc.localiser import Estimate, Localiser
+
+
+@dataclass
+class FilterConfig:
+    max_speed_mps: float = 30.0  # the UAV's top speed: the gate
+    accel_mps2: float = 2.0  # std of the white acceleration driving the constant-velocity model
+    sigma_m: float = 15.0  # std of a vision fix of confidence 1 (per axis)
+    min_confidence: float = 0.1  # a fix's std is sigma_m / max(confidence, this)
+    gate_sigma: float = 3.0
+    reset_after: int = 5  # rejected fixes in a row before the filter restarts on vision
+    prior_floor: float = 1e-3  # smallest sub-map prior
+    prior_margin_m: float = 20.0  # added to the filter's σ for the sub-map prior (sub-maps are not points)
+    gps_sigma_m: float = 3.0  # std of a GPS fix given to `reset`
+
+
+@dataclass
+class Filtered:
+    estimate: Estimate  # the filtered position (enu, lat/lon/alt, confidence, outside_map)
+    raw: Estimate  # frame by frame, as the localiser gave it
+    sigma_m: float  # horizontal std of the filtered position
+    rejected: bool  # the vision fix failed the gate (the position is the prediction)
+
+
+class SequenceFilter:
+    def __init__(self, localiser: Localiser, config: FilterConfig | None = None) -> None:
+        self.localiser = localiser
+        self.config = config or FilterConfig()
+        self.x: np.ndarray | None = None  # e, n, u, ve, vn, vu
+        self.P = np.zeros((6, 6))
+        self.t = 0.0  # time of the state
+        self.t_accepted = 0.0  # time of the last accepted fix
+        self.rejections = 0
+        self._tracks: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self, enu: np.ndarray, time: float, velocity: np.ndarray | None = None) -> None:
+        """Put the filter on a known position (GPS)."""
+        c = self.config
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, float)
+        if self.x is not None and velocity is None and time > self.t:
+            v = (np.asarray(enu, float) - self.x[:3]) / (time - self.t)
+            if np.linalg.norm(v) > c.max_speed_mps:
+                v = np.zeros(3)
+        self.x = np.concatenate([np.asarray(enu, float), v])
+        self.P = np.diag([c.gps_sigma_m ** 2] * 3 + [(c.gps_sigma_m / max(time - self.t, 1.0)) ** 2 + 1.0] * 3)
+        self.t = self.t_accepted = time
+        self.rejections = 0
+
+    def predict(self, time: float) -> None:
+        dt = max(time - self.t, 0.0)
+        F = np.eye(6)
+        F[:3, 3:] = dt * np.eye(3)
+        q = self.config.accel_mps2 ** 2
+        Q = np.zeros((6, 6))
+        Q[:3, :3], Q[:3, 3:], Q[3:, :3], Q[3:, 3:] = (dt ** 4 / 4 * q * np.eye(3), dt ** 3 / 2 * q * np.eye(3),
+                                                      dt ** 3 / 2 * q * np.eye(3), dt ** 2 * q * np.eye(3))
+        self.x, self.P, self.t = F @ self.x, F @ self.P @ F.T + Q, time
+
+    def weigh(self, owners: np.ndarray, distances: np.ndarray) -> np.ndarray:
+        """Keyframe distances re-scored by each sub-map's prior around the predicted position."""
+        if self.x is None:
+            return distances
+        points, point_owner = self._submap_points()
+        c = self.config
+        sigma = np.sqrt(self.P[0, 0] + self.P[1, 1]) + c.prior_margin_m
+        gap = np.linalg.norm(points - self.x[:2], axis=1)
+        ids = np.unique(point_owner)
+        nearest = {int(i): float(gap[point_owner == i].min()) for i in ids}
+        d = np.array([nearest.get(int(o), np.inf) for o in owners])
+        log_prior = np.log(np.exp(-0.5 * (d / sigma) ** 2) + c.prior_floor)
+        tau = max(self.localiser.calibration.typical, 0.01)
+        return distances / tau - log_prior
+
+    def _submap_points(self) -> tuple[np.ndarray, np.ndarray]:
+        submaps = self.localiser.submaps
+        if self._tracks is None or len(np.unique(self._tracks[1])) != len(submaps):
+            self._tracks = (np.concatenate([s.track[:, :2] for s in submaps]),
+                            np.concatenate([[s.id] * len(s.track) for s in submaps]))
+        return self._tracks
+
+    def localise(self, image: np.ndarray, time: float) -> Filtered:
+        """Localise one frame taken at `time` (seconds) and fold it into the track."""
+        c = self.config
+        if self.x is not None:
+            self.predict(time)
+        raw = self.localiser.localise(image, self.weigh)
+        sigma = c.sigma_m / max(raw.confidence, c.min_confidence)
+        rejected = False
+        if self.x is None:
+            self.x = np.concatenate([raw.enu, np.zeros(3)])
+            self.P = np.diag([sigma ** 2] * 3 + [(c.max_speed_mps / 2) ** 2] * 3)
+            self.t = self.t_accepted = time
+        else:
+            innovation = raw.enu - self.x[:3]
+            reach = (c.max_speed_mps * max(time - self.t_accepted, 0.0)
+                     + c.gate_sigma * np.sqrt(self.P[0, 0] + self.P[1, 1] + 2 * sigma ** 2))
+            rejected = bool(np.linalg.norm(innovation[:2]) > reach)
+            if rejected:
+                self.rejections += 1
+                if self.rejections >= c.reset_after:  # the track, not vision, was wrong: start again from vision
+                    self.x = np.concatenate([raw.enu, np.zeros(3)])
+                    self.P = np.diag([sigma ** 2] * 3 + [(c.max_speed_mps / 2) ** 2] * 3)
+                    self.t_accepted, self.rejections, rejected = time, 0, False
+            else:
+                H = np.hstack([np.eye(3), np.zeros((3, 3))])
+                S = H @ self.P @ H.T + sigma ** 2 * np.eye(3)
+                K = self.P @ H.T @ np.linalg.inv(S)
+                self.x = self.x + K @ innovation
+                self.P = (np.eye(6) - K @ H) @ self.P
+                self.t_accepted, self.rejections = time, 0
+        lat, lon, alt = self.localiser.manifest.anchor.to_geodetic(self.x[:3])
+        estimate = dataclasses.replace(raw, enu=self.x[:3].copy(), lat=float(lat), lon=float(lon), alt=float(alt),
+                                       confidence=raw.confidence * (0.5 if rejected else 1.0))
+        return Filtered(estimate, raw, float(np.sqrt(self.P[0, 0] + self.P[1, 1])), rejected)

@@ -1,0 +1,158 @@
+"""`skyloc fly` on a replayed out-and-back flight: learn out with GPS, lose it at the turn, fly home on vision."""
+
+import csv
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from skyloc import mapstore
+from skyloc.cli import main
+from skyloc.io.source import Fix, LiveFrame, ManifestSource
+from skyloc.live.fly import FlyOptions, FrameQueue, fly, parse_gps_loss
+from skyloc.live.outputs import COLUMNS
+from skyloc.errors import SkylocError
+
+from live_helpers import out_and_back, small_config
+
+
+def rows_of(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture
+def flight(tmp_path):
+    return out_and_back(tmp_path)
+
+
+def test_fly_learns_out_and_localises_home_better_than_trivial_answers(tmp_path, flight, describer):
+    report = fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out", small_config(),
+                 FlyOptions(gps_loss=(40, None), status=False), describer)
+    assert (report.frames, report.learnt, report.localised, report.no_map) == (80, 40, 40, 0)
+    assert report.drops == {"learn": 0, "localise": 0}
+    assert [(t.time, t.good, t.reason) for t in report.transitions] == [(1040.0, False, "no fix")]
+    manifest = mapstore.read_manifest(tmp_path / "map")
+    assert report.new_submaps == len(manifest.submaps) >= 5 and manifest.flights[-1]["live"]
+    assert sum(s.n_frames for s in manifest.submaps) == 40
+    rows = rows_of(tmp_path / "out" / "positions.csv")
+    assert list(rows[0]) == COLUMNS and len(rows) == 80
+    assert [r["state"] for r in rows] == ["learn"] * 40 + ["localise"] * 40
+    assert rows[40]["gps"] == "lost: no fix" and all(r["submap"] != "" for r in rows[40:])
+    back = rows[40:]
+    error = np.array([float(r["error_m"]) for r in back])
+    truth = np.array([[float(r["true_lat"]), float(r["true_lon"])] for r in back])
+    m_per_deg = np.array([111_320.0, 111_320.0 * np.cos(np.radians(46.0))])
+    centre = np.linalg.norm((truth - truth.mean(0)) * m_per_deg, axis=1)  # the track centre as the answer
+    first = np.linalg.norm((truth - truth[0]) * m_per_deg, axis=1)  # the first frame as the answer
+    assert np.median(error) < 10.0  # the return leg is 5 m to the side of the learnt track
+    assert np.median(error) < 0.2 * min(np.median(centre), np.median(first))
+    assert np.mean(report.errors_m) <= np.mean(report.raw_errors_m) + 0.5  # filtering does not hurt
+    assert all(0 <= float(r["confidence"]) <= 1 for r in back) and not any(r["outside_map"] == "1" for r in back)
+    track = json.loads((tmp_path / "out" / "track.geojson").read_text())
+    names = [f["properties"]["name"] for f in track["features"]]
+    assert track["type"] == "FeatureCollection" and {"estimated track", "truth", "GPS lost: no fix"} <= set(names)
+    line = track["features"][names.index("estimated track")]["geometry"]["coordinates"]
+    assert len(line) == 80 and line[0][:2] == pytest.approx([7.0, 46.0])  # [lon, lat, alt] (RFC 7946)
+    assert "error filtered" in report.summary()
+
+
+def test_fly_uses_an_existing_map_and_resumes_without_redoing_rows(tmp_path, flight, describer):
+    options = FlyOptions(gps_loss=(40, None), status=False)
+    fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out", small_config(), options, describer)
+    before = mapstore.read_manifest(tmp_path / "map")
+    again = fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out", small_config(), options, describer)
+    assert again.resumed == 80 and again.learnt == 0 and again.new_submaps == 0
+    assert len(rows_of(tmp_path / "out" / "positions.csv")) == 80
+    assert len(mapstore.read_manifest(tmp_path / "map").submaps) == len(before.submaps)
+    # a new output folder over the same map: no learning (its frames are in the map), every frame localised
+    other = fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out2", small_config(),
+                FlyOptions(gps_loss=(0, None), status=False), describer)
+    assert other.localised == 80 and other.no_map == 0 and np.median(other.errors_m) < 10.0
+
+
+def test_gps_loss_window_regains_and_learns_again(tmp_path, flight, describer):
+    report = fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out", small_config(),
+                 FlyOptions(gps_loss=(20, 30), status=False), describer)
+    states = [r["state"] for r in rows_of(tmp_path / "out" / "positions.csv")]
+    # lost for 10 s; regained after 3 good fixes in a row (the third one is good again)
+    assert states[:20] == ["learn"] * 20 and states[20:32] == ["localise"] * 12 and states[32:] == ["learn"] * 48
+    assert [t.good for t in report.transitions] == [False, True]
+
+
+def test_realtime_replay_keeps_pace(tmp_path, describer):
+    path = out_and_back(tmp_path, length=12, step=1.0)  # 20 m/s at 20 frames/s
+    text = path.read_text().splitlines()
+    rows = [text[0]] + [",".join(line.split(",")[:4] + [f"{i * 0.05:.2f}"]) for i, line in enumerate(text[1:])]
+    path.write_text("\n".join(rows) + "\n")  # 20 frames/s
+    t0 = time.monotonic()
+    report = fly(ManifestSource(path), tmp_path / "map", tmp_path / "out", small_config(),
+                 FlyOptions(speed="realtime", gps_loss=(0.6, None), status=False), describer)
+    assert time.monotonic() - t0 >= 23 * 0.05
+    assert report.frames + report.drops["learn"] + report.drops["localise"] == 24
+    assert report.localised + report.no_map + report.drops["localise"] == 12
+
+
+def test_overload_drops_oldest_learning_frame_first_never_newest_localisation():
+    q = FrameQueue(3, block=False)
+    for item, learning in (("l1", True), ("v1", False), ("l2", True)):
+        q.put(item, learning)
+    q.put("v2", False)  # full: the oldest learning frame goes
+    q.put("v3", False)  # then the next learning frame
+    q.put("v4", False)  # no learning frame left: the oldest localisation frame
+    assert [i for i, _ in q.items] == ["v2", "v3", "v4"]
+    assert q.drops == {"learn": 2, "localise": 1}
+    got = []
+    while len(q):
+        got.append(q.get(0.01)[0])
+    assert got == ["v2", "v3", "v4"] and q.unfinished == 3
+
+
+def test_blocking_queue_waits_instead_of_dropping():
+    q = FrameQueue(1, block=True)
+    q.put("a", True)
+    threading.Timer(0.2, lambda: q.get(0.01)).start()
+    t0 = time.monotonic()
+    q.put("b", True)
+    assert time.monotonic() - t0 >= 0.15 and q.drops == {"learn": 0, "localise": 0}
+
+
+def test_parse_gps_loss():
+    assert parse_gps_loss("30") == (30.0, None) and parse_gps_loss("30:45.5") == (30.0, 45.5)
+    for bad in ("x", "30:20", "1:2:3"):
+        with pytest.raises(SkylocError, match="--gps-loss"):
+            parse_gps_loss(bad)
+
+
+def test_fly_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["fly", str(tmp_path / "none.csv"), "--map", str(tmp_path / "m"), "--quiet"]) == 2
+    assert "none.csv: no such file or folder" in capsys.readouterr().err
+    (tmp_path / "notes.txt").write_text("x")
+    assert main(["fly", str(tmp_path / "notes.txt"), "--map", str(tmp_path / "m"), "--quiet"]) == 2
+    assert "not a manifest" in capsys.readouterr().err
+
+
+def test_frames_without_gps_before_any_map_are_counted(tmp_path, flight, describer):
+    report = fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out", small_config(),
+                 FlyOptions(gps_loss=(0, 5), status=False), describer)
+    assert report.no_map == 7 and report.learnt == 73  # 5 s lost, then 2 good fixes before the third regains
+
+
+def test_live_frame_sources_with_arrays(tmp_path, describer):
+    """A source handing decoded arrays (bags, video, cameras) works like one handing files."""
+    from skyloc.io.image import load_image
+
+    rows = list(ManifestSource(out_and_back(tmp_path)).frames())
+
+    class Arrays:
+        description, altitude_datum = "arrays", "unknown"
+
+        def frames(self):
+            for f in rows:
+                fix = Fix(f.fix.lat, f.fix.lon, f.fix.alt, f.time)
+                yield LiveFrame(f.time, f.name, fix if f.time < 1040 else None, image=load_image(f.path), truth=fix)
+
+    report = fly(Arrays(), tmp_path / "map", tmp_path / "out", small_config(), FlyOptions(status=False), describer)
+    assert report.localised == 40 and np.median(report.errors_m) < 10.0
