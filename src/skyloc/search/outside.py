@@ -1,10 +1,11 @@
 """Is a query on the mapped ground at all? Its best keyframe match, against how well the map's own frames matched.
 
-Calibration (per map, from the stored training features, recomputed on load): every training frame's cosine
-distance to the nearest keyframe of its own sub-map is a search score the map has seen on its own ground. A
-query whose nearest keyframe is farther than the worst of them (`worst`) matches worse than any frame of the map
-ever did: `outside_map`. `confidence` falls linearly from 1 at the map's typical score (the median) to 0 at
-`worst`. Measured on the CNN feature, whichever sub-map search is configured.
+A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
+rotation). Calibration (per map, from the stored training features, recomputed on load): every training
+sample's distance to the nearest *other* frame of its sub-map is a match the map's own ground gave. A query
+whose best match is worse than the worst of them (`worst`) matches worse than any frame of the map ever did:
+`outside_map`. `confidence` falls linearly from 1 at the map's typical own match (the median) to 0 at `worst`.
+Measured on the CNN feature, whichever sub-map search is configured.
 """
 
 from __future__ import annotations
@@ -18,17 +19,18 @@ from skyloc.descriptor import normalise
 
 @dataclass(frozen=True)
 class Calibration:
-    typical: float  # median over training frames of the distance to their sub-map's nearest keyframe
+    typical: float  # median over training samples of the distance to the nearest other frame of their sub-map
     worst: float  # the largest such distance: beyond it a query is outside the map
     n: int  # training samples it was computed from
 
 
-def own_scores(features: np.ndarray, keyframes: np.ndarray) -> np.ndarray:
-    """Each sample's 1 − cosine to the nearest keyframe of its sub-map, leaving itself out."""
+def own_scores(features: np.ndarray, n_frames: int) -> np.ndarray:
+    """Each sample's 1 − cosine to the nearest sample of another frame of its sub-map (samples rotation-major)."""
     f = normalise(np.asarray(features, np.float32))
-    distances = np.clip(1.0 - f @ f[keyframes].T, 0.0, 2.0)
-    distances[keyframes, np.arange(len(keyframes))] = np.inf
-    best = distances.min(1)
+    frame = np.arange(len(f)) % n_frames
+    distances = np.clip(1.0 - f @ f.T, 0.0, 2.0)
+    distances[frame[:, None] == frame[None, :]] = np.inf
+    best = distances.min(1) if len(f) else np.zeros(0)
     return best[np.isfinite(best)]
 
 
