@@ -8,6 +8,7 @@ altitudes are above mean sea level ("msl").
 
 from __future__ import annotations
 
+import os
 import threading
 import time as clock
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ class MavlinkGps:
     """Listens on a pymavlink URL (e.g. `udpin:0.0.0.0:14550`, `/dev/ttyACM0`) for the autopilot's GPS."""
 
     def __init__(self, url: str) -> None:
+        os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2: v1 drops extension fields (yaw, covariance)
         from pymavlink import mavutil
 
         try:

@@ -15,6 +15,7 @@ Messages go out at most `rate_hz` times a second, to any pymavlink URL (`udpout:
 from __future__ import annotations
 
 import math
+import os
 import time as clock
 from dataclasses import dataclass
 
@@ -67,6 +68,7 @@ class Position:
 
 class MavlinkOut:
     def __init__(self, config: MavlinkConfig, altitude_datum: str) -> None:
+        os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2: v1 drops extension fields (yaw, covariance)
         from pymavlink import mavutil
 
         self.config = config
