@@ -8,6 +8,7 @@ camera + MAVLink GPS (`skyloc.io.mavlink_gps`). `paced` replays a recording at i
 
 from __future__ import annotations
 
+import dataclasses
 import time as clock
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,9 +121,7 @@ def with_gps_loss(frames: Iterable[LiveFrame], start: float, end: float | None =
     for frame in frames:
         first = frame.time if first is None else first
         t = frame.time - first
-        if t >= start and (end is None or t < end):
-            frame.fix = None
-        yield frame
+        yield dataclasses.replace(frame, fix=None) if t >= start and (end is None or t < end) else frame
 
 
 def open_source(path: Path | None, *, camera: str | None = None, gps: str | None = None,
