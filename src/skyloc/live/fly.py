@@ -276,6 +276,8 @@ class _Flight:
     def run(self) -> FlyReport:
         self.out.mkdir(parents=True, exist_ok=True)
         with mapstore.locked(self.map_dir):
+            for folder in (self.map_dir, self.map_dir / "submaps", self.out):
+                remove_temporaries(folder)
             self.csv = PositionsCsv(self.out / "positions.csv")
             self.rows = self.csv.rows
             self.done = {r["file"] for r in self.rows}
@@ -425,6 +427,13 @@ class _Flight:
         submaps = len(self.localiser.submaps) if self.localiser else 0
         print(f"\rfly {now - start:6.1f} s: {r.frames} frames, {submaps} sub-maps, GPS {'good' if self.gps.good else 'LOST'}, "
               f"learning queue {len(self.learning)}, drops {drops}, {ms:.0f} ms/frame   ", end="", file=sys.stderr)
+
+
+def remove_temporaries(folder: Path) -> None:
+    """Delete what a killed run left of `mapstore.atomic_write`'s temporary files (never the files themselves)."""
+    if folder.is_dir():
+        for path in folder.glob(".*.tmp"):
+            path.unlink(missing_ok=True)
 
 
 def parse_gps_loss(text: str) -> tuple[float, float | None]:

@@ -1,0 +1,100 @@
+"""Crash safety: `fly` killed with SIGKILL at 20 random moments of a replay, restarted each time on the same map
+and output folder. After every kill the map opens with every sub-map closed so far (hashes checked), the CSV
+has only whole lines, and no file is half-written; the last restart finishes the flight with every frame
+written once and every learning frame in exactly one sub-map."""
+
+import csv
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from skyloc import mapstore
+from skyloc.io.source import ManifestSource
+from skyloc.live.fly import FlyOptions, fly
+from skyloc.live.gps import GpsConfig
+from skyloc.live.outputs import COLUMNS
+from skyloc.search.sequence import FilterConfig
+
+from live_helpers import out_and_back, small_config
+
+KILLS = 20
+
+
+PERIOD_S = 0.015  # the replay's frame period: 60 frames in 0.9 s
+
+
+def run_child(flight, map_dir, out, describer, kill_after: float | None) -> int:
+    """Fly in a forked child (no re-import: quick), at the recorded pace (a restart also replays the frames done
+    before, quickly skipping them, so a kill at t lands at frame t / PERIOD_S), or at full speed when it is not
+    killed; SIGKILL it after `kill_after` s. Its exit status."""
+    pid = os.fork()
+    if pid == 0:
+        try:
+            fast = FilterConfig(max_speed_mps=1e4)  # 10 m per 15 ms
+            options = FlyOptions(speed="max" if kill_after is None else "realtime", gps_loss=(30 * PERIOD_S, None),
+                                 gps=GpsConfig(max_speed_mps=1e4), filter=fast, status=False)
+            fly(ManifestSource(flight), map_dir, out, small_config(), options, describer)
+            os._exit(0)
+        except BaseException:
+            os._exit(3)
+    if kill_after is not None:
+        time.sleep(kill_after)
+        os.kill(pid, signal.SIGKILL)
+    return os.waitpid(pid, 0)[1]
+
+
+def check_on_disk(map_dir, out) -> set[int]:
+    """Everything on disk is whole; the ids of the sub-maps the map holds."""
+    ids = set()
+    if (map_dir / mapstore.MANIFEST).exists():
+        manifest = mapstore.read_manifest(map_dir)
+        for record in manifest.submaps:
+            mapstore.load_submap(map_dir, record)  # checks the file against the manifest's SHA-256
+            ids.add(record.id)
+    path = out / "positions.csv"
+    if path.exists():
+        data = path.read_bytes()
+        assert data == b"" or data.endswith(b"\n"), "torn last line"
+        lines = list(csv.reader(data.decode().splitlines()))
+        assert lines[0] == COLUMNS and all(len(line) == len(COLUMNS) for line in lines)
+        names = [line[1] for line in lines[1:]]
+        assert len(names) == len(set(names)), "a frame written twice"
+    if (out / "track.geojson").exists():
+        assert json.loads((out / "track.geojson").read_text())["type"] == "FeatureCollection"
+    return ids
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_sigkill_at_random_moments_then_resume(tmp_path, describer):
+    flight = out_and_back(tmp_path, length=30)
+    text = flight.read_text().splitlines()
+    flight.write_text("\n".join([text[0]] + [",".join(line.split(",")[:4] + [f"{i * PERIOD_S:.3f}"])
+                                             for i, line in enumerate(text[1:])]) + "\n")
+    full = 60 * PERIOD_S + 0.1  # the replay, and a little for the start
+    map_dir, out = tmp_path / "map", tmp_path / "out"
+    rng = np.random.default_rng(7)
+    closed: set[int] = set()
+    killed, grew = 0, 0
+    for moment in np.sort(rng.uniform(0.0, full, KILLS)):  # each restart gets further: kills across the flight
+        status = run_child(flight, map_dir, out, describer, float(moment))
+        assert status in (signal.SIGKILL, 0)  # killed, or it had already finished
+        killed += status == signal.SIGKILL
+        now = check_on_disk(map_dir, out)
+        assert closed <= now, "a closed sub-map was lost"
+        grew += len(now) > len(closed)
+        closed = now
+    assert killed >= KILLS // 2 and grew >= 2  # the kills landed mid-flight, between sub-maps being written
+    assert run_child(flight, map_dir, out, describer, None) == 0
+    check_on_disk(map_dir, out)
+    assert not list(map_dir.rglob(".*.tmp")) and not list(out.glob(".*.tmp"))
+    with open(out / "positions.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["file"] for r in rows if r["state"] == "learn"] == [f"out_{i:04d}.jpg" for i in range(30)]
+    assert sorted(r["file"] for r in rows) == sorted([f"out_{i:04d}.jpg" for i in range(30)]
+                                                     + [f"back_{i:04d}.jpg" for i in range(30)])
+    learnt = [name for s in mapstore.read_manifest(map_dir).submaps for name in s.frames]
+    assert sorted(learnt) == [f"out_{i:04d}.jpg" for i in range(30)]  # each learning frame in one sub-map
