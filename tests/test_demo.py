@@ -61,6 +61,8 @@ def test_quick_demo_runs_end_to_end(tmp_path: Path, capsys, monkeypatch, figures
                  if len(line.get_xydata()) == len(back) and line not in truth_lines]
     errors = [np.linalg.norm(e - back[:, :2], axis=1).mean() for e in estimates]
     assert any(abs(e - mean["svr-multiple/cnn"]) < 0.5 for e in errors)
+    live = "fly:svr-multiple/cnn+sequence"  # the live flight through fly, filtered
+    assert live in rows and mean[live] < 0.3 * trivial["centre"].mean()
     assert list((tmp_path / "cache").glob("world-*.tif"))
 
 
@@ -89,3 +91,25 @@ def test_demo_learns_on_the_way_out_and_localises_on_the_way_back(tmp_path: Path
     assert refined["refined_share"] > 0.5
     assert refined["error_m"]["median"] < 0.5 * svr["median"]
     assert refined["error_m"]["median"] < 0.5 * config.lateral_offset_m
+
+
+def test_demo_live_flight_learns_out_and_flies_home_through_fly(tmp_path: Path, describer):
+    """The live part of the demo: one `fly` over the whole flight, GPS cut at the turn, the filtered row."""
+    import numpy as np
+
+    from skyloc.demo import demo_flight, fly_flight
+    from skyloc.evaluate import format_table, plot
+    from skyloc.sim.simulate import simulate
+    from skyloc.io.sources import read_manifest
+
+    world = generate_world(tmp_path / "world.tif", size_px=(1400, 700), gsd_m=0.5)
+    sim = simulate(world, tmp_path / "flight", demo_flight(quick=True), progress=False)
+    back = read_manifest(sim.leg_csvs["back"])
+    report, result, localiser = fly_flight(sim.csv, back, tmp_path, describer, progress=False)
+    assert report.localised == result["n"] == len(back.frames) and report.drops == {"learn": 0, "localise": 0}
+    assert [t.good for t in report.transitions] == [False]
+    truth = np.array([f["truth"] for f in result["frames"]])
+    centre = np.linalg.norm(truth - truth.mean(0), axis=1)
+    assert result["error_m"]["median"] < 0.5 * np.median(centre)  # better than answering the track's centre
+    assert "live" in format_table([("live", result)])
+    assert plot(localiser, result, tmp_path / "p.png", lost_at=truth[0]).stat().st_size > 10_000

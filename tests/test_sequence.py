@@ -113,3 +113,4 @@ def test_calibration_leaves_each_frame_out():
     cal = calibrate([scores, own_scores(features[:1], 1)])  # a one-frame sub-map has no other frame
     assert cal.worst == pytest.approx(1.0) and cal.n == 6
     assert confidence(cal.typical, cal) == 1.0 and confidence(cal.worst + 0.1, cal) == 0.0
+    assert confidence(0.1, calibrate([])) == 0.5  # nothing to calibrate on: undecided

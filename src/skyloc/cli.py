@@ -180,6 +180,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(f"\nlearnt {report.n_out} frames on the way out with GPS; localised {report.n_back} frames "
           f"on the way back from the image alone:\n")
     print(report.table)
+    if report.live is not None:
+        print(f"\nlive (fly): {report.live.summary()}")
     print(f"\ntrajectory plot: {report.plot}")
 
 

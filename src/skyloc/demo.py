@@ -1,22 +1,29 @@
-"""`skyloc demo`: the whole job on the bundled synthetic world, with no data of the user's.
+"""`skyloc demo`: the whole job on the bundled synthetic world, with no data of the user's: the live story.
 
-Fly out over the generated world with GPS while learning online, lose GPS, fly back on a leg offset to the
-side with the heading reversed, localise every return frame from its image alone, and compare SVR-multiple
-(CNN and histogram sub-map search, and with refinement by registration) with the SVR-single and nearest-frame
-baselines.
+One `fly` over the simulated flight: out over the generated world with GPS, learning sub-maps as they close;
+GPS is lost at the turn; home on a leg offset to the side with the heading reversed, every frame localised
+from its image alone through the sequence filter. Then the methods table: each estimator learnt on the out
+leg and evaluated frame by frame on the way home (SVR-multiple with CNN and histogram sub-map search and with
+refinement by registration, the SVR-single and nearest-frame baselines), plus the row of the live flight
+(filtered). The plot shows the learnt sub-maps, truth, the live estimates and where GPS was lost.
 """
 
 from __future__ import annotations
 
+import csv
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.evaluate import evaluate, format_table, method_name, plot
-from skyloc.flight import Flight
+from skyloc.flight import Flight, flight_enu
+from skyloc.io.source import ManifestSource
 from skyloc.learner import learn
+from skyloc.live.fly import FlyOptions, FlyReport, fly
 from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.io.sources import read_manifest
@@ -30,6 +37,7 @@ class DemoReport:
     results: dict[str, dict]
     n_out: int
     n_back: int
+    live: FlyReport | None = None
 
 
 def demo_flight(quick: bool = False) -> SimConfig:
@@ -63,13 +71,54 @@ def compare_methods(train: Flight, test: Flight, out: Path, progress: bool = Tru
     return results, localisers
 
 
+def fly_flight(flight_csv: Path, back: Flight, out: Path, describer: Describer,
+               progress: bool = True) -> tuple[FlyReport, dict, Localiser]:
+    """The live run: `fly` over the whole flight with GPS cut at the first frame of the way home, into a new map.
+    Returns its report, its result row (the evaluate metrics, computed from positions.csv) and its localiser."""
+    map_dir, live = Path(out) / "live.map", Path(out) / "live"
+    for old in (map_dir, live):  # a rerun flies afresh
+        if old.exists():
+            shutil.rmtree(old)
+    times = [f.time for f in ManifestSource(flight_csv).frames()]
+    turn = back.frames[0].time - times[0]
+    report = fly(ManifestSource(flight_csv), map_dir, live, Config(), FlyOptions(gps_loss=(turn, None), status=progress),
+                 describer)
+    localiser = Localiser(map_dir, describer)
+    with open(live / "positions.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["state"] == "localise" and r["east"]]
+    by_name = {f.path.name: f for f in back.frames}
+    names = [r["file"] for r in rows]
+    truth = flight_enu(Flight([by_name[Path(n).name] for n in names], back.source), localiser.manifest.anchor)
+    estimate = np.array([[float(r["east"]), float(r["north"]), float(r["up"])] for r in rows])
+    train = np.concatenate([s.positions for s in localiser.submaps])
+    owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
+    true_submap = owner[np.argmin(np.linalg.norm(train[None] - truth[:, None], axis=2), axis=1)]
+    error = np.linalg.norm(estimate - truth, axis=1)
+    path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
+    result = {"n": len(rows), "estimator": "svr", "search": localiser.config.search.method, "refined_share": None,
+              "sequence": True, "submap_accuracy": float(np.mean([int(r["submap"]) == t for r, t in zip(rows, true_submap)])),
+              "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
+                          "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
+                          "max": float(error.max())},
+              "axis_mae_m": np.abs(estimate - truth).mean(0).tolist(), "path_length_m": path_m,
+              "percent_of_path": float(error.mean() / path_m * 100), "ms_per_frame": {"total": float(np.mean(
+                  [float(r["ms"]) for r in rows]))},
+              "frames": [{"truth": t.tolist(), "estimate": e.tolist()} for t, e in zip(truth, estimate)]}
+    return report, result, localiser
+
+
 def run_demo(out: Path, quick: bool = False, progress: bool = True, world: Path | None = None) -> DemoReport:
     out = Path(out)
     world = world or ensure_world()
     sim = simulate(world, out / "flight", demo_flight(quick), progress=progress)
     outbound, back = read_manifest(sim.leg_csvs["out"]), read_manifest(sim.leg_csvs["back"])
-    results, localisers = compare_methods(outbound, back, out, progress)
-    best = f"svr-multiple/{Config().search.method}"
-    figure = plot(localisers[best], results[best], out / "demo.png",
-                  title=f"skyloc demo: return leg without GPS, SVR-multiple ({results[best]['error_m']['mean']:.1f} m mean)")
-    return DemoReport(format_table(list(results.items())), figure, results, len(outbound.frames), len(back.frames))
+    describer = make_describer(Config().descriptor)
+    live, live_result, live_localiser = fly_flight(sim.csv, back, out, describer, progress)
+    results, localisers = compare_methods(outbound, back, out, progress, describer)
+    results["live: fly, filtered"] = live_result
+    lost = live_result["frames"][0]["truth"]
+    figure = plot(live_localiser, live_result, out / "demo.png", lost_at=np.array(lost),
+                  title=f"skyloc demo: GPS lost at the turn, home on vision through fly "
+                        f"({live_result['error_m']['mean']:.1f} m mean, filtered)")
+    return DemoReport(format_table(list(results.items())), figure, results, len(outbound.frames), len(back.frames),
+                      live)

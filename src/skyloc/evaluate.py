@@ -116,8 +116,9 @@ def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
-def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "") -> Path:
-    """Training track coloured by sub-map, test truth vs estimate joined by error lines."""
+def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "",
+         lost_at: np.ndarray | None = None) -> Path:
+    """Training track coloured by sub-map, test truth vs estimate joined by error lines (and where GPS was lost)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -138,6 +139,8 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     ax.plot(truth[:, 0], truth[:, 1], "k^", ms=5, label="test GPS (truth)")
     ax.plot(estimate[:, 0], estimate[:, 1], "rx", ms=6, label="estimate")
     ax.plot([], [], "-o", color=cmap(0), label="training track (colour = sub-map)")
+    if lost_at is not None:
+        ax.plot(lost_at[0], lost_at[1], "*", color="orange", mec="k", ms=18, label="GPS lost", zorder=5)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="box")

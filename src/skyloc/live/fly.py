@@ -348,7 +348,8 @@ class _Flight:
             event = ("regained: " if q.transition.good else "lost: ") + q.transition.reason
             if not q.transition.good:
                 self.learning.put(_CLOSE, learning=False)
-        if frame.name in self.done and (not q.good or frame.name in self.learnt_names):
+        learnt = Path(frame.name).name in self.learnt_names  # a map records frames by file name
+        if frame.name in self.done and (not q.good or learnt):
             r.resumed += 1
             return
         row: dict[str, object] = {"time": frame.time, "file": frame.name, "gps": event}
@@ -364,7 +365,7 @@ class _Flight:
                        confidence=1.0, outside_map=False)
             if self.filter:
                 self.filter.reset(enu, frame.time)
-            if frame.name not in self.learnt_names:
+            if not learnt:
                 r.learnt += 1
                 self.learning.put((q, frame.image), learning=True)
             if frame.name not in self.done:

@@ -43,8 +43,11 @@ def calibrate(scores: list[np.ndarray]) -> Calibration:
 
 
 def confidence(distance: float, calibration: Calibration) -> float:
-    """1 for a match as good as the map's typical own match, falling to 0 at its worst."""
+    """1 for a match as good as the map's typical own match, falling to 0 at its worst; 0.5 when the map has no
+    frame to calibrate on (only one-frame sub-maps)."""
     if not np.isfinite(distance):
         return 0.0
+    if not np.isfinite(calibration.worst):
+        return 0.5
     span = max(calibration.worst - calibration.typical, 1e-6)
     return float(np.clip((calibration.worst - distance) / span, 0.0, 1.0))

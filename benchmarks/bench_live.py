@@ -1,0 +1,112 @@
+"""`skyloc fly` on a long simulated flight at 10 frames/s: learning on the way out, localising on the way home.
+
+    nice .venv/bin/python benchmarks/bench_live.py [--speed-mps 6] [--fps 10] [--size 256x192] [--out DIR]
+
+Simulates (`skyloc.sim.simulate`) an out-and-back flight over the demo world (`skyloc.sim.world`) at `--fps`,
+slow enough to last at least 10 minutes, then replays it through `fly` at the recorded pace with GPS cut at
+the turn. Prints sustained frames/s, p50/p99 localisation latency (frame read → position written, queueing
+included), learning lag (a sub-map's last frame read → the sub-map trained and searchable), drops, and the
+process's resident memory sampled through the flight (it must stop growing once the map is learnt), then the
+ratio of the live p50 latency to a bare `Localiser.localise_file` on the same frames measured in the same run
+(the live loop's overhead: the pacing, the queues, the filter, the CSV). Targets on 2 cores: 10 frames/s
+sustained, no localisation frame dropped, p99 latency under 100 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from skyloc import mapstore
+from skyloc.config import Config
+from skyloc.io.source import ManifestSource
+from skyloc.live.fly import FlyOptions, fly
+from skyloc.localiser import Localiser
+from skyloc.sim.simulate import SimConfig, simulate
+from skyloc.sim.world import ensure_world
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--speed-mps", type=float, default=6.0, help="flight speed (default 6: ~11 min)")
+    parser.add_argument("--fps", type=float, default=10.0)
+    parser.add_argument("--size", default="256x192", help="frame size WxH (default 256x192)")
+    parser.add_argument("--replay", choices=["realtime", "max"], default="realtime")
+    parser.add_argument("--out", type=Path, help="keep the flight, map and outputs here (default: a temp folder)")
+    args = parser.parse_args()
+    width, height = (int(v) for v in args.size.split("x"))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.out or Path(tmp)
+        t0 = time.perf_counter()
+        sim = simulate(ensure_world(), root / "flight", SimConfig(
+            trajectory="out-and-back", altitude_m=80.0, lateral_offset_m=15.0, speed_mps=args.speed_mps,
+            frame_rate_hz=args.fps, image_size=(width, height), brightness_std=4.0, contrast_std=0.03, seed=1),
+            progress=False)
+        with open(sim.csv, newline="") as f:
+            rows = list(csv.DictReader(f))
+        times = [float(r["time"]) for r in rows]
+        turn = next(float(r["time"]) for r in rows if r["leg"] == "back") - times[0]
+        minutes = (times[-1] - times[0]) / 60
+        print(f"simulated {len(rows)} frames ({minutes:.1f} min at {args.fps:g} frames/s, {width}x{height}) "
+              f"in {time.perf_counter() - t0:.0f} s; GPS lost at the turn, {turn:.0f} s in")
+
+        samples: list[tuple[float, float]] = []
+        stop = threading.Event()
+
+        def sample() -> None:
+            start = time.monotonic()
+            while not stop.wait(5.0):
+                samples.append((time.monotonic() - start, rss_mb()))
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        map_dir, out = root / "live.map", root / "live"
+        report = fly(ManifestSource(sim.csv), map_dir, out, Config(),
+                     FlyOptions(speed=args.replay, gps_loss=(turn, None), status=False))
+        stop.set()
+        sampler.join()
+
+        latency, lag = np.array(report.latency_ms), np.array(report.learn_lag_s)
+        print(f"fly ({args.replay}): {report.frames} frames in {report.wall_s:.0f} s = "
+              f"{report.frames / report.wall_s:.2f} frames/s sustained ({args.fps:g} offered); "
+              f"{report.learnt} learnt, {report.localised} localised, {report.no_map} before any sub-map")
+        print(f"drops: {report.drops['learn']} learning frames, {report.drops['localise']} localisation frames")
+        print(f"localisation latency: p50 {np.percentile(latency, 50):.1f} ms, p99 {np.percentile(latency, 99):.1f} ms, "
+              f"max {latency.max():.1f} ms")
+        print(f"learning lag (sub-map's last frame → searchable), {len(lag)} sub-maps: "
+              f"p50 {np.percentile(lag, 50) * 1e3:.0f} ms, max {lag.max() * 1e3:.0f} ms")
+        print(f"error on the way home: filtered mean {np.mean(report.errors_m):.1f} m / median "
+              f"{np.median(report.errors_m):.1f} m; frame by frame mean {np.mean(report.raw_errors_m):.1f} m / "
+              f"median {np.median(report.raw_errors_m):.1f} m")
+        quarters = [samples[int(q * (len(samples) - 1))] for q in (0.0, 0.25, 0.5, 0.75, 1.0)] if samples else []
+        print("resident memory (s: MB): " + ", ".join(f"{t:.0f}: {m:.0f}" for t, m in quarters)
+              + f"; peak {max(m for _, m in samples):.0f} MB; map on disk {mapstore.map_bytes(map_dir) / 1e6:.1f} MB")
+
+        back = [r for r in rows if r["leg"] == "back"][::max(1, len(rows) // 400)][:200]
+        localiser = Localiser(map_dir)
+        bare = []
+        for r in back:
+            t1 = time.perf_counter()
+            localiser.localise_file(sim.csv.parent / r["file"])
+            bare.append((time.perf_counter() - t1) * 1e3)
+        print(f"baseline, bare Localiser.localise_file on {len(bare)} return frames: p50 {np.median(bare):.1f} ms; "
+              f"live p50 / bare p50 = {np.percentile(latency, 50) / np.median(bare):.2f}")
+
+
+if __name__ == "__main__":
+    main()
