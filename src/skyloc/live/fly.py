@@ -21,7 +21,9 @@ learning frames of the sub-map that was still open are learnt again).
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
+import os
 import queue
 import sys
 import threading
@@ -32,10 +34,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import threadpoolctl
 
 from skyloc import mapstore
 from skyloc.config import Config
-from skyloc.describe import Describer, make_describer
+from skyloc.describe import Describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import make_estimator
 from skyloc.flight import Anchor, Frame
@@ -48,6 +51,7 @@ from skyloc.localiser import Localiser
 from skyloc.search.sequence import FilterConfig, SequenceFilter
 
 _CLOSE = "close"  # learning-queue marker: GPS was lost, close the open sub-map now
+LEARN_NICE = 5  # the learning thread runs this much nicer than the rest
 
 
 @dataclass
@@ -56,7 +60,7 @@ class FlyOptions:
     gps_loss: tuple[float, float | None] | None = None  # cut GPS from T0 to T1 seconds after the first frame
     gps: GpsConfig = field(default_factory=GpsConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
-    input_queue: int = 8
+    input_queue: int = 4
     learn_queue: int = 64
     mavlink: MavlinkConfig | None = None
     status: bool = True  # the one-line live status on stderr
@@ -184,8 +188,9 @@ class _Flight:
         self.anchor: Anchor | None = manifest.anchor if manifest else None
         if make_estimator(self.config.estimator).scope != "submap":
             raise SkylocError(f"{map_dir}: fly learns per-sub-map estimators only, not {self.config.estimator.kind!r}")
-        self.describer = describer or make_describer(self.config.descriptor)
-        # learning gets its own single-threaded backbone so that a localisation is not queued behind it
+        # one single-threaded backbone each for localising and learning: on a companion computer's few cores,
+        # runtimes spinning several threads per call lose more to contention than they gain (measured 2x slower)
+        self.describer = describer or self._single_threaded(self.config)
         self.learn_describer = describer or self._single_threaded(self.config)
         self.localiser = Localiser(map_dir, self.describer) if manifest and manifest.submaps else None
         self.learnt_names = {n for r in manifest.submaps for n in r.frames} if manifest else set()
@@ -227,6 +232,8 @@ class _Flight:
 
     def _learn(self) -> None:
         handed = 0  # sub-maps handed to the main thread
+        with contextlib.suppress(OSError, AttributeError):  # Linux: a thread has its own nice; localising comes first
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(os.PRIO_PROCESS, 0) + LEARN_NICE)
         try:
             while True:
                 item, ok = self.learning.get(0.1)
@@ -275,7 +282,8 @@ class _Flight:
 
     def run(self) -> FlyReport:
         self.out.mkdir(parents=True, exist_ok=True)
-        with mapstore.locked(self.map_dir):
+        # BLAS single-threaded too: a gemv over the map's features took 10 ms with threads spinning, 1.4 ms without
+        with mapstore.locked(self.map_dir), threadpoolctl.threadpool_limits(1):
             for folder in (self.map_dir, self.map_dir / "submaps", self.out):
                 remove_temporaries(folder)
             self.csv = PositionsCsv(self.out / "positions.csv")
@@ -287,6 +295,7 @@ class _Flight:
             worker = threading.Thread(target=self._learn, name="skyloc-learner", daemon=True)
             start = clock.monotonic()
             self._last_status = self._last_geojson = 0.0
+            self._geojson: threading.Thread | None = None
             reader.start()
             worker.start()
             try:
@@ -315,6 +324,8 @@ class _Flight:
                 if self.mavlink:
                     self.report.mavlink_sent = self.mavlink.sent
                     self.mavlink.close()
+                if self._geojson:
+                    self._geojson.join()
             write_geojson(self.out / "track.geojson", self.rows)
         r = self.report
         r.wall_s = clock.monotonic() - start
@@ -413,8 +424,10 @@ class _Flight:
         self.rows.append({k: "" if row.get(k) is None else str(row.get(k)) for k in
                           ("time", "file", "state", "lat", "lon", "alt", "true_lat", "true_lon", "true_alt", "gps")})
         now = clock.monotonic()
-        if now - self._last_geojson >= self.options.geojson_every_s:
-            write_geojson(self.out / "track.geojson", self.rows)
+        if now - self._last_geojson >= self.options.geojson_every_s and not (self._geojson and self._geojson.is_alive()):
+            self._geojson = threading.Thread(target=write_geojson, args=(self.out / "track.geojson", list(self.rows)),
+                                             name="skyloc-geojson", daemon=True)  # its fsync is not the frame's
+            self._geojson.start()
             self._last_geojson = now
 
     def _status(self, start: float) -> None:
