@@ -12,7 +12,7 @@ from skyloc.io.image import load_image
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
-from skyloc.search.outside import Calibration, calibrate, confidence, own_scores
+from skyloc.search.outside import Calibration, OwnMatches, confidence
 from skyloc.search.sequence import FilterConfig, SequenceFilter
 
 from conftest import ground_texture, write_line_flight
@@ -103,14 +103,41 @@ def test_outside_map_fires_on_another_place_not_on_the_mapped_ground(tmp_path, l
     assert np.mean([e.confidence for e in home]) > 0.9
 
 
-def test_calibration_leaves_each_frame_out():
-    features = np.eye(6, dtype=np.float32)  # 3 frames at 2 rotations, rotation-major
+def test_calibration_leaves_each_frame_out_across_sub_maps():
+    features = np.eye(6, dtype=np.float32)  # a sub-map of 3 frames at 2 rotations, rotation-major
     features[1] = features[0] + 0.1 * features[1]  # frame 1 looks like frame 0
     features[3] = features[0]  # frame 0 turned looks just like it: its own frame, so it is left out
-    scores = own_scores(features, 3)
-    assert len(scores) == 6 and scores[0] < 0.01 and scores[1] < 0.01 and scores[2] == pytest.approx(1.0)
-    assert scores[3] < 0.01  # frame 0 turned still finds frame 1
-    cal = calibrate([scores, own_scores(features[:1], 1)])  # a one-frame sub-map has no other frame
-    assert cal.worst == pytest.approx(1.0) and cal.n == 6
+    own = OwnMatches(6)
+    own.add(features, 3)
+    assert own.best[0] < 0.01 and own.best[1] < 0.01 and own.best[2] == pytest.approx(1.0)
+    assert own.best[3] < 0.01  # frame 0 turned still finds frame 1
+    assert own.calibration().worst == pytest.approx(1.0) and own.calibration().n == 6
+    own.add(features[2:3] + 0.05 * features[4:5], 1)  # a one-frame sub-map that looks like frame 2
+    assert own.best[2] < 0.01 and own.best[-1] < 0.01  # each is the other's best match now
+    assert own.nearest(features[2]) < 0.01 and own.nearest(-features[2]) == pytest.approx(1.0)
+    cal = own.calibration()
     assert confidence(cal.typical, cal) == 1.0 and confidence(cal.worst + 0.1, cal) == 0.0
-    assert confidence(0.1, calibrate([])) == 0.5  # nothing to calibrate on: undecided
+    lone = OwnMatches(6)
+    lone.add(features[:1], 1)
+    assert confidence(0.1, lone.calibration()) == 0.5  # nothing to calibrate on: undecided
+
+
+@pytest.mark.slow
+def test_seneca_sequence_filter_and_outside_map_on_real_frames(tmp_path):
+    """Seneca: the filtered test flight is no worse than frame by frame and beats the track centre; Brighton's
+    frames are outside the Seneca map, Seneca's own test frames are not."""
+    from conftest import DATA
+
+    learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / "seneca.map", Config(), progress=False)
+    localiser = Localiser(tmp_path / "seneca.map")
+    test = read_manifest(DATA / "seneca" / "test.csv")
+    frame = evaluate(localiser, test, progress=False)
+    filtered = evaluate(localiser, test, progress=False, sequence=True)
+    truth = np.array([r["truth"] for r in frame["frames"]])
+    centre = np.linalg.norm(truth - truth.mean(0), axis=1).mean()
+    assert filtered["error_m"]["mean"] <= frame["error_m"]["mean"] + 1.0
+    assert filtered["error_m"]["mean"] < 0.5 * centre
+    assert frame["outside_map_share"] == 0.0
+    brighton = [localiser.localise_file(f.path) for f in read_manifest(DATA / "brighton" / "train.csv").frames]
+    assert np.mean([e.outside_map for e in brighton]) >= 0.9
+    assert np.mean([e.confidence for e in brighton]) < 0.2 < np.mean([r["confidence"] for r in frame["frames"]])

@@ -68,9 +68,10 @@ class Localiser:
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
         self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
-        self._own_scores = [outside.own_scores(s.features, len(s.track)) for s in self.submaps]
-        self.calibration = outside.calibrate(self._own_scores)
-        self._samples = normalise(np.concatenate([s.features for s in self.submaps]))  # for outside_map
+        self.own_matches = outside.OwnMatches(self.submaps[0].features.shape[1])  # for confidence and outside_map
+        for s in self.submaps:
+            self.own_matches.add(s.features, len(s.track))
+        self.calibration = self.own_matches.calibration()
 
     def add_submap(self, record: mapstore.SubmapRecord) -> None:
         """Take in a sub-map closed since the map was opened (live learning); per-sub-map estimators only."""
@@ -82,9 +83,8 @@ class Localiser:
         if self.refine:
             self.registration[s.id] = (*register.unpack(s.refine), normalise(s.features), s.track)
         self._frame_submap = np.concatenate([self._frame_submap, [s.id] * len(s.positions)])
-        self._own_scores.append(outside.own_scores(s.features, len(s.track)))
-        self.calibration = outside.calibrate(self._own_scores)
-        self._samples = np.concatenate([self._samples, normalise(s.features)])
+        self.own_matches.add(s.features, len(s.track))
+        self.calibration = self.own_matches.calibration()
 
     def localise(self, image: np.ndarray, weigh=None) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8.
@@ -121,7 +121,7 @@ class Localiser:
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3,
               "refine": (t4 - t3) * 1e3}
         ms["total"] = sum(ms.values())
-        nearest = float(np.clip(1.0 - (self._samples @ normalise(description.feature)).max(), 0.0, 2.0))
+        nearest = self.own_matches.nearest(description.feature)
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, refined is not None,
                         outside.confidence(nearest, self.calibration), nearest > self.calibration.worst)
 

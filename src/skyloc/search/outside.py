@@ -1,11 +1,11 @@
-"""Is a query on the mapped ground at all? Its best keyframe match, against how well the map's own frames matched.
+"""Is a query on the mapped ground at all? Its best match in the map, against the map's own frames' best matches.
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
-rotation). Calibration (per map, from the stored training features, recomputed on load): every training
-sample's distance to the nearest *other* frame of its sub-map is a match the map's own ground gave. A query
-whose best match is worse than the worst of them (`worst`) matches worse than any frame of the map ever did:
-`outside_map`. `confidence` falls linearly from 1 at the map's typical own match (the median) to 0 at `worst`.
-Measured on the CNN feature, whichever sub-map search is configured.
+rotation). Calibration (per map, from the stored training features, recomputed on load and kept up to date
+as sub-maps join): every training sample's distance to the nearest sample of *another* frame of the map is a
+match the map's own ground gave. A query whose best match is worse than the worst of them (`worst`) matches
+worse than any frame of the map ever did: `outside_map`. `confidence` falls linearly from 1 at the map's typical
+own match (the median) to 0 at `worst`. Measured on the CNN feature, whichever sub-map search is configured.
 """
 
 from __future__ import annotations
@@ -19,32 +19,50 @@ from skyloc.descriptor import normalise
 
 @dataclass(frozen=True)
 class Calibration:
-    typical: float  # median over training samples of the distance to the nearest other frame of their sub-map
+    typical: float  # median over training samples of the distance to the nearest sample of another frame
     worst: float  # the largest such distance: beyond it a query is outside the map
     n: int  # training samples it was computed from
 
 
-def own_scores(features: np.ndarray, n_frames: int) -> np.ndarray:
-    """Each sample's 1 − cosine to the nearest sample of another frame of its sub-map (samples rotation-major)."""
-    f = normalise(np.asarray(features, np.float32))
-    frame = np.arange(len(f)) % n_frames
-    distances = np.clip(1.0 - f @ f.T, 0.0, 2.0)
-    distances[frame[:, None] == frame[None, :]] = np.inf
-    best = distances.min(1) if len(f) else np.zeros(0)
-    return best[np.isfinite(best)]
+class OwnMatches:
+    """The map's training samples (normalised features) and each one's best match among the other frames."""
 
+    def __init__(self, dim: int) -> None:
+        self.features = np.zeros((0, dim), np.float32)
+        self.frame = np.zeros(0, np.int64)  # which frame each sample is (a frame has one sample per rotation)
+        self.best = np.zeros(0, np.float32)
+        self._frames = 0
 
-def calibrate(scores: list[np.ndarray]) -> Calibration:
-    """The map's calibration from every sub-map's `own_scores`."""
-    values = np.concatenate(scores) if scores else np.zeros(0)
-    if len(values) == 0:
-        return Calibration(0.0, float("inf"), 0)
-    return Calibration(float(np.median(values)), float(values.max()), len(values))
+    def add(self, features: np.ndarray, n_frames: int) -> None:
+        """One sub-map's samples (rotation-major, `n_frames` frames): O(samples × map samples) to update."""
+        f = normalise(features)
+        frame = self._frames + np.arange(len(f)) % max(n_frames, 1)
+        within = np.clip(1.0 - f @ f.T, 0.0, 2.0)
+        within[frame[:, None] == frame[None, :]] = np.inf
+        best = within.min(1) if len(f) else np.zeros(0, np.float32)
+        if len(self.features) and len(f):
+            cross = np.clip(1.0 - f @ self.features.T, 0.0, 2.0)
+            best = np.minimum(best, cross.min(1))
+            self.best = np.minimum(self.best, cross.min(0))
+        self.features = np.concatenate([self.features, f])
+        self.frame = np.concatenate([self.frame, frame])
+        self.best = np.concatenate([self.best, best]).astype(np.float32)
+        self._frames += n_frames
+
+    def nearest(self, feature: np.ndarray) -> float:
+        """A query's match: 1 − cosine to the nearest training sample."""
+        return float(np.clip(1.0 - (self.features @ normalise(feature)).max(), 0.0, 2.0)) if len(self.features) else 2.0
+
+    def calibration(self) -> Calibration:
+        finite = self.best[np.isfinite(self.best)]
+        if len(finite) == 0:  # a map of one frame: nothing to compare with
+            return Calibration(0.0, float("inf"), 0)
+        return Calibration(float(np.median(finite)), float(finite.max()), len(finite))
 
 
 def confidence(distance: float, calibration: Calibration) -> float:
     """1 for a match as good as the map's typical own match, falling to 0 at its worst; 0.5 when the map has no
-    frame to calibrate on (only one-frame sub-maps)."""
+    frame to calibrate on (a single frame)."""
     if not np.isfinite(distance):
         return 0.0
     if not np.isfinite(calibration.worst):
