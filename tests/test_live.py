@@ -156,3 +156,17 @@ def test_live_frame_sources_with_arrays(tmp_path, describer):
 
     report = fly(Arrays(), tmp_path / "map", tmp_path / "out", small_config(), FlyOptions(status=False), describer)
     assert report.localised == 40 and np.median(report.errors_m) < 10.0
+
+
+def test_a_learning_failure_stops_the_flight_with_its_error(tmp_path, flight, describer):
+    fly(ManifestSource(flight), tmp_path / "map", tmp_path / "out", small_config(),
+        FlyOptions(gps_loss=(20, None), status=False), describer)
+    (tmp_path / "second").mkdir()
+    other = out_and_back(tmp_path / "second", length=10)
+    source = ManifestSource(other)
+    source.altitude_datum = "takeoff"  # the map was learnt from "unknown" altitudes: fine; make it conflict
+    mapstore_manifest = mapstore.read_manifest(tmp_path / "map")
+    mapstore_manifest.altitude_datum = "msl"
+    mapstore.write_manifest(tmp_path / "map", mapstore_manifest)
+    with pytest.raises(SkylocError, match="map altitudes are msl, the flight's are takeoff"):
+        fly(source, tmp_path / "map", tmp_path / "out2", small_config(), FlyOptions(status=False), describer)

@@ -254,6 +254,7 @@ class _Flight:
                     self.closed.put((record, clock.monotonic()))
         except BaseException as exc:
             self.failure = exc
+            self.learning.close()  # nobody takes from it any more: never block on it
 
     def _learn_one(self, item) -> int:
         """Learn one frame (or close the open sub-map); the number of sub-maps closed and handed on (0 or 1)."""
