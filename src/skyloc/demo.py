@@ -30,6 +30,9 @@ from skyloc.io.sources import read_manifest
 from skyloc.sim.world import ensure_world
 
 
+LIVE = f"fly:svr-multiple/{Config().search.method}+sequence"  # the table's row of the live flight (filtered)
+
+
 @dataclass
 class DemoReport:
     table: str
@@ -113,12 +116,15 @@ def run_demo(out: Path, quick: bool = False, progress: bool = True, world: Path 
     sim = simulate(world, out / "flight", demo_flight(quick), progress=progress)
     outbound, back = read_manifest(sim.leg_csvs["out"]), read_manifest(sim.leg_csvs["back"])
     describer = make_describer(Config().descriptor)
-    live, live_result, live_localiser = fly_flight(sim.csv, back, out, describer, progress)
+    live, live_result, _ = fly_flight(sim.csv, back, out, describer, progress)
     results, localisers = compare_methods(outbound, back, out, progress, describer)
-    results["live: fly, filtered"] = live_result
-    lost = live_result["frames"][0]["truth"]
-    figure = plot(live_localiser, live_result, out / "demo.png", lost_at=np.array(lost),
-                  title=f"skyloc demo: GPS lost at the turn, home on vision through fly "
-                        f"({live_result['error_m']['mean']:.1f} m mean, filtered)")
+    results[LIVE] = live_result
+    best = f"svr-multiple/{Config().search.method}"
+    lost = np.array(live_result["frames"][0]["truth"])
+    filtered = np.array([f["estimate"] for f in live_result["frames"]])
+    figure = plot(localisers[best], results[best], out / "demo.png", lost_at=lost,
+                  tracks={f"live flight through fly, filtered ({live_result['error_m']['mean']:.1f} m mean)": filtered},
+                  title=f"skyloc demo: GPS lost at the turn, home on vision; SVR-multiple frame by frame "
+                        f"({results[best]['error_m']['mean']:.1f} m mean)")
     return DemoReport(format_table(list(results.items())), figure, results, len(outbound.frames), len(back.frames),
                       live)

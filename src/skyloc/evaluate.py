@@ -117,8 +117,9 @@ def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
 
 
 def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "",
-         lost_at: np.ndarray | None = None) -> Path:
-    """Training track coloured by sub-map, test truth vs estimate joined by error lines (and where GPS was lost)."""
+         lost_at: np.ndarray | None = None, tracks: dict[str, np.ndarray] | None = None) -> Path:
+    """Training track coloured by sub-map, test truth vs estimate joined by error lines; optionally where GPS was
+    lost and further estimated tracks (name → (n, ≥2) ENU, e.g. the live flight's filtered one)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -139,6 +140,8 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     ax.plot(truth[:, 0], truth[:, 1], "k^", ms=5, label="test GPS (truth)")
     ax.plot(estimate[:, 0], estimate[:, 1], "rx", ms=6, label="estimate")
     ax.plot([], [], "-o", color=cmap(0), label="training track (colour = sub-map)")
+    for (name, points), colour in zip((tracks or {}).items(), ("tab:blue", "tab:purple", "tab:olive")):
+        ax.plot(points[:, 0], points[:, 1], "-", color=colour, lw=1.5, label=name)
     if lost_at is not None:
         ax.plot(lost_at[0], lost_at[1], "*", color="orange", mec="k", ms=18, label="GPS lost", zorder=5)
     ax.set_xlabel("east (m)")
