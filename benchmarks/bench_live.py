@@ -86,7 +86,8 @@ def main() -> None:
               f"{report.frames / report.wall_s:.2f} frames/s sustained ({args.fps:g} offered); "
               f"{report.learnt} learnt, {report.localised} localised, {report.no_map} before any sub-map")
         print(f"drops: {report.drops['learn']} learning frames, {report.drops['localise']} localisation frames")
-        print(f"localisation latency: p50 {np.percentile(latency, 50):.1f} ms, p99 {np.percentile(latency, 99):.1f} ms, "
+        print(f"localisation latency: p50 {np.percentile(latency, 50):.1f} ms, "
+              f"p99 {np.percentile(latency, 99):.1f} ms, "
               f"max {latency.max():.1f} ms")
         print(f"learning lag (sub-map's last frame → searchable), {len(lag)} sub-maps: "
               f"p50 {np.percentile(lag, 50) * 1e3:.0f} ms, max {lag.max() * 1e3:.0f} ms")

@@ -40,13 +40,17 @@ def test_manifest_naming_a_missing_file(tmp_path, capsys):
     assert not (tmp_path / "m" / "manifest.json").exists()
 
 
-def test_nan_coordinates(tmp_path, capsys, line_flight):
+def test_nan_coordinates_are_a_frame_without_fix_skipped_and_counted(tmp_path, capsys, line_flight):
+    from skyloc import mapstore
+
     train, _ = line_flight
     rows = train.read_text().splitlines()
     rows[3] = ",".join(rows[3].split(",")[:1] + ["nan"] + rows[3].split(",")[2:])
     train.write_text("\n".join(rows) + "\n")
-    code = main(["learn", str(train), "--map", str(tmp_path / "m"), "--quiet"])
-    one_line_error(capsys, code, "train.csv", "lat")
+    assert main(["learn", str(train), "--map", str(tmp_path / "m"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 frame(s)" in err and "line 4: no GPS fix" in err and "train_0002.jpg" in err
+    assert sum(s.n_frames for s in mapstore.read_manifest(tmp_path / "m").submaps) == 99
 
 
 def test_empty_flight(tmp_path, capsys):

@@ -51,7 +51,8 @@ def test_paced_replay_follows_recorded_times():
 def test_gps_loss_cuts_the_fix_and_keeps_the_truth(tmp_path):
     from skyloc.io.source import Fix
 
-    frames = [LiveFrame(1000.0 + t, f"{t}", Fix(1, 2, 3, 1000.0 + t), truth=Fix(1, 2, 3, 1000.0 + t)) for t in range(10)]
+    frames = [LiveFrame(1000.0 + t, f"{t}", Fix(1, 2, 3, 1000.0 + t), truth=Fix(1, 2, 3, 1000.0 + t))
+              for t in range(10)]
     cut = list(with_gps_loss(frames, 3, 6))
     assert [f.fix is None for f in cut] == [False] * 3 + [True] * 3 + [False] * 4
     assert all(f.truth is not None for f in cut)

@@ -71,7 +71,8 @@ def write_video(tmp_path, frames, fps=2.0, no_fix=()):
 
         lat, lon = (0.0, 0.0) if i in no_fix else (f.fix.lat, f.fix.lon)
         blocks.append(f"{i + 1}\n{stamp(start)} --> {stamp(end)}\n<font size=\"28\">FrameCnt: {i + 1}\n"
-                      f"[iso: 100] [latitude: {lat:.7f}] [longitude: {lon:.7f}] [rel_alt: 80.0 abs_alt: {f.fix.alt:.3f}]"
+                      f"[iso: 100] [latitude: {lat:.7f}] [longitude: {lon:.7f}] "
+                      f"[rel_alt: 80.0 abs_alt: {f.fix.alt:.3f}]"
                       f" </font>\n")
     writer.release()
     (tmp_path / "DJI_0001.SRT").write_text("\n".join(blocks))

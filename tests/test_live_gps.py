@@ -37,7 +37,8 @@ def test_each_cause_of_loss_and_regain_after_n_good_fixes():
 def test_a_bad_fix_in_the_streak_restarts_it():
     gps = GpsState(GpsConfig(regain_fixes=2))
     gps.update(0, None)
-    assert [gps.update(t, f) for t, f in ((1, fix(1)), (2, None), (3, fix(3)), (4, fix(4)))] == [False, False, False, True]
+    steps = ((1, fix(1)), (2, None), (3, fix(3)), (4, fix(4)))
+    assert [gps.update(t, f) for t, f in steps] == [False, False, False, True]
 
 
 def test_a_flight_that_starts_without_gps_starts_lost():

@@ -70,10 +70,12 @@ def test_gps_input_vision_and_heartbeat_fields(datum, home, alt_sent):
     assert gps.time_usec == int(utc * 1e6) and (gps.time_week, gps.time_week_ms) == gps_week(utc)
     assert gps.time_week == 2295 and gps.time_week_ms == (86_400 + 12 * 3600 + 18) * 1000 + 250
     assert gps.horiz_accuracy == pytest.approx(8.0) and gps.satellites_visible == 12 and gps.yaw == 9000
-    ignored = m.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ | m.GPS_INPUT_IGNORE_FLAG_VEL_VERT | m.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
+    ignored = (m.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ | m.GPS_INPUT_IGNORE_FLAG_VEL_VERT
+               | m.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY)
     assert gps.ignore_flags & ignored == ignored
     if alt_sent is None:  # no geoid: the altitude is flagged, not sent wrong
-        assert gps.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_ALT and gps.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY
+        assert gps.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_ALT
+        assert gps.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY
     else:
         assert not gps.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_ALT
         assert gps.alt == pytest.approx(alt_sent) and gps.vert_accuracy == pytest.approx(12.0)

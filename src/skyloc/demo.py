@@ -84,8 +84,8 @@ def fly_flight(flight_csv: Path, back: Flight, out: Path, describer: Describer,
             shutil.rmtree(old)
     times = [f.time for f in ManifestSource(flight_csv).frames()]
     turn = back.frames[0].time - times[0]
-    report = fly(ManifestSource(flight_csv), map_dir, live, Config(), FlyOptions(gps_loss=(turn, None), status=progress),
-                 describer)
+    options = FlyOptions(gps_loss=(turn, None), status=progress)
+    report = fly(ManifestSource(flight_csv), map_dir, live, Config(), options, describer)
     localiser = Localiser(map_dir, describer)
     with open(live / "positions.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["state"] == "localise" and r["east"]]
@@ -99,7 +99,8 @@ def fly_flight(flight_csv: Path, back: Flight, out: Path, describer: Describer,
     error = np.linalg.norm(estimate - truth, axis=1)
     path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
     result = {"n": len(rows), "estimator": "svr", "search": localiser.config.search.method, "refined_share": None,
-              "sequence": True, "submap_accuracy": float(np.mean([int(r["submap"]) == t for r, t in zip(rows, true_submap)])),
+              "sequence": True,
+              "submap_accuracy": float(np.mean([int(r["submap"]) == t for r, t in zip(rows, true_submap)])),
               "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
                           "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
                           "max": float(error.max())},

@@ -186,8 +186,10 @@ class _Flight:
         manifest = mapstore.read_manifest(map_dir) if (map_dir / mapstore.MANIFEST).exists() else None
         self.config = Config.from_dict(manifest.config, where=str(map_dir)) if manifest else config
         self.anchor: Anchor | None = manifest.anchor if manifest else None
-        if make_estimator(self.config.estimator).scope != "submap":
-            raise SkylocError(f"{map_dir}: fly learns per-sub-map estimators only, not {self.config.estimator.kind!r}")
+        estimator = make_estimator(self.config.estimator)  # new sub-maps join the search as they close: one model each
+        if not (estimator.scope == "submap" or (estimator.scope == "continual" and getattr(estimator, "snapshots", 0))):
+            raise SkylocError(f"{map_dir}: fly learns estimators with a model per sub-map, not "
+                              f"{self.config.estimator.kind!r}")
         # one single-threaded backbone each for localising and learning: on a companion computer's few cores,
         # runtimes spinning several threads per call lose more to contention than they gain (measured 2x slower)
         self.describer = describer or self._single_threaded(self.config)
@@ -425,7 +427,8 @@ class _Flight:
         self.rows.append({k: "" if row.get(k) is None else str(row.get(k)) for k in
                           ("time", "file", "state", "lat", "lon", "alt", "true_lat", "true_lon", "true_alt", "gps")})
         now = clock.monotonic()
-        if now - self._last_geojson >= self.options.geojson_every_s and not (self._geojson and self._geojson.is_alive()):
+        busy = self._geojson is not None and self._geojson.is_alive()
+        if now - self._last_geojson >= self.options.geojson_every_s and not busy:
             self._geojson = threading.Thread(target=write_geojson, args=(self.out / "track.geojson", list(self.rows)),
                                              name="skyloc-geojson", daemon=True)  # its fsync is not the frame's
             self._geojson.start()
@@ -440,7 +443,8 @@ class _Flight:
         ms = np.mean(r.latency_ms[-20:]) if r.latency_ms else math.nan
         drops = sum(self.input.drops.values()) + sum(self.learning.drops.values())
         submaps = len(self.localiser.submaps) if self.localiser else 0
-        print(f"\rfly {now - start:6.1f} s: {r.frames} frames, {submaps} sub-maps, GPS {'good' if self.gps.good else 'LOST'}, "
+        gps = "good" if self.gps.good else "LOST"
+        print(f"\rfly {now - start:6.1f} s: {r.frames} frames, {submaps} sub-maps, GPS {gps}, "
               f"learning queue {len(self.learning)}, drops {drops}, {ms:.0f} ms/frame   ", end="", file=sys.stderr)
 
 

@@ -1,6 +1,7 @@
 """Is GPS good right now? Lost on no fix, a fix below 3-D, a stale fix, or a jump faster than the UAV flies.
 
-A flight starts good. Regained only after `regain_fixes` good fixes in a row, each consistent (speed) with the one before.
+A flight starts good. Regained only after `regain_fixes` good fixes in a row, each consistent (speed) with the
+one before.
 Every transition is kept with its time and reason.
 """
 
