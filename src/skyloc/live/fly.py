@@ -135,7 +135,7 @@ class FrameQueue:
 class FlyReport:
     out: Path
     frames: int = 0
-    learnt: int = 0  # frames handed to the learner
+    learnt: int = 0  # frames learnt (added to a sub-map by the learning thread)
     localised: int = 0
     no_map: int = 0  # frames without GPS before any sub-map existed
     resumed: int = 0  # frames already done by an earlier run
@@ -277,6 +277,7 @@ class _Flight:
                 self.report.unreadable.append((q.frame.name, str(exc)))
                 return 0
         record = self.learner.add(frame, image)
+        self.report.learnt += 1
         if record:
             self.closed.put((record, q.read_at))
         return int(record is not None)
@@ -380,7 +381,6 @@ class _Flight:
             if self.filter:
                 self.filter.reset(enu, frame.time)
             if not learnt:
-                r.learnt += 1
                 self.learning.put((q, frame.image), learning=True)
             if frame.name not in self.done:
                 self._write(row)
