@@ -91,7 +91,8 @@ def test_realtime_replay_keeps_pace(tmp_path, describer):
     report = fly(ManifestSource(path), tmp_path / "map", tmp_path / "out", small_config(),
                  FlyOptions(speed="realtime", gps_loss=(0.6, None), status=False), describer)
     assert time.monotonic() - t0 >= 23 * 0.05
-    assert report.frames + report.drops["learn"] + report.drops["localise"] == 24
+    # every frame is used or dropped once (a loaded machine may drop some: counted, never lost silently)
+    assert report.learnt + report.drops["learn"] == 12
     assert report.localised + report.no_map + report.drops["localise"] == 12
 
 
