@@ -21,17 +21,24 @@ from skyloc.flight import Flight, flight_enu
 from skyloc.localiser import Localiser
 
 
-def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[str, Any]:
-    """Localise every frame of a test flight and compare with its GPS."""
+def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False) -> dict[str, Any]:
+    """Localise every frame of a test flight and compare with its GPS; with `sequence`, through the sequence
+    filter (`skyloc.search.sequence`: frames in order, a second apart where they have no time)."""
     if not test.frames:
         raise SkylocError(f"{test.source}: test flight has no frames")
     truth_all = flight_enu(test, localiser.manifest.anchor)
     train_positions = np.concatenate([s.positions for s in localiser.submaps])
     train_owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
     rows, skipped = [], list(test.skipped)
-    for frame, truth in tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress):
+    track = None
+    if sequence:
+        from skyloc.search.sequence import SequenceFilter
+
+        track = SequenceFilter(localiser)
+    frames = tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress)
+    for i, (frame, truth) in enumerate(frames):
         try:
-            estimate = localiser.localise_file(frame.path)
+            estimate = localiser.localise_file(frame.path) if track is None else _filtered(localiser, track, frame, i)
         except SkylocError as exc:
             skipped.append((frame.path.name, str(exc)))
             continue
@@ -39,7 +46,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         rows.append({"file": frame.path.name, "truth": truth.tolist(), "estimate": estimate.enu.tolist(),
                      "lat": estimate.lat, "lon": estimate.lon, "alt": estimate.alt,
                      "submap": estimate.submap, "true_submap": int(train_owner[nearest]), "refined": estimate.refined,
-                     "score": estimate.score, "ms": estimate.ms})
+                     "score": estimate.score, "ms": estimate.ms, "confidence": estimate.confidence,
+                     "outside_map": estimate.outside_map})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
     truth = np.array([r["truth"] for r in rows])
@@ -67,11 +75,25 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True) -> dict[
         "percent_of_path": float(error.mean() / path_m * 100) if path_m > 0 else None,
         "ms_per_frame": ms,
         "n_submaps": len(localiser.submaps),
+        "sequence": sequence,
+        "outside_map_share": float(np.mean([r["outside_map"] for r in rows])),
         "map": str(localiser.map_dir),
         "test_flight": str(test.source),
         "config": localiser.config.to_dict(),
         "frames": rows,
     }
+
+
+def _filtered(localiser: Localiser, track, frame, index: int):
+    """One frame through the sequence filter, timed like `localise_file`."""
+    import time
+
+    t0 = time.perf_counter()
+    image = localiser.describer.load(frame.path, localiser.config.estimator.refine_image_px if localiser.refine else 0)
+    load_ms = (time.perf_counter() - t0) * 1e3
+    estimate = track.localise(image, frame.time if frame.time is not None else float(index)).estimate
+    estimate.ms = {**estimate.ms, "load": load_ms, "total": estimate.ms["total"] + load_ms}
+    return estimate
 
 
 def method_name(results: dict[str, Any]) -> str:
@@ -80,7 +102,8 @@ def method_name(results: dict[str, Any]) -> str:
     name = "svr-multiple" if results["estimator"] == "svr" else results["estimator"]
     if results["search"] is not None:
         name += f"/{results['search']}"
-    return name + ("+refine" if results["refined_share"] is not None else "")
+    name += "+refine" if results["refined_share"] is not None else ""
+    return name + ("+sequence" if results.get("sequence") else "")
 
 
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
@@ -97,8 +120,10 @@ def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
-def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "") -> Path:
-    """Training track coloured by sub-map, test truth vs estimate joined by error lines."""
+def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "",
+         lost_at: np.ndarray | None = None, tracks: dict[str, np.ndarray] | None = None) -> Path:
+    """Training track coloured by sub-map, test truth vs estimate joined by error lines; optionally where GPS was
+    lost and further estimated tracks (name → (n, ≥2) ENU, e.g. the live flight's filtered one)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -119,6 +144,10 @@ def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = 
     ax.plot(truth[:, 0], truth[:, 1], "k^", ms=5, label="test GPS (truth)")
     ax.plot(estimate[:, 0], estimate[:, 1], "rx", ms=6, label="estimate")
     ax.plot([], [], "-o", color=cmap(0), label="training track (colour = sub-map)")
+    for (name, points), colour in zip((tracks or {}).items(), ("tab:blue", "tab:purple", "tab:olive")):
+        ax.plot(points[:, 0], points[:, 1], "-", color=colour, lw=1.5, label=name)
+    if lost_at is not None:
+        ax.plot(lost_at[0], lost_at[1], "*", color="orange", mec="k", ms=18, label="GPS lost", zorder=5)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="box")

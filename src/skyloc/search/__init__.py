@@ -1,6 +1,7 @@
 """Which sub-map a query belongs to: every search by name, one registry (`--search`, the config and
 `benchmark` list these same names). Each has `add(submap, keyframe_histograms, keyframe_features)` and
-`search(histogram, feature) -> Match`.
+`search(histogram, feature, weigh=None) -> Match`, where `weigh(owners, distances)` may re-score the candidates'
+distances first (the sequence filter's prior, `skyloc.search.sequence`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ __all__ = ["SEARCHES", "Search", "Match", "make_search", "needs_histogram"]
 class Search(Protocol):
     def add(self, submap: int, keyframe_histograms: np.ndarray, keyframe_features: np.ndarray) -> None: ...
 
-    def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match: ...
+    def search(self, histogram: np.ndarray | None, feature: np.ndarray, weigh=None) -> Match: ...
 
 
 # name → (factory, whether a query needs its colour histogram, one line for --help and the docs)

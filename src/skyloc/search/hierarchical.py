@@ -49,13 +49,13 @@ class HierarchicalSearch:
         _, first = np.unique(order, return_index=True)
         return [int(s) for s in order[np.sort(first)][: self.candidates]]
 
-    def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match:
+    def search(self, histogram: np.ndarray | None, feature: np.ndarray, weigh=None) -> Match:
         if histogram is None:
             raise ValueError("hierarchical search needs the query's colour histogram")
         _, features, owners = self._arrays()
         keep = np.isin(owners, self.shortlist(histogram))
         distances = np.clip(1.0 - features[keep] @ normalise(feature), 0.0, 2.0)
-        best = int(np.argmin(distances))
+        best = int(np.argmin(distances if weigh is None else weigh(owners[keep], distances)))
         return Match(int(owners[keep][best]), float(distances[best]))
 
     def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

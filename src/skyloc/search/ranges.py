@@ -51,7 +51,8 @@ class RangeSearch:
         centre = np.linalg.norm(q - (low + high) / 2.0, axis=1)
         return distance + 1e-6 * centre  # ties (query inside several boxes) go to the nearest centre
 
-    def search(self, histogram: np.ndarray | None, feature: np.ndarray) -> Match:
+    def search(self, histogram: np.ndarray | None, feature: np.ndarray, weigh=None) -> Match:
         distances = self.distances(feature)
-        best = int(np.argmin(distances))
+        ids = np.asarray(self._ids)
+        best = int(np.argmin(distances if weigh is None else weigh(ids, distances)))
         return Match(self._ids[best], float(distances[best]))

@@ -1,0 +1,143 @@
+"""The sequence filter (Kalman gated at the top speed + sub-map prior) and the outside-the-map flag."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from skyloc.config import Config
+from skyloc.evaluate import evaluate
+from skyloc.flight import Anchor
+from skyloc.io.image import load_image
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.localiser import Estimate, Localiser
+from skyloc.search.outside import Calibration, OwnMatches, confidence
+from skyloc.search.sequence import FilterConfig, SequenceFilter
+
+from conftest import ground_texture, write_line_flight
+
+ANCHOR = Anchor(46.0, 7.0, 500.0)
+
+
+class Scripted:
+    """A stand-in localiser that answers a given position per call: to test the filter's own logic."""
+
+    def __init__(self, answers):
+        self.answers = list(answers)
+        self.manifest = SimpleNamespace(anchor=ANCHOR)
+        self.calibration = Calibration(0.1, 0.5, 10)
+        self.submaps = []
+
+    def localise(self, image, weigh=None):
+        enu = np.array(self.answers.pop(0), float)
+        lat, lon, alt = ANCHOR.to_geodetic(enu)
+        return Estimate(enu, lat, lon, alt, 0, 0.1, {"total": 1.0}, confidence=1.0)
+
+
+def test_filter_rejects_teleports_and_smooths_noise():
+    rng = np.random.default_rng(0)
+    truth = np.array([[10.0 * t, 0.0, 0.0] for t in range(40)])
+    answers = truth + rng.normal(0, 8.0, truth.shape) * [1, 1, 0]
+    answers[[10, 20, 21, 30]] += [[900, 0, 0], [0, -700, 0], [0, -700, 0], [-500, 400, 0]]  # wrong sub-maps
+    f = SequenceFilter(Scripted(answers), FilterConfig(max_speed_mps=30.0, sigma_m=8.0))
+    f.reset(truth[0], 0.0, velocity=np.array([10.0, 0, 0]))
+    out = [f.localise(None, float(t)) for t in range(40)]
+    filtered = np.array([o.estimate.enu for o in out])
+    assert [t for t, o in enumerate(out) if o.rejected] == [10, 20, 21, 30]
+    assert all(out[t].estimate.confidence == 0.5 for t in (10, 20, 21, 30))
+    raw_error = np.linalg.norm(answers - truth, axis=1)
+    error = np.linalg.norm(filtered - truth, axis=1)
+    assert error.max() < 30.0 < raw_error.max()
+    assert error.mean() < 0.6 * raw_error.mean()
+
+
+def test_filter_restarts_on_vision_when_the_track_was_wrong():
+    answers = [[0, 0, 0]] * 3 + [[2000, 0, 0]] * 8  # the start was wrong: vision keeps saying 2 km away
+    f = SequenceFilter(Scripted(answers), FilterConfig(reset_after=5))
+    out = [f.localise(None, float(t)) for t in range(11)]
+    assert [o.rejected for o in out[3:8]] == [True] * 4 + [False]  # the fifth rejection restarts the filter
+    assert out[-1].estimate.enu[0] == pytest.approx(2000, abs=5)
+
+
+@pytest.fixture
+def line_map(tmp_path, describer):
+    train = write_line_flight(tmp_path, [10.0 * i for i in range(60)], "train.csv")
+    c = Config()
+    c.search.method = "cnn"
+    c.submap.length_m = 60.0
+    learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
+    return Localiser(tmp_path / "map", describer)
+
+
+def test_prior_favours_sub_maps_near_the_predicted_position(line_map):
+    f = SequenceFilter(line_map)
+    owners = np.array([s.id for s in line_map.submaps for _ in range(3)])
+    flat = np.full(len(owners), 0.2)
+    assert np.all(f.weigh(owners, flat) == flat)  # no track yet: the search is unchanged
+    near = line_map.submaps[3]
+    f.reset(near.track[len(near.track) // 2], 0.0)
+    weighed = f.weigh(owners, flat)
+    assert owners[np.argmin(weighed)] == near.id
+    far = owners == line_map.submaps[-1].id
+    assert weighed[far].min() > weighed[owners == near.id].max() + 5  # far sub-maps are nearly ruled out
+
+
+def test_sequence_evaluation_on_a_return_leg(tmp_path, line_map):
+    back = write_line_flight(tmp_path, [10.0 * (58 - i) + 5 for i in range(59)], "back.csv", westward=True, north=5)
+    frame = evaluate(line_map, read_manifest(back), progress=False)
+    filtered = evaluate(line_map, read_manifest(back), progress=False, sequence=True)
+    assert filtered["sequence"] and not frame["sequence"]
+    assert filtered["error_m"]["mean"] <= frame["error_m"]["mean"] + 0.5
+    assert filtered["error_m"]["median"] < 10.0
+    assert filtered["submap_accuracy"] >= frame["submap_accuracy"] - 0.05
+
+
+def test_outside_map_fires_on_another_place_not_on_the_mapped_ground(tmp_path, line_map):
+    other = write_line_flight(tmp_path, [10.0 * i for i in range(0, 60, 3)], "other.csv", texture=ground_texture(7))
+    mapped = write_line_flight(tmp_path, [10.0 * i + 5 for i in range(0, 59, 3)], "mapped.csv")
+    flags = [line_map.localise(load_image(f.path)).outside_map for f in read_manifest(other).frames]
+    home = [line_map.localise(load_image(f.path)) for f in read_manifest(mapped).frames]
+    assert np.mean(flags) == 1.0
+    assert not any(e.outside_map for e in home)
+    assert np.mean([e.confidence for e in home]) > 0.9
+
+
+def test_calibration_leaves_each_frame_out_across_sub_maps():
+    features = np.eye(6, dtype=np.float32)  # a sub-map of 3 frames at 2 rotations, rotation-major
+    features[1] = features[0] + 0.1 * features[1]  # frame 1 looks like frame 0
+    features[3] = features[0]  # frame 0 turned looks just like it: its own frame, so it is left out
+    own = OwnMatches(6)
+    own.add(features, 3)
+    assert own.best[0] < 0.01 and own.best[1] < 0.01 and own.best[2] == pytest.approx(1.0)
+    assert own.best[3] < 0.01  # frame 0 turned still finds frame 1
+    assert own.calibration().worst == pytest.approx(1.0) and own.calibration().n == 6
+    own.add(features[2:3] + 0.05 * features[4:5], 1)  # a one-frame sub-map that looks like frame 2
+    assert own.best[2] < 0.01 and own.best[-1] < 0.01  # each is the other's best match now
+    assert own.nearest(features[2]) < 0.01 and own.nearest(-features[2]) == pytest.approx(1.0)
+    cal = own.calibration()
+    assert confidence(cal.typical, cal) == 1.0 and confidence(cal.worst + 0.1, cal) == 0.0
+    lone = OwnMatches(6)
+    lone.add(features[:1], 1)
+    assert confidence(0.1, lone.calibration()) == 0.5  # nothing to calibrate on: undecided
+
+
+@pytest.mark.slow
+def test_seneca_sequence_filter_and_outside_map_on_real_frames(tmp_path):
+    """Seneca: the filtered test flight is no worse than frame by frame and beats the track centre; Brighton's
+    frames are outside the Seneca map, Seneca's own test frames are not."""
+    from conftest import DATA
+
+    learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / "seneca.map", Config(), progress=False)
+    localiser = Localiser(tmp_path / "seneca.map")
+    test = read_manifest(DATA / "seneca" / "test.csv")
+    frame = evaluate(localiser, test, progress=False)
+    filtered = evaluate(localiser, test, progress=False, sequence=True)
+    truth = np.array([r["truth"] for r in frame["frames"]])
+    centre = np.linalg.norm(truth - truth.mean(0), axis=1).mean()
+    assert filtered["error_m"]["mean"] <= frame["error_m"]["mean"] + 1.0
+    assert filtered["error_m"]["mean"] < 0.5 * centre
+    assert frame["outside_map_share"] == 0.0
+    brighton = [localiser.localise_file(f.path) for f in read_manifest(DATA / "brighton" / "train.csv").frames]
+    assert np.mean([e.outside_map for e in brighton]) >= 0.9
+    assert np.mean([e.confidence for e in brighton]) < 0.2 < np.mean([r["confidence"] for r in frame["frames"]])
