@@ -56,9 +56,11 @@ def test_every_method_in_one_table_and_a_failure_shows_in_its_row(pair, tmp_path
 
     monkeypatch.setattr("skyloc.estimators.orb.fit_orb", broken)
     out = tmp_path / "out"
-    report = run_benchmark(flight_pairs([pair]), all_methods(), out, small_config(), describer=describer)
+    # every search, and an estimator of each scope: per sub-map, whole map, continual with snapshots (a classifier)
+    methods = parse_methods("svr,single,nearest,replay/cnn,orb")
+    report = run_benchmark(flight_pairs([pair]), methods, out, small_config(), describer=describer)
     rows = {r["method"]: r for r in report.rows}
-    assert list(rows) == all_methods()
+    assert list(rows) == methods
     assert rows["orb"]["status"] == "failed: learn: RuntimeError: vocabulary exploded"
     ok = {m: r for m, r in rows.items() if m != "orb"}
     assert all(r["status"] == "ok" for r in ok.values())
@@ -70,11 +72,12 @@ def test_every_method_in_one_table_and_a_failure_shows_in_its_row(pair, tmp_path
     assert svr["axis_pct"][0] == pytest.approx(100 * svr["axis_mae_m"][0] / svr["path_length_m"])
     assert svr["trains_in_flight"] is True and svr["model_bytes"] > 0 and svr["fps"] > 0
     assert rows["single"]["scope"] == "map" and rows["single"]["submap_accuracy"] is None
+    assert rows["svr/cnn"]["topological_accuracy"] is None and 0 <= rows["replay/cnn"]["topological_accuracy"] <= 1
     md = report.files["markdown"].read_text()
     assert "failed: learn: RuntimeError: vocabulary exploded" in md and "| svr/hierarchical |" in md
     assert "| hierarchical |" in md  # the search table
     data = json.loads(report.files["json"].read_text())  # strict JSON: no NaN
-    assert len(data["rows"]) == len(all_methods()) and "total_pct" in data["formulas"]
+    assert len(data["rows"]) == len(methods) and "total_pct" in data["formulas"]
     assert len(report.plots) == len(ok) and all(p.stat().st_size > 1000 for p in report.plots)
     assert report.files["figure"].stat().st_size > 1000
 
