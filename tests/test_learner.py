@@ -19,6 +19,7 @@ from conftest import drawn, geodetic_distance, results_arrays, write_line_flight
 def config(kind: str = "svr", search: str = "histogram") -> Config:
     c = Config()
     c.estimator.kind, c.search.method = kind, search
+    c.estimator.refine = False  # these tests are of the estimators themselves, not of registration
     return c
 
 

@@ -62,6 +62,9 @@ class SearchConfig:
     """
 
     method: str = "cnn"  # a name of skyloc.search.SEARCHES: "cnn" | "histogram" | "ranges" | "hierarchical"
+    # χ² under the corner layout's rotations: 1 is the papers'; 2 also tries the query turned 180° (a return leg),
+    # 4 every quarter turn (`skyloc.descriptor.chi2_distances`)
+    histogram_rotations: int = 1
 
 
 @dataclass
@@ -71,11 +74,13 @@ class EstimatorConfig:
     kind: str = "svr"  # a name of skyloc.estimators.ESTIMATORS: "svr" | "single" | "nearest" | …
     C: float = 100.0
     epsilon_m: float = 0.1
-    # Beyond the papers, off by default: keep ORB keypoints of every training frame and move each estimate by
-    # registering the query to its most similar frame of the sub-map (`skyloc.register`). It places frames off
-    # the learnt track (a return leg flown to the side), at ~5 ms per query and ~20 kB per training frame.
-    refine: bool = False
-    refine_features: int = 1000  # ORB keypoints per frame
+    # Beyond the papers, on by default (it wins on every flight measured; README "Refinement"): keep keypoints of
+    # every training frame; register the query to the `verify_k` training frames most like it by CNN (from the
+    # `verify_submaps` best sub-maps by keyframe); the verified inliers choose the sub-map, and the registrations
+    # place the frame off the learnt track and give its heading (`skyloc.register`, `skyloc.search.verify`).
+    # Frames that register nowhere keep the plain search and the estimator's position (`refined` false).
+    refine: bool = True
+    refine_features: int = 1000  # keypoints per frame
     refine_image_px: int = 512  # frames are decoded with at least this longer side for registration
     # The learnt networks (bitnet, cnn4, posenet, posenet-ewc: Adam; replay: SGD), the papers' values.
     epochs: int = 100  # Adam epochs per fit (bitnet, cnn4, posenet) or per sub-map (posenet-ewc)
@@ -87,6 +92,11 @@ class EstimatorConfig:
     replay_batch: int = 128
     ewc_lambda: float = 1000.0  # weight of the EWC penalty (Fisher-weighted squared change of the weights)
     seed: int = 0  # initialisation and shuffling of every network: results repeat exactly
+    refine_method: str = "orb"  # "orb" | "akaze" | "sift"
+    refine_matching: str = "cross"  # "cross" (mutual nearest) | "ratio" (Lowe's ratio test)
+    refine_model: str = "similarity"  # "similarity" | "homography"
+    verify_k: int = 4  # candidate frames registered per query
+    verify_submaps: int = 4  # sub-maps (by keyframe) the candidates are drawn from
 
 
 @dataclass
@@ -95,6 +105,16 @@ class Config:
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    @classmethod
+    def papers(cls) -> Config:
+        """The papers' exact pipeline: histogram search, no learnt rotations, SVRs without refinement
+        (the same as `configs/papers.toml`)."""
+        config = cls()
+        config.search.method = "histogram"
+        config.descriptor.learn_rotations = (0,)
+        config.estimator.refine = False
+        return config
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -121,7 +141,17 @@ class Config:
                               f"including 0, not {d.learn_rotations!r}")
         if len(d.histogram_bins) != 3 or min(d.histogram_bins) < 1:
             raise SkylocError(f"config: descriptor.histogram_bins must be three positive integers, not {d.histogram_bins!r}")
+        if self.search.histogram_rotations not in (1, 2, 4):
+            raise SkylocError(f"config: search.histogram_rotations must be 1, 2 or 4, "
+                              f"not {self.search.histogram_rotations!r}")
         e = self.estimator
+        from skyloc.register import MATCHING, METHODS, MODELS
+
+        if e.refine_method not in METHODS or e.refine_matching not in MATCHING or e.refine_model not in MODELS:
+            raise SkylocError(f"config: estimator.refine_method must be one of {', '.join(METHODS)}, refine_matching "
+                              f"one of {', '.join(MATCHING)}, refine_model one of {', '.join(MODELS)}")
+        if e.verify_k < 1 or e.verify_submaps < 1:
+            raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1")
         if not e.C > 0 or e.epsilon_m < 0 or e.refine_features < 20 or e.refine_image_px < 64:
             raise SkylocError("config: estimator needs C > 0, epsilon_m >= 0, refine_features >= 20 "
                               "and refine_image_px >= 64")

@@ -70,11 +70,28 @@ def _as_pair(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return q, r
 
 
-def chi2_distances(query: np.ndarray, refs: np.ndarray, eps: float = 1e-10) -> np.ndarray:
-    """Symmetric chi-squared distance 0.5 * sum((a - b)^2 / (a + b + eps)) from query (D,) to each row of refs (K, D)."""
+def chi2_distances(query: np.ndarray, refs: np.ndarray, eps: float = 1e-10, rotations: int = 1) -> np.ndarray:
+    """Symmetric chi-squared distance 0.5 * sum((a - b)^2 / (a + b + eps)) from query (D,) to each row of refs (K, D).
+
+    With `rotations` 2 or 4, the least distance over the query turned by 180° (or by each quarter turn): a
+    region's colour histogram does not change when the image turns, so turning the image only moves the four
+    corner regions round (they are in clockwise order) and leaves the centre. A UAV flying home over its
+    outbound track sees the ground turned by 180°; the papers' distance (rotations = 1) then compares the wrong
+    corners.
+    """
     q, r = _as_pair(query, refs)
-    diff = r - q
-    return 0.5 * np.sum(diff * diff / (r + q + eps), axis=1)
+    if rotations not in (1, 2, 4):
+        raise SkylocError(f"histogram rotations must be 1, 2 or 4, got {rotations}")
+    if rotations > 1 and q.size % len(_REGIONS):
+        raise SkylocError(f"histogram of {q.size} values is not five regions: it cannot be turned")
+    best = None
+    blocks = q.reshape(len(_REGIONS), -1) if rotations > 1 else q
+    for shift in range(0, 4, 4 // rotations):
+        turned = blocks[[(i - shift) % 4 for i in range(4)] + [4]].ravel() if shift else q
+        diff = r - turned
+        d = 0.5 * np.sum(diff * diff / (r + turned + eps), axis=1)
+        best = d if best is None else np.minimum(best, d)
+    return best
 
 
 def normalise(features: np.ndarray) -> np.ndarray:

@@ -6,6 +6,10 @@ Definitions (the papers leave them open, these are ours):
 - error: Euclidean distance in metres between estimate and GPS in the map's ENU frame.
 - `percent_of_path` = mean error / length of the training path (sum of the map's flights) × 100.
 - `breaks`: test frames the estimator could not place (ORB not relocalised); errors are over the others.
+- `submap_hit_m`: share of test frames whose chosen sub-map holds a training frame within `hit_m` (20 m) of the
+  truth; unlike `submap_accuracy` it is not fooled by overlapping sub-maps (a survey's neighbouring lines).
+- `heading_error_deg`: |estimated − true heading| (median, p90, n) per truth source (the simulator's `yaw_deg`,
+  DJI's `GimbalYawDegree` / `FlightYawDegree`), over the frames that have a heading.
 """
 
 from __future__ import annotations
@@ -18,10 +22,14 @@ from tqdm import tqdm
 
 from skyloc.errors import SkylocError
 from skyloc.flight import Flight, flight_enu
+from skyloc.heading import heading_error, true_headings
 from skyloc.localiser import Localiser
 
+HIT_M = 20.0  # a chosen sub-map "hits" when it holds a training frame this close to the truth
 
-def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False) -> dict[str, Any]:
+
+def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False,
+             hit_m: float = HIT_M) -> dict[str, Any]:
     """Localise every frame of a test flight and compare with its GPS; with `sequence`, through the sequence
     filter (`skyloc.search.sequence`: frames in order, a second apart where they have no time)."""
     if not test.frames:
@@ -30,6 +38,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
     train_positions = np.concatenate([s.positions for s in localiser.submaps])
     train_owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
     rows, skipped = [], list(test.skipped)
+    headings = true_headings(test)
+    submap_positions = {s.id: s.track for s in localiser.submaps}
     track = None
     if sequence:
         from skyloc.search.sequence import SequenceFilter
@@ -47,7 +57,11 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                      "lat": estimate.lat, "lon": estimate.lon, "alt": estimate.alt,
                      "submap": estimate.submap, "true_submap": int(train_owner[nearest]), "refined": estimate.refined,
                      "score": estimate.score, "ms": estimate.ms, "confidence": estimate.confidence,
-                     "outside_map": estimate.outside_map})
+                     "outside_map": estimate.outside_map,
+                     "hit": estimate.submap is not None and bool(
+                         np.linalg.norm(submap_positions[estimate.submap] - truth, axis=1).min() <= hit_m),
+                     "heading_deg": estimate.heading_deg, "inliers": estimate.inliers,
+                     "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
     truth = np.array([r["truth"] for r in rows])
@@ -65,6 +79,9 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "estimator": localiser.kind,
         "search": localiser.config.search.method if localiser.scope == "submap" else None,
         "submap_accuracy": float(np.mean([r["submap"] == r["true_submap"] for r in rows])) if all(searched) else None,
+        "submap_hit_m": float(np.mean([r["hit"] for r in rows])) if all(searched) else None,
+        "hit_m": hit_m,
+        "heading_error_deg": _heading_errors(rows),
         "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
                     "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
                     "max": float(error.max())},
@@ -96,6 +113,17 @@ def _filtered(localiser: Localiser, track, frame, index: int):
     return estimate
 
 
+def _heading_errors(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per truth source, the median and p90 heading error over the frames with an estimated heading."""
+    out = {}
+    for source in rows[0]["true_heading_deg"]:
+        error = heading_error([r["heading_deg"] for r in rows], [r["true_heading_deg"][source] for r in rows])
+        error = error[np.isfinite(error)]
+        if len(error):
+            out[source] = {"median": float(np.median(error)), "p90": float(np.percentile(error, 90)), "n": len(error)}
+    return out
+
+
 def method_name(results: dict[str, Any]) -> str:
     """How tables name a result: <estimator>/<search> for per-sub-map estimators (the SVRs are "svr-multiple",
     as in the papers), the bare name for whole-map ones, +refine when registering."""
@@ -109,15 +137,24 @@ def method_name(results: dict[str, Any]) -> str:
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
     """One row per evaluated method: the figures a user compares first."""
     header = (f"{'method':<26}{'n':>5}{'submap acc':>11}{'mean m':>9}{'median m':>9}{'rmse m':>9}{'p90 m':>8}"
-              f"{'x/y/z mae m':>20}{'% path':>8}{'ms/frame':>10}")
+              f"{'x/y/z mae m':>20}{'% path':>8}{'ms/frame':>10}{'hit 20m':>8}{'max m':>8}{'refined':>8}{'head °':>7}")
     lines = [header, "-" * len(header)]
     for name, r in results:
         acc = "-" if r["submap_accuracy"] is None else f"{r['submap_accuracy']:.2f}"
         pct = "-" if r["percent_of_path"] is None else f"{r['percent_of_path']:.2f}"
         e, axis = r["error_m"], "/".join(f"{v:.1f}" for v in r["axis_mae_m"])
         lines.append(f"{name:<26}{r['n']:>5}{acc:>11}{e['mean']:>9.1f}{e['median']:>9.1f}{e['rmse']:>9.1f}{e['p90']:>8.1f}"
-                     f"{axis:>20}{pct:>8}{r['ms_per_frame']['total']:>10.1f}")
+                     f"{axis:>20}{pct:>8}{r['ms_per_frame']['total']:>10.1f}{_extra(r)}")
     return "\n".join(lines)
+
+
+def _extra(r: dict[str, Any]) -> str:
+    """The table's verification columns: sub-map hit share, max error, refined share, median heading error."""
+    hit = "-" if r.get("submap_hit_m") is None else f"{r['submap_hit_m']:.2f}"
+    refined = "-" if r["refined_share"] is None else f"{r['refined_share']:.2f}"
+    heading = next(iter(r.get("heading_error_deg", {}).values()), None)
+    heading = "-" if heading is None else f"{heading['median']:.1f}"
+    return f"{hit:>8}{r['error_m']['max']:>8.1f}{refined:>8}{heading:>7}"
 
 
 def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "",

@@ -95,6 +95,7 @@ class Learner:
         self._state: dict[str, np.ndarray] | None = None  # a continual estimator's state, as last saved
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
+        self._registrar = register.make_registrar(config.estimator)
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
@@ -107,10 +108,10 @@ class Learner:
         self._positions.append(enu)
         self._descriptions.append(descriptions)
         if self.keep_keypoints:  # register with the last frames now, so closing the sub-map stays quick
-            new = register.detect(image, self.config.estimator.refine_features)
+            new = self._registrar.detect(image)
             j = len(self._keypoints)
             for i in range(max(0, j - REFINE_REACH), j if self.config.estimator.refine else 0):
-                pair = register.pair_offsets(new, self._keypoints[i])
+                pair = register.pair_offsets(new, self._keypoints[i], self._registrar)
                 if pair is not None:
                     self._offsets[i, j], self._offsets[j, i] = pair
             self._keypoints.append(new)

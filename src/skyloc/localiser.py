@@ -11,10 +11,11 @@ import numpy as np
 from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
-from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
 from skyloc.search import make_search, needs_histogram, outside
+from skyloc.search.keyframe import Recogniser
+from skyloc.search.verify import Verifier
 
 
 @dataclass
@@ -29,6 +30,8 @@ class Estimate:
     refined: bool = False  # east/north come from registering the image to a training frame
     confidence: float = 1.0  # 0–1: the match against the map's own training matches (skyloc.search.outside)
     outside_map: bool = False  # the best match is worse than any of the map's own training frames' ever was
+    heading_deg: float = float("nan")  # compass azimuth of the image's "up" from registration; nan when unknown
+    inliers: int = 0  # of the registration that verified the sub-map (0: nothing verified)
 
 
 class Localiser:
@@ -55,14 +58,19 @@ class Localiser:
                               f"not {self.describer.backbone.name}")
         self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
         self.recogniser = make_search(self.config.search.method)
+        if isinstance(self.recogniser, Recogniser):
+            self.recogniser.histogram_rotations = self.config.search.histogram_rotations
         self.models: dict[int, Model] = {}
         for s in self.submaps:
             self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
             if self.scope == "submap":
                 self.models[s.id] = estimator.load(s.model)
-        self.refine = self.config.estimator.refine
-        self.registration = {s.id: (*register.unpack(s.refine), normalise(s.features), s.track)
-                             for s in self.submaps if self.refine}
+        e = self.config.estimator
+        self.refine = e.refine
+        self.registrar = register.make_registrar(e)
+        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps)
+        for s in (s for s in self.submaps if self.refine and s.refine):
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
@@ -79,8 +87,8 @@ class Localiser:
         self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
         if self.scope == "submap":
             self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
-        if self.refine:
-            self.registration[s.id] = (*register.unpack(s.refine), normalise(s.features), s.track)
+        if self.refine and s.refine:
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
         self._frame_submap = np.concatenate([self._frame_submap, [s.id] * len(s.positions)])
         self.own_matches.add(s.features, len(s.track))
         self.calibration = self.own_matches.calibration()
@@ -106,25 +114,30 @@ class Localiser:
         else:
             model = self.global_model
         t2 = time.perf_counter()
+        verified = None
+        if self.refine and self.verifier.frames:  # the sub-map the image geometrically agrees with
+            verified = self.verifier.verify(self.registrar.detect(image), description.feature)
+            if verified is not None and self.scope == "submap":
+                submap, model = verified.submap, self.models[verified.submap]
+        t3 = time.perf_counter()
         if isinstance(model, NearestModel):
             index = int(model.nearest(description.feature)[0])
             enu, submap = model.positions[index], int(self._frame_submap[index])
         else:
             enu = model.predict(inputs)[0]
-        t3 = time.perf_counter()
-        refined = None
-        if self.refine and submap is not None:
-            refined = self._register(image, submap, description.feature)
-            if refined is not None:
-                enu = np.array([refined[0], refined[1], enu[2]])
+        if verified is not None:
+            enu = np.array([verified.en[0], verified.en[1], enu[2]])
         t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
-        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t3 - t2) * 1e3,
-              "refine": (t4 - t3) * 1e3}
+        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t4 - t3) * 1e3,
+              "refine": (t3 - t2) * 1e3}
         ms["total"] = sum(ms.values())
         nearest = self.own_matches.nearest(description.feature)
-        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, refined is not None,
-                        outside.confidence(nearest, self.calibration), nearest > self.calibration.worst)
+        confidence, outside_map = outside.confidence(nearest, self.calibration), nearest > self.calibration.worst
+        if verified is None:
+            return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, confidence, outside_map)
+        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, confidence, outside_map,
+                        verified.heading_deg, verified.inliers)
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""
@@ -137,13 +150,6 @@ class Localiser:
         ms = {"describe": (t1 - t0) * 1e3, "search": 0.0, "estimate": (t2 - t1) * 1e3, "refine": 0.0}
         ms["total"] = sum(ms.values())
         return Estimate(enu, float(lat), float(lon), float(alt), None, float("nan"), ms)
-
-    def _register(self, image: np.ndarray, submap: int, feature: np.ndarray) -> np.ndarray | None:
-        """East, north from registering the image to the sub-map's frame most like it, or None."""
-        keypoints, factors, features, track = self.registration[submap]
-        frame = int(np.argmax(features @ normalise(feature))) % len(track)  # samples are rotation-major
-        query = register.detect(image, self.config.estimator.refine_features)
-        return register.refine(query, keypoints[frame], factors[frame], track[frame])
 
     def localise_file(self, path: Path) -> Estimate:
         t0 = time.perf_counter()

@@ -1,0 +1,57 @@
+"""The true heading of a test flight's frames, to score the heading that registration gives.
+
+Truth comes from the simulator's manifest (`yaw_deg`: compass azimuth of the body's nose, which is the image's
+"up") or from DJI's XMP in the frames (`GimbalYawDegree`: where the camera's top points, for a nadir camera
+the image's "up"; `FlightYawDegree`: the aircraft's nose). Frames without truth get NaN.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+
+from skyloc.flight import Flight
+from skyloc.io.sources import _dji_fields, _jpeg_xmp
+
+DJI_SOURCES = ("GimbalYawDegree", "FlightYawDegree")
+
+
+def true_headings(flight: Flight) -> dict[str, np.ndarray]:
+    """Per truth source present in the flight, degrees clockwise from north per frame (NaN where missing)."""
+    found: dict[str, np.ndarray] = {}
+    source = flight.source
+    if source.is_file() and source.suffix.lower() == ".csv":
+        with open(source, newline="") as f:
+            rows = {r["file"].split("/")[-1]: r for r in csv.DictReader(f)}
+        if rows and "yaw_deg" in next(iter(rows.values())):
+            found["yaw_deg"] = np.array([_float(rows.get(fr.path.name, {}).get("yaw_deg")) for fr in flight.frames])
+    dji = [_dji_yaws(fr.path) for fr in flight.frames]
+    for name in DJI_SOURCES:
+        values = np.array([d.get(name.lower(), np.nan) for d in dji])
+        if np.isfinite(values).any():
+            found[name] = values
+    return found
+
+
+def heading_error(estimate_deg: np.ndarray, truth_deg: np.ndarray) -> np.ndarray:
+    """Absolute angular difference in degrees, 0–180 (NaN where either is unknown)."""
+    return np.abs((np.asarray(estimate_deg, float) - np.asarray(truth_deg, float) + 180.0) % 360.0 - 180.0)
+
+
+def _dji_yaws(path) -> dict[str, float]:
+    if path.suffix.lower() not in (".jpg", ".jpeg"):
+        return {}
+    try:
+        with open(path, "rb") as fh:
+            fields = _dji_fields(_jpeg_xmp(fh))
+    except OSError:
+        return {}
+    return {k: _float(fields.get(k)) for k in (n.lower() for n in DJI_SOURCES)}
+
+
+def _float(text: str | None) -> float:
+    try:
+        return float(str(text).strip())
+    except ValueError:
+        return float("nan")

@@ -1,0 +1,99 @@
+"""Geometric verification of the sub-map search: the sub-map the image geometrically agrees with.
+
+The CNN (or histogram) search picks the sub-map of the most similar keyframe; a wrong one puts a frame hundreds
+of metres off, and nothing says so. Here the candidates are the training frames most like the query by CNN
+feature, across every sub-map (the frames of the `submaps` best sub-maps by keyframe, then the `k` best of
+those frames): the query is registered to each (local features + RANSAC, `skyloc.register`), and the verified
+inliers re-rank them. The chosen sub-map is the best-supported candidate's; the position is the inlier-weighted
+median of the candidates that agree with it, the heading that of the best one. When nothing verifies the
+caller falls back to the plain search and its estimator, and says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from skyloc import register
+from skyloc.descriptor import normalise
+from skyloc.search.keyframe import Recogniser
+
+AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
+
+
+@dataclass
+class Candidate:
+    submap: int
+    frame: int  # index in the sub-map's track (flight order)
+    similarity: float  # cosine of CNN features (at the frame's best learnt rotation)
+
+
+@dataclass
+class Verified:
+    submap: int
+    frame: int
+    en: np.ndarray  # (2,) east, north metres (fused)
+    heading_deg: float
+    inliers: int  # of the best registration
+    registered: int  # candidates that registered and agree
+
+
+@dataclass
+class FrameSet:
+    """One sub-map's registration data: the frames' normalised features (rotation-major samples), keypoints,
+    pixel → ground factors and track."""
+
+    features: np.ndarray
+    keypoints: list[register.Keypoints]
+    factors: np.ndarray
+    track: np.ndarray
+
+
+class Verifier:
+    """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
+
+    def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4) -> None:
+        self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
+        self.registrar = registrar
+        self.k, self.n_submaps = k, submaps
+        self.frames: dict[int, FrameSet] = {}
+
+    def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
+            keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray) -> None:
+        self.recogniser.add(submap, keyframe_features, keyframe_features)
+        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track)
+
+    def candidates(self, feature: np.ndarray) -> list[Candidate]:
+        """The k training frames most like the query, from the best sub-maps by keyframe, best first."""
+        q = normalise(feature)
+        found: list[Candidate] = []
+        for match in self.recogniser.top_submaps(None, feature, self.n_submaps):
+            frames = self.frames.get(match.submap)
+            if frames is None:
+                continue
+            n = len(frames.track)
+            similarity = (frames.features @ q).reshape(-1, n).max(0)  # samples are rotation-major
+            found.extend(Candidate(match.submap, int(i), float(similarity[i])) for i in range(n))
+        found.sort(key=lambda c: -c.similarity)
+        return found[:self.k]
+
+    def verify(self, query: register.Keypoints, feature: np.ndarray) -> Verified | None:
+        """Register the query to each candidate frame; None when none registers with a known pixel → ground map."""
+        placed: list[tuple[Candidate, register.Placement]] = []
+        for c in self.candidates(feature):
+            frames = self.frames[c.submap]
+            registration = self.registrar.register(query, frames.keypoints[c.frame])
+            if registration is None:
+                continue
+            placement = register.place(registration, query, frames.keypoints[c.frame], frames.factors[c.frame],
+                                       frames.track[c.frame])
+            if placement is not None:
+                placed.append((c, placement))
+        if not placed:
+            return None
+        best_c, best = max(placed, key=lambda cp: cp[1].inliers)
+        agree = [p for _, p in placed if np.linalg.norm(p.en - best.en) <= AGREE_M]
+        fused = register.fuse(agree)
+        return Verified(best_c.submap, best_c.frame, fused.en, best.heading_deg, best.inliers, len(agree))
+
