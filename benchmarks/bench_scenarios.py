@@ -7,21 +7,28 @@
 - naip: NAIP imagery of one place in North Dakota (5 m/px), a ~15 km out-and-back (two long lines each way) at 1,100 m with 256 × 192
   frames (frame GSD 5 m: no blurrier than the imagery). Learned on the 2012 image, localised on the way back
   over the 2018 image (the scene changed since the map was made), and, as a control, over 2012 again.
-Each prints the evaluate table for SVR-multiple (CNN and histogram search), SVR-single and nearest.
+Each prints the evaluate table for skyloc's defaults (verified, refined), the papers' exact pipeline
+(`Config.papers()`), SVR-multiple with CNN search but no registration, and the nearest-frame baseline, with
+the median heading error against the simulator's true yaw.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import shutil
 import tempfile
 from pathlib import Path
 
 import rasterio
 from rasterio.warp import transform as warp_transform
 
-from skyloc.demo import compare_methods
-from skyloc.evaluate import format_table, plot
+from skyloc.config import Config
+from skyloc.describe import make_describer
+from skyloc.evaluate import evaluate, format_table, plot
+from skyloc.flight import Flight
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.io.sources import read_manifest
 
@@ -45,9 +52,36 @@ def waypoints_csv(ortho: Path, fractions: list[tuple[float, float]], out: Path) 
     return out
 
 
+def methods() -> dict[str, Config]:
+    """The configurations every scenario compares."""
+    plain, nearest = Config(), Config()
+    plain.estimator.refine = False
+    nearest.estimator.kind, nearest.estimator.refine = "nearest", False
+    return {"default": Config(), "papers": Config.papers(), "svr-multiple/cnn": plain, "nearest": nearest}
+
+
+def compare(train: Flight, test: Flight, out: Path) -> tuple[dict[str, dict], dict[str, Localiser]]:
+    """Learn `train` into one map per configuration of `methods()` and evaluate each on `test`."""
+    describer = make_describer(Config().descriptor)
+    results, localisers = {}, {}
+    for name, config in methods().items():
+        map_dir = out / name
+        if map_dir.exists():
+            shutil.rmtree(map_dir)
+        learn(train, map_dir, config, describer, progress=False)
+        localisers[name] = Localiser(map_dir, describer)
+        results[name] = evaluate(localisers[name], test, progress=False)
+    return results, localisers
+
+
 def report(title: str, results: dict[str, dict], n_train: int, path_m: float) -> None:
     print(f"\n== {title}: learnt {n_train} frames over {path_m:.0f} m ==")
     print(format_table(list(results.items())))
+    for name, r in results.items():
+        heading = r["heading_error_deg"].get("yaw_deg")
+        if heading:
+            print(f"{name}: heading error vs true yaw median {heading['median']:.2f}°, p90 {heading['p90']:.2f}° "
+                  f"over {heading['n']} frames")
 
 
 def callas(out: Path) -> None:
@@ -57,9 +91,9 @@ def callas(out: Path) -> None:
     sim = simulate(ortho, out / "callas", config, progress=False)
     print(f"callas: {sim.n_written} frames written, {sim.n_dropped} dropped, {sim.path_length_m:.0f} m planned")
     train, test = read_manifest(sim.leg_csvs["out"]), read_manifest(sim.leg_csvs["back"])
-    results, localisers = compare_methods(train, test, out / "callas-maps", progress=False)
-    report("callas quarry, 60 m, back leg 20 m aside", results, len(train.frames), results["single"]["path_length_m"])
-    print("plot:", plot(localisers["svr-multiple/cnn"], results["svr-multiple/cnn"], out / "callas.png"))
+    results, localisers = compare(train, test, out / "callas-maps")
+    report("callas quarry, 60 m, back leg 20 m aside", results, len(train.frames), results["default"]["path_length_m"])
+    print("plot:", plot(localisers["default"], results["default"], out / "callas.png"))
 
 
 def naip(out: Path) -> None:
@@ -75,10 +109,10 @@ def naip(out: Path) -> None:
     train = read_manifest(sim.leg_csvs["out"])
     for year in ("2018", "2012"):
         test = read_manifest(flights[year].leg_csvs["back"])
-        results, localisers = compare_methods(train, test, out / f"naip-maps-{year}", progress=False)
+        results, localisers = compare(train, test, out / f"naip-maps-{year}")
         report(f"NAIP, learnt on 2012, localised over {year}", results, len(train.frames),
-               results["single"]["path_length_m"])
-        print("plot:", plot(localisers["svr-multiple/cnn"], results["svr-multiple/cnn"], out / f"naip-{year}.png"))
+               results["default"]["path_length_m"])
+        print("plot:", plot(localisers["default"], results["default"], out / f"naip-{year}.png"))
 
 
 def main() -> None:

@@ -60,7 +60,7 @@ def cmd_localise(args: argparse.Namespace) -> None:
     from skyloc.localiser import Localiser
 
     localiser = Localiser(args.map, search=args.search)
-    fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms"]
+    fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms", "heading_deg", "refined", "inliers"]
     rows, failed = [], []
     for path in tqdm(args.images, desc="localise", unit="image", disable=args.quiet or len(args.images) < 2):
         try:
@@ -70,7 +70,9 @@ def cmd_localise(args: argparse.Namespace) -> None:
             continue
         rows.append({"file": str(path), "x": f"{e.enu[0]:.2f}", "y": f"{e.enu[1]:.2f}", "z": f"{e.enu[2]:.2f}",
                      "lat": f"{e.lat:.8f}", "lon": f"{e.lon:.8f}", "alt": f"{e.alt:.2f}",
-                     "submap": "" if e.submap is None else e.submap, "score": f"{e.score:.4g}", "ms": f"{e.ms['total']:.1f}"})
+                     "submap": "" if e.submap is None else e.submap, "score": f"{e.score:.4g}", "ms": f"{e.ms['total']:.1f}",
+                     "heading_deg": "" if e.heading_deg != e.heading_deg else f"{e.heading_deg:.1f}",
+                     "refined": int(e.refined), "inliers": e.inliers})
     if not rows:
         more = f" (and {len(failed) - 1} more images)" if len(failed) > 1 else ""
         raise SkylocError(failed[0][1] + more)
@@ -224,8 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", help="CNN backbone: efficientnet-lite0 (default) or resnet18 (needs --weights)")
     p.add_argument("--weights", type=Path, help="backbone weights file (e.g. torchvision resnet18 state dict)")
     p.add_argument("--runtime", choices=["auto", "onnx", "torch"], help="backbone runtime (default auto)")
-    p.add_argument("--refine", action="store_true", default=None,
-                   help="keep keypoints and refine each position by registering the image to a training frame")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep keypoints; verify the sub-map and refine each position by registering the image to "
+                        "its most similar training frames (on by default; --no-refine for the papers' estimators)")
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps",
                    help="image folders: EXIF GPS altitude (MSL, default) or DJI take-off-relative altitude")
     common(p)

@@ -8,7 +8,7 @@ GPS is known) give that frame's pixel → east/north map (scale and rotation, on
 camera's intrinsics nor its height need to be known. The same transform's rotation turns the training frame's
 image "up" (known in east/north from its factor) into the query's: the UAV's heading.
 
-Features: ORB (default: fastest, 32 bytes a keypoint), AKAZE or SIFT (OpenCV, no downloaded weights).
+Features: ORB (default: fastest, 32 bytes a keypoint) or SIFT (128 bytes; OpenCV, no downloaded weights).
 Matching: mutual nearest neighbours (cross-check) or Lowe's ratio test. Model: similarity (4 degrees of
 freedom) or homography (8, for tilted views); either way the scale must stay near 1 (same camera, about the
 same height), which rejects most chance registrations.
@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 MIN_INLIERS = 15
 SCALE_RANGE = (0.7, 1.4)  # query vs training frame: the same camera at about the same height
 RATIO = 0.8  # Lowe's ratio test, when matching = "ratio"
-METHODS = ("orb", "akaze", "sift")
+METHODS = ("orb", "sift")  # AKAZE is not in opencv-python-headless 5.x
 MATCHING = ("cross", "ratio")
 MODELS = ("similarity", "homography")
 
@@ -38,7 +38,7 @@ MODELS = ("similarity", "homography")
 @dataclass
 class Keypoints:
     """Keypoints of one frame: positions (k, 2) in pixels of an image of `size` (w, h), descriptors (k, d) uint8
-    (binary for ORB/AKAZE, SIFT's 128 values, which OpenCV saturates to 0–255 integers, stored losslessly)."""
+    (binary for ORB, SIFT's 128 values, which OpenCV saturates to 0–255 integers, stored losslessly)."""
 
     xy: np.ndarray
     descriptors: np.ndarray
@@ -70,17 +70,9 @@ class Registrar:
     def detect(self, image: np.ndarray) -> Keypoints:
         """Keypoints of an RGB uint8 frame."""
         grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        if self.method == "orb":
-            detector = cv2.ORB_create(self.n_features)
-        elif self.method == "akaze":
-            detector = cv2.AKAZE_create(threshold=0.0005)
-        else:
-            detector = cv2.SIFT_create(self.n_features)
+        detector = cv2.ORB_create(self.n_features) if self.method == "orb" else cv2.SIFT_create(self.n_features)
         points, descriptors = detector.detectAndCompute(grey, None)
-        if self.method == "akaze" and len(points) > self.n_features:  # AKAZE has no cap: keep the strongest
-            keep = np.argsort([-p.response for p in points])[:self.n_features]
-            points, descriptors = [points[i] for i in keep], descriptors[keep]
-        width = {"orb": 32, "akaze": 61, "sift": 128}[self.method]
+        width = {"orb": 32, "sift": 128}[self.method]
         if descriptors is None:
             descriptors = np.zeros((0, width), np.uint8)
         xy = np.array([p.pt for p in points], np.float32).reshape(-1, 2)

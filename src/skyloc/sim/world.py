@@ -4,7 +4,8 @@ The image is SYNTHETIC: it depicts no real place. It imitates what makes real ae
 from a few hundred metres up: a patchwork of fields (crops, ploughed soil, meadows, vineyards, orchards, woods;
 row stripes and tramlines at field-specific orientations and colours) with grassy margins and hedgerows, a
 meandering river with banks and riparian trees, curved roads and farm tracks, villages and farmsteads (roofs
-with a lit and a shaded slope, cast shadows), scattered trees. Two places 100 m apart look different.
+with a lit and a shaded slope, cast shadows), scattered trees, and the fine texture of real ground at 1–4 m (clumps, soil, stones) that local features
+need. Two places 100 m apart look different.
 
 Geo-referencing is arbitrary but fixed: UTM zone 31N (EPSG:32631, WGS-84), upper-left corner at easting
 498 000 m, northing 4 986 000 m, i.e. near 45.0°N 3.0°E (Massif Central, France); the default world is
@@ -26,7 +27,7 @@ from rasterio.transform import Affine
 
 from skyloc.errors import SkylocError
 
-GENERATOR_VERSION = 1  # bump when the generator's output changes: cached worlds are then regenerated
+GENERATOR_VERSION = 2  # bump when the generator's output changes: cached worlds are then regenerated
 DEFAULT_SIZE_PX = (4000, 3000)
 DEFAULT_GSD_M = 0.5
 DEFAULT_SEED = 7
@@ -129,6 +130,7 @@ def world_image(size_px: tuple[int, int] = DEFAULT_SIZE_PX, gsd_m: float = DEFAU
         g = rng.uniform(0.75, 1.15)
         _circle(image, x, y, r, (40 * g, 62 * g, 34 * g))
         _circle(image, x + 0.3 * r, y + 0.3 * r, 0.55 * r, (58 * g, 84 * g, 44 * g))
+    image *= _fine_texture(rng, w, h, px, km2)[:, :, None]
     grain = _noise(rng, w, h, 1.5 * px) * 6.0
     grain += rng.standard_normal((h, w), np.float32) * 3.0 + 0.5  # + 0.5: round, not truncate, below
     image += grain[:, :, None]
@@ -136,6 +138,20 @@ def world_image(size_px: tuple[int, int] = DEFAULT_SIZE_PX, gsd_m: float = DEFAU
     cv2.GaussianBlur(image, (0, 0), 0.6, dst=image)
     np.clip(image, 0, 255, out=image)
     return image.astype(np.uint8)
+
+
+def _fine_texture(rng: np.random.Generator, w: int, h: int, px: float, km2: float) -> np.ndarray:
+    """A multiplicative brightness factor ~1 with the fine detail real ground has at 1–4 m (clumps of crop and
+    grass, soil, stones, bushes): without it a field is a smooth ramp that a local-feature detector at 80 m
+    finds few corners in, unlike real imagery."""
+    factor = 1.0 + _noise(rng, w, h, 3.0 * px) * 0.06 + _noise(rng, w, h, 1.2 * px) * 0.05
+    specks = np.zeros((h, w), np.float32)
+    n = int(km2 * 60_000)  # ~ one speck every 4 × 4 m
+    specks[rng.integers(0, h, n), rng.integers(0, w, n)] = rng.choice([-1.0, 1.0], n) * rng.uniform(0.5, 1.0, n)
+    sigma = max(0.5, 0.6 * px)
+    specks = cv2.GaussianBlur(specks, (0, 0), sigma) * (2 * math.pi * sigma**2)  # a speck peaks at its value
+    factor += np.clip(specks, -1.0, 1.0) * 0.22
+    return np.clip(factor, 0.6, 1.4)
 
 
 def _noise(rng: np.random.Generator, w: int, h: int, scale_px: float) -> np.ndarray:

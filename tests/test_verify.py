@@ -1,0 +1,91 @@
+"""Geometric verification: the registered sub-map wins over the CNN's, unrelated views verify nowhere, and a
+return leg flown aside and turned is placed off the track with its heading."""
+
+import numpy as np
+import pytest
+
+from skyloc import register
+from skyloc.config import Config
+from skyloc.evaluate import evaluate
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from skyloc.io.sources import read_manifest
+from skyloc.search.keyframe import Recogniser, top_k
+from skyloc.search.verify import Verifier
+
+from conftest import ground_texture, write_line_flight
+
+R = register.Registrar()
+
+
+def _submap(texture, xs, y0=86):
+    """Keypoints, factors (1 px = 1 m, image up = north) and track of 128-px views centred at columns xs."""
+    keypoints = [R.detect(texture[y0:y0 + 128, x - 64:x + 64]) for x in xs]
+    track = np.array([[float(x), 0.0, 0.0] for x in xs])
+    return keypoints, np.full(len(xs), 1.0 + 0j), track
+
+
+def test_verification_overrules_a_wrong_cnn_match():
+    """The CNN feature says sub-map 0; the image is of sub-map 1's ground: the inliers choose sub-map 1."""
+    a, b = ground_texture(seed=3), ground_texture(seed=8)
+    verifier = Verifier(R, k=4, submaps=2)
+    features = {0: np.eye(4, 8)[[0, 1, 2, 3]], 1: np.eye(8)[[4, 5, 6, 7]] * 0.9 + 0.1}
+    for sid, texture in ((0, a), (1, b)):
+        kp, f, track = _submap(texture, [300, 340, 380, 420])
+        verifier.add(sid, features[sid][[0, 3]], features[sid], kp, f, track)
+    query = R.detect(b[80:208, 296:424])  # b around column 360, 6 px north of the track
+    verified = verifier.verify(query, features[0][1])  # most like sub-map 0's frame 1
+    assert verified is not None and verified.submap == 1
+    np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)
+    assert verified.inliers >= register.MIN_INLIERS
+    assert verified.heading_deg == pytest.approx(0.0, abs=2.0) or verified.heading_deg == pytest.approx(360, abs=2)
+
+
+def test_unrelated_view_verifies_nowhere():
+    verifier = Verifier(R, k=3, submaps=1)
+    kp, f, track = _submap(ground_texture(seed=3), [300, 340, 380])
+    verifier.add(0, np.eye(3, 6), np.eye(3, 6), kp, f, track)
+    assert verifier.verify(R.detect(ground_texture(seed=11)[80:208, 100:228]), np.eye(3, 6)[0]) is None
+
+
+def test_fuse_is_robust_to_one_wrong_registration():
+    good = [register.Placement(np.array([10.0 + d, 5.0 - d]), 90.0, 40) for d in (-0.2, 0.0, 0.3)]
+    wrong = register.Placement(np.array([300.0, -80.0]), 10.0, 45)
+    fused = register.fuse(good + [wrong])
+    np.testing.assert_allclose(fused.en, [10.0, 5.0], atol=0.31)
+    assert fused.inliers == 45  # the best-supported one's count and heading are reported
+
+
+def test_top_k_and_top_submaps():
+    assert list(top_k(np.array([0.1, 0.9, 0.5, 0.7]), 2)) == [1, 3]
+    assert len(top_k(np.array([0.3]), 5)) == 1
+    r = Recogniser("cnn")
+    r.add(7, None, np.eye(2, 4))
+    r.add(9, None, np.eye(4)[[2, 3]])
+    assert [m.submap for m in r.top_submaps(None, np.array([0, 0, 1.0, 0.2]), 2)] == [9, 7]
+
+
+@pytest.mark.parametrize("westward", [False, True])
+def test_return_leg_aside_and_turned_gets_position_and_heading(tmp_path, describer, westward):
+    """Learnt flying east along y = 0; localised 10 m to the north, flown east (heading 0: image up = north) or
+    west (the view turned: heading 180). Without registration the error cannot drop below 10 m."""
+    train = read_manifest(write_line_flight(tmp_path, [10.0 * i for i in range(60)], "train.csv"))
+    aside = read_manifest(write_line_flight(tmp_path, [10.0 * i + 5 for i in range(2, 56, 5)], "aside.csv",
+                                            north=10, westward=westward))
+    learn(train, tmp_path / "map", Config(), describer, progress=False)
+    localiser = Localiser(tmp_path / "map", describer)
+    results = evaluate(localiser, aside, progress=False)
+    assert results["error_m"]["median"] < 2.0 and results["refined_share"] > 0.8
+    assert results["submap_hit_m"] > 0.9
+    headings = np.array([f["heading_deg"] for f in results["frames"] if f["refined"]])
+    expected = 180.0 if westward else 0.0
+    assert np.median(np.abs((headings - expected + 180) % 360 - 180)) < 2.0
+    estimate = localiser.localise_file(aside.frames[3].path)
+    assert estimate.refined and estimate.inliers >= register.MIN_INLIERS and np.isfinite(estimate.heading_deg)
+
+
+def test_papers_preset_does_not_register(tmp_path, describer):
+    train = read_manifest(write_line_flight(tmp_path, [10.0 * i for i in range(30)], "train.csv"))
+    learn(train, tmp_path / "map", Config.papers(), describer, progress=False)
+    estimate = Localiser(tmp_path / "map", describer).localise_file(train.frames[4].path)
+    assert not estimate.refined and np.isnan(estimate.heading_deg) and estimate.inliers == 0
