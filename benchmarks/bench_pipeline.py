@@ -6,7 +6,10 @@ Learns the flight's train.csv into a temporary map (timing each sub-map from clo
 localises every test.csv frame `--repeat` times with each sub-map search, timing each stage separately, the
 stages interleaved so that both searches and the bare forward pass see the same machine load. Prints ms/frame
 per stage, the backbone's bare forward time, the ratio of everything else to it (target ≤ 0.20), the sub-map
-training times (target ≤ 100 ms) and the map's bytes per sub-map. Absolute times are noisy: read the ratios.
+training times (target ≤ 100 ms) and the map's bytes per sub-map; then verification + refinement at the
+default settings and a faster preset against the backbone forward timed on the same frames (target ≤ 1.0×), and
+the CNN candidate search on a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are
+noisy: read the ratios.
 """
 
 from __future__ import annotations
@@ -19,13 +22,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc import mapstore
+from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.descriptor import colour_histogram
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.io.sources import read_manifest
+from skyloc.register import Registrar
+from skyloc.search.keyframe import Recogniser
+from skyloc.search.verify import Verifier
+from skyloc.submap import keyframe_indices
 
+FAST = (500, 2)  # the faster preset timed beside the default: query keypoints, candidates registered
+SCALE = (1000, 5)  # the synthetic map: sub-maps × frames each (3 keyframes each, at every learnt rotation)
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 
 
@@ -68,13 +77,27 @@ def main() -> None:
         model_bytes = np.mean([sum(a.nbytes for a in mapstore.load_submap(map_dir, r).model.values())
                                for r in localisers["cnn"].manifest.submaps])
 
-        refining = Config()  # the optional registration stage, on its own map
-        refining.estimator.refine = True
-        refine_report = learn(read_manifest(args.data / "train.csv"), Path(tmp) / "refine", refining, describer,
-                              progress=False)
-        refiner = Localiser(Path(tmp) / "refine", describer)
-        refine_ms = [refiner.localise_file(f.path).ms for _ in range(args.repeat) for f in frames]
-        refine_bytes = mapstore.map_bytes(Path(tmp) / "refine") / len(refine_report.new_submaps)
+        refining = Config()  # the map is learnt with keypoints (the default): time verification + refinement
+        refiner, size = localisers["cnn"], backbone.input_size
+        fast = Verifier(Registrar(n_features=FAST[0]), FAST[1], refining.estimator.verify_submaps)
+        for s in refiner.submaps:
+            fast.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
+        refine_ms: dict[str, list[float]] = {"forward": [], "default": [], "fast": []}
+        for _ in range(args.repeat):
+            for frame in frames:
+                image = describer.load(frame.path, refining.estimator.refine_image_px)
+                t0 = time.perf_counter()
+                feature = backbone.forward_batch(backbone.preprocess([cv2.resize(image, (size, size),
+                                                                                 interpolation=cv2.INTER_AREA)]))[0]
+                t1 = time.perf_counter()
+                refiner.verifier.verify(refiner.registrar.detect(image), feature)
+                t2 = time.perf_counter()
+                fast.verify(fast.registrar.detect(image), feature)
+                t3 = time.perf_counter()
+                for key, seconds in zip(refine_ms, (t1 - t0, t2 - t1, t3 - t2)):
+                    refine_ms[key].append(seconds * 1e3)
+        refine_bytes = bytes_per
+        scale = candidate_search_at_scale(backbone.dim)
 
     print(f"data {args.data.name}: {len(frames)} test frames × {args.repeat}, backbone {backbone.name} "
           f"({getattr(backbone, 'runtime', '?')}), {n_sub} sub-maps")
@@ -92,11 +115,43 @@ def main() -> None:
     print(f"\nsub-map close → SVRs trained and on disk: median {np.median(train):.1f} ms, max {train.max():.1f} ms "
           f"(target ≤ 100 ms)")
     print(f"map bytes per sub-map: {bytes_per:.0f} (all files), of which model arrays {model_bytes:.0f}")
-    r = {k: float(np.median([m[k] for m in refine_ms])) for k in refine_ms[0]}
-    print(f"\noptional refine (--refine, frames decoded at ≥ {refining.estimator.refine_image_px} px): "
-          + ", ".join(f"{k} {v:.2f}" for k, v in r.items())
-          + f" ms; registration = {r['refine'] / r['describe']:.2f} × describe; "
-          f"sub-map close → on disk max {max(refine_report.train_ms):.1f} ms; {refine_bytes:.0f} bytes per sub-map")
+    r = {k: float(np.median(v)) for k, v in refine_ms.items()}
+    e = refining.estimator
+    print(f"\nverification + refinement (frames decoded at ≥ {e.refine_image_px} px), same frames, same run: "
+          f"backbone forward {r['forward']:.2f} ms")
+    print(f"  default ({e.refine_method}, {e.refine_features} keypoints, k = {e.verify_k}): {r['default']:.2f} ms = "
+          f"{r['default'] / r['forward']:.2f} × forward (target ≤ 1.0)")
+    print(f"  fast (query {FAST[0]} keypoints, k = {FAST[1]}): {r['fast']:.2f} ms = {r['fast'] / r['forward']:.2f} × forward")
+    print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
+    print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
+          f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "
+          f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms)")
+
+
+def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
+    """Median time of the sub-map search and of the verifier's candidate frames over SCALE[0] random sub-maps
+    (features only; registration is per candidate and does not grow with the map)."""
+    rng = np.random.default_rng(0)
+    n_sub, n_frames = SCALE
+    config = Config()
+    verifier = Verifier(Registrar(), config.estimator.verify_k, config.estimator.verify_submaps)
+    recogniser = Recogniser("cnn")
+    turns = len(config.descriptor.learn_rotations)
+    keyframe_rows = [r * n_frames + k for r in range(turns) for k in keyframe_indices(n_frames, config.submap.keyframes)]
+    for s in range(n_sub):
+        features = rng.standard_normal((turns * n_frames, dim)).astype(np.float32)
+        verifier.add(s, features[keyframe_rows], features, [], np.ones(n_frames, complex), np.zeros((n_frames, 3)))
+        recogniser.add(s, features[keyframe_rows], features[keyframe_rows])
+    times: dict[str, list[float]] = {"search": [], "candidates": []}
+    for q in rng.standard_normal((queries, dim)).astype(np.float32):
+        t0 = time.perf_counter()
+        recogniser.search(None, q)
+        t1 = time.perf_counter()
+        verifier.candidates(q)
+        t2 = time.perf_counter()
+        times["search"].append((t1 - t0) * 1e3)
+        times["candidates"].append((t2 - t1) * 1e3)
+    return {"keyframes": len(recogniser), **{k: float(np.median(v)) for k, v in times.items()}}
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Accuracy at scale on simulated flights over real orthophotos (run on demand, not in CI).
 
-    .venv/bin/python benchmarks/bench_scenarios.py [callas] [naip] [--out DIR]
+    .venv/bin/python benchmarks/bench_scenarios.py [callas] [naip] [--out DIR]    (data: $SKYLOC_DATA or ../shared/data)
 
 - callas: the real quarry orthomosaic (0.3 m/px): an out-and-back of ~3 km at 60 m along a zig-zag through
   the quarry; learn on the way out, localise the way back (20 m to the side, heading reversed).
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -32,7 +33,7 @@ from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.io.sources import read_manifest
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(os.environ.get("SKYLOC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 # zig-zag through the quarry's valid area, as fractions (x, y) of the raster's width and height
 NAIP_PATH = [(0.18, 0.3), (0.82, 0.3), (0.82, 0.7), (0.18, 0.7)]
 CALLAS_PATH = [(0.117, 0.425), (0.469, 0.225), (0.820, 0.188), (0.918, 0.400), (0.586, 0.413),

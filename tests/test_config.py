@@ -49,3 +49,14 @@ def test_bad_value_from_the_command_line_names_the_config():
 def test_missing_config_file(tmp_path: Path):
     with pytest.raises(SkylocError, match="not found"):
         load_config(tmp_path / "none.toml")
+
+
+def test_registration_knobs_are_checked_and_papers_preset_is_one_setting_away():
+    for part, key, value in (("estimator", "refine_method", "akaze"), ("estimator", "verify_k", 0),
+                             ("search", "histogram_rotations", 3)):
+        c = Config()
+        setattr(getattr(c, part), key, value)
+        with pytest.raises(SkylocError):
+            c.validate()
+    papers = load_config(Path(__file__).resolve().parents[1] / "configs" / "papers.toml")
+    assert papers == Config.papers() and not papers.estimator.refine and Config().estimator.refine

@@ -139,3 +139,21 @@ def test_histogram_finds_nearby_frames_on_seneca():
     error = np.linalg.norm(test_xy - train_xy[nearest], axis=1)
     chance = np.linalg.norm(test_xy[:, None] - train_xy[None], axis=2)
     assert np.median(error) < 0.3 * np.median(chance)  # measured: 25 m against 168 m
+
+
+def test_rotation_aware_chi2_finds_a_turned_view():
+    """A view turned 180° matches itself under histogram_rotations = 2 (and 4), not under the papers' χ²."""
+    rng = np.random.default_rng(1)
+    image = np.zeros((128, 128, 3), np.uint8)
+    for (rows, cols), colour in zip(((slice(0, 64), slice(0, 64)), (slice(0, 64), slice(64, 128)),
+                                     (slice(64, 128), slice(64, 128)), (slice(64, 128), slice(0, 64))),
+                                    ((200, 30, 30), (30, 200, 30), (30, 30, 200), (200, 200, 30))):
+        image[rows, cols] = colour
+    image = np.clip(image + rng.integers(0, 20, image.shape), 0, 255).astype(np.uint8)
+    h, turned = colour_histogram(image), colour_histogram(np.ascontiguousarray(image[::-1, ::-1]))
+    quarter = colour_histogram(np.ascontiguousarray(np.rot90(image, -1)))
+    assert chi2_distances(turned, h[None])[0] > 1000
+    assert chi2_distances(turned, h[None], rotations=2)[0] < 0.05 * chi2_distances(turned, h[None])[0]
+    assert chi2_distances(quarter, h[None], rotations=4)[0] < 0.05 * chi2_distances(quarter, h[None])[0]
+    with pytest.raises(SkylocError):
+        chi2_distances(h, h[None], rotations=3)

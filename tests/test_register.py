@@ -56,3 +56,19 @@ def test_refine_places_a_return_leg_flown_to_the_side(tmp_path, describer):
     assert medians[False] > 10
     assert medians[True] < 3
     assert results["refined_share"] > 0.8
+
+
+def test_joint_factors_beat_per_frame_ones_under_gps_noise():
+    """Registrations tie the frames' rotations together: noisy 10 m baselines then constrain every factor."""
+    rng = np.random.default_rng(0)
+    true = np.array([[10.0 * i, 0.0, 0.0] for i in range(10)])
+    noisy = true + np.c_[rng.normal(0, 1.0, (10, 2)), np.zeros(10)]
+    offsets, relations = {}, {}
+    for j in range(1, 10):
+        for i in range(max(0, j - 2), j):
+            d = complex(*(true[j, :2] - true[i, :2]))  # 1 px = 1 m, image up = north
+            offsets[i, j], offsets[j, i], relations[j, i] = d, -d, 1.0 + 0j
+    alone = register.factors_from_pairs(noisy, offsets)
+    joint = register.factors_from_pairs(noisy, offsets, relations)
+    assert np.abs(joint - 1).max() < 0.5 * np.abs(alone - 1).max()
+    assert np.abs(np.angle(joint, deg=True)).max() < 2.0

@@ -95,6 +95,7 @@ class Learner:
         self._state: dict[str, np.ndarray] | None = None  # a continual estimator's state, as last saved
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
+        self._relations: dict[tuple[int, int], complex] = {}  # (i, j): m with factor_i = factor_j · m
         self._registrar = register.make_registrar(config.estimator)
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
@@ -111,9 +112,9 @@ class Learner:
             new = self._registrar.detect(image)
             j = len(self._keypoints)
             for i in range(max(0, j - REFINE_REACH), j if self.config.estimator.refine else 0):
-                pair = register.pair_offsets(new, self._keypoints[i], self._registrar)
+                pair = register.pair_relation(new, self._keypoints[i], self._registrar)
                 if pair is not None:
-                    self._offsets[i, j], self._offsets[j, i] = pair
+                    self._offsets[i, j], self._offsets[j, i], self._relations[j, i] = pair
             self._keypoints.append(new)
         return self._close() if self.segmenter.add(enu) else None
 
@@ -137,7 +138,7 @@ class Learner:
                                                    f"continual-{self.next_id:06d}.npz")
         refine = {}
         if self._keypoints:
-            refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets))
+            refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets, self._relations))
         submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model, refine,
                                  thumbnails if self.estimator.scope == "map" else None)
@@ -148,6 +149,7 @@ class Learner:
         self.new_submaps.append(record)
         self.next_id += 1
         self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
+        self._relations = {}
         return record
 
     def close(self) -> mapstore.SubmapRecord | None:

@@ -33,6 +33,10 @@ RATIO = 0.8  # Lowe's ratio test, when matching = "ratio"
 METHODS = ("orb", "sift")  # AKAZE is not in opencv-python-headless 5.x
 MATCHING = ("cross", "ratio")
 MODELS = ("similarity", "homography")
+# Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
+# corners in a frame of smooth fields (8 of 23 such frames registered); with it 824 (23 of 23).
+RELATION_WEIGHT = 30.0  # see _joint_factors
+CLAHE = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
 
 
 @dataclass
@@ -69,7 +73,7 @@ class Registrar:
 
     def detect(self, image: np.ndarray) -> Keypoints:
         """Keypoints of an RGB uint8 frame."""
-        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        grey = CLAHE.apply(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))  # local contrast: corners in flat fields too
         detector = cv2.ORB_create(self.n_features) if self.method == "orb" else cv2.SIFT_create(self.n_features)
         points, descriptors = detector.detectAndCompute(grey, None)
         width = {"orb": 32, "sift": 128}[self.method]
@@ -168,16 +172,36 @@ def centre_offset(a: Keypoints, b: Keypoints, registrar: Registrar = Registrar()
 
 def pair_offsets(a: Keypoints, b: Keypoints, registrar: Registrar = Registrar()) -> tuple[complex, complex] | None:
     """From one registration: (a's centre in b, b's centre in a), or None."""
+    pair = pair_relation(a, b, registrar)
+    return None if pair is None else pair[:2]
+
+
+def pair_relation(a: Keypoints, b: Keypoints,
+                  registrar: Registrar = Registrar()) -> tuple[complex, complex, complex] | None:
+    """From one registration: (a's centre in b, b's centre in a, m), where m (complex, east/north-positive
+    pixels) turns a pixel offset in a into the same ground offset in b's pixels: factor_a = factor_b · m."""
     r = registrar.register(a, b)
     if r is None:
         return None
     inverse = np.linalg.inv(r.M) if r.M.shape[0] == 3 else cv2.invertAffineTransform(r.M)
-    return centre_in(r.M, a, b), centre_in(inverse, b, a)
+    c = _centre(a.size)
+    p = _apply(r.M, np.stack([c, c + [1.0, 0.0]]))
+    m = _en(p[1] - p[0])  # where a's unit east-positive pixel step lands in b (rotation and scale)
+    return centre_in(r.M, a, b), centre_in(inverse, b, a), m
 
 
-def factors_from_pairs(positions: np.ndarray, offsets: dict[tuple[int, int], complex]) -> np.ndarray:
+def factors_from_pairs(positions: np.ndarray, offsets: dict[tuple[int, int], complex],
+                       relations: dict[tuple[int, int], complex] | None = None) -> np.ndarray:
     """Per frame i, the complex factor turning a pixel offset in it into an east/north offset in metres (scale
-    and rotation), fitted by least squares on `offsets[(i, j)]` (frame j's centre in frame i); NaN without any."""
+    and rotation), fitted by least squares on `offsets[(i, j)]` (frame j's centre in frame i); NaN without any.
+
+    With `relations[(i, j)] = m` (factor_i = factor_j · m, from registering i to j) all factors of the sub-map
+    are fitted together: a registration gives two frames' relative rotation to a small fraction of a degree,
+    while one GPS baseline of ~10 m, shifted by a degree of camera tilt at 80 m (1.4 m), gives it to ~8°; tied
+    together, every baseline of the sub-map constrains every factor.
+    """
+    if relations:
+        return _joint_factors(positions, offsets, relations)
     factors = np.full(len(positions), np.nan, complex)
     ground = positions[:, 0] + 1j * positions[:, 1]
     for i in range(len(positions)):
@@ -186,6 +210,47 @@ def factors_from_pairs(positions: np.ndarray, offsets: dict[tuple[int, int], com
             p, m = np.array(pairs).T
             factors[i] = np.vdot(p, m) / np.vdot(p, p)
     return factors
+
+
+def _joint_factors(positions: np.ndarray, offsets: dict[tuple[int, int], complex],
+                   relations: dict[tuple[int, int], complex]) -> np.ndarray:
+    """Complex least squares over every factor at once: GPS rows f_i · offset_ij = ground_j − ground_i (metres),
+    registration rows (f_i − f_j · m_ij) · L · w = 0, L a typical pixel offset (the rows are then in metres) and
+    w = RELATION_WEIGHT: a registration's metres are that much surer than a GPS baseline's."""
+    n = len(positions)
+    ground = positions[:, 0] + 1j * positions[:, 1]
+    gps = [(i, j, z) for (i, j), z in offsets.items() if abs(z) > 1]
+    if not gps:
+        return np.full(n, np.nan, complex)
+    scale = RELATION_WEIGHT * float(np.median([abs(z) for _, _, z in gps]))
+    rows, rhs = [], []
+    for i, j, z in gps:
+        row = np.zeros(n, complex)
+        row[i] = z
+        rows.append(row)
+        rhs.append(ground[j] - ground[i])
+    for (i, j), m in relations.items():
+        row = np.zeros(n, complex)
+        row[i], row[j] = scale, -scale * m
+        rows.append(row)
+        rhs.append(0.0)
+    factors = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+    known = np.zeros(n, bool)
+    known[[i for i, _, _ in gps]] = True
+    return np.where(_connected_to(known, relations, n), factors, np.nan)
+
+
+def _connected_to(known: np.ndarray, relations: dict[tuple[int, int], complex], n: int) -> np.ndarray:
+    """Frames joined to a frame with a GPS row by a chain of registrations (the others' factors are unknown)."""
+    reached = known.copy()
+    for _ in range(n):
+        before = reached.copy()
+        for i, j in relations:
+            if reached[i] or reached[j]:
+                reached[i] = reached[j] = True
+        if (reached == before).all():
+            break
+    return reached
 
 
 @dataclass
