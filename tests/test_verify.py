@@ -53,7 +53,7 @@ def test_fuse_is_robust_to_one_wrong_registration():
     wrong = register.Placement(np.array([300.0, -80.0]), 10.0, 45)
     fused = register.fuse(good + [wrong])
     np.testing.assert_allclose(fused.en, [10.0, 5.0], atol=0.31)
-    assert fused.inliers == 45  # the best-supported one's count and heading are reported
+    assert fused.inliers == 45  # the best-supported one's count
 
 
 def test_top_k_and_top_submaps():

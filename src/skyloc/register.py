@@ -276,12 +276,12 @@ def place(registration: Registration, query: Keypoints, reference: Keypoints, fa
 
 def fuse(placements: list[Placement]) -> Placement:
     """Several registrations into one: inlier-weighted median east and north (robust to one wrong registration),
-    heading and inliers of the best-supported one."""
+    inlier-weighted circular mean heading, and the best-supported one's inliers."""
     weights = np.array([p.inliers for p in placements], float)
     en = np.array([p.en for p in placements])
-    best = placements[int(np.argmax(weights))]
+    turn = np.sum(weights * np.exp(1j * np.radians([p.heading_deg for p in placements])))
     return Placement(np.array([weighted_median(en[:, 0], weights), weighted_median(en[:, 1], weights)]),
-                     best.heading_deg, best.inliers)
+                     float(np.mod(np.degrees(np.angle(turn)), 360.0)), int(weights.max()))
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:

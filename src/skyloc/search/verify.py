@@ -5,7 +5,7 @@ of metres off, and nothing says so. Here the candidates are the training frames 
 feature, across every sub-map (the frames of the `submaps` best sub-maps by keyframe, then the `k` best of
 those frames): the query is registered to each (local features + RANSAC, `skyloc.register`), and the verified
 inliers re-rank them. The chosen sub-map is the best-supported candidate's; the position is the inlier-weighted
-median of the candidates that agree with it, the heading that of the best one. When nothing verifies the
+median of the candidates that agree with it, the heading their inlier-weighted circular mean. When nothing verifies the
 caller falls back to the plain search and its estimator, and says so.
 """
 
@@ -95,5 +95,5 @@ class Verifier:
         best_c, best = max(placed, key=lambda cp: cp[1].inliers)
         agree = [p for _, p in placed if np.linalg.norm(p.en - best.en) <= AGREE_M]
         fused = register.fuse(agree)
-        return Verified(best_c.submap, best_c.frame, fused.en, best.heading_deg, best.inliers, len(agree))
+        return Verified(best_c.submap, best_c.frame, fused.en, fused.heading_deg, best.inliers, len(agree))
 
