@@ -125,12 +125,15 @@ def main() -> None:
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
           f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "
-          f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms)")
+          f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms); the exact scan "
+          f"{scale['exact scan']:.3f} ms; the search names the exact scan's sub-map for {scale['agree']:.1%} of queries")
 
 
 def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
-    """Median time of the sub-map search and of the verifier's candidate frames over SCALE[0] random sub-maps
-    (features only; registration is per candidate and does not grow with the map)."""
+    """Median time of the sub-map search and of the verifier's candidate frames over SCALE[0] synthetic sub-maps
+    (features only; registration is per candidate and does not grow with the map), and how often the search
+    (through its shortlist) names the sub-map an exact scan names. Features: a random direction per sub-map,
+    its frames scattered round it (cosine ~0.6 to it), queries a frame's feature plus as much noise again."""
     rng = np.random.default_rng(0)
     n_sub, n_frames = SCALE
     config = Config()
@@ -138,21 +141,31 @@ def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
     recogniser = Recogniser("cnn")
     turns = len(config.descriptor.learn_rotations)
     keyframe_rows = [r * n_frames + k for r in range(turns) for k in keyframe_indices(n_frames, config.submap.keyframes)]
+    frames = []
     for s in range(n_sub):
-        features = rng.standard_normal((turns * n_frames, dim)).astype(np.float32)
+        features = rng.standard_normal(dim) + 0.75 * rng.standard_normal((turns * n_frames, dim))
+        features = features.astype(np.float32)
+        frames.append(features)
         verifier.add(s, features[keyframe_rows], features, [], np.ones(n_frames, complex), np.zeros((n_frames, 3)))
         recogniser.add(s, features[keyframe_rows], features[keyframe_rows])
     times: dict[str, list[float]] = {"search": [], "candidates": []}
-    for q in rng.standard_normal((queries, dim)).astype(np.float32):
+    same = []
+    for _ in range(queries):
+        q = frames[rng.integers(n_sub)][rng.integers(turns * n_frames)] + 0.75 * rng.standard_normal(dim)
+        q = q.astype(np.float32)
         t0 = time.perf_counter()
-        recogniser.search(None, q)
+        match = recogniser.search(None, q)
         t1 = time.perf_counter()
         verifier.candidates(q)
         t2 = time.perf_counter()
         times["search"].append((t1 - t0) * 1e3)
         times["candidates"].append((t2 - t1) * 1e3)
-    return {"keyframes": len(recogniser), **{k: float(np.median(v)) for k, v in times.items()}}
-
+        t3 = time.perf_counter()
+        exact = recogniser._owners[int(np.argmin(recogniser.distances(None, q)))]
+        times.setdefault("exact scan", []).append((time.perf_counter() - t3) * 1e3)
+        same.append(exact == match.submap)
+    return {"keyframes": len(recogniser), "agree": float(np.mean(same)),
+            **{k: float(np.median(v)) for k, v in times.items()}}
 
 if __name__ == "__main__":
     main()

@@ -89,3 +89,21 @@ def test_papers_preset_does_not_register(tmp_path, describer):
     learn(train, tmp_path / "map", Config.papers(), describer, progress=False)
     estimate = Localiser(tmp_path / "map", describer).localise_file(train.frames[4].path)
     assert not estimate.refined and np.isnan(estimate.heading_deg) and estimate.inliers == 0
+
+
+def test_large_maps_search_a_shortlist_with_the_exact_answer(monkeypatch):
+    """Above PROJECT_ABOVE keyframes the scan runs in a principal subspace, then re-ranks exactly."""
+    from skyloc.search import keyframe
+
+    monkeypatch.setattr(keyframe, "PROJECT_ABOVE", 100)
+    monkeypatch.setattr(keyframe, "PROJECT_DIM", 16)
+    monkeypatch.setattr(keyframe, "SHORTLIST", 20)
+    rng = np.random.default_rng(0)
+    centres = rng.standard_normal((80, 64))
+    r = Recogniser("cnn")
+    for s, c in enumerate(centres):
+        r.add(s, None, (c + 0.5 * rng.standard_normal((3, 64))).astype(np.float32))
+    queries = centres[rng.integers(0, 80, 50)] + 0.5 * rng.standard_normal((50, 64))
+    assert r._basis is None and r.search(None, queries[0]) is not None and r._basis is not None
+    exact = [r._owners[int(np.argmin(r.distances(None, q)))] for q in queries]
+    assert np.mean([r.search(None, q).submap == e for q, e in zip(queries, exact)]) >= 0.95
