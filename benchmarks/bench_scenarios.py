@@ -61,8 +61,10 @@ def methods() -> dict[str, Config]:
     return {"default": Config(), "papers": Config.papers(), "svr-multiple/cnn": plain, "nearest": nearest}
 
 
-def compare(train: Flight, test: Flight, out: Path) -> tuple[dict[str, dict], dict[str, Localiser]]:
-    """Learn `train` into one map per configuration of `methods()` and evaluate each on `test`."""
+def compare(train: Flight, test: Flight, out: Path, hit_m: float) -> tuple[dict[str, dict], dict[str, Localiser]]:
+    """Learn `train` into one map per configuration of `methods()` and evaluate each on `test`; a sub-map hits
+    when it holds a training frame within `hit_m` of the truth (the leg's offset + 10 m: the evaluate default of
+    20 m cannot be met by any sub-map when the return leg is flown 20 m aside)."""
     describer = make_describer(Config().descriptor)
     results, localisers = {}, {}
     for name, config in methods().items():
@@ -71,12 +73,13 @@ def compare(train: Flight, test: Flight, out: Path) -> tuple[dict[str, dict], di
             shutil.rmtree(map_dir)
         learn(train, map_dir, config, describer, progress=False)
         localisers[name] = Localiser(map_dir, describer)
-        results[name] = evaluate(localisers[name], test, progress=False)
+        results[name] = evaluate(localisers[name], test, progress=False, hit_m=hit_m)
     return results, localisers
 
 
 def report(title: str, results: dict[str, dict], n_train: int, path_m: float) -> None:
-    print(f"\n== {title}: learnt {n_train} frames over {path_m:.0f} m ==")
+    print(f"\n== {title}: learnt {n_train} frames over {path_m:.0f} m; sub-map hit within "
+          f"{next(iter(results.values()))['hit_m']:.0f} m ==")
     print(format_table(list(results.items())))
     for name, r in results.items():
         heading = r["heading_error_deg"].get("yaw_deg")
@@ -92,7 +95,7 @@ def callas(out: Path) -> None:
     sim = simulate(ortho, out / "callas", config, progress=False)
     print(f"callas: {sim.n_written} frames written, {sim.n_dropped} dropped, {sim.path_length_m:.0f} m planned")
     train, test = read_manifest(sim.leg_csvs["out"]), read_manifest(sim.leg_csvs["back"])
-    results, localisers = compare(train, test, out / "callas-maps")
+    results, localisers = compare(train, test, out / "callas-maps", hit_m=config.lateral_offset_m + 10.0)
     report("callas quarry, 60 m, back leg 20 m aside", results, len(train.frames), results["default"]["path_length_m"])
     print("plot:", plot(localisers["default"], results["default"], out / "callas.png"))
 
@@ -110,7 +113,7 @@ def naip(out: Path) -> None:
     train = read_manifest(sim.leg_csvs["out"])
     for year in ("2018", "2012"):
         test = read_manifest(flights[year].leg_csvs["back"])
-        results, localisers = compare(train, test, out / f"naip-maps-{year}")
+        results, localisers = compare(train, test, out / f"naip-maps-{year}", hit_m=config.lateral_offset_m + 10.0)
         report(f"NAIP, learnt on 2012, localised over {year}", results, len(train.frames),
                results["default"]["path_length_m"])
         print("plot:", plot(localisers["default"], results["default"], out / f"naip-{year}.png"))
