@@ -121,12 +121,14 @@ def main() -> None:
           f"backbone forward {r['forward']:.2f} ms")
     print(f"  default ({e.refine_method}, {e.refine_features} keypoints, k = {e.verify_k}): {r['default']:.2f} ms = "
           f"{r['default'] / r['forward']:.2f} × forward (target ≤ 1.0)")
-    print(f"  fast (query {FAST[0]} keypoints, k = {FAST[1]}): {r['fast']:.2f} ms = {r['fast'] / r['forward']:.2f} × forward")
+    print(f"  fast (query {FAST[0]} keypoints, k = {FAST[1]}): {r['fast']:.2f} ms = "
+          f"{r['fast'] / r['forward']:.2f} × forward")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
           f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "
           f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms); the exact scan "
-          f"{scale['exact scan']:.3f} ms; the search names the exact scan's sub-map for {scale['agree']:.1%} of queries")
+          f"{scale['exact scan']:.3f} ms; the search names the exact scan's sub-map for {scale['agree']:.1%} "
+          f"of queries")
 
 
 def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
@@ -140,7 +142,8 @@ def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
     verifier = Verifier(Registrar(), config.estimator.verify_k, config.estimator.verify_submaps)
     recogniser = Recogniser("cnn")
     turns = len(config.descriptor.learn_rotations)
-    keyframe_rows = [r * n_frames + k for r in range(turns) for k in keyframe_indices(n_frames, config.submap.keyframes)]
+    keyframe_rows = [r * n_frames + k for r in range(turns)
+                     for k in keyframe_indices(n_frames, config.submap.keyframes)]
     frames = []
     for s in range(n_sub):
         features = rng.standard_normal(dim) + 0.75 * rng.standard_normal((turns * n_frames, dim))
