@@ -107,3 +107,27 @@ def test_large_maps_search_a_shortlist_with_the_exact_answer(monkeypatch):
     assert r._basis is None and r.search(None, queries[0]) is not None and r._basis is not None
     exact = [r._owners[int(np.argmin(r.distances(None, q)))] for q in queries]
     assert np.mean([r.search(None, q).submap == e for q, e in zip(queries, exact)]) >= 0.95
+
+
+@pytest.mark.slow
+def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path):
+    """Real DJI frames: verified, registered positions beat the nearest training frame's GPS, the track centre
+    and the papers' pipeline by a wide margin (measured: median 1.1 m vs 26.4 m for the papers')."""
+    from conftest import DATA
+    from skyloc.describe import make_describer
+    from skyloc.flight import flight_enu
+
+    root = DATA / "brighton"
+    train, test = read_manifest(root / "train.csv"), read_manifest(root / "test.csv")
+    describer = make_describer(Config().descriptor)
+    medians = {}
+    for name, config in (("default", Config()), ("papers", Config.papers())):
+        learn(train, tmp_path / name, config, describer, progress=False)
+        results = evaluate(Localiser(tmp_path / name, describer), test, progress=False)
+        medians[name] = results["error_m"]["median"]
+    truth = np.array([f["truth"] for f in results["frames"]])
+    track = flight_enu(train, Localiser(tmp_path / "default", describer).manifest.anchor)
+    nearest_gps = np.median(np.linalg.norm(truth[:, None, :2] - track[None, :, :2], axis=2).min(1))
+    centre = np.median(np.linalg.norm(truth[:, :2] - track[:, :2].mean(0), axis=1))
+    assert medians["default"] < 3.0
+    assert medians["default"] < 0.3 * min(nearest_gps, centre, medians["papers"])
