@@ -90,8 +90,9 @@ def test_seneca_finds_the_true_sub_map_far_more_often_than_chance(maps):
 
 @pytest.mark.parametrize("flight", ["brighton", "seneca"])
 def test_keyframes_come_back_to_their_own_gps(maps, flight):
-    """A keyframe image is in the map as it is: the search must find its sub-map and the estimate its GPS."""
-    localiser, _ = maps.evaluated(flight)
+    """A keyframe image is in the map as it is: the search must find its sub-map and the estimate its GPS.
+    (The search and the SVRs alone: verification may rightly place a frame by an overlapping sub-map's frame.)"""
+    localiser, _ = maps.evaluated(flight, refine=False)
     frames = {f.path.name: f for f in read_manifest(DATA / flight / "train.csv").frames}
     errors, found = [], []
     for record in localiser.manifest.submaps:
@@ -132,8 +133,9 @@ def test_refine_moves_registered_real_frames_closer(maps):
 
 
 def test_localise_search_override(maps, tmp_path, capsys):
-    """`skyloc localise --search histogram` on a map learnt with cnn search uses the histograms."""
-    localiser, _ = maps.evaluated("seneca")
+    """`skyloc localise --search histogram` on a map learnt with cnn search uses the histograms (without
+    verification, which would override either search's sub-map where the image registers)."""
+    localiser, _ = maps.evaluated("seneca", refine=False)
     assert localiser.config.search.method == "cnn"
     images = [f.path for f in read_manifest(DATA / "seneca" / "test.csv").frames]
     out = tmp_path / "pos.csv"
