@@ -38,6 +38,8 @@ def test_no_heading_truth_gives_nothing(tmp_path):
 
 @pytest.mark.slow
 def test_brighton_xmp_yaws():
+    if not (DATA / "brighton" / "test.csv").is_file():
+        pytest.skip(f"no shared data at {DATA / 'brighton'}")
     found = true_headings(read_manifest(DATA / "brighton" / "test.csv"))
     assert set(found) == {"GimbalYawDegree", "FlightYawDegree"}
     assert np.isfinite(found["GimbalYawDegree"]).all() and found["GimbalYawDegree"][0] == pytest.approx(44.2)
