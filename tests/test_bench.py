@@ -26,6 +26,7 @@ def small_config() -> Config:
     c = Config()
     c.submap.length_m = 95.0
     c.estimator.epochs, c.estimator.replay_epochs = 3, 1  # the networks: their learning is tested in their own files
+    c.estimator.refine = False  # the estimators and searches themselves (verification is tested in test_verify)
     return c
 
 

@@ -96,7 +96,7 @@ class Learner:
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
         self._relations: dict[tuple[int, int], complex] = {}  # (i, j): m with factor_i = factor_j · m
-        self._registrar = register.make_registrar(config.estimator)
+        self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""

@@ -67,7 +67,7 @@ class Localiser:
                 self.models[s.id] = estimator.load(s.model)
         e = self.config.estimator
         self.refine = e.refine
-        self.registrar = register.make_registrar(e)
+        self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints")
         self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps)
         for s in (s for s in self.submaps if self.refine and s.refine):
             self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)

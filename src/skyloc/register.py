@@ -65,6 +65,7 @@ class Registrar:
     n_features: int = 1000
     matching: str = "cross"
     model: str = "similarity"
+    clahe: bool = True  # equalise contrast first (the ORB relocalisation baseline keeps its plain keypoints)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS or self.matching not in MATCHING or self.model not in MODELS:
@@ -73,7 +74,9 @@ class Registrar:
 
     def detect(self, image: np.ndarray) -> Keypoints:
         """Keypoints of an RGB uint8 frame."""
-        grey = CLAHE.apply(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))  # local contrast: corners in flat fields too
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if self.clahe:  # local contrast: corners in flat fields too
+            grey = CLAHE.apply(grey)
         detector = cv2.ORB_create(self.n_features) if self.method == "orb" else cv2.SIFT_create(self.n_features)
         points, descriptors = detector.detectAndCompute(grey, None)
         width = {"orb": 32, "sift": 128}[self.method]
@@ -117,15 +120,15 @@ class Registrar:
         return Registration(M, int(inliers.sum()))
 
 
-def make_registrar(estimator: EstimatorConfig) -> Registrar:
+def make_registrar(estimator: EstimatorConfig, clahe: bool = True) -> Registrar:
     """The registrar a map's `[estimator]` settings name."""
     return Registrar(estimator.refine_method, estimator.refine_features, estimator.refine_matching,
-                     estimator.refine_model)
+                     estimator.refine_model, clahe)
 
 
 def detect(image: np.ndarray, n_features: int = 500) -> Keypoints:
-    """ORB keypoints of an RGB uint8 frame."""
-    return Registrar(n_features=n_features).detect(image)
+    """ORB keypoints of an RGB uint8 frame, without contrast equalisation (the ORB relocalisation baseline's)."""
+    return Registrar(n_features=n_features, clahe=False).detect(image)
 
 
 def _apply(M: np.ndarray, xy: np.ndarray) -> np.ndarray:
