@@ -10,5 +10,6 @@ PYTHON=${PYTHON:-python3}
 if ! .venv/bin/python -c "import torch" 2>/dev/null; then
     .venv/bin/python -m pip install -q torch==2.13.0 || .venv/bin/python -m pip install -q "torch>=2.1,<3"
 fi
-.venv/bin/python -m pip install -q -e ".[test]"
+# SKYLOC_EXTRAS adds optional extras, e.g. SKYLOC_EXTRAS=test,ray (CI does, so the Ray tests run there too).
+.venv/bin/python -m pip install -q -e ".[${SKYLOC_EXTRAS:-test}]"
 echo "skyloc is installed in .venv: .venv/bin/skyloc --help"
