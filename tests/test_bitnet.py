@@ -85,6 +85,7 @@ def test_bitnet_stores_one_bit_per_convolution_weight():
 def config(kind: str) -> Config:
     c = Config()
     c.estimator.kind, c.search.method = kind, "histogram"
+    c.estimator.refine = False  # the estimator alone, not the registration
     c.estimator.epochs, c.estimator.net_input_size = 40, 32
     return c
 

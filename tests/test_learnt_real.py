@@ -17,7 +17,7 @@ from conftest import DATA
 def learn_and_evaluate(tmp_path, flight: str, kind: str) -> tuple[dict, float]:
     """Results on test.csv, and the trivial answer's mean error: every test frame at the training track's centre."""
     config = Config()
-    config.estimator.kind = kind
+    config.estimator.kind, config.estimator.refine = kind, False  # the estimator alone, not the registration
     learn(read_flight(DATA / flight / "train.csv"), tmp_path / kind, config, progress=False)
     localiser = Localiser(tmp_path / kind)
     results = evaluate(localiser, read_flight(DATA / flight / "test.csv"), progress=False)

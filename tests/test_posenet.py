@@ -48,6 +48,7 @@ def test_learnt_from_a_flight_and_localises(tmp_path, describer, kind):
     test = write_line_flight(tmp_path, [10.0 * i + 5 for i in range(0, 39, 3)], "test.csv")
     c = Config()
     c.estimator.kind, c.estimator.epochs = kind, 60
+    c.estimator.refine = False  # the estimator alone, not the registration
     learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
     manifest = mapstore.read_manifest(tmp_path / "map")
     assert manifest.global_model is not None

@@ -78,6 +78,7 @@ def config(kind: str) -> Config:
     20 epochs for what the papers' lr 1e-3 and 4 epochs do on real features."""
     c = Config()
     c.estimator.kind, c.search.method = kind, "histogram"
+    c.estimator.refine = False  # the estimator alone, not the registration
     c.estimator.lr, c.estimator.replay_epochs = 0.1, 20
     return c
 
