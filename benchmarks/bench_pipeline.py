@@ -25,9 +25,9 @@ import numpy as np
 from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.descriptor import colour_histogram
+from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.io.sources import read_manifest
 from skyloc.register import Registrar
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier

@@ -28,10 +28,10 @@ from skyloc.config import Config
 from skyloc.describe import make_describer
 from skyloc.evaluate import evaluate, format_table, plot
 from skyloc.flight import Flight
+from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
-from skyloc.io.sources import read_manifest
 
 DATA = Path(os.environ.get("SKYLOC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 # zig-zag through the quarry's valid area, as fractions (x, y) of the raster's width and height

@@ -14,6 +14,7 @@ import shutil
 from pathlib import Path
 
 from bench_scenarios import CALLAS_PATH, DATA, waypoints_csv
+
 from skyloc.demo import demo_flight
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world

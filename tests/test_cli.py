@@ -178,8 +178,8 @@ def test_localise_reports_a_broken_image_and_goes_on(tmp_path, capsys, line_flig
 def test_simulated_flight_loads_in_learn(tmp_path, capsys, describer):
     """`skyloc simulate` writes a manifest that `skyloc learn` reads, true pose columns and all."""
     from skyloc.config import Config
-    from skyloc.learner import learn
     from skyloc.io.sources import read_manifest
+    from skyloc.learner import learn
     from skyloc.sim.world import generate_world
 
     world = generate_world(tmp_path / "world.tif", size_px=(1000, 600), gsd_m=0.5)

@@ -99,8 +99,8 @@ def test_demo_live_flight_learns_out_and_flies_home_through_fly(tmp_path: Path, 
 
     from skyloc.demo import demo_flight, fly_flight
     from skyloc.evaluate import format_table, plot
-    from skyloc.sim.simulate import simulate
     from skyloc.io.sources import read_manifest
+    from skyloc.sim.simulate import simulate
 
     world = generate_world(tmp_path / "world.tif", size_px=(1400, 700), gsd_m=0.5)
     sim = simulate(world, tmp_path / "flight", demo_flight(quick=True), progress=False)

@@ -3,10 +3,9 @@
 import time
 
 import pytest
+from test_sources import write_csv, write_jpeg
 
 from skyloc.io.source import FolderSource, LiveFrame, ManifestSource, open_source, paced, with_gps_loss
-
-from test_sources import write_csv, write_jpeg
 
 
 def test_manifest_replay_keeps_frames_without_fix_and_skips_missing_images(tmp_path):

@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+from live_helpers import out_and_back, small_config
 from rosbags.typesys import Stores, get_typestore
 
 from skyloc.errors import SkylocError
@@ -10,8 +11,6 @@ from skyloc.io.image import load_image
 from skyloc.io.rosbag import BagSource
 from skyloc.io.source import ManifestSource, open_source
 from skyloc.live.fly import FlyOptions, fly
-
-from live_helpers import out_and_back, small_config
 
 
 def write_bag(path, frames, ros1: bool, compressed: bool, extra_image_topic: bool = False, drop_fix=(), no_fix=()):

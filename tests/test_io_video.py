@@ -3,14 +3,13 @@
 import cv2
 import numpy as np
 import pytest
+from live_helpers import out_and_back, small_config
 
 from skyloc.errors import SkylocError
 from skyloc.io.image import load_image
 from skyloc.io.source import ManifestSource, open_source
 from skyloc.io.video import VideoSource, parse_srt
 from skyloc.live.fly import FlyOptions, fly
-
-from live_helpers import out_and_back, small_config
 
 NEW = """1
 00:00:00,000 --> 00:00:00,033

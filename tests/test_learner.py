@@ -9,9 +9,9 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate, format_table, plot
+from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.io.sources import read_manifest
 
 from conftest import drawn, geodetic_distance, results_arrays, write_line_flight
 
@@ -174,8 +174,9 @@ def test_not_a_map(tmp_path):
 
 def test_a_map_of_another_backbone_is_refused(tmp_path, line_flight, describer):
     """Features of two backbones are not comparable: a localiser with another backbone must not open the map."""
-    from conftest import TinyBackbone
     from skyloc.describe import Describer
+
+    from conftest import TinyBackbone
 
     learn(read_manifest(line_flight[0]), tmp_path / "map", config(), describer, progress=False)
     other = Describer(TinyBackbone(name="tiny-other"))

@@ -7,15 +7,14 @@ import time
 
 import numpy as np
 import pytest
+from live_helpers import out_and_back, small_config
 
 from skyloc import mapstore
 from skyloc.cli import main
+from skyloc.errors import SkylocError
 from skyloc.io.source import Fix, LiveFrame, ManifestSource
 from skyloc.live.fly import FlyOptions, FrameQueue, fly, parse_gps_loss
 from skyloc.live.outputs import COLUMNS
-from skyloc.errors import SkylocError
-
-from live_helpers import out_and_back, small_config
 
 
 def rows_of(path):

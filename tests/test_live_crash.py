@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from live_helpers import out_and_back, small_config
 
 from skyloc import mapstore
 from skyloc.io.source import ManifestSource
@@ -18,8 +19,6 @@ from skyloc.live.fly import FlyOptions, fly
 from skyloc.live.gps import GpsConfig
 from skyloc.live.outputs import COLUMNS
 from skyloc.search.sequence import FilterConfig
-
-from live_helpers import out_and_back, small_config
 
 KILLS = 20
 

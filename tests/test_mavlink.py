@@ -9,6 +9,7 @@ from datetime import datetime, timezone
 import cv2
 import numpy as np
 import pytest
+
 os.environ.setdefault("MAVLINK20", "1")  # as skyloc does: MAVLink 2 carries the extension fields
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as m  # noqa: E402

@@ -6,9 +6,9 @@ import pytest
 from skyloc import register
 from skyloc.config import Config
 from skyloc.evaluate import evaluate
+from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.io.sources import read_manifest
 
 from conftest import ground_texture, write_line_flight
 

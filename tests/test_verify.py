@@ -7,9 +7,9 @@ import pytest
 from skyloc import register
 from skyloc.config import Config
 from skyloc.evaluate import evaluate
+from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.io.sources import read_manifest
 from skyloc.search.keyframe import Recogniser, top_k
 from skyloc.search.verify import Verifier
 
@@ -113,9 +113,10 @@ def test_large_maps_search_a_shortlist_with_the_exact_answer(monkeypatch):
 def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path):
     """Real DJI frames: verified, registered positions beat the nearest training frame's GPS, the track centre
     and the papers' pipeline by a wide margin (measured: median 1.1 m vs 26.4 m for the papers')."""
-    from conftest import DATA
     from skyloc.describe import make_describer
     from skyloc.flight import flight_enu
+
+    from conftest import DATA
 
     root = DATA / "brighton"
     if not (root / "train.csv").is_file():

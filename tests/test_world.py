@@ -7,8 +7,8 @@ import pytest
 import rasterio
 from rasterio.warp import transform as warp_transform
 
-from skyloc.sim import world
 from skyloc.errors import SkylocError
+from skyloc.sim import world
 from skyloc.sim.simulate import SimConfig, simulate
 
 SMALL = dict(size_px=(400, 300), gsd_m=2.0)  # 800 × 600 m

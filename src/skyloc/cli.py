@@ -35,8 +35,8 @@ def resolve_config(args: argparse.Namespace) -> Config:
 
 
 def cmd_learn(args: argparse.Namespace) -> None:
-    from skyloc.learner import learn
     from skyloc.io.sources import read_flight
+    from skyloc.learner import learn
 
     config = resolve_config(args)
     flight = read_flight(args.flight, altitude=args.altitude)
@@ -89,8 +89,8 @@ def cmd_localise(args: argparse.Namespace) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from skyloc.evaluate import evaluate, format_table, method_name, plot
-    from skyloc.localiser import Localiser
     from skyloc.io.sources import read_flight
+    from skyloc.localiser import Localiser
 
     localiser = Localiser(args.map, search=args.search)
     test = read_flight(args.test_flight, altitude=args.altitude)

@@ -22,13 +22,12 @@ from skyloc.describe import Describer, make_describer
 from skyloc.evaluate import evaluate, format_table, method_name, plot
 from skyloc.flight import Flight, flight_enu
 from skyloc.io.source import ManifestSource
+from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.live.fly import FlyOptions, FlyReport, fly
 from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
-from skyloc.io.sources import read_manifest
 from skyloc.sim.world import ensure_world
-
 
 LIVE = f"fly:svr-multiple/{Config().search.method}+sequence"  # the table's row of the live flight (filtered)
 

@@ -15,7 +15,6 @@ import numpy as np
 
 from skyloc.descriptor import chi2_distances, normalise
 
-
 PROJECT_ABOVE = 2000
 PROJECT_DIM = 128
 SHORTLIST = 256

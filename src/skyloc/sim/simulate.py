@@ -39,7 +39,16 @@ from tqdm import tqdm
 from skyloc import __version__
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, check_position
-from skyloc.sim.render import Camera, Ortho, Pose, load_ortho, local_jacobian, photometric, render_frame, sees_only_ground
+from skyloc.sim.render import (
+    Camera,
+    Ortho,
+    Pose,
+    load_ortho,
+    local_jacobian,
+    photometric,
+    render_frame,
+    sees_only_ground,
+)
 
 TRAJECTORIES = ("out-and-back", "lawnmower", "waypoints")
 COLUMNS = ["file", "lat", "lon", "alt", "time", "true_lat", "true_lon", "true_alt",
