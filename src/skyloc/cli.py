@@ -25,7 +25,8 @@ def resolve_config(args: argparse.Namespace) -> Config:
         config = load_config(args.config)
     overrides = {("search", "method"): args.search, ("estimator", "kind"): args.estimator,
                  ("submap", "length_m"): args.submap_length, ("submap", "min_frames"): args.min_frames,
-                 ("submap", "keyframes"): args.keyframes, ("descriptor", "backbone"): args.backbone,
+                 ("submap", "keyframes"): args.keyframes, ("submap", "kind"): args.submaps,
+                 ("submap", "cell_m"): args.cell, ("descriptor", "backbone"): args.backbone,
                  ("descriptor", "weights"): args.weights and str(args.weights.resolve()),
                  ("descriptor", "runtime"): args.runtime, ("estimator", "refine"): args.refine}
     for (part, key), value in overrides.items():
@@ -42,8 +43,9 @@ def cmd_learn(args: argparse.Namespace) -> None:
     flight = read_flight(args.flight, altitude=args.altitude)
     report = learn(flight, args.map, config, progress=not args.quiet)
     ids = [r.id for r in report.new_submaps]
-    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m) into {args.map}: "
-          f"{len(ids)} new sub-maps ({ids[0]}–{ids[-1]}), "
+    new = f"{len(ids)} new sub-maps" + (f" ({ids[0]}–{ids[-1]})" if ids else "")
+    refits = f", {report.refits} refits of revisited cells" if report.refits else ""
+    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m) into {args.map}: {new}{refits}, "
           f"{report.describe_ms:.1f} ms/frame to describe, "
           f"max {max(report.train_ms):.1f} ms from sub-map close to models on disk")
     report_skips(report.skipped)
@@ -223,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--submap-length", type=float, metavar="M", help="close a sub-map after M metres (default 100)")
     p.add_argument("--min-frames", type=int, metavar="N", help="... and at least N frames (default 5)")
     p.add_argument("--keyframes", type=int, metavar="K", help="keyframes per sub-map (default 3)")
+    p.add_argument("--submaps", choices=["track", "cells"], help="cut sub-maps along the track (default, the "
+                   "papers') or into square cells of the ground that revisits join (surveys)")
+    p.add_argument("--cell", type=float, metavar="M", help="side of a cell in metres (default 100)")
     p.add_argument("--backbone", help="CNN backbone: efficientnet-lite0 (default) or resnet18 (needs --weights)")
     p.add_argument("--weights", type=Path, help="backbone weights file (e.g. torchvision resnet18 state dict)")
     p.add_argument("--runtime", choices=["auto", "onnx", "torch"], help="backbone runtime (default auto)")
@@ -292,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps", help="image folders' altitude")
     common(p)
     p.set_defaults(func=cmd_fly, search=None, estimator=None, submap_length=None, min_frames=None, keyframes=None,
-                   backbone=None, weights=None, runtime=None, refine=None)
+                   submaps=None, cell=None, backbone=None, weights=None, runtime=None, refine=None)
 
     p = sub.add_parser("simulate", help="fly a virtual camera over a GeoTIFF orthophoto: frames + manifest")
     p.add_argument("ortho", type=Path, help="GeoTIFF in any CRS")

@@ -28,11 +28,18 @@ class SubmapConfig:
     here are sparse (Seneca: one training frame every ~50 m, so 100 m alone would give sub-maps of 2–3 frames,
     too few for an SVR); with 5, Seneca gives ~25 sub-maps of 5 frames (~200 m) and Brighton (one frame every
     ~15 m) 2–3 sub-maps of 5–7 frames, close to the papers' "about ten sub-maps, 5–20 coordinates each".
+
+    `kind = "cells"` cuts the map by place instead (`skyloc.submap.CellSegmenter`): a square grid of side
+    `cell_m` in the map's ENU frame; a revisit joins the cell it revisits, whose sub-map is refitted. For surveys
+    that pass over the same ground many times; it trades the papers' "nothing retrained" for sub-maps that do
+    not overlap. "track" is the papers'.
     """
 
     length_m: float = 100.0
     min_frames: int = 5
     keyframes: int = 3  # first, middle, last (METHOD.md; 5 on long trajectories)
+    kind: str = "track"  # "track" (cut along the path, the papers') | "cells" (a grid cell per sub-map)
+    cell_m: float = 100.0  # side of a cell, metres (kind "cells"); measured on Seneca: 100 m beat 150 and 200 m on mean and p90 error
 
 
 @dataclass
@@ -124,6 +131,8 @@ class Config:
         s, d = self.submap, self.descriptor
         if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1:
             raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1 (got {s})")
+        if s.kind not in ("track", "cells") or not s.cell_m > 0:
+            raise SkylocError(f"config: submap.kind must be 'track' or 'cells' and cell_m > 0 (got {s.kind!r}, {s.cell_m})")
         from skyloc.search import SEARCHES
 
         if self.search.method not in SEARCHES:

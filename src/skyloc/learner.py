@@ -1,11 +1,15 @@
 """The online loop: frames in flight order → sub-maps closed → models trained and stored at once.
 
-Nothing is retrained: each sub-map's models are fitted the moment it closes and never touched again, so
-learning a second flight into the same map only appends. Whole-map baselines (estimator scope "map", e.g.
-`single`) are the exception by definition: their one model is refitted on every frame of the map at the end
-of each `learn`. Continual estimators (scope "continual": AR1* latent replay, PoseNet + EWC) update one model
-at every sub-map close; its state is written atomically each time, and a snapshot goes into the sub-map's
-file when the estimator localises with the model of the searched sub-map.
+Along the track (the papers' way, `[submap] kind = "track"`) nothing is retrained: each sub-map's models are
+fitted the moment it closes and never touched again, so learning a second flight into the same map only
+appends. In cells (`kind = "cells"`, `skyloc.submap.CellSegmenter`) a sub-map is a square of the ground, and a
+revisit (later in the flight, or a later flight) joins its cell: that one sub-map is refitted on its old and new
+frames and written again under the same id. Cells trade "nothing retrained" for sub-maps that do not overlap;
+only the revisited cell is ever refitted. Whole-map baselines (estimator scope "map", e.g. `single`) are
+refitted by definition: their one model on every frame of the map at the end of each `learn`. Continual
+estimators (scope "continual": AR1* latent replay, PoseNet + EWC) update one model at every sub-map close (in
+cells, on the revisit's new frames); its state is written atomically each time, and a snapshot goes into the
+sub-map's file when the estimator localises with the model of the searched sub-map.
 """
 
 from __future__ import annotations
@@ -25,9 +29,11 @@ from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
-from skyloc.submap import Segmenter, keyframe_indices
+from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
 
-REFINE_REACH = 2  # each frame is registered with this many frames before it (and so as many after)
+# Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
+# whose frames come from passes over the same ground, with the 2 × REFINE_REACH nearest frames of the cell.
+REFINE_REACH = 2
 
 
 @dataclass
@@ -35,11 +41,12 @@ class LearnReport:
     map_dir: Path
     frames_used: int
     skipped: list[tuple[str, str]]
-    new_submaps: list[mapstore.SubmapRecord]
+    new_submaps: list[mapstore.SubmapRecord]  # sub-maps created (as first written)
     path_length_m: float
     describe_ms: float  # mean per frame
     train_ms: list[float] = field(default_factory=list)  # per new sub-map: close → models on disk
     global_train_ms: float | None = None  # whole-map estimators: the refit at the end of the flight
+    refits: int = 0  # cells: times a cell's sub-map was refitted on a revisit
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
@@ -56,8 +63,32 @@ def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path)
             raise SkylocError(f"{map_dir}: map was learnt with {part} {was}, not {now}; learn into a new map instead")
 
 
+@dataclass
+class LearntFrame:
+    """A frame as held until its sub-map is written: one description per learnt rotation, keypoints to register."""
+
+    name: str
+    enu: np.ndarray
+    descriptions: list[Description]
+    keypoints: register.Keypoints | None
+
+
+@dataclass
+class Group:
+    """The frames on their way into one sub-map and the registrations between them (indices into `frames`).
+
+    Along the track: the open sub-map. In cells: one cell's frames, its sub-map's old frames first when it has
+    one (`record`), then the new ones."""
+
+    frames: list[LearntFrame] = field(default_factory=list)
+    offsets: dict[tuple[int, int], complex] = field(default_factory=dict)  # (i, j): frame j's centre in i, pixels
+    relations: dict[tuple[int, int], complex] = field(default_factory=dict)  # (i, j): factor_i = factor_j · m
+    record: mapstore.SubmapRecord | None = None  # the cell's sub-map as on disk
+    old: int = 0  # frames that came from that sub-map
+
+
 class Learner:
-    """Feed frames one at a time (`add`); call `finish` at the end of the flight to close the last sub-map."""
+    """Feed frames one at a time (`add`); call `finish` at the end of the flight to close what is still open."""
 
     def __init__(self, map_dir: Path, config: Config, describer: Describer, first: Frame, altitude_datum: str) -> None:
         self.map_dir = Path(map_dir)
@@ -81,90 +112,151 @@ class Learner:
                 config=config.to_dict(), anchor=Anchor(first.lat, first.lon, first.alt), altitude_datum=altitude_datum,
                 backbone={"name": describer.backbone.name, "dim": describer.backbone.dim})
         self.anchor = self.manifest.anchor
-        self.segmenter = Segmenter(config.submap.length_m, config.submap.min_frames)
-        self.next_id = max((s.id for s in self.manifest.submaps), default=-1) + 1
+        s = config.submap
+        self.cells = s.kind == "cells"
+        # cells of this grid that already have a sub-map (earlier flights); a grid of another side is not joined
+        self._cell_records = {tuple(r.cell): r.id for r in self.manifest.submaps
+                              if r.cell is not None and r.cell_m == s.cell_m}
+        self.segmenter = Segmenter(s.length_m, s.min_frames)
+        self.cell_segmenter = CellSegmenter(s.cell_m, s.min_frames, set(self._cell_records))
+        self.next_id = max((r.id for r in self.manifest.submaps), default=-1) + 1
         self.new_submaps: list[mapstore.SubmapRecord] = []
+        self.written: list[mapstore.SubmapRecord] = []  # every sub-map write, new or refitted, in order
+        self.refits = 0
         self.path_length_m = 0.0  # of the frames added so far, across sub-maps
         self._previous: np.ndarray | None = None
         self._rotations = tuple(config.descriptor.learn_rotations)
-        self._names: list[str] = []
-        self._positions: list[np.ndarray] = []
-        self._descriptions: list[list[Description]] = []  # per frame, one per rotation
-        self._keypoints: list[register.Keypoints] = []  # per frame, when refining
-        self._offsets: dict[tuple[int, int], complex] = {}  # (i, j): frame j's centre in frame i, in pixels
+        self._open = Group()  # along the track
+        self._groups: dict[Cell, Group] = {}  # in cells: the cells with frames not yet written
         self._state: dict[str, np.ndarray] | None = None  # a continual estimator's state, as last saved
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
-        self._relations: dict[tuple[int, int], complex] = {}  # (i, j): m with factor_i = factor_j · m
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
-        """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
-        descriptions = self.describer.describe_turned(image, self._rotations)
+        """Describe one frame and add it to its sub-map; return the sub-map its arrival closed, if any (along the
+        track the frame itself closes the open sub-map; in cells, entering a cell closes the one just left)."""
         enu = self.anchor.to_enu(frame.lat, frame.lon, frame.alt)
         if self._previous is not None:
             self.path_length_m += float(np.linalg.norm(enu - self._previous))
         self._previous = enu
-        self._names.append(frame.path.name)
-        self._positions.append(enu)
-        self._descriptions.append(descriptions)
-        if self.keep_keypoints:  # register with the last frames now, so closing the sub-map stays quick
-            new = self._registrar.detect(image)
-            j = len(self._keypoints)
-            for i in range(max(0, j - REFINE_REACH), j if self.config.estimator.refine else 0):
-                pair = register.pair_relation(new, self._keypoints[i], self._registrar)
-                if pair is not None:
-                    self._offsets[i, j], self._offsets[j, i], self._relations[j, i] = pair
-            self._keypoints.append(new)
-        return self._close() if self.segmenter.add(enu) else None
+        keypoints = self._registrar.detect(image) if self.keep_keypoints else None
+        learnt = LearntFrame(frame.path.name, enu, self.describer.describe_turned(image, self._rotations), keypoints)
+        if not self.cells:
+            self._join(self._open, learnt, list(range(max(0, len(self._open.frames) - REFINE_REACH),
+                                                      len(self._open.frames))))
+            return self._write(self._open) if self.segmenter.add(enu) else None
+        closing = self.cell_segmenter.add(enu)
+        record = self._write(self._groups.pop(closing.cell), closing.cell) if closing else None
+        group = self._cell_group(cell_of(enu, self.config.submap.cell_m))
+        if group.frames:  # register with the cell's nearest frames, so that closing it stays quick
+            gap = np.linalg.norm(np.array([f.enu[:2] for f in group.frames]) - enu[:2], axis=1)
+            self._join(group, learnt, sorted(np.argsort(gap, kind="stable")[:2 * REFINE_REACH].tolist()))
+        else:
+            self._join(group, learnt, [])
+        return record
 
-    def _close(self) -> mapstore.SubmapRecord:
+    def _join(self, group: Group, learnt: LearntFrame, partners: list[int]) -> None:
+        """Append a frame to a group, registered with the group's frames `partners` when refining."""
+        j = len(group.frames)
+        if learnt.keypoints is not None and self.config.estimator.refine:
+            for i in partners:
+                pair = register.pair_relation(learnt.keypoints, group.frames[i].keypoints, self._registrar)
+                if pair is not None:
+                    group.offsets[i, j], group.offsets[j, i], group.relations[j, i] = pair
+        group.frames.append(learnt)
+
+    def _cell_group(self, cell: Cell) -> Group:
+        """The cell's group: pending frames, or on entering a cell that has a sub-map, its frames read back."""
+        if cell in self._groups:
+            return self._groups[cell]
+        group = Group()
+        if cell in self._cell_records:
+            record = next(r for r in self.manifest.submaps if r.id == self._cell_records[cell])
+            submap = mapstore.load_submap(self.map_dir, record)
+            n = len(submap.track)
+            keypoints = register.unpack(submap.refine)[0] if submap.refine else [None] * n
+            for k in range(n):
+                samples = [r * n + k for r in range(len(self._rotations))]
+                descriptions = [Description(submap.features[i], None if submap.histograms is None
+                                            else submap.histograms[i], thumbnail=None if submap.thumbnails is None
+                                            else submap.thumbnails[i]) for i in samples]
+                group.frames.append(LearntFrame(record.frames[k], submap.track[k], descriptions, keypoints[k]))
+            group.offsets, group.relations = register.unpack_pairs(submap.refine)
+            group.record, group.old = record, n
+        self._groups[cell] = group
+        return group
+
+    def _write(self, group: Group, cell: Cell | None = None) -> mapstore.SubmapRecord:
+        """Fit a group's models and write its sub-map: a new one, or its cell's, refitted (same id, new file)."""
         t0 = time.perf_counter()
-        track = np.array(self._positions)
+        track = np.array([f.enu for f in group.frames])
         n, turns = len(track), len(self._rotations)
-        samples = [frame[r] for r in range(turns) for frame in self._descriptions]  # rotation-major
+        samples = [f.descriptions[r] for r in range(turns) for f in group.frames]  # rotation-major
         features = np.array([d.feature for d in samples], np.float32)
         positions = np.tile(track, (turns, 1))
-        keyframes = np.array([r * n + k for r in range(turns)
-                              for k in keyframe_indices(n, self.config.submap.keyframes)])
+        picks = spread_keyframes(track, self.config.submap.keyframes) if self.cells \
+            else keyframe_indices(n, self.config.submap.keyframes)
+        keyframes = np.array([r * n + k for r in range(turns) for k in picks])
+        keep_thumbnails = self.estimator.scope == "map" or self.cells
         thumbnails = np.array([d.thumbnail for d in samples]) if self.estimator.inputs == "thumbnails" else None
         inputs = features if thumbnails is None else thumbnails
         model = self.estimator.fit(inputs, positions).to_arrays() if self.per_submap else {}
+        submap_id = group.record.id if group.record else self.next_id
+        revision = f"-{group.record.revision + 1}" if group.record else ""
         replaced = None
         if self.estimator.scope == "continual":  # state file first, under a new name; the manifest names it below
-            self._state = self.estimator.update(self._state, inputs, positions)
+            fresh = np.tile(np.arange(n) >= group.old, turns)  # the model learns each frame once
+            self._state = self.estimator.update(self._state, inputs[fresh], positions[fresh])
             model = self.estimator.snapshot(self._state)
             replaced = mapstore.stage_global_model(self.map_dir, self.manifest, self.estimator.kind, self._state,
-                                                   f"continual-{self.next_id:06d}.npz")
+                                                   f"continual-{submap_id:06d}{revision}.npz")
         refine = {}
-        if self._keypoints:
-            refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets, self._relations))
-        submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
+        if group.frames[0].keypoints is not None:
+            refine = register.pack([f.keypoints for f in group.frames],
+                                   register.factors_from_pairs(track, group.offsets, group.relations))
+            if self.cells:
+                refine.update(register.pack_pairs(group.offsets, group.relations))
+        submap = mapstore.Submap(submap_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model, refine,
-                                 thumbnails if self.estimator.scope == "map" else None)
-        record = mapstore.save_submap(self.map_dir, self.manifest, submap, self._names, path_length(track),
-                                      train_ms=(time.perf_counter() - t0) * 1e3)
+                                 thumbnails if keep_thumbnails else None,
+                                 np.array([d.histogram for d in samples], np.float32) if self.cells else None)
+        names = [f.name for f in group.frames]
+        path_m = path_length(track[group.old:]) + (group.record.path_length_m if group.record else 0.0)
+        train_ms = (time.perf_counter() - t0) * 1e3
+        if group.record is None:
+            record = mapstore.save_submap(self.map_dir, self.manifest, submap, names, path_m, train_ms, cell,
+                                          self.config.submap.cell_m if cell is not None else None)
+            self.new_submaps.append(record)
+            self.next_id += 1
+            if cell is not None:
+                self._cell_records[cell] = record.id
+        else:
+            record = mapstore.replace_submap(self.map_dir, self.manifest, submap, names, path_m, train_ms)
+            self.refits += 1
         if replaced is not None:
             (self.map_dir / replaced).unlink(missing_ok=True)
-        self.new_submaps.append(record)
-        self.next_id += 1
-        self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
-        self._relations = {}
+        self.written.append(record)
+        if group is self._open:
+            self._open = Group()
         return record
 
-    def close(self) -> mapstore.SubmapRecord | None:
-        """Close the open sub-map now, if it holds frames (live: GPS is lost and its frames are needed at once)."""
-        if not self._names:
-            return None
-        self.segmenter = Segmenter(self.config.submap.length_m, self.config.submap.min_frames)
-        return self._close()
+    def close(self) -> list[mapstore.SubmapRecord]:
+        """Write every sub-map with frames pending now, however few (live: GPS is lost and its frames are needed
+        at once); the records written."""
+        if not self.cells:
+            if not self._open.frames:
+                return []
+            self.segmenter = Segmenter(self.config.submap.length_m, self.config.submap.min_frames)
+            return [self._write(self._open)]
+        return [self._write(self._groups.pop(c.cell), c.cell) for c in self.cell_segmenter.flush()]
 
     def finish(self, flight_entry: dict | None = None) -> None:
-        """Close the open sub-map (whatever its length: its frames would be lost otherwise) and record the flight."""
-        if self._names:
-            self._close()
-        self.manifest.flights.append(flight_entry or {"path_length_m": round(self.path_length_m, 3),
-                                                      "submaps": [r.id for r in self.new_submaps]})
+        """Close what is open (whatever its length: its frames would be lost otherwise) and record the flight
+        with the sub-maps it wrote."""
+        self.close()
+        entry = flight_entry or {"path_length_m": round(self.path_length_m, 3)}
+        self.manifest.flights.append({**entry, "submaps": self.submap_ids()})
         if self.estimator.scope == "map":
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
             t0 = time.perf_counter()
@@ -181,6 +273,10 @@ class Learner:
             mapstore.save_global_model(self.map_dir, self.manifest, self.estimator.kind, model.to_arrays())
         else:
             mapstore.write_manifest(self.map_dir, self.manifest)
+
+    def submap_ids(self) -> list[int]:
+        """The sub-maps this learner wrote (created or refitted), in id order."""
+        return sorted({r.id for r in self.written})
 
     def _thumbnails(self, submap: mapstore.Submap) -> np.ndarray:
         if submap.thumbnails is None:
@@ -215,8 +311,8 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
         length = learner.path_length_m
         learner.finish({"source": str(flight.source), "frames": len(describe_ms), "skipped": len(skipped),
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
-                        "submaps": [r.id for r in learner.new_submaps],
                         "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
-                       float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps], learner.global_train_ms)
+                       float(np.mean(describe_ms)), [r.train_ms for r in learner.written], learner.global_train_ms,
+                       learner.refits)

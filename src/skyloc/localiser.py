@@ -77,21 +77,38 @@ class Localiser:
         self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
         self.own_matches = outside.OwnMatches(self.submaps[0].features.shape[1])  # for confidence and outside_map
         for s in self.submaps:
-            self.own_matches.add(s.features, len(s.track))
+            self.own_matches.add(s.features, len(s.track), s.id)
         self.calibration = self.own_matches.calibration()
+        self.revision = 0  # counts sub-maps taken in since opening: what caches of `submaps` compare
 
     def add_submap(self, record: mapstore.SubmapRecord) -> None:
-        """Take in a sub-map closed since the map was opened (live learning); per-sub-map estimators only."""
+        """Take in a sub-map closed since the map was opened (live learning); per-sub-map estimators only.
+        A record of a sub-map already held (a cell's, refitted on a revisit) replaces it everywhere: in the search,
+        its model, its frames for verification and among the map's own matches."""
         s = mapstore.load_submap(self.map_dir, record)
-        self.submaps.append(s)
+        held = next((i for i, old in enumerate(self.submaps) if old.id == s.id), None)
+        if held is None:
+            self.submaps.append(s)
+            self.manifest.submaps.append(record)
+        else:
+            self.submaps[held] = s
+            self.manifest.submaps[next(i for i, r in enumerate(self.manifest.submaps) if r.id == s.id)] = record
+            self.recogniser.remove(s.id)
+            self.verifier.remove(s.id)
+            self.own_matches.remove(s.id)
         self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
         if self.scope == "submap":
             self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
         if self.refine and s.refine:
             self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
-        self._frame_submap = np.concatenate([self._frame_submap, [s.id] * len(s.positions)])
-        self.own_matches.add(s.features, len(s.track))
+        self._frame_submap = np.concatenate([[t.id] * len(t.positions) for t in self.submaps])
+        self.own_matches.add(s.features, len(s.track), s.id)
         self.calibration = self.own_matches.calibration()
+        self.revision += 1
+
+    def holds(self, record: mapstore.SubmapRecord) -> bool:
+        """Whether the map in memory already has this sub-map at this revision or a later one."""
+        return any(r.id == record.id and r.revision >= record.revision for r in self.manifest.submaps)
 
     def localise(self, image: np.ndarray, weigh=None) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8.

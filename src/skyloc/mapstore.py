@@ -3,11 +3,14 @@
     MAP/manifest.json        format, version, config, ENU anchor, backbone, flights, sub-maps (file + sha256)
     MAP/submaps/000000.npz   samples (features, positions, rotations), keyframes, keyframe histograms,
                              model arrays ("model.*"), keypoints when refining ("refine.*")
+    MAP/submaps/000003-2.npz a cell's sub-map as refitted for the 2nd time (`[submap] kind = "cells"`)
     MAP/global.npz           the whole-flight model of the `single` baseline, when there is one
 
 Every file is written to a temporary name, fsynced and renamed, and the manifest is rewritten only after the
 files it names are complete: killing the process at any moment leaves a map that opens with every sub-map
-that was closed before the kill. Nothing is pickled; arrays load with allow_pickle=False.
+that was closed before the kill. A refitted sub-map (a cell revisited) is written under a new name, then the
+manifest names it, then the old file goes: a kill leaves the old sub-map or the new one, whole (at worst an
+unnamed new file that the next refit overwrites). Nothing is pickled; arrays load with allow_pickle=False.
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ class SubmapRecord:
     frames: list[str]
     path_length_m: float
     train_ms: float
+    cell: list[int] | None = None  # the grid cell (east, north index) of a cell sub-map, None along the track
+    cell_m: float | None = None  # the side of that cell's grid
+    revision: int = 0  # times the sub-map was refitted (a cell revisited)
 
 
 @dataclass
@@ -80,6 +86,7 @@ class Submap:
     model: dict[str, np.ndarray]  # the estimator's arrays, empty for estimators without per-sub-map models
     refine: dict[str, np.ndarray] = field(default_factory=dict)  # keypoints for registration (skyloc.register)
     thumbnails: np.ndarray | None = None  # (m, S, S, 3) uint8 per sample, kept for whole-map networks on pixels
+    histograms: np.ndarray | None = None  # (m, H) per sample, kept in cells to pick keyframes again on a refit
 
     @property
     def track(self) -> np.ndarray:
@@ -157,9 +164,7 @@ def read_manifest(map_dir: Path) -> Manifest:
         raise SkylocError(f"{path}: manifest is missing or has malformed fields ({exc})") from None
 
 
-def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[str],
-                path_length_m: float, train_ms: float) -> SubmapRecord:
-    """Write a closed sub-map's file, then the manifest that names it."""
+def _submap_bytes(submap: Submap) -> bytes:
     arrays = {"features": submap.features.astype(np.float32), "positions": submap.positions,
               "rotations": submap.rotations, "keyframes": submap.keyframes,
               "keyframe_histograms": submap.keyframe_histograms.astype(np.float32)}
@@ -167,14 +172,42 @@ def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[
     arrays.update({f"refine.{k}": v for k, v in submap.refine.items()})
     if submap.thumbnails is not None:
         arrays["thumbnails"] = submap.thumbnails
-    data = npz_bytes(arrays)
+    if submap.histograms is not None:
+        arrays["histograms"] = submap.histograms.astype(np.float32)
+    return npz_bytes(arrays)
+
+
+def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[str],
+                path_length_m: float, train_ms: float, cell: tuple[int, int] | None = None,
+                cell_m: float | None = None) -> SubmapRecord:
+    """Write a closed sub-map's file, then the manifest that names it."""
+    data = _submap_bytes(submap)
     name = f"submaps/{submap.id:06d}.npz"
     atomic_write(map_dir / name, data)
     record = SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
                           keyframes=[int(k) for k in submap.keyframes if submap.rotations[k] == 0], frames=frames,
-                          path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3))
+                          path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3),
+                          cell=None if cell is None else [int(c) for c in cell], cell_m=cell_m)
     manifest.submaps.append(record)
     write_manifest(map_dir, manifest)
+    return record
+
+
+def replace_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[str],
+                   path_length_m: float, train_ms: float) -> SubmapRecord:
+    """Write a refitted sub-map (same id) under a new file name, then the manifest naming it in place of the old
+    file, then delete the old file: a kill at any moment leaves the old sub-map or the new one, never a part."""
+    index, old = next((i, r) for i, r in enumerate(manifest.submaps) if r.id == submap.id)
+    data = _submap_bytes(submap)
+    name = f"submaps/{submap.id:06d}-{old.revision + 1}.npz"
+    atomic_write(map_dir / name, data)
+    record = SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
+                          keyframes=[int(k) for k in submap.keyframes if submap.rotations[k] == 0], frames=frames,
+                          path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3), cell=old.cell,
+                          cell_m=old.cell_m, revision=old.revision + 1)
+    manifest.submaps[index] = record
+    write_manifest(map_dir, manifest)
+    (map_dir / old.file).unlink(missing_ok=True)
     return record
 
 
@@ -184,7 +217,7 @@ def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
         model = {k[len("model."):]: v for k, v in a.items() if k.startswith("model.")}
         refine = {k[len("refine."):]: v for k, v in a.items() if k.startswith("refine.")}
         return Submap(record.id, a["features"], a["positions"], a["rotations"], a["keyframes"],
-                      a["keyframe_histograms"], model, refine, a.get("thumbnails"))
+                      a["keyframe_histograms"], model, refine, a.get("thumbnails"), a.get("histograms"))
     except KeyError as exc:
         raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
 

@@ -312,6 +312,27 @@ def pack(keypoints: list[Keypoints], factors: np.ndarray) -> dict[str, np.ndarra
             "factors": np.stack([factors.real, factors.imag], axis=1)}
 
 
+def pack_pairs(offsets: dict[tuple[int, int], complex], relations: dict[tuple[int, int], complex]) -> dict[str, np.ndarray]:
+    """The registrations between a sub-map's frames (see `factors_from_pairs`) as plain arrays: a cell keeps them
+    so that a refit on a revisit registers only its new frames. One row per registered pair (i, j), j > i."""
+    pairs = sorted((i, j) for (j, i) in relations)
+    values = np.array([[offsets[i, j], offsets[j, i], relations[j, i]] for i, j in pairs], complex).reshape(-1, 3)
+    return {"pairs": np.array(pairs, np.int64).reshape(-1, 2),
+            "pair_values": np.concatenate([values.real, values.imag], axis=1)}
+
+
+def unpack_pairs(arrays: dict[str, np.ndarray]) -> tuple[dict[tuple[int, int], complex], dict[tuple[int, int], complex]]:
+    """(offsets, relations) as `pack_pairs` took them; empty when the sub-map kept none."""
+    offsets: dict[tuple[int, int], complex] = {}
+    relations: dict[tuple[int, int], complex] = {}
+    if "pairs" not in arrays:
+        return offsets, relations
+    values = arrays["pair_values"][:, :3] + 1j * arrays["pair_values"][:, 3:]
+    for (i, j), (ij, ji, m) in zip(arrays["pairs"].tolist(), values):
+        offsets[i, j], offsets[j, i], relations[j, i] = complex(ij), complex(ji), complex(m)
+    return offsets, relations
+
+
 def unpack(arrays: dict[str, np.ndarray]) -> tuple[list[Keypoints], np.ndarray]:
     o = arrays["offsets"]
     keypoints = [Keypoints(arrays["xy"][a:b], arrays["descriptors"][a:b], (int(w), int(h)))

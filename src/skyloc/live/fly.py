@@ -6,8 +6,9 @@ Three threads, data flowing one way:
   puts the sequence filter on its fix and goes to the learning queue; a frame without is localised at once
   (through `skyloc.search.sequence`), written out and sent to the autopilot;
 - the learning worker describes learning frames and closes sub-maps (`Learner`); each closed sub-map is handed
-  back to the main thread, which adds it to its `Localiser` between two frames. Localisation never waits for
-  training. When GPS is lost the open sub-map is closed at once, so the ground just flown is usable.
+  back to the main thread, which adds it to its `Localiser` between two frames (in cells, a refitted cell's
+  sub-map replaces the one held). Localisation never waits for training. When GPS is lost the open sub-map
+  (in cells: every cell with frames pending) is closed at once, so the ground just flown is usable.
 
 Overload (`speed = "realtime"`): both queues are bounded. When the input queue is full the oldest learning frame
 in it is dropped, else the oldest localisation frame, never the newest; when the learning queue is full its
@@ -142,6 +143,7 @@ class FlyReport:
     unreadable: list[tuple[str, str]] = field(default_factory=list)
     drops: dict[str, int] = field(default_factory=lambda: {"learn": 0, "localise": 0})
     new_submaps: int = 0
+    refits: int = 0  # cells: sub-maps refitted on a revisit and taken in again
     submaps: int = 0
     transitions: list[Transition] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)  # per localised frame: read → position written
@@ -155,7 +157,8 @@ class FlyReport:
     def summary(self) -> str:
         lines = [f"{self.frames} frames in {self.wall_s:.1f} s ({self.frames / max(self.wall_s, 1e-9):.1f} frames/s): "
                  f"{self.learnt} learnt, {self.localised} localised, {self.no_map} without GPS before any sub-map, "
-                 f"{self.resumed} done by an earlier run; {self.new_submaps} new sub-maps ({self.submaps} in the map); "
+                 f"{self.resumed} done by an earlier run; {self.new_submaps} new sub-maps, {self.refits} refitted "
+                 f"({self.submaps} in the map); "
                  f"drops: {self.drops['learn']} learning, {self.drops['localise']} localisation"]
         if self.latency_ms:
             lines.append(f"localisation latency p50 {np.percentile(self.latency_ms, 50):.1f} ms, "
@@ -250,21 +253,21 @@ class _Flight:
             if self.learner is not None:
                 self.learner.finish({"source": self.source.description, "frames": self.report.learnt,
                                      "path_length_m": round(self.learner.path_length_m, 3),
-                                     "submaps": [r.id for r in self.learner.new_submaps], "live": True,
+                                     "live": True,
                                      "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-                for record in self.learner.new_submaps[handed:]:
+                for record in self.learner.written[handed:]:
                     self.closed.put((record, clock.monotonic()))
         except BaseException as exc:
             self.failure = exc
             self.learning.close()  # nobody takes from it any more: never block on it
 
     def _learn_one(self, item) -> int:
-        """Learn one frame (or close the open sub-map); the number of sub-maps closed and handed on (0 or 1)."""
+        """Learn one frame (or close what is open); the number of sub-maps written and handed on."""
         if item == _CLOSE:
-            record = self.learner.close() if self.learner else None
-            if record:
+            records = self.learner.close() if self.learner else []
+            for record in records:
                 self.closed.put((record, clock.monotonic()))
-            return int(record is not None)
+            return len(records)
         q, image = item
         fix = q.frame.fix
         frame = Frame(Path(q.frame.name), fix.lat, fix.lon, fix.alt, q.frame.time)
@@ -348,12 +351,28 @@ class _Flight:
             except queue.Empty:
                 return
             if self.localiser is None:
-                self.localiser = Localiser(self.map_dir, self.describer)
+                self.localiser = self._open_localiser()
                 self.filter = SequenceFilter(self.localiser, self.options.filter)
-            elif record.id not in {s.id for s in self.localiser.submaps}:
-                self.localiser.add_submap(record)
-            self.report.new_submaps += 1
+            elif not self.localiser.holds(record):  # new, or a cell's sub-map refitted
+                try:
+                    self.localiser.add_submap(record)
+                except SkylocError:
+                    if (self.map_dir / record.file).exists():
+                        raise
+                    continue  # refitted again since and its file replaced: the newer record follows in the queue
+            if record.revision:
+                self.report.refits += 1
+            else:
+                self.report.new_submaps += 1
             self.report.learn_lag_s.append(clock.monotonic() - last_read)
+
+    def _open_localiser(self) -> Localiser:
+        """The map as it is now; read again when a cell's sub-map was refitted (its old file deleted) between
+        reading the manifest and loading the files (the learner writes while this thread reads)."""
+        for _ in range(2):
+            with contextlib.suppress(SkylocError):
+                return Localiser(self.map_dir, self.describer)
+        return Localiser(self.map_dir, self.describer)
 
     def _frame(self, q: Queued) -> None:
         frame, r = q.frame, self.report

@@ -1,5 +1,6 @@
 """Which sub-map a query belongs to: every search by name, one registry (`--search`, the config and
 `benchmark` list these same names). Each has `add(submap, keyframe_histograms, keyframe_features)` and
+`remove(submap)` (a refitted cell's sub-map is removed, then added again) and
 `search(histogram, feature, weigh=None) -> Match`, where `weigh(owners, distances)` may re-score the candidates'
 distances first (the sequence filter's prior, `skyloc.search.sequence`).
 """
@@ -19,6 +20,8 @@ __all__ = ["SEARCHES", "Search", "Match", "make_search", "needs_histogram"]
 
 class Search(Protocol):
     def add(self, submap: int, keyframe_histograms: np.ndarray, keyframe_features: np.ndarray) -> None: ...
+
+    def remove(self, submap: int) -> None: ...
 
     def search(self, histogram: np.ndarray | None, feature: np.ndarray, weigh=None) -> Match: ...
 

@@ -39,6 +39,14 @@ class HierarchicalSearch:
         self._owners.extend([submap] * len(keyframe_features))
         self._matrices = None
 
+    def remove(self, submap: int) -> None:
+        """Drop a sub-map's keyframes (a cell's sub-map refitted)."""
+        keep = [i for i, owner in enumerate(self._owners) if owner != submap]
+        self._histograms = [self._histograms[i] for i in keep]
+        self._features = [self._features[i] for i in keep]
+        self._owners = [self._owners[i] for i in keep]
+        self._matrices = None
+
     def __len__(self) -> int:
         return len(self._owners)
 

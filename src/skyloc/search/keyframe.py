@@ -44,6 +44,13 @@ class Recogniser:
         self._owners.extend([submap] * len(refs))
         self._matrix = self._basis = self._projected = None
 
+    def remove(self, submap: int) -> None:
+        """Drop a sub-map's keyframes (a cell's sub-map refitted: its new keyframes are added next)."""
+        keep = [i for i, owner in enumerate(self._owners) if owner != submap]
+        self._refs = [self._refs[i] for i in keep]
+        self._owners = [self._owners[i] for i in keep]
+        self._matrix = self._basis = self._projected = None
+
     def __len__(self) -> int:
         return len(self._owners)
 

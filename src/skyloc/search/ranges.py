@@ -35,6 +35,14 @@ class RangeSearch:
         self._high.append(features.max(0))
         self._boxes = None
 
+    def remove(self, submap: int) -> None:
+        """Drop a sub-map's box (a cell's sub-map refitted)."""
+        keep = [i for i, s in enumerate(self._ids) if s != submap]
+        self._ids = [self._ids[i] for i in keep]
+        self._low = [self._low[i] for i in keep]
+        self._high = [self._high[i] for i in keep]
+        self._boxes = None
+
     def __len__(self) -> int:
         return len(self._ids)
 

@@ -53,6 +53,7 @@ class SequenceFilter:
         self.t_accepted = 0.0  # time of the last accepted fix
         self.rejections = 0
         self._tracks: tuple[np.ndarray, np.ndarray] | None = None
+        self._tracks_revision = -1  # the localiser's revision the tracks were read at
 
     def reset(self, enu: np.ndarray, time: float, velocity: np.ndarray | None = None) -> None:
         """Put the filter on a known position (GPS)."""
@@ -94,9 +95,10 @@ class SequenceFilter:
 
     def _submap_points(self) -> tuple[np.ndarray, np.ndarray]:
         submaps = self.localiser.submaps
-        if self._tracks is None or len(np.unique(self._tracks[1])) != len(submaps):
+        if self._tracks is None or self._tracks_revision != self.localiser.revision:
             self._tracks = (np.concatenate([s.track[:, :2] for s in submaps]),
                             np.concatenate([[s.id] * len(s.track) for s in submaps]))
+            self._tracks_revision = self.localiser.revision
         return self._tracks
 
     def localise(self, image: np.ndarray, time: float) -> Filtered:

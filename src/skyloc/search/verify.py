@@ -64,6 +64,11 @@ class Verifier:
         self.recogniser.add(submap, keyframe_features, keyframe_features)
         self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track)
 
+    def remove(self, submap: int) -> None:
+        """Drop a sub-map's frames (a cell's sub-map refitted: it is added again)."""
+        self.recogniser.remove(submap)
+        self.frames.pop(submap, None)
+
     def candidates(self, feature: np.ndarray) -> list[Candidate]:
         """The k training frames most like the query, from the best sub-maps by keyframe, best first."""
         q = normalise(feature)
