@@ -229,3 +229,35 @@ def test_cells_config_is_checked():
     c.submap.kind, c.submap.cell_m = "cells", 0.0
     with pytest.raises(SkylocError, match="cell_m"):
         c.validate()
+
+
+# --- the real survey ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_seneca_cells_find_the_ground_more_often_than_track_sub_maps(tmp_path):
+    """Seneca's lawnmower: track sub-maps of neighbouring lines overlap, cells do not (configs/survey.toml)."""
+    from skyloc.config import load_config
+    from skyloc.describe import make_describer
+    from skyloc.evaluate import evaluate
+
+    from conftest import DATA
+
+    if not (DATA / "seneca" / "train.csv").is_file():
+        pytest.skip(f"no shared data at {DATA / 'seneca'}")
+    describer = make_describer(Config().descriptor)
+    survey = load_config(Path(__file__).resolve().parents[1] / "configs" / "survey.toml")
+    results, localisers = {}, {}
+    for name, config in (("track", Config()), ("cells", survey)):
+        learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / name, config, describer, progress=False)
+        localisers[name] = Localiser(tmp_path / name, describer)
+        results[name] = evaluate(localisers[name], read_manifest(DATA / "seneca" / "test.csv"), progress=False)
+    track, cells = results["track"], results["cells"]
+    assert all(r.cell is not None for r in localisers["cells"].manifest.submaps)
+    assert cells["submap_hit_m"] >= track["submap_hit_m"] + 0.1  # measured 0.67 vs 0.45 (17 vs 25 sub-maps)
+    truth = np.array([r["truth"] for r in cells["frames"]])
+    error = np.linalg.norm(np.array([r["estimate"] for r in cells["frames"]]) - truth, axis=1)
+    trivial = trivial_errors(truth, np.concatenate([s.track for s in localisers["cells"].submaps]))
+    # measured mean 25.4 m (track 33.9 m); the track's centre 125 m, the first frame 219 m
+    assert error.mean() < 0.4 * trivial["centre"].mean() and error.mean() < 0.25 * trivial["first"].mean()
+    assert np.median(error) <= track["error_m"]["median"] + 2.0  # measured 14.8 vs 17.1 m

@@ -26,17 +26,22 @@ KILLS = 20
 PERIOD_S = 0.015  # the replay's frame period: 60 frames in 0.9 s
 
 
-def run_child(flight, map_dir, out, describer, kill_after: float | None) -> int:
+def run_child(flight, map_dir, out, describer, kill_after: float | None, cells: bool = False) -> int:
     """Fly in a forked child (no re-import: quick), at the recorded pace (a restart also replays the frames done
     before, quickly skipping them, so a kill at t lands at frame t / PERIOD_S), or at full speed when it is not
-    killed; SIGKILL it after `kill_after` s. Its exit status."""
+    killed; SIGKILL it after `kill_after` s. Its exit status. With `cells`, sub-maps by place, and GPS lost half-way
+    home: the way home until then revisits the cells of the way out, whose sub-maps are refitted."""
     pid = os.fork()
     if pid == 0:
         try:
             fast = FilterConfig(max_speed_mps=1e4)  # 10 m per 15 ms
-            options = FlyOptions(speed="max" if kill_after is None else "realtime", gps_loss=(30 * PERIOD_S, None),
-                                 gps=GpsConfig(max_speed_mps=1e4), filter=fast, status=False)
-            fly(ManifestSource(flight), map_dir, out, small_config(), options, describer)
+            options = FlyOptions(speed="max" if kill_after is None else "realtime",
+                                 gps_loss=(learnt_frames(cells) * PERIOD_S, None), gps=GpsConfig(max_speed_mps=1e4),
+                                 filter=fast, status=False)
+            config = small_config()
+            if cells:
+                config.submap.kind, config.submap.cell_m = "cells", 100.0
+            fly(ManifestSource(flight), map_dir, out, config, options, describer)
             os._exit(0)
         except BaseException:
             os._exit(3)
@@ -44,6 +49,11 @@ def run_child(flight, map_dir, out, describer, kill_after: float | None) -> int:
         time.sleep(kill_after)
         os.kill(pid, signal.SIGKILL)
     return os.waitpid(pid, 0)[1]
+
+
+def learnt_frames(cells: bool) -> int:
+    """Frames flown with GPS: the way out (30 frames), and with cells half the way home too."""
+    return 45 if cells else 30
 
 
 def check_on_disk(map_dir, out) -> set[int]:
@@ -68,7 +78,8 @@ def check_on_disk(map_dir, out) -> set[int]:
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_sigkill_at_random_moments_then_resume(tmp_path, describer):
+@pytest.mark.parametrize("cells", [False, True], ids=["track", "cells"])
+def test_sigkill_at_random_moments_then_resume(tmp_path, describer, cells):
     flight = out_and_back(tmp_path, length=30)
     text = flight.read_text().splitlines()
     flight.write_text("\n".join([text[0]] + [",".join(line.split(",")[:4] + [f"{i * PERIOD_S:.3f}"])
@@ -79,7 +90,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, describer):
     closed: set[int] = set()
     killed, grew = 0, 0
     for moment in np.sort(rng.uniform(0.0, full, KILLS)):  # each restart gets further: kills across the flight
-        status = run_child(flight, map_dir, out, describer, float(moment))
+        status = run_child(flight, map_dir, out, describer, float(moment), cells)
         assert status in (signal.SIGKILL, 0)  # killed, or it had already finished
         killed += status == signal.SIGKILL
         now = check_on_disk(map_dir, out)
@@ -87,14 +98,18 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, describer):
         grew += len(now) > len(closed)
         closed = now
     assert killed >= KILLS // 2 and grew >= 1  # the kills landed mid-flight, between sub-maps being written
-    assert run_child(flight, map_dir, out, describer, None) == 0
+    assert run_child(flight, map_dir, out, describer, None, cells) == 0
     check_on_disk(map_dir, out)
     assert not list(map_dir.rglob(".*.tmp")) and not list(out.glob(".*.tmp"))
     with open(out / "positions.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     # a frame a loaded machine dropped in one run (realtime) is written by a later one: not in order, but once
-    assert sorted(r["file"] for r in rows if r["state"] == "learn") == [f"out_{i:04d}.jpg" for i in range(30)]
+    learning = sorted([f"out_{i:04d}.jpg" for i in range(30)]
+                      + [f"back_{i:04d}.jpg" for i in range(learnt_frames(cells) - 30)])
+    assert sorted(r["file"] for r in rows if r["state"] == "learn") == learning
     assert sorted(r["file"] for r in rows) == sorted([f"out_{i:04d}.jpg" for i in range(30)]
                                                      + [f"back_{i:04d}.jpg" for i in range(30)])
     learnt = [name for s in mapstore.read_manifest(map_dir).submaps for name in s.frames]
-    assert sorted(learnt) == [f"out_{i:04d}.jpg" for i in range(30)]  # each learning frame in one sub-map
+    assert sorted(learnt) == learning  # each learning frame in one sub-map
+    if cells:
+        assert any(r.revision for r in mapstore.read_manifest(map_dir).submaps)  # the way home refitted cells

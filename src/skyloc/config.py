@@ -39,7 +39,7 @@ class SubmapConfig:
     min_frames: int = 5
     keyframes: int = 3  # first, middle, last (METHOD.md; 5 on long trajectories)
     kind: str = "track"  # "track" (cut along the path, the papers') | "cells" (a grid cell per sub-map)
-    cell_m: float = 100.0  # side of a cell, metres (kind "cells"); measured on Seneca: 100 m beat 150 and 200 m on mean and p90 error
+    cell_m: float = 100.0  # side of a cell, metres (kind "cells"); on Seneca the best with the papers' estimators
 
 
 @dataclass
@@ -132,7 +132,8 @@ class Config:
         if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1:
             raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1 (got {s})")
         if s.kind not in ("track", "cells") or not s.cell_m > 0:
-            raise SkylocError(f"config: submap.kind must be 'track' or 'cells' and cell_m > 0 (got {s.kind!r}, {s.cell_m})")
+            raise SkylocError(f"config: submap.kind must be 'track' or 'cells' and cell_m > 0 "
+                              f"(got {s.kind!r}, {s.cell_m})")
         from skyloc.search import SEARCHES
 
         if self.search.method not in SEARCHES:

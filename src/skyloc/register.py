@@ -312,7 +312,10 @@ def pack(keypoints: list[Keypoints], factors: np.ndarray) -> dict[str, np.ndarra
             "factors": np.stack([factors.real, factors.imag], axis=1)}
 
 
-def pack_pairs(offsets: dict[tuple[int, int], complex], relations: dict[tuple[int, int], complex]) -> dict[str, np.ndarray]:
+Pairs = dict[tuple[int, int], complex]
+
+
+def pack_pairs(offsets: Pairs, relations: Pairs) -> dict[str, np.ndarray]:
     """The registrations between a sub-map's frames (see `factors_from_pairs`) as plain arrays: a cell keeps them
     so that a refit on a revisit registers only its new frames. One row per registered pair (i, j), j > i."""
     pairs = sorted((i, j) for (j, i) in relations)
@@ -321,10 +324,10 @@ def pack_pairs(offsets: dict[tuple[int, int], complex], relations: dict[tuple[in
             "pair_values": np.concatenate([values.real, values.imag], axis=1)}
 
 
-def unpack_pairs(arrays: dict[str, np.ndarray]) -> tuple[dict[tuple[int, int], complex], dict[tuple[int, int], complex]]:
+def unpack_pairs(arrays: dict[str, np.ndarray]) -> tuple[Pairs, Pairs]:
     """(offsets, relations) as `pack_pairs` took them; empty when the sub-map kept none."""
-    offsets: dict[tuple[int, int], complex] = {}
-    relations: dict[tuple[int, int], complex] = {}
+    offsets: Pairs = {}
+    relations: Pairs = {}
     if "pairs" not in arrays:
         return offsets, relations
     values = arrays["pair_values"][:, :3] + 1j * arrays["pair_values"][:, 3:]
