@@ -261,3 +261,20 @@ def test_seneca_cells_find_the_ground_more_often_than_track_sub_maps(tmp_path):
     # measured mean 25.4 m (track 33.9 m); the track's centre 125 m, the first frame 219 m
     assert error.mean() < 0.4 * trivial["centre"].mean() and error.mean() < 0.25 * trivial["first"].mean()
     assert np.median(error) <= track["error_m"]["median"] + 2.0  # measured 14.8 vs 17.1 m
+
+
+@pytest.mark.parametrize("method", ["cnn", "histogram", "ranges", "hierarchical"])
+def test_every_search_drops_a_removed_sub_map(method):
+    from skyloc.search import make_search
+
+    rng = np.random.default_rng(0)
+    histograms, features = rng.random((3, 3, 40)).astype(np.float32), rng.normal(size=(3, 3, 16)).astype(np.float32)
+    search = make_search(method)
+    for i in range(3):
+        search.add(i, histograms[i], features[i])
+    query = (histograms[1][0], features[1][0])
+    assert search.search(*query).submap == 1
+    search.remove(1)
+    assert search.search(*query).submap in (0, 2) and len(search) == (2 if method == "ranges" else 6)
+    search.add(1, histograms[1], features[1])  # the refitted sub-map comes back
+    assert search.search(*query).submap == 1
