@@ -2,6 +2,7 @@
 that holds sub-maps (the learner, a live Localiser, `fly`) takes the refitted one in place of the old."""
 
 import csv
+import json
 import os
 import pathlib
 import shutil
@@ -278,3 +279,22 @@ def test_every_search_drops_a_removed_sub_map(method):
     assert search.search(*query).submap in (0, 2) and len(search) == (2 if method == "ranges" else 6)
     search.add(1, histograms[1], features[1])  # the refitted sub-map comes back
     assert search.search(*query).submap == 1
+
+
+def test_a_version_1_map_opens_and_its_sub_maps_read_as_track(tmp_path, describer):
+    map_dir = tmp_path / "m"
+    learn(read_manifest(lines(tmp_path, [0.0], "one")), map_dir, Config(), describer, progress=False)
+    path = map_dir / mapstore.MANIFEST
+    data = json.loads(path.read_text())
+    data["version"] = 1
+    for s in data["submaps"]:  # what a version 1 map says of a sub-map
+        for key in ("cell", "cell_m", "revision"):
+            s.pop(key, None)
+    path.write_text(json.dumps(data))
+    manifest = mapstore.read_manifest(map_dir)
+    assert manifest.submaps and all(r.cell is None and r.revision == 0 for r in manifest.submaps)
+    assert Localiser(map_dir, describer).localise_file(read_manifest(tmp_path / "one.csv").frames[3].path).refined
+    data["version"] = 99
+    path.write_text(json.dumps(data))
+    with pytest.raises(SkylocError, match="version 99 is not supported"):
+        mapstore.read_manifest(map_dir)

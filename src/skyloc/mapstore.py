@@ -32,7 +32,8 @@ from skyloc.errors import SkylocError
 from skyloc.flight import Anchor
 
 FORMAT = "skyloc-map"
-VERSION = 1
+VERSION = 2  # 2: sub-map records say their cell and revision (spatial sub-maps); version 1 maps read as track
+READS = (1, 2)
 MANIFEST = "manifest.json"
 
 
@@ -154,8 +155,9 @@ def read_manifest(map_dir: Path) -> Manifest:
         raise SkylocError(f"{path}: manifest is not valid JSON ({exc})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise SkylocError(f"{path}: not a skyloc map manifest")
-    if data.get("version") != VERSION:
-        raise SkylocError(f"{path}: map format version {data.get('version')} is not supported (this skyloc reads {VERSION})")
+    if data.get("version") not in READS:
+        raise SkylocError(f"{path}: map format version {data.get('version')} is not supported (this skyloc reads "
+                          f"{', '.join(map(str, READS))})")
     try:
         return Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
                         backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
