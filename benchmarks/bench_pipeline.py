@@ -23,17 +23,16 @@ import cv2
 import numpy as np
 
 from skyloc import mapstore, register
-from skyloc.config import Config
+from skyloc.config import Config, load_config
 from skyloc.descriptor import colour_histogram
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.register import Registrar
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier
 from skyloc.submap import keyframe_indices
 
-FAST = (500, 2)  # the faster preset timed beside the default: query keypoints, candidates registered
+FAST = Path(__file__).resolve().parents[1] / "configs/fast.toml"  # the faster preset, timed beside the default
 SCALE = (1000, 5)  # the synthetic map: sub-maps × frames each (3 keyframes each, at every learnt rotation)
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 
@@ -77,25 +76,28 @@ def main() -> None:
         model_bytes = np.mean([sum(a.nbytes for a in mapstore.load_submap(map_dir, r).model.values())
                                for r in localisers["cnn"].manifest.submaps])
 
-        refining = Config()  # the map is learnt with keypoints (the default): time verification + refinement
+        refining = {"default": Config(), "fast": load_config(FAST)}  # the map is learnt with keypoints (default)
         refiner, size = localisers["cnn"], backbone.input_size
-        fast = Verifier(Registrar(n_features=FAST[0]), FAST[1], refining.estimator.verify_submaps)
-        for s in refiner.submaps:
-            fast.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
+        verifiers = {}
+        for name, config in refining.items():
+            e = config.estimator
+            assert e.refine_features == refining["default"].estimator.refine_features, "presets share the map"
+            registrar = register.make_registrar(e, query=True)
+            verifiers[name] = (registrar, Verifier(registrar, e.verify_k, e.verify_submaps, e.verify_enough))
+            for s in refiner.submaps:
+                verifiers[name][1].add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
         refine_ms: dict[str, list[float]] = {"forward": [], "default": [], "fast": []}
         for _ in range(args.repeat):
             for frame in frames:
-                image = describer.load(frame.path, refining.estimator.refine_image_px)
+                image = describer.load(frame.path, refining["default"].estimator.refine_image_px)
                 t0 = time.perf_counter()
                 feature = backbone.forward_batch(backbone.preprocess([cv2.resize(image, (size, size),
                                                                                  interpolation=cv2.INTER_AREA)]))[0]
-                t1 = time.perf_counter()
-                refiner.verifier.verify(refiner.registrar.detect(image), feature)
-                t2 = time.perf_counter()
-                fast.verify(fast.registrar.detect(image), feature)
-                t3 = time.perf_counter()
-                for key, seconds in zip(refine_ms, (t1 - t0, t2 - t1, t3 - t2)):
-                    refine_ms[key].append(seconds * 1e3)
+                refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
+                for name, (registrar, verifier) in verifiers.items():
+                    t0 = time.perf_counter()
+                    verifier.verify(registrar.detect(image), feature)
+                    refine_ms[name].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
         scale = candidate_search_at_scale(backbone.dim)
 
@@ -116,13 +118,14 @@ def main() -> None:
           f"(target ≤ 100 ms)")
     print(f"map bytes per sub-map: {bytes_per:.0f} (all files), of which model arrays {model_bytes:.0f}")
     r = {k: float(np.median(v)) for k, v in refine_ms.items()}
-    e = refining.estimator
-    print(f"\nverification + refinement (frames decoded at ≥ {e.refine_image_px} px), same frames, same run: "
-          f"backbone forward {r['forward']:.2f} ms")
-    print(f"  default ({e.refine_method}, {e.refine_features} keypoints, k = {e.verify_k}): {r['default']:.2f} ms = "
-          f"{r['default'] / r['forward']:.2f} × forward (target ≤ 1.0)")
-    print(f"  fast (query {FAST[0]} keypoints, k = {FAST[1]}): {r['fast']:.2f} ms = "
-          f"{r['fast'] / r['forward']:.2f} × forward")
+    print(f"\nverification + refinement (frames decoded at ≥ {refining['default'].estimator.refine_image_px} px), "
+          f"same frames, same run: backbone forward {r['forward']:.2f} ms (medians; means in brackets)")
+    for name, config in refining.items():
+        e = config.estimator
+        print(f"  {name} ({e.refine_method}, {e.refine_matching} matching, query {e.refine_query_features or e.refine_features}"
+              f" / training {e.refine_features} keypoints, k = {e.verify_k}, stop at {e.verify_enough or '-'} inliers):"
+              f" {r[name]:.2f} ms = {r[name] / r['forward']:.2f} × forward "
+              f"[{np.mean(refine_ms[name]) / np.mean(refine_ms['forward']):.2f} ×] (target ≤ 1.0)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
           f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "
@@ -139,7 +142,7 @@ def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
     rng = np.random.default_rng(0)
     n_sub, n_frames = SCALE
     config = Config()
-    verifier = Verifier(Registrar(), config.estimator.verify_k, config.estimator.verify_submaps)
+    verifier = Verifier(register.make_registrar(config.estimator), config.estimator.verify_k, config.estimator.verify_submaps)
     recogniser = Recogniser("cnn")
     turns = len(config.descriptor.learn_rotations)
     keyframe_rows = [r * n_frames + k for r in range(turns)

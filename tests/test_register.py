@@ -26,6 +26,24 @@ def test_unrelated_views_do_not_register():
     assert register.centre_offset(register.detect(a), register.detect(b)) is None
 
 
+@pytest.mark.parametrize("matching", register.MATCHING)
+def test_every_matching_finds_the_offset_and_refuses_unrelated_views(matching):
+    texture, other = ground_texture(seed=3), ground_texture(seed=4)
+    registrar = register.Registrar(matching=matching)
+    a, b = registrar.detect(texture[80:208, 300:428]), registrar.detect(texture[70:198, 312:440])
+    assert register.centre_offset(a, b, registrar) == pytest.approx(complex(-12, -10), abs=1.0)
+    assert register.centre_offset(a, registrar.detect(other[80:208, 300:428]), registrar) is None
+
+
+def test_queries_take_their_own_keypoint_count():
+    e = Config().estimator
+    e.refine_features, e.refine_query_features = 800, 300
+    assert register.make_registrar(e).n_features == 800  # training frames
+    assert register.make_registrar(e, query=True).n_features == 300
+    e.refine_query_features = 0  # the training frames' count
+    assert register.make_registrar(e, query=True).n_features == 800
+
+
 def test_pixel_to_ground_factor_and_arrays_round_trip():
     texture = ground_texture(seed=3)
     xs = [300, 310, 320, 330, 340]

@@ -41,6 +41,22 @@ def test_verification_overrules_a_wrong_cnn_match():
     assert verified.heading_deg == pytest.approx(0.0, abs=2.0) or verified.heading_deg == pytest.approx(360, abs=2)
 
 
+def test_verification_stops_at_the_first_registration_with_enough_inliers(monkeypatch):
+    texture = ground_texture(seed=3)
+    kp, f, track = _submap(texture, [300, 320, 340, 360])
+    query = R.detect(texture[86:214, 266:394])  # around column 330
+    calls = []
+    register_once = R.register
+    monkeypatch.setattr(register.Registrar, "register", lambda self, a, b: calls.append(1) or register_once(a, b))
+    for enough, registered in ((0, 4), (register.MIN_INLIERS, 1)):
+        verifier = Verifier(R, k=4, submaps=1, enough=enough)
+        verifier.add(0, np.eye(4, 8)[[0, 3]], np.eye(4, 8), kp, f, track)
+        calls.clear()
+        verified = verifier.verify(query, np.eye(4, 8)[1])
+        assert len(calls) == registered and verified is not None
+        np.testing.assert_allclose(verified.en, [330.0, 0.0], atol=1.0)
+
+
 def test_unrelated_view_verifies_nowhere():
     verifier = Verifier(R, k=3, submaps=1)
     kp, f, track = _submap(ground_texture(seed=3), [300, 340, 380])

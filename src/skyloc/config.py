@@ -80,7 +80,8 @@ class EstimatorConfig:
     # place the frame off the learnt track and give its heading (`skyloc.register`, `skyloc.search.verify`).
     # Frames that register nowhere keep the plain search and the estimator's position (`refined` false).
     refine: bool = True
-    refine_features: int = 1000  # keypoints per frame
+    refine_features: int = 1000  # keypoints per training frame (and per query, unless refine_query_features)
+    refine_query_features: int = 500  # keypoints per query (0: refine_features); matching cost grows with it
     refine_image_px: int = 512  # frames are decoded with at least this longer side for registration
     # The learnt networks (bitnet, cnn4, posenet, posenet-ewc: Adam; replay: SGD), the papers' values.
     epochs: int = 100  # Adam epochs per fit (bitnet, cnn4, posenet) or per sub-map (posenet-ewc)
@@ -93,10 +94,11 @@ class EstimatorConfig:
     ewc_lambda: float = 1000.0  # weight of the EWC penalty (Fisher-weighted squared change of the weights)
     seed: int = 0  # initialisation and shuffling of every network: results repeat exactly
     refine_method: str = "orb"  # "orb" | "akaze" | "sift"
-    refine_matching: str = "cross"  # "cross" (mutual nearest) | "ratio" (Lowe's ratio test)
+    refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
     refine_model: str = "similarity"  # "similarity" | "homography"
     verify_k: int = 4  # candidate frames registered per query
     verify_submaps: int = 4  # sub-maps (by keyframe) the candidates are drawn from
+    verify_enough: int = 0  # stop registering candidates once one has this many inliers (0: register all k)
 
 
 @dataclass
@@ -150,8 +152,9 @@ class Config:
         if e.refine_method not in METHODS or e.refine_matching not in MATCHING or e.refine_model not in MODELS:
             raise SkylocError(f"config: estimator.refine_method must be one of {', '.join(METHODS)}, refine_matching "
                               f"one of {', '.join(MATCHING)}, refine_model one of {', '.join(MODELS)}")
-        if e.verify_k < 1 or e.verify_submaps < 1:
-            raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1")
+        if e.verify_k < 1 or e.verify_submaps < 1 or e.verify_enough < 0 or e.refine_query_features < 0:
+            raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1, verify_enough and "
+                              "refine_query_features >= 0")
         if not e.C > 0 or e.epsilon_m < 0 or e.refine_features < 20 or e.refine_image_px < 64:
             raise SkylocError("config: estimator needs C > 0, epsilon_m >= 0, refine_features >= 20 "
                               "and refine_image_px >= 64")

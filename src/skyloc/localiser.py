@@ -67,8 +67,8 @@ class Localiser:
                 self.models[s.id] = estimator.load(s.model)
         e = self.config.estimator
         self.refine = e.refine
-        self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints")
-        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps)
+        self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints", query=True)
+        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.verify_enough)
         for s in (s for s in self.submaps if self.refine and s.refine):
             self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
         self.global_model: Model | None = None

@@ -9,9 +9,12 @@ camera's intrinsics nor its height need to be known. The same transform's rotati
 image "up" (known in east/north from its factor) into the query's: the UAV's heading.
 
 Features: ORB (default: fastest, 32 bytes a keypoint) or SIFT (128 bytes; OpenCV, no downloaded weights).
-Matching: mutual nearest neighbours (cross-check) or Lowe's ratio test. Model: similarity (4 degrees of
-freedom) or homography (8, for tilted views); either way the scale must stay near 1 (same camera, about the
-same height), which rejects most chance registrations.
+Matching: each query keypoint's nearest training descriptor within a Hamming radius (default: less than half
+the cost of a cross-check, and as accurate once RANSAC has sorted the matches), mutual nearest neighbours
+(cross-check) or Lowe's ratio test. Model: similarity (4 degrees of freedom) or homography (8, for tilted
+views); either way the scale must stay near 1 (same camera, about the same height), which rejects most chance
+registrations. A query needs fewer keypoints than a training frame (`refine_query_features`): its strongest
+500 find their match among a training frame's 1,000 as often as all 1,000 do, at half the matching cost.
 """
 
 from __future__ import annotations
@@ -31,12 +34,17 @@ MIN_INLIERS = 15
 SCALE_RANGE = (0.7, 1.4)  # query vs training frame: the same camera at about the same height
 RATIO = 0.8  # Lowe's ratio test, when matching = "ratio"
 METHODS = ("orb", "sift")  # AKAZE is not in opencv-python-headless 5.x
-MATCHING = ("cross", "ratio")
+MATCHING = ("nearest", "cross", "ratio")
+NEAREST_MAX = 64  # matching = "nearest": Hamming distance (of 256 bits) beyond which a nearest match is no match
 MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
 # corners in a frame of smooth fields (8 of 23 such frames registered); with it 824 (23 of 23).
 RELATION_WEIGHT = 30.0  # see _joint_factors
 CLAHE = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
+# ORB's scale pyramid (factor 1.2): a registration must keep the scale within SCALE_RANGE, so levels past 1.2³
+# only cost time. Measured against OpenCV's 8: detection ~15 % cheaper, as many frames registered and as
+# accurate (Seneca median 17.1 → 14.7 m, demo 2.2 → 2.1 m, Brighton 1.1 → 1.2 m).
+ORB_LEVELS = 4
 
 
 @dataclass
@@ -63,7 +71,7 @@ class Registrar:
 
     method: str = "orb"
     n_features: int = 1000
-    matching: str = "cross"
+    matching: str = "nearest"
     model: str = "similarity"
     clahe: bool = True  # equalise contrast first (the ORB relocalisation baseline keeps its plain keypoints)
 
@@ -77,7 +85,10 @@ class Registrar:
         grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         if self.clahe:  # local contrast: corners in flat fields too
             grey = CLAHE.apply(grey)
-        detector = cv2.ORB_create(self.n_features) if self.method == "orb" else cv2.SIFT_create(self.n_features)
+        if self.method == "orb":
+            detector = cv2.ORB_create(self.n_features, nlevels=ORB_LEVELS)
+        else:
+            detector = cv2.SIFT_create(self.n_features)
         points, descriptors = detector.detectAndCompute(grey, None)
         width = {"orb": 32, "sift": 128}[self.method]
         if descriptors is None:
@@ -90,7 +101,10 @@ class Registrar:
         da, db = (a.descriptors, b.descriptors) if binary else (a.descriptors.astype(np.float32),
                                                                  b.descriptors.astype(np.float32))
         norm = cv2.NORM_HAMMING if binary else cv2.NORM_L2
-        if self.matching == "cross":
+        if self.matching == "nearest":
+            pairs = [(m.queryIdx, m.trainIdx) for m in cv2.BFMatcher(norm).match(da, db)
+                     if not binary or m.distance <= NEAREST_MAX]
+        elif self.matching == "cross":
             pairs = [(m.queryIdx, m.trainIdx) for m in cv2.BFMatcher(norm, crossCheck=True).match(da, db)]
         else:
             pairs = [(m[0].queryIdx, m[0].trainIdx) for m in cv2.BFMatcher(norm).knnMatch(da, db, k=2)
@@ -120,10 +134,10 @@ class Registrar:
         return Registration(M, int(inliers.sum()))
 
 
-def make_registrar(estimator: EstimatorConfig, clahe: bool = True) -> Registrar:
-    """The registrar a map's `[estimator]` settings name."""
-    return Registrar(estimator.refine_method, estimator.refine_features, estimator.refine_matching,
-                     estimator.refine_model, clahe)
+def make_registrar(estimator: EstimatorConfig, clahe: bool = True, query: bool = False) -> Registrar:
+    """The registrar a map's `[estimator]` settings name (`query`: with the query's keypoint count)."""
+    n = estimator.refine_query_features if query and estimator.refine_query_features else estimator.refine_features
+    return Registrar(estimator.refine_method, n, estimator.refine_matching, estimator.refine_model, clahe)
 
 
 def detect(image: np.ndarray, n_features: int = 500) -> Keypoints:

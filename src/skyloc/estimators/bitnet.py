@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from skyloc.estimators.torchfit import capped, fit_regressor, from_state, seeded, to_state
+from skyloc.estimators.torchfit import capped, fit_regressor, from_state, scaled_targets, seeded, to_state
 
 CHANNELS = (16, 32, 64, 64)
 BITS = 8
@@ -170,12 +170,6 @@ class NetModel:
         return cls(net, binary, int(a["input_size"]), np.asarray(a["centre"], float), float(a["scale"]))
 
 
-def target_scaling(positions: np.ndarray) -> tuple[np.ndarray, float]:
-    """Centre and scale: targets (p − centre) / scale have zero mean and their widest axis unit spread."""
-    positions = np.asarray(positions, float)
-    return positions.mean(0), float(max(positions.std(0).max(), 1.0))
-
-
 @dataclass
 class NetEstimator:
     """Fits a 4-layer network per sub-map (`scope` "submap") or on the whole map ("map"), on the frames' pixels."""
@@ -191,9 +185,8 @@ class NetEstimator:
     inputs: str = "thumbnails"
 
     def fit(self, thumbnails: np.ndarray, positions: np.ndarray) -> NetModel:
-        centre, scale = target_scaling(positions)
+        y, centre, scale = scaled_targets(positions)
         x = to_input(thumbnails, self.input_size)
-        y = torch.from_numpy((np.asarray(positions, float) - centre) / scale).float()
         with seeded(self.seed):
             net = FourLayerNet(self.binary)
             fit_regressor(net, x, y, self.epochs, self.lr, self.batch)

@@ -17,9 +17,8 @@ import torch
 from torch import nn
 
 from skyloc.errors import SkylocError
-from skyloc.estimators.bitnet import target_scaling
 from skyloc.estimators.replay import latent
-from skyloc.estimators.torchfit import capped, fit_regressor, from_state, seeded, to_state
+from skyloc.estimators.torchfit import capped, fit_regressor, from_state, scaled_targets, seeded, to_state
 
 HIDDEN = 1024
 
@@ -65,9 +64,8 @@ class PoseNetEstimator:
     inputs: str = "features"
 
     def fit(self, features: np.ndarray, positions: np.ndarray) -> PoseModel:
-        centre, scale = target_scaling(positions)
+        y, centre, scale = scaled_targets(positions)
         x = torch.from_numpy(latent(features))
-        y = torch.from_numpy((np.asarray(positions, float) - centre) / scale).float()
         with seeded(self.seed):
             head = pose_head(x.shape[1])
             fit_regressor(head, x, y, self.epochs, self.lr, self.batch)

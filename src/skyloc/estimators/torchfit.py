@@ -41,6 +41,14 @@ def seeded(seed: int) -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
+def scaled_targets(positions: np.ndarray) -> tuple[torch.Tensor, np.ndarray, float]:
+    """Targets (p − centre) / scale as a float tensor, with the centre and scale: zero mean, the widest axis of
+    unit spread (so one learning rate suits a 50 m sub-map and a 5 km flight)."""
+    positions = np.asarray(positions, float)
+    centre, scale = positions.mean(0), float(max(positions.std(0).max(), 1.0))
+    return torch.from_numpy((positions - centre) / scale).float(), centre, scale
+
+
 def fit_regressor(net: nn.Module, x: torch.Tensor, y: torch.Tensor, epochs: int, lr: float, batch: int,
                   penalty: Callable[[], torch.Tensor] | None = None) -> None:
     """Adam on mean squared error, shuffled mini-batches, `epochs` passes; `penalty()` is added to each loss."""

@@ -6,7 +6,8 @@ feature, across every sub-map (the frames of the `submaps` best sub-maps by keyf
 those frames): the query is registered to each (local features + RANSAC, `skyloc.register`), and the verified
 inliers re-rank them. The chosen sub-map is the best-supported candidate's; the position is the inlier-weighted
 median of the candidates that agree with it, the heading their inlier-weighted circular mean. When nothing verifies the
-caller falls back to the plain search and its estimator, and says so.
+caller falls back to the plain search and its estimator, and says so. With `enough`, registering stops at the first
+candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up).
 """
 
 from __future__ import annotations
@@ -53,10 +54,11 @@ class FrameSet:
 class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
-    def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4) -> None:
+    def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
+        self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.frames: dict[int, FrameSet] = {}
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
@@ -90,6 +92,8 @@ class Verifier:
                                        frames.track[c.frame])
             if placement is not None:
                 placed.append((c, placement))
+                if self.enough and placement.inliers >= self.enough:
+                    break
         if not placed:
             return None
         best_c, best = max(placed, key=lambda cp: cp[1].inliers)
