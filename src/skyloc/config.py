@@ -95,6 +95,11 @@ class EstimatorConfig:
     refine_method: str = "orb"  # "orb" | "akaze" | "sift"
     refine_matching: str = "cross"  # "cross" (mutual nearest) | "ratio" (Lowe's ratio test)
     refine_model: str = "similarity"  # "similarity" | "homography"
+    # Pixel → ground: "camera" fits each training frame's pinhole pose (attitude, ground height) when its sub-map
+    # closes and places a query by PnP on the ground points of its matches (`skyloc.camera`), falling back to
+    # "similarity" (today's: GPS under the image centre, a scale and rotation per frame) where the pose is poor.
+    placement: str = "camera"
+    camera_fov_deg: float = 0.0  # horizontal field of view; 0: a manifest's fov_deg, EXIF, else 60°
     verify_k: int = 4  # candidate frames registered per query
     verify_submaps: int = 4  # sub-maps (by keyframe) the candidates are drawn from
 
@@ -150,6 +155,9 @@ class Config:
         if e.refine_method not in METHODS or e.refine_matching not in MATCHING or e.refine_model not in MODELS:
             raise SkylocError(f"config: estimator.refine_method must be one of {', '.join(METHODS)}, refine_matching "
                               f"one of {', '.join(MATCHING)}, refine_model one of {', '.join(MODELS)}")
+        if e.placement not in ("camera", "similarity") or not 0 <= e.camera_fov_deg < 180:
+            raise SkylocError(f"config: estimator.placement must be 'camera' or 'similarity' (got {e.placement!r}) "
+                              f"and camera_fov_deg in [0, 180) (got {e.camera_fov_deg!r})")
         if e.verify_k < 1 or e.verify_submaps < 1:
             raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1")
         if not e.C > 0 or e.epsilon_m < 0 or e.refine_features < 20 or e.refine_image_px < 64:

@@ -21,6 +21,7 @@ class Frame:
     lon: float
     alt: float
     time: float | None = None  # seconds (POSIX, or the camera's local clock read as UTC) when known
+    fov_deg: float | None = None  # the camera's horizontal field of view, when the source says (a manifest column)
 
 
 @dataclass

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from skyloc import mapstore, register
+from skyloc import camera, mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
@@ -96,6 +96,11 @@ class Learner:
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
         self._relations: dict[tuple[int, int], complex] = {}  # (i, j): m with factor_i = factor_j · m
+        self._pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (i, j): inlier pixels in i, in j
+        self._focal: list[float] = []  # per frame, focal length in image widths (placement "camera")
+        self._camera = config.estimator.refine and config.estimator.placement == "camera"
+        self._heights: list[float] = []  # fitted heights above ground of this session's posed frames
+        self._yaw_offsets: list[float] = []  # their yaw less the flight direction (radians)
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
@@ -112,10 +117,14 @@ class Learner:
             new = self._registrar.detect(image)
             j = len(self._keypoints)
             for i in range(max(0, j - REFINE_REACH), j if self.config.estimator.refine else 0):
-                pair = register.pair_relation(new, self._keypoints[i], self._registrar)
-                if pair is not None:
-                    self._offsets[i, j], self._offsets[j, i], self._relations[j, i] = pair
+                r = self._registrar.register(new, self._keypoints[i])
+                if r is not None:
+                    self._offsets[i, j], self._offsets[j, i], self._relations[j, i] = register.relation(
+                        r, new, self._keypoints[i])
+                    self._pairs[j, i] = (r.query_xy, r.train_xy)
             self._keypoints.append(new)
+            if self._camera:
+                self._focal.append(camera.focal_for(frame.path, frame.fov_deg, self.config.estimator.camera_fov_deg))
         return self._close() if self.segmenter.add(enu) else None
 
     def _close(self) -> mapstore.SubmapRecord:
@@ -138,7 +147,9 @@ class Learner:
                                                    f"continual-{self.next_id:06d}.npz")
         refine = {}
         if self._keypoints:
-            refine = register.pack(self._keypoints, register.factors_from_pairs(track, self._offsets, self._relations))
+            factors = register.factors_from_pairs(track, self._offsets, self._relations)
+            poses = self._poses(track, factors) if self._camera else None  # fills factors from prior poses
+            refine = register.pack(self._keypoints, factors) | (camera.pack(poses) if poses else {})
         submap = mapstore.Submap(self.next_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model, refine,
                                  thumbnails if self.estimator.scope == "map" else None)
@@ -149,8 +160,22 @@ class Learner:
         self.new_submaps.append(record)
         self.next_id += 1
         self._names, self._positions, self._descriptions, self._keypoints, self._offsets = [], [], [], [], {}
-        self._relations = {}
+        self._relations, self._pairs, self._focal = {}, {}, []
         return record
+
+    def _poses(self, track: np.ndarray, factors: np.ndarray) -> camera.Poses:
+        """The sub-map's fitted cameras; frames without a registration get a prior pose from what earlier
+        sub-maps fitted (`skyloc.camera.with_priors`), and then a factor from it."""
+        sizes = np.array([k.size for k in self._keypoints])
+        poses = camera.fit_submap(track, self._pairs, sizes, np.array(self._focal), factors)
+        fitted = np.isfinite(poses.angles).all(axis=1)
+        if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
+            offset = float(np.angle(np.mean(np.exp(1j * np.array(self._yaw_offsets)))))
+            poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset)
+            factors[prior] = camera.factors(poses, sizes)[prior]
+        self._heights.extend(poses.centres[fitted, 2] - poses.ground_z)
+        self._yaw_offsets.extend(camera.yaw_offsets(poses, fitted))
+        return poses
 
     def close(self) -> mapstore.SubmapRecord | None:
         """Close the open sub-map now, if it holds frames (live: GPS is lost and its frames are needed at once)."""

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import mapstore, register
+from skyloc import camera, mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
@@ -68,9 +68,10 @@ class Localiser:
         e = self.config.estimator
         self.refine = e.refine
         self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints")
-        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps)
+        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.placement)
         for s in (s for s in self.submaps if self.refine and s.refine):
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
+                              camera.unpack(s.refine))
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
@@ -88,7 +89,8 @@ class Localiser:
         if self.scope == "submap":
             self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
         if self.refine and s.refine:
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
+                              camera.unpack(s.refine))
         self._frame_submap = np.concatenate([self._frame_submap, [s.id] * len(s.positions)])
         self.own_matches.add(s.features, len(s.track))
         self.calibration = self.own_matches.calibration()
@@ -125,8 +127,8 @@ class Localiser:
             enu, submap = model.positions[index], int(self._frame_submap[index])
         else:
             enu = model.predict(inputs)[0]
-        if verified is not None:
-            enu = np.array([verified.en[0], verified.en[1], enu[2]])
+        if verified is not None:  # the height too where the camera's pose placed it
+            enu = np.array([verified.en[0], verified.en[1], verified.up if np.isfinite(verified.up) else enu[2]])
         t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t4 - t3) * 1e3,

@@ -16,7 +16,7 @@ same height), which rejects most chance registrations.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import cv2
@@ -51,10 +51,13 @@ class Keypoints:
 
 @dataclass
 class Registration:
-    """A query registered to a training frame: the 2×3 (or 3×3) map from query to frame pixels and its inliers."""
+    """A query registered to a training frame: the 2×3 (or 3×3) map from query to frame pixels, its inlier count
+    and the inlier matches' pixels in each frame (for the camera model, `skyloc.camera`)."""
 
     M: np.ndarray
     inliers: int
+    query_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    train_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,8 @@ class Registrar:
         scale = float(np.sqrt(abs(np.linalg.det(linear))))
         if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1] or np.linalg.det(linear) <= 0:
             return None
-        return Registration(M, int(inliers.sum()))
+        keep = inliers.ravel().astype(bool)
+        return Registration(M, int(keep.sum()), pa[keep], pb[keep])
 
 
 def make_registrar(estimator: EstimatorConfig, clahe: bool = True) -> Registrar:
@@ -184,8 +188,11 @@ def pair_relation(a: Keypoints, b: Keypoints,
     """From one registration: (a's centre in b, b's centre in a, m), where m (complex, east/north-positive
     pixels) turns a pixel offset in a into the same ground offset in b's pixels: factor_a = factor_b · m."""
     r = registrar.register(a, b)
-    if r is None:
-        return None
+    return None if r is None else relation(r, a, b)
+
+
+def relation(r: Registration, a: Keypoints, b: Keypoints) -> tuple[complex, complex, complex]:
+    """`pair_relation` of a registration of a to b already made."""
     inverse = np.linalg.inv(r.M) if r.M.shape[0] == 3 else cv2.invertAffineTransform(r.M)
     c = _centre(a.size)
     p = _apply(r.M, np.stack([c, c + [1.0, 0.0]]))

@@ -75,7 +75,8 @@ def read_manifest(csv_path: Path) -> Flight:
         if row.skip:
             skipped.append((row.name, row.skip))
         else:
-            frames.append(Frame(path=row.path, lat=row.lat, lon=row.lon, alt=row.alt, time=row.time))
+            frames.append(Frame(path=row.path, lat=row.lat, lon=row.lon, alt=row.alt, time=row.time,
+                                fov_deg=row.fov_deg))
     if not frames:
         first = f" (e.g. {skipped[0][0]}: {skipped[0][1]})" if skipped else ""
         raise SkylocError(f"{csv_path}: no frames{first}")
@@ -93,6 +94,7 @@ class ManifestRow:
     alt: float | None
     time: float | None
     skip: str = ""  # why `learn` cannot use the row ("" when it can)
+    fov_deg: float | None = None  # optional column: the camera's horizontal field of view (the simulator writes it)
 
 
 def manifest_rows(csv_path: Path) -> Iterator[ManifestRow]:
@@ -149,8 +151,16 @@ def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, 
         except ValueError:
             raise SkylocError(f"{where}: {key} is not a number ({text!r})") from None
     check_position(*values, where)
+    fov = None
+    if cell("fov_deg"):
+        try:
+            fov = float(cell("fov_deg"))
+        except ValueError:
+            fov = float("nan")
+        if not 0 < fov < 180:
+            raise SkylocError(f"{where}: fov_deg is not a field of view in degrees ({cell('fov_deg')!r})")
     skip = "" if path is not None else f"line {line}: image not found (looked for {candidates[0]} and {candidates[1]})"
-    return ManifestRow(name, path, values[0], values[1], values[2], time, skip)
+    return ManifestRow(name, path, values[0], values[1], values[2], time, skip, fov)
 
 
 def parse_time(text: str) -> float | None:

@@ -5,8 +5,11 @@ of metres off, and nothing says so. Here the candidates are the training frames 
 feature, across every sub-map (the frames of the `submaps` best sub-maps by keyframe, then the `k` best of
 those frames): the query is registered to each (local features + RANSAC, `skyloc.register`), and the verified
 inliers re-rank them. The chosen sub-map is the best-supported candidate's; the position is the inlier-weighted
-median of the candidates that agree with it, the heading their inlier-weighted circular mean. When nothing verifies the
-caller falls back to the plain search and its estimator, and says so.
+median of the candidates that agree with it, the heading their inlier-weighted circular mean. With placement
+"camera" the agreeing candidates' inlier matches, cast onto the ground through their frames' fitted poses, go into
+one PnP instead (`skyloc.camera.locate`): position, height and heading of the query's camera; the median stays
+where the pose is poor or the sub-maps have no poses. When nothing verifies the caller falls back to the plain
+search and its estimator, and says so.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from skyloc import register
+from skyloc import camera, register
 from skyloc.descriptor import normalise
 from skyloc.search.keyframe import Recogniser
 
@@ -37,6 +40,8 @@ class Verified:
     heading_deg: float
     inliers: int  # of the best registration
     registered: int  # candidates that registered and agree
+    up: float = float("nan")  # camera height (ENU up, metres) from the PnP pose; nan when placed by similarity
+    pose: camera.QueryPose | None = None  # the PnP pose, when it placed the query
 
 
 @dataclass
@@ -48,21 +53,25 @@ class FrameSet:
     keypoints: list[register.Keypoints]
     factors: np.ndarray
     track: np.ndarray
+    poses: camera.Poses | None = None  # the frames' fitted cameras (maps learnt with placement "camera")
 
 
 class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
-    def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4) -> None:
+    def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4,
+                 placement: str = "camera") -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
+        self.placement = placement
         self.frames: dict[int, FrameSet] = {}
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
-            keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray) -> None:
+            keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray,
+            poses: camera.Poses | None = None) -> None:
         self.recogniser.add(submap, keyframe_features, keyframe_features)
-        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track)
+        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track, poses)
 
     def candidates(self, feature: np.ndarray) -> list[Candidate]:
         """The k training frames most like the query, from the best sub-maps by keyframe, best first."""
@@ -80,7 +89,7 @@ class Verifier:
 
     def verify(self, query: register.Keypoints, feature: np.ndarray) -> Verified | None:
         """Register the query to each candidate frame; None when none registers with a known pixel → ground map."""
-        placed: list[tuple[Candidate, register.Placement]] = []
+        placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         for c in self.candidates(feature):
             frames = self.frames[c.submap]
             registration = self.registrar.register(query, frames.keypoints[c.frame])
@@ -89,11 +98,40 @@ class Verifier:
             placement = register.place(registration, query, frames.keypoints[c.frame], frames.factors[c.frame],
                                        frames.track[c.frame])
             if placement is not None:
-                placed.append((c, placement))
+                placed.append((c, placement, registration))
         if not placed:
             return None
-        best_c, best = max(placed, key=lambda cp: cp[1].inliers)
-        agree = [p for _, p in placed if np.linalg.norm(p.en - best.en) <= AGREE_M]
-        fused = register.fuse(agree)
-        return Verified(best_c.submap, best_c.frame, fused.en, fused.heading_deg, best.inliers, len(agree))
+        best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
+        agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
+        fused = register.fuse([p for _, p, _ in agree])
+        pose = self._pose(query, agree) if self.placement == "camera" else None
+        if pose is None:
+            return Verified(best_c.submap, best_c.frame, fused.en, fused.heading_deg, best.inliers, len(agree))
+        return Verified(best_c.submap, best_c.frame, pose.centre[:2].copy(), pose.heading_deg, best.inliers,
+                        len(agree), float(pose.centre[2]), pose)
+
+    def _pose(self, query: register.Keypoints,
+              agree: list[tuple[Candidate, register.Placement, register.Registration]]) -> camera.QueryPose | None:
+        """One PnP over every agreeing candidate's inlier matches (query pixels ↔ ground points through the
+        candidate frame's pose); None where no candidate has a pose or the pose is not plausible."""
+        pixels, ground, heights, ground_z, focal, tilts = [], [], [], [], [], []
+        for c, _, r in agree:
+            frames = self.frames[c.submap]
+            if frames.poses is None or not frames.poses.known(c.frame):
+                continue
+            pixels.append(r.query_xy)
+            ground.append(frames.poses.ground(c.frame, r.train_xy, frames.keypoints[c.frame].size))
+            heights.append(frames.poses.centres[c.frame, 2] - frames.poses.ground_z)
+            ground_z.append(frames.poses.ground_z)
+            focal.append(frames.poses.focal[c.frame])
+            if np.isfinite(frames.poses.tilt_rms):
+                tilts.append(frames.poses.tilt_rms)
+        if not pixels:
+            return None
+        pose = camera.locate(np.concatenate(pixels), np.concatenate(ground),
+                             camera.matrix(float(np.median(focal)), query.size),
+                             float(np.median(tilts)) if tilts else float("nan"))
+        if pose is None or not camera.plausible(pose, np.array(heights), float(np.median(ground_z))):
+            return None
+        return pose
 

@@ -16,7 +16,7 @@ Model and conventions
   (nodata, alpha = 0 or off the raster), or when its view reaches the horizon.
 
 Output (in `out/`): images/000000.jpg …, flight.csv (`file,lat,lon,alt,time` + `true_lat,true_lon,true_alt,
-roll_deg,pitch_deg,yaw_deg,heading_deg`, and `leg` for out-and-back, whose legs also go to out.csv and
+roll_deg,pitch_deg,yaw_deg,heading_deg,fov_deg`, and `leg` for out-and-back, whose legs also go to out.csv and
 back.csv), sim.json (config, counts, ortho). The manifest is written last, atomically.
 """
 
@@ -52,7 +52,7 @@ from skyloc.sim.render import (
 
 TRAJECTORIES = ("out-and-back", "lawnmower", "waypoints")
 COLUMNS = ["file", "lat", "lon", "alt", "time", "true_lat", "true_lon", "true_alt",
-           "roll_deg", "pitch_deg", "yaw_deg", "heading_deg"]
+           "roll_deg", "pitch_deg", "yaw_deg", "heading_deg", "fov_deg"]
 
 
 @dataclass
@@ -430,7 +430,8 @@ def simulate(ortho: Path, out: Path, config: SimConfig, progress: bool = True) -
                "alt": f"{config.ground_alt + hs[i] + gps[i, 2]:.3f}", "time": f"{t:.3f}",
                "true_lat": f"{true[i, 0]:.9f}", "true_lon": f"{true[i, 1]:.9f}",
                "true_alt": f"{config.ground_alt + hs[i]:.3f}", "roll_deg": f"{roll:.4f}",
-               "pitch_deg": f"{pitch:.4f}", "yaw_deg": f"{pose.yaw_deg:.4f}", "heading_deg": f"{heading:.4f}"}
+               "pitch_deg": f"{pitch:.4f}", "yaw_deg": f"{pose.yaw_deg:.4f}", "heading_deg": f"{heading:.4f}",
+               "fov_deg": f"{config.fov_deg:g}"}
         if config.trajectory == "out-and-back":
             row["leg"] = leg
         rows.append(row)

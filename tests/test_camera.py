@@ -1,0 +1,172 @@
+"""The camera model: tilted training frames' poses are recovered, and PnP places a tilted query where the
+similarity placement (GPS under the image centre) is off by about h·tan(tilt)."""
+
+import csv
+import math
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+from PIL.TiffImagePlugin import IFDRational
+from rasterio.crs import CRS
+from rasterio.transform import Affine
+from rasterio.warp import transform as warp_transform
+
+from skyloc import camera, mapstore, register
+from skyloc.config import Config
+from skyloc.describe import make_describer
+from skyloc.evaluate import evaluate
+from skyloc.flight import Anchor
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from skyloc.sim.render import Camera, Ortho, Pose, camera_rotation, render_frame
+
+from conftest import DATA, ground_texture, results_arrays, trivial_errors
+
+LAT0, LON0, HEIGHT = 45.0, 3.0, 50.0
+ANCHOR = Anchor(LAT0, LON0, 0.0)
+CAMERA = Camera(512, 384, 60.0)
+EASTS = [12.0 * i - 60.0 for i in range(11)]  # flown east along north = 0, a frame every 12 m
+QUERY = (6.0, 3.0, 10.0, -6.0, 95.0)  # east, north, roll, pitch, yaw: 10° of bank puts the centre ~9 m aside
+
+
+@pytest.fixture(scope="module")
+def ortho() -> Ortho:
+    """A 320 m square of fine random ground at 0.2 m a pixel, centred on LAT0, LON0 (UTM)."""
+    crs, res, n = CRS.from_epsg(32631), 0.2, 1600
+    x, y = warp_transform(CRS.from_epsg(4326), crs, [LON0], [LAT0])
+    return Ortho(ground_texture(seed=5, width=n, height=n), np.ones((n, n), bool), crs,
+                 Affine(res, 0, x[0] - n / 2 * res, 0, -res, y[0] + n / 2 * res))
+
+
+def _attitudes() -> np.ndarray:
+    """(roll, pitch) degrees of the training frames: a gimbal-less aircraft rocking by a few degrees."""
+    return np.random.default_rng(1).normal(0.0, 5.0, (len(EASTS), 2))
+
+
+def _render(ortho: Ortho, east: float, north: float, roll: float, pitch: float, yaw: float) -> np.ndarray:
+    lat, lon, _ = ANCHOR.to_geodetic(np.array([east, north, 0.0]))
+    return render_frame(ortho, Pose(float(lat), float(lon), HEIGHT, roll, pitch, yaw), CAMERA)[0]
+
+
+def test_rotation_is_the_simulators_and_angles_invert_it():
+    for roll, pitch, yaw in [(0, 0, 0), (10, -5, 95), (-20, 12, 250)]:
+        R = camera.rotation(*np.radians([roll, pitch, yaw]))
+        np.testing.assert_allclose(R, camera_rotation(roll, pitch, yaw), atol=1e-12)
+        np.testing.assert_allclose(camera.angles(R), np.radians([roll, pitch, yaw if yaw < 180 else yaw - 360]),
+                                   atol=1e-9)
+
+
+def test_focal_length_from_config_manifest_exif_or_default(tmp_path):
+    canon = tmp_path / "canon.jpg"
+    exif = Image.Exif()
+    exif[0x0110] = "Canon PowerShot ELPH 300 HS"  # Model
+    exif.get_ifd(0x8769)[0x920A] = IFDRational(43, 10)  # FocalLength, mm
+    Image.new("RGB", (64, 48)).save(canon, exif=exif)
+    assert camera.focal_from_exif(canon) == pytest.approx(4.3 / 6.17)
+    assert camera.focal_for(canon, None, 0.0) == pytest.approx(4.3 / 6.17)
+    assert camera.focal_for(canon, 90.0, 0.0) == pytest.approx(0.5)  # a manifest's fov_deg outranks EXIF
+    assert camera.focal_for(canon, 90.0, 60.0) == pytest.approx(CAMERA.focal_px / CAMERA.width)  # the config, all
+    plain = tmp_path / "plain.jpg"
+    Image.new("RGB", (64, 48)).save(plain)
+    assert camera.focal_for(plain, None, 0.0) == pytest.approx(camera.focal_from_fov(camera.DEFAULT_FOV_DEG))
+
+
+def test_pose_fit_recovers_tilts_and_pnp_places_a_tilted_query(ortho):
+    """Training frames rock by ~5°; the fit finds each roll and pitch and the ground height; a query banked 10°
+    is placed by PnP within a metre, where the similarity placement is several metres off."""
+    registrar = register.Registrar()
+    attitudes = _attitudes()
+    centres = np.array([[e, 0.0, HEIGHT] for e in EASTS])
+    keypoints = [registrar.detect(_render(ortho, e, 0.0, r, p, 90.0)) for e, (r, p) in zip(EASTS, attitudes)]
+    offsets, relations, pairs = {}, {}, {}
+    for j in range(len(EASTS)):
+        for i in range(max(0, j - 2), j):
+            reg = registrar.register(keypoints[j], keypoints[i])
+            if reg is None:
+                continue
+            offsets[i, j], offsets[j, i], relations[j, i] = register.relation(reg, keypoints[j], keypoints[i])
+            pairs[j, i] = (reg.query_xy, reg.train_xy)
+    factors = register.factors_from_pairs(centres, offsets, relations)
+    sizes = np.array([k.size for k in keypoints])
+    focal = np.full(len(EASTS), CAMERA.focal_px / CAMERA.width)
+    poses = camera.fit_submap(centres, pairs, sizes, focal, factors)
+    assert poses.ground_z == pytest.approx(0.0, abs=1.0)
+    np.testing.assert_allclose(np.degrees(poses.angles[:, :2]), attitudes, atol=1.0)
+    np.testing.assert_allclose(np.degrees(poses.angles[:, 2]), 90.0, atol=1.0)
+
+    east, north, roll, pitch, yaw = QUERY
+    query = registrar.detect(_render(ortho, east, north, roll, pitch, yaw))
+    similarity, pixels, ground = [], [], []
+    for i in (5, 6, 7):  # the training frames around the query
+        reg = registrar.register(query, keypoints[i])
+        similarity.append(register.place(reg, query, keypoints[i], factors[i], centres[i]))
+        pixels.append(reg.query_xy)
+        ground.append(poses.ground(i, reg.train_xy, keypoints[i].size))
+    fused = register.fuse(similarity)
+    pose = camera.locate(np.concatenate(pixels), np.concatenate(ground), camera.matrix(focal[0], query.size))
+    truth = np.array([east, north, HEIGHT])
+    similarity_error = np.linalg.norm(fused.en - truth[:2])
+    assert similarity_error > 5.0  # ~ h·tan(tilt) less the training frames' own tilt
+    assert np.linalg.norm(pose.centre[:2] - truth[:2]) < 2.0  # the fitted tilts are good to ~1°: ~1 m
+    assert pose.centre[2] == pytest.approx(HEIGHT, abs=1.5)  # the height from vision
+    assert pose.heading_deg == pytest.approx(yaw, abs=1.0)
+    np.testing.assert_allclose(np.degrees(pose.angles[:2]), [roll, pitch], atol=1.5)
+    assert camera.plausible(pose, poses.centres[:, 2] - poses.ground_z, poses.ground_z)
+
+
+def test_learnt_map_places_a_tilted_query_by_its_camera(tmp_path, ortho, describer):
+    """End to end: the manifest's fov_deg column, the poses stored with the sub-map, the localiser's PnP."""
+    (tmp_path / "images").mkdir()
+    rows = []
+    for k, (e, (r, p)) in enumerate(zip(EASTS, _attitudes())):
+        name = f"{k:03d}.png"
+        image = _render(ortho, e, 0.0, r, p, 90.0)
+        cv2.imwrite(str(tmp_path / "images" / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        lat, lon, alt = ANCHOR.to_geodetic(np.array([e, 0.0, HEIGHT]))
+        rows.append([name, f"{lat:.9f}", f"{lon:.9f}", f"{alt:.3f}", f"{k}", "60"])
+    with open(tmp_path / "train.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["file", "lat", "lon", "alt", "time", "fov_deg"], *rows])
+    east, north, roll, pitch, yaw = QUERY
+    query = _render(ortho, east, north, roll, pitch, yaw)
+    errors = {}
+    for placement in ("similarity", "camera"):
+        config = Config()
+        config.submap.min_frames = 20  # one sub-map
+        config.estimator.placement = placement
+        learn(read_manifest(tmp_path / "train.csv"), tmp_path / placement, config, describer, progress=False)
+        localiser = Localiser(tmp_path / placement, describer)
+        estimate = localiser.localise(query)
+        assert estimate.refined
+        truth = localiser.manifest.anchor.to_enu(*ANCHOR.to_geodetic(np.array([east, north, HEIGHT])))
+        errors[placement] = float(np.linalg.norm(estimate.enu[:2] - truth[:2]))
+    refine = mapstore.load_submap(tmp_path / "camera", localiser.manifest.submaps[0]).refine
+    assert camera.unpack(refine).focal[0] == pytest.approx(CAMERA.focal_px / CAMERA.width)
+    assert errors["camera"] < 2.0 < 5.0 < errors["similarity"]
+    assert estimate.enu[2] == pytest.approx(truth[2], abs=1.5)  # the height from vision
+    assert estimate.heading_deg == pytest.approx(yaw, abs=1.5)
+    assert math.isfinite(estimate.heading_deg)
+
+
+@pytest.mark.slow
+def test_seneca_camera_placement_beats_the_similarity_one(tmp_path):
+    """Seneca (fixed-wing, no gimbal, ~55 m): measured median 17.1 m by similarity, 8.3 m by camera model."""
+    if not (DATA / "seneca" / "train.csv").is_file():
+        pytest.skip(f"no shared data at {DATA / 'seneca'}")
+    describer = make_describer(Config().descriptor)
+    test = read_manifest(DATA / "seneca" / "test.csv")
+    medians, results = {}, {}
+    for placement in ("similarity", "camera"):
+        config = Config()
+        config.estimator.placement = placement
+        learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / placement, config, describer, progress=False)
+        localiser = Localiser(tmp_path / placement, describer)
+        results[placement] = evaluate(localiser, test, progress=False)
+        medians[placement] = results[placement]["error_m"]["median"]
+    assert medians["camera"] < 10.0
+    assert medians["camera"] < 0.7 * medians["similarity"]
+    truth, _ = results_arrays(results["camera"])
+    trivial = trivial_errors(truth, np.concatenate([s.track for s in localiser.submaps]))
+    assert medians["camera"] < 0.1 * min(np.median(trivial["centre"]), np.median(trivial["first"]))
