@@ -13,9 +13,10 @@ the fitted frames are, at their typical height (`with_priors`), so a query that 
 Intrinsics (horizontal focal length over image width, so one number fits any decoded size): the config's
 `camera_fov_deg`, else a manifest's `fov_deg` column (the simulator writes it), else EXIF (focal length over a
 known sensor width, the focal plane resolution, or the 35 mm equivalent), else `DEFAULT_FOV_DEG`. A wrong focal
-length barely moves the placement: the fitted ground height takes up the scale (h / f is what the GPS baselines
-fix), and a tilt is fitted in pixels, so h·tan θ stays what the images show; only the height from vision scales
-with it, and the ground height is fitted with the same error, so the altitude above the datum stays near right.
+length moves the placement little: the fitted ground height takes up the scale (h / f is what the GPS baselines
+fix) and a tilt is fitted in pixels, so h·tan θ stays about what the images show (measured with 60° instead of
+EXIF's: Seneca, 71°, median 8.9 → 9.3 m; Brighton, 81°, 1.6 → 1.8 m). With EXIF's focal length Brighton's fitted
+height above ground is 39.4 m, DJI's RelativeAltitude 40 m.
 
 Attitude convention (the simulator's, `skyloc.sim.render.camera_rotation`): the camera looks down the body's z
 axis, image "up" is the nose; aerospace roll, pitch, yaw (ZYX, north-east-down), yaw the compass azimuth.
@@ -32,7 +33,7 @@ import exifread
 import numpy as np
 from scipy.optimize import least_squares
 
-DEFAULT_FOV_DEG = 60.0  # horizontal, when nothing says (see the module docstring: placement barely depends on it)
+DEFAULT_FOV_DEG = 60.0  # horizontal, when nothing says (see the module docstring: placement depends on it little)
 # Sensor widths (mm) of the cameras in ../shared/data (1/2.3" sensors), by EXIF model
 SENSOR_WIDTH_MM = {"canon powershot elph 300 hs": 6.17, "fc300s": 6.17}
 PAIR_POINTS = 60  # inlier pairs per registration used by the pose fit (evenly subsampled)
