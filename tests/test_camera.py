@@ -16,6 +16,7 @@ from rasterio.warp import transform as warp_transform
 from skyloc import camera, mapstore, register
 from skyloc.config import Config
 from skyloc.describe import make_describer
+from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate
 from skyloc.flight import Anchor
 from skyloc.io.sources import read_manifest
@@ -72,6 +73,27 @@ def test_focal_length_from_config_manifest_exif_or_default(tmp_path):
     plain = tmp_path / "plain.jpg"
     Image.new("RGB", (64, 48)).save(plain)
     assert camera.focal_for(plain, None, 0.0) == pytest.approx(camera.focal_from_fov(camera.DEFAULT_FOV_DEG))
+
+
+def test_unregistered_frames_get_a_level_pose_along_the_track():
+    """No registration in the sub-map: level cameras yawed along the flight (plus the fitted offset) at the typical
+    height, and the pixel → ground factors that such a camera implies (the similarity placement's)."""
+    centres = np.array([[0.0, 10.0 * i, 100.0] for i in range(4)])  # flying north at 100 m
+    empty = camera.fit_poses(centres, {}, np.full((4, 2), [512, 384]), np.full(4, 0.5), np.zeros(4), 0.0)
+    poses, prior = camera.with_priors(empty, 40.0, math.radians(5.0))
+    assert prior.all() and poses.ground_z == pytest.approx(60.0)
+    np.testing.assert_allclose(np.degrees(poses.angles), [[0.0, 0.0, 5.0]] * 4, atol=1e-9)
+    factors = camera.factors(poses, np.full((4, 2), [512, 384]))
+    np.testing.assert_allclose(np.abs(factors), 40.0 / 256)  # metres per pixel: height over focal length
+    up = factors[0] * 1j  # where the image's "up" points on the ground: 5° east of north
+    assert math.degrees(math.atan2(up.real, up.imag)) == pytest.approx(5.0)
+
+
+def test_a_bad_fov_deg_in_a_manifest_names_the_file(tmp_path):
+    (tmp_path / "a.jpg").write_bytes(b"")
+    (tmp_path / "m.csv").write_text("file,lat,lon,alt,fov_deg\na.jpg,45,3,100,wide\n")
+    with pytest.raises(SkylocError, match="m.csv.*fov_deg"):
+        read_manifest(tmp_path / "m.csv")
 
 
 def test_pose_fit_recovers_tilts_and_pnp_places_a_tilted_query(ortho):
