@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc import mapstore, register
+from skyloc import camera, mapstore, register
 from skyloc.config import Config, load_config
 from skyloc.descriptor import colour_histogram
 from skyloc.io.sources import read_manifest
@@ -83,9 +83,11 @@ def main() -> None:
             e = config.estimator
             assert e.refine_features == refining["default"].estimator.refine_features, "presets share the map"
             registrar = register.make_registrar(e, query=True)
-            verifiers[name] = (registrar, Verifier(registrar, e.verify_k, e.verify_submaps, e.verify_enough))
+            verifiers[name] = (registrar, Verifier(registrar, e.verify_k, e.verify_submaps, e.verify_enough,
+                                                    e.placement))
             for s in refiner.submaps:
-                verifiers[name][1].add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track)
+                verifiers[name][1].add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
+                                       camera.unpack(s.refine))
         refine_ms: dict[str, list[float]] = {"forward": [], "default": [], "fast": []}
         for _ in range(args.repeat):
             for frame in frames:

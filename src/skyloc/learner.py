@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from skyloc import mapstore, register
+from skyloc import camera, mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
@@ -71,6 +71,7 @@ class LearntFrame:
     enu: np.ndarray
     descriptions: list[Description]
     keypoints: register.Keypoints | None
+    focal: float = float("nan")  # focal length in image widths (placement "camera")
 
 
 @dataclass
@@ -83,6 +84,7 @@ class Group:
     frames: list[LearntFrame] = field(default_factory=list)
     offsets: dict[tuple[int, int], complex] = field(default_factory=dict)  # (i, j): frame j's centre in i, pixels
     relations: dict[tuple[int, int], complex] = field(default_factory=dict)  # (i, j): factor_i = factor_j · m
+    pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # inlier pixels i, j
     record: mapstore.SubmapRecord | None = None  # the cell's sub-map as on disk
     old: int = 0  # frames that came from that sub-map
 
@@ -131,6 +133,9 @@ class Learner:
         self._state: dict[str, np.ndarray] | None = None  # a continual estimator's state, as last saved
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
+        self._camera = config.estimator.refine and config.estimator.placement == "camera"
+        self._heights: list[float] = []  # fitted heights above ground of this session's posed frames
+        self._yaw_offsets: list[float] = []  # their yaw less the flight direction (radians)
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
 
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
@@ -141,7 +146,10 @@ class Learner:
             self.path_length_m += float(np.linalg.norm(enu - self._previous))
         self._previous = enu
         keypoints = self._registrar.detect(image) if self.keep_keypoints else None
-        learnt = LearntFrame(frame.path.name, enu, self.describer.describe_turned(image, self._rotations), keypoints)
+        focal = camera.focal_for(frame.path, frame.fov_deg, self.config.estimator.camera_fov_deg) \
+            if self._camera else float("nan")
+        learnt = LearntFrame(frame.path.name, enu, self.describer.describe_turned(image, self._rotations), keypoints,
+                             focal)
         if not self.cells:
             self._join(self._open, learnt, list(range(max(0, len(self._open.frames) - REFINE_REACH),
                                                       len(self._open.frames))))
@@ -161,9 +169,11 @@ class Learner:
         j = len(group.frames)
         if learnt.keypoints is not None and self.config.estimator.refine:
             for i in partners:
-                pair = register.pair_relation(learnt.keypoints, group.frames[i].keypoints, self._registrar)
-                if pair is not None:
-                    group.offsets[i, j], group.offsets[j, i], group.relations[j, i] = pair
+                r = self._registrar.register(learnt.keypoints, group.frames[i].keypoints)
+                if r is not None:
+                    group.offsets[i, j], group.offsets[j, i], group.relations[j, i] = register.relation(
+                        r, learnt.keypoints, group.frames[i].keypoints)
+                    group.pairs[j, i] = (r.query_xy, r.train_xy)
         group.frames.append(learnt)
 
     def _cell_group(self, cell: Cell) -> Group:
@@ -176,12 +186,15 @@ class Learner:
             submap = mapstore.load_submap(self.map_dir, record)
             n = len(submap.track)
             keypoints = register.unpack(submap.refine)[0] if submap.refine else [None] * n
+            poses = camera.unpack(submap.refine) if submap.refine else None
+            focal = poses.focal if poses is not None else np.full(n, np.nan)
             for k in range(n):
                 samples = [r * n + k for r in range(len(self._rotations))]
                 descriptions = [Description(submap.features[i], None if submap.histograms is None
                                             else submap.histograms[i], thumbnail=None if submap.thumbnails is None
                                             else submap.thumbnails[i]) for i in samples]
-                group.frames.append(LearntFrame(record.frames[k], submap.track[k], descriptions, keypoints[k]))
+                group.frames.append(LearntFrame(record.frames[k], submap.track[k], descriptions, keypoints[k],
+                                                float(focal[k])))
             group.offsets, group.relations = register.unpack_pairs(submap.refine)
             group.record, group.old = record, n
         self._groups[cell] = group
@@ -213,8 +226,9 @@ class Learner:
                                                    f"continual-{submap_id:06d}{revision}.npz")
         refine = {}
         if group.frames[0].keypoints is not None:
-            refine = register.pack([f.keypoints for f in group.frames],
-                                   register.factors_from_pairs(track, group.offsets, group.relations))
+            factors = register.factors_from_pairs(track, group.offsets, group.relations)
+            poses = self._poses(group, track, factors) if self._camera else None  # fills factors from prior poses
+            refine = register.pack([f.keypoints for f in group.frames], factors) | (camera.pack(poses) if poses else {})
             if self.cells:
                 refine.update(register.pack_pairs(group.offsets, group.relations))
         submap = mapstore.Submap(submap_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
@@ -240,6 +254,20 @@ class Learner:
         if group is self._open:
             self._open = Group()
         return record
+
+    def _poses(self, group: Group, track: np.ndarray, factors: np.ndarray) -> camera.Poses:
+        """The sub-map's fitted cameras; frames without a registration get a prior pose from what earlier
+        sub-maps fitted (`skyloc.camera.with_priors`), and then a factor from it."""
+        sizes = np.array([f.keypoints.size for f in group.frames])
+        poses = camera.fit_submap(track, group.pairs, sizes, np.array([f.focal for f in group.frames]), factors)
+        fitted = np.isfinite(poses.angles).all(axis=1)
+        if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
+            offset = float(np.angle(np.mean(np.exp(1j * np.array(self._yaw_offsets)))))
+            poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset)
+            factors[prior] = camera.factors(poses, sizes)[prior]
+        self._heights.extend(poses.centres[fitted, 2] - poses.ground_z)
+        self._yaw_offsets.extend(camera.yaw_offsets(poses, fitted))
+        return poses
 
     def close(self) -> list[mapstore.SubmapRecord]:
         """Write every sub-map with frames pending now, however few (live: GPS is lost and its frames are needed
