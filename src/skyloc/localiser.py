@@ -144,8 +144,10 @@ class Localiser:
             enu, submap = model.positions[index], int(self._frame_submap[index])
         else:
             enu = model.predict(inputs)[0]
-        if verified is not None:  # the height too where the camera's pose placed it
-            enu = np.array([verified.en[0], verified.en[1], verified.up if np.isfinite(verified.up) else enu[2]])
+        if verified is not None:  # east/north from registration; the height stays the estimator's, which learnt the
+            # flight's GPS heights: the camera pose's height (`verified.up`) was 0.6-0.8 m off on Brighton and 0.12 m on
+            # the demo, where the SVRs' was 0.05 and 0.00 m (only Seneca's banking fixed-wing favoured it, 2.6 vs 3.1 m)
+            enu = np.array([verified.en[0], verified.en[1], enu[2]])
         t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t4 - t3) * 1e3,
