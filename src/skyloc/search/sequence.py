@@ -2,7 +2,7 @@
 
 Two filters over a sequence of frames, wrapping `Localiser`:
 - a constant-velocity Kalman filter on ENU position (white-acceleration process noise), whose measurement
-  noise grows as the match's confidence falls; a vision fix farther from the prediction than the UAV could
+  noise grows as the match's confidence falls (a fix placed by registration has its own, smaller noise); a vision fix farther from the prediction than the UAV could
   have flown (`max_speed_mps` × time since the last accepted fix, plus `gate_sigma` standard deviations) is
   rejected, and after `reset_after` rejections in a row the filter restarts on the vision fix (it was the
   track that was wrong);
@@ -27,6 +27,10 @@ class FilterConfig:
     max_speed_mps: float = 30.0  # the UAV's top speed: the gate
     accel_mps2: float = 2.0  # std of the white acceleration driving the constant-velocity model
     sigma_m: float = 15.0  # std of a vision fix of confidence 1 (per axis)
+    # std of a fix placed by registration (per axis): measured 1.0 m median, frame by frame, on the way home of
+    # benchmarks/bench_live.py; with sigma_m instead the filter took tens of seconds to follow the turn home
+    # (filtered median 6.5 m against 1.0 m frame by frame)
+    refined_sigma_m: float = 2.0
     min_confidence: float = 0.1  # a fix's std is sigma_m / max(confidence, this)
     gate_sigma: float = 3.0
     reset_after: int = 5  # rejected fixes in a row before the filter restarts on vision
@@ -107,7 +111,7 @@ class SequenceFilter:
         if self.x is not None:
             self.predict(time)
         raw = self.localiser.localise(image, self.weigh)
-        sigma = c.sigma_m / max(raw.confidence, c.min_confidence)
+        sigma = c.refined_sigma_m if raw.refined else c.sigma_m / max(raw.confidence, c.min_confidence)
         rejected = False
         if self.x is None:
             self.x = np.concatenate([raw.enu, np.zeros(3)])
