@@ -23,8 +23,9 @@ ANCHOR = Anchor(46.0, 7.0, 500.0)
 class Scripted:
     """A stand-in localiser that answers a given position per call: to test the filter's own logic."""
 
-    def __init__(self, answers):
+    def __init__(self, answers, refined=False):
         self.answers = list(answers)
+        self.refined = refined
         self.manifest = SimpleNamespace(anchor=ANCHOR)
         self.calibration = Calibration(0.1, 0.5, 10)
         self.submaps = []
@@ -32,7 +33,7 @@ class Scripted:
     def localise(self, image, weigh=None):
         enu = np.array(self.answers.pop(0), float)
         lat, lon, alt = ANCHOR.to_geodetic(enu)
-        return Estimate(enu, lat, lon, alt, 0, 0.1, {"total": 1.0}, confidence=1.0)
+        return Estimate(enu, lat, lon, alt, 0, 0.1, {"total": 1.0}, refined=self.refined, confidence=1.0)
 
 
 def test_filter_rejects_teleports_and_smooths_noise():
@@ -50,6 +51,24 @@ def test_filter_rejects_teleports_and_smooths_noise():
     error = np.linalg.norm(filtered - truth, axis=1)
     assert error.max() < 30.0 < raw_error.max()
     assert error.mean() < 0.6 * raw_error.mean()
+
+
+def test_registered_fixes_are_followed_through_a_turn():
+    """GPS is lost at a turn (the filter still believes the way out's velocity): metre-level fixes from
+    registration must be followed at once, not smoothed for tens of seconds as a CNN-only fix would be."""
+    rng = np.random.default_rng(1)
+    times = np.arange(0.0, 20.0, 0.1)  # 10 frames/s, flying home west at 20 m/s
+    truth = np.array([[-20.0 * t, 0.0, 80.0] for t in times])
+    answers = truth + rng.normal(0, 1.0, truth.shape) * [1, 1, 0]
+    errors = {}
+    for refined in (False, True):
+        f = SequenceFilter(Scripted(answers, refined))
+        f.reset(truth[0], 0.0, velocity=np.array([20.0, 0, 0]))  # the way out's velocity
+        filtered = np.array([f.localise(None, float(t)).estimate.enu for t in times])
+        errors[refined] = np.linalg.norm(filtered - truth, axis=1)
+    raw = np.linalg.norm(answers - truth, axis=1)
+    assert np.median(errors[True]) < 1.5 * np.median(raw) and errors[True][20:].max() < 5.0
+    assert errors[False][20:].max() > 10.0 and errors[False].mean() > 3 * errors[True].mean()  # as CNN-only fixes
 
 
 def test_filter_restarts_on_vision_when_the_track_was_wrong():
