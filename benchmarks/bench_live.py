@@ -1,14 +1,18 @@
 """`skyloc fly` on a long simulated flight at 10 frames/s: learning on the way out, localising on the way home.
 
     nice .venv/bin/python benchmarks/bench_live.py [--speed-mps 6] [--fps 10] [--size 256x192] [--out DIR]
+                                                   [--min-spacing M]
 
 Simulates (`skyloc.sim.simulate`) an out-and-back flight over the demo world (`skyloc.sim.world`) at `--fps`,
 slow enough to last at least 10 minutes, then replays it through `fly` at the recorded pace with GPS cut at
 the turn. Prints sustained frames/s, p50/p99 localisation latency (frame read → position written, queueing
 included), learning lag (a sub-map's last frame read → the sub-map trained and searchable), drops, and the
-process's resident memory sampled through the flight (it must stop growing once the map is learnt), then the
-ratio of the live p50 latency to a bare `Localiser.localise_file` on the same frames measured in the same run
-(the live loop's overhead: the pacing, the queues, the filter, the CSV). Targets on 2 cores: 10 frames/s
+process's resident memory sampled through the flight (it must stop growing once the map is learnt) and what the
+localiser holds of the map, the map's size per minute of learning, the learning thread's CPU, where each
+localised frame's time went (median and p99 per stage, and the stages of the frames beyond the p99), the main
+thread's other work (sub-maps joining, GeoJSON), then the ratio of the live p50 latency to a bare
+`Localiser.localise_file` on the same frames measured in the same run (the live loop's overhead: the pacing, the
+queues, the filter, the CSV). `--min-spacing 0` learns every frame (the papers'). Targets on 2 cores: 10 frames/s
 sustained, no localisation frame dropped, p99 latency under 100 ms.
 """
 
@@ -20,6 +24,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -47,6 +52,7 @@ def main() -> None:
     parser.add_argument("--size", default="256x192", help="frame size WxH (default 256x192)")
     parser.add_argument("--replay", choices=["realtime", "max"], default="realtime")
     parser.add_argument("--out", type=Path, help="keep the flight, map and outputs here (default: a temp folder)")
+    parser.add_argument("--min-spacing", type=float, help="submap.min_spacing_m (default: the config's)")
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
 
@@ -76,7 +82,10 @@ def main() -> None:
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         map_dir, out = root / "live.map", root / "live"
-        report = fly(ManifestSource(sim.csv), map_dir, out, Config(),
+        config = Config()
+        if args.min_spacing is not None:
+            config.submap.min_spacing_m = args.min_spacing
+        report = fly(ManifestSource(sim.csv), map_dir, out, config,
                      FlyOptions(speed=args.replay, gps_loss=(turn, None), status=False))
         stop.set()
         sampler.join()
@@ -84,7 +93,8 @@ def main() -> None:
         latency, lag = np.array(report.latency_ms), np.array(report.learn_lag_s)
         print(f"fly ({args.replay}): {report.frames} frames in {report.wall_s:.0f} s = "
               f"{report.frames / report.wall_s:.2f} frames/s sustained ({args.fps:g} offered); "
-              f"{report.learnt} learnt, {report.localised} localised, {report.no_map} before any sub-map")
+              f"{report.learnt} learnt, {report.too_close} not learnt (within {config.submap.min_spacing_m:g} m of "
+              f"the last learnt), {report.localised} localised, {report.no_map} before any sub-map")
         print(f"drops: {report.drops['learn']} learning frames, {report.drops['localise']} localisation frames")
         print(f"localisation latency: p50 {np.percentile(latency, 50):.1f} ms, "
               f"p99 {np.percentile(latency, 99):.1f} ms, "
@@ -95,11 +105,20 @@ def main() -> None:
               f"{np.median(report.errors_m):.1f} m; frame by frame mean {np.mean(report.raw_errors_m):.1f} m / "
               f"median {np.median(report.raw_errors_m):.1f} m")
         quarters = [samples[int(q * (len(samples) - 1))] for q in (0.0, 0.25, 0.5, 0.75, 1.0)] if samples else []
+        map_mb = mapstore.map_bytes(map_dir) / 1e6
         print("resident memory (s: MB): " + ", ".join(f"{t:.0f}: {m:.0f}" for t, m in quarters)
-              + f"; peak {max(m for _, m in samples):.0f} MB; map on disk {mapstore.map_bytes(map_dir) / 1e6:.1f} MB")
+              + f"; peak {max(m for _, m in samples):.0f} MB; map on disk {map_mb:.1f} MB "
+              f"= {map_mb / (turn / 60):.1f} MB per minute learnt")
+        offered = report.learnt + report.too_close
+        print(f"learning thread CPU {report.learn_cpu_s:.0f} s = {report.learn_cpu_s / max(offered, 1) * 1e3:.1f} ms "
+              f"per learning frame offered ({report.learn_cpu_s / (turn / 60):.1f} s per minute learnt)")
+        stage_table(report.stage_ms, latency)
 
         back = [r for r in rows if r["leg"] == "back"][::max(1, len(rows) // 400)][:200]
+        t1 = time.perf_counter()
         localiser = Localiser(map_dir)
+        print(f"opening the map: {time.perf_counter() - t1:.2f} s; the localiser holds {held_mb(localiser):.0f} MB "
+              f"of map arrays (features, keypoints, their normalised copies)")
         bare = []
         for r in back:
             t1 = time.perf_counter()
@@ -107,6 +126,31 @@ def main() -> None:
             bare.append((time.perf_counter() - t1) * 1e3)
         print(f"baseline, bare Localiser.localise_file on {len(bare)} return frames: p50 {np.median(bare):.1f} ms; "
               f"live p50 / bare p50 = {np.percentile(latency, 50) / np.median(bare):.2f}")
+
+
+def stage_table(stage_ms: dict[str, Sequence[float]], latency: np.ndarray) -> None:
+    """Median and p99 of each stage of a localised frame, the stages of the frames beyond the p99 latency, and the
+    work that stalls the main thread (count, total, max; "gc": Python's collections of generations 1 and 2)."""
+    per_frame = ("wait", "load", "describe", "search", "refine", "estimate", "filter", "write")
+    slow = latency > np.percentile(latency, 99)
+    cells = []
+    for stage in per_frame:
+        ms = np.array(stage_ms.get(stage, [np.nan]))
+        tail = ms[slow[:len(ms)]] if len(ms) == len(latency) else ms[:0]
+        cells.append(f"{stage} {np.median(ms):.1f}/{np.percentile(ms, 99):.1f}"
+                     + (f" (tail {tail.mean():.0f})" if len(tail) else ""))
+    print("per localised frame, ms median/p99 (mean over the frames beyond the p99 latency): " + ", ".join(cells))
+    for event in ("add_submap", "geojson", "gc"):
+        ms = np.array(stage_ms.get(event, [0.0]))
+        print(f"stops the main thread, {event}: {len(stage_ms.get(event, []))} times, total {ms.sum() / 1e3:.2f} s, "
+              f"max {ms.max():.0f} ms")
+
+
+def held_mb(localiser: Localiser) -> float:
+    """Megabytes of the map's arrays a localiser holds (sub-maps, the verifier's and the calibration's copies)."""
+    held = sum(s.features.nbytes + sum(a.nbytes for a in s.refine.values()) for s in localiser.submaps)
+    held += sum(f.features.nbytes for f in localiser.verifier.frames.values())
+    return (held + localiser.own_matches.features.nbytes) / 1e6
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 
-from conftest import drawn, geodetic_distance, results_arrays, write_line_flight
+from conftest import ANCHOR, drawn, geodetic_distance, results_arrays, write_line_flight
 
 
 def config(kind: str = "svr", search: str = "histogram") -> Config:
@@ -182,3 +182,40 @@ def test_a_map_of_another_backbone_is_refused(tmp_path, line_flight, describer):
     other = Describer(TinyBackbone(name="tiny-other"))
     with pytest.raises(SkylocError, match="learnt with backbone tiny, not tiny-other"):
         Localiser(tmp_path / "map", other)
+
+
+
+def jittered_line_flight(folder: Path, xs: list[float], name: str, jitter_m: float, seed: int) -> Path:
+    """Frames along a line whose views wander `jitter_m` (std) off their GPS positions, as a camera's attitude
+    jitter moves a video frame's view (1° at 80 m: 1.4 m) while the GPS says where the UAV is."""
+    views = np.asarray(xs) + np.random.default_rng(seed).normal(0.0, jitter_m, len(xs))
+    path = write_line_flight(folder, list(views), name)
+    lines = path.read_text().splitlines()
+    fixed = [lines[0]]
+    for line, x in zip(lines[1:], xs):
+        file, _, _, _, time = line.split(",")
+        lat, lon, alt = ANCHOR.to_geodetic(np.array([x, 0.0, 0.0]))
+        fixed.append(f"{file},{lat:.9f},{lon:.9f},{alt:.3f},{time}")
+    path.write_text("\n".join(fixed) + "\n")
+    return path
+
+
+def test_min_spacing_learns_frames_apart_and_places_the_way_home(tmp_path, describer):
+    """Video-rate frames 1 m apart, their views jittered by 1.5 m: learnt all, each frame's pixel → ground factor
+    comes from baselines drowned in the jitter and the way home (5 m to the side) is placed wrong; learnt
+    10 m apart (every tenth frame, the others counted) the registrations place it."""
+    train = jittered_line_flight(tmp_path, [float(x) for x in range(0, 200)], "train.csv", 1.5, seed=1)
+    home = read_manifest(write_line_flight(tmp_path, [10.0 * i + 5 for i in range(18, 1, -2)], "home.csv",
+                                           westward=True, north=5))
+    errors, reports = {}, {}
+    for spacing in (0.0, 10.0):
+        c = Config()
+        c.submap.min_spacing_m = spacing
+        reports[spacing] = learn(read_manifest(train), tmp_path / f"m{spacing:g}", c, describer, progress=False)
+        result = evaluate(Localiser(tmp_path / f"m{spacing:g}", describer), home, progress=False)
+        errors[spacing] = result["error_m"]["median"]
+    assert (reports[0.0].frames_used, reports[0.0].too_close) == (200, 0)
+    assert reports[10.0].frames_used + reports[10.0].too_close == 200 and reports[10.0].frames_used <= 21
+    track = np.concatenate([s.track for s in Localiser(tmp_path / "m10", describer).submaps])
+    assert np.linalg.norm(np.diff(track[:, :2], axis=0), axis=1).min() >= 10.0
+    assert errors[10.0] < 2.5 and errors[0.0] > 2 * errors[10.0], errors

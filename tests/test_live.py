@@ -14,7 +14,7 @@ from skyloc.cli import main
 from skyloc.errors import SkylocError
 from skyloc.io.source import Fix, LiveFrame, ManifestSource
 from skyloc.live.fly import FlyOptions, FrameQueue, fly, parse_gps_loss
-from skyloc.live.outputs import COLUMNS
+from skyloc.live.outputs import COLUMNS, Track
 
 
 def rows_of(path):
@@ -90,8 +90,9 @@ def test_realtime_replay_keeps_pace(tmp_path, describer):
     report = fly(ManifestSource(path), tmp_path / "map", tmp_path / "out", small_config(),
                  FlyOptions(speed="realtime", gps_loss=(0.6, None), status=False), describer)
     assert time.monotonic() - t0 >= 23 * 0.05
-    # every frame is used or dropped once (a loaded machine may drop some: counted, never lost silently)
-    assert report.learnt + report.drops["learn"] == 12
+    # every frame is used or dropped once (a loaded machine may drop some: counted, never lost silently);
+    # frames 1 m apart: most are too close to the last learnt one to be learnt (counted too)
+    assert report.learnt + report.too_close + report.drops["learn"] == 12 and report.too_close >= 6
     assert report.localised + report.no_map + report.drops["localise"] == 12
 
 
@@ -170,3 +171,79 @@ def test_a_learning_failure_stops_the_flight_with_its_error(tmp_path, flight, de
     mapstore.write_manifest(tmp_path / "map", mapstore_manifest)
     with pytest.raises(SkylocError, match="map altitudes are msl, the flight's are takeoff"):
         fly(source, tmp_path / "map", tmp_path / "out2", small_config(), FlyOptions(status=False), describer)
+
+
+def test_frames_too_close_are_counted_not_learnt_and_not_learnt_again_on_restart(tmp_path, describer):
+    path = out_and_back(tmp_path, length=40, step=4.0)  # frames 4 m apart: every other one is learnt (8 m)
+    config = small_config()
+    config.submap.min_spacing_m = 6.0
+    options = FlyOptions(gps_loss=(40, None), status=False)
+    report = fly(ManifestSource(path), tmp_path / "map", tmp_path / "out", config, options, describer)
+    assert (report.learnt, report.too_close) == (20, 20)
+    manifest = mapstore.read_manifest(tmp_path / "map")
+    assert sorted(n for s in manifest.submaps for n in s.frames) == [f"out_{i:04d}.jpg" for i in range(0, 40, 2)]
+    assert manifest.flights[-1]["too_close"] == 20
+    rows = rows_of(tmp_path / "out" / "positions.csv")
+    assert [r["state"] for r in rows] == ["learn"] * 40 + ["localise"] * 40  # every frame still written
+    assert np.median(report.errors_m) < 10.0
+    again = fly(ManifestSource(path), tmp_path / "map", tmp_path / "out", config, options, describer)
+    # the frames after the last learnt one are offered again: too close to it, they stay unlearnt
+    assert again.learnt == again.new_submaps == 0 and again.resumed + again.too_close == 80 and again.too_close <= 1
+
+
+def test_track_geojson_from_written_rows_and_from_the_csv_read_back_agree():
+    written = [{"time": 1.0, "file": "a", "state": "learn", "lat": 46.0, "lon": 7.0, "alt": 500.0, "gps": "",
+                "true_lat": 46.0, "true_lon": 7.0, "true_alt": 500.0},
+               {"time": 2.0, "file": "b", "state": "localise", "lat": 46.0001, "lon": 7.0002, "alt": 501.5,
+                "gps": "lost: no fix", "true_lat": 46.0001, "true_lon": 7.0001, "true_alt": 500.0},
+               {"time": 3.0, "file": "c", "state": "localise", "lat": None, "lon": None, "alt": None, "gps": ""}]
+    track, back = Track(), Track()
+    for row in written:
+        track.add(row)
+        back.add({k: "" if v is None else str(v) for k, v in row.items()})  # as csv.DictReader gives it
+    data = json.loads(track.geojson())
+    assert track.geojson() == back.geojson() and data["type"] == "FeatureCollection"
+    features = {f["properties"]["name"]: f for f in data["features"]}
+    assert features["estimated track"]["geometry"]["coordinates"] == [[7.0, 46.0, 500.0], [7.0002, 46.0001, 501.5]]
+    assert features["truth"]["geometry"]["coordinates"][1] == [7.0001, 46.0001, 500.0]
+    assert features["vision fixes"]["geometry"] == {"type": "MultiPoint", "coordinates": [[7.0002, 46.0001, 501.5]]}
+    assert features["GPS lost: no fix"]["properties"]["time"] == "2.0"
+
+
+def test_geojson_is_rewritten_rarely_enough_to_stay_a_small_share(tmp_path, flight, describer):
+    """With no minimum interval the GeoJSON is rebuilt at every frame when its share may be all the time, and
+    once when its share is next to nothing (the interval it earns is then longer than the flight)."""
+    writes = {}
+    for share in (1.0, 1e-9):
+        report = fly(ManifestSource(flight), tmp_path / "map", tmp_path / f"out{share}", small_config(),
+                     FlyOptions(gps_loss=(40, None), status=False, geojson_every_s=0.0, geojson_share=share),
+                     describer)
+        writes[share] = len(report.stage_ms["geojson"])
+        assert json.loads((tmp_path / f"out{share}" / "track.geojson").read_text())["features"]
+    assert writes[1e-9] == 1 and writes[1.0] >= 10  # (not while the last write is still going)
+    assert {"wait", "load", "describe", "search", "refine", "estimate", "filter", "write"} <= set(report.stage_ms)
+    assert all(len(report.stage_ms[k]) == report.localised for k in ("describe", "write"))
+
+
+def test_keypoint_contrast_equalisation_is_safe_on_several_threads():
+    """fly detects keypoints on the learning thread and the main thread at once: OpenCV's CLAHE object is not
+    thread-safe, so `skyloc.register.CLAHE` must give every thread the same as one thread alone."""
+    import cv2
+
+    from skyloc import register
+
+    rng = np.random.default_rng(0)
+    images = [cv2.GaussianBlur(rng.integers(0, 255, (192, 256), dtype=np.uint8), (0, 0), s) for s in (1, 3)]
+    alone = [register.CLAHE.apply(i) for i in images]
+    wrong = [0, 0]
+
+    def equalise(k):
+        for _ in range(300):
+            wrong[k] += not np.array_equal(register.CLAHE.apply(images[k]), alone[k])
+
+    threads = [threading.Thread(target=equalise, args=(k,)) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert wrong == [0, 0]

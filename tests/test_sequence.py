@@ -12,6 +12,8 @@ from skyloc.io.image import load_image
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
+from skyloc import mapstore
+from skyloc.search import outside
 from skyloc.search.outside import Calibration, OwnMatches, confidence
 from skyloc.search.sequence import FilterConfig, SequenceFilter
 
@@ -120,6 +122,39 @@ def test_calibration_leaves_each_frame_out_across_sub_maps():
     lone = OwnMatches(6)
     lone.add(features[:1], 1)
     assert confidence(0.1, lone.calibration()) == 0.5  # nothing to calibrate on: undecided
+
+
+
+def test_own_matches_are_kept_in_the_map_and_computed_only_for_new_sub_maps(tmp_path, describer, monkeypatch):
+    """Opening a map restores each sample's best match from MAP/outside.npz instead of comparing every sample with
+    every other (O(samples²)); sub-maps it does not cover (appended since, or changed) are computed, and the result
+    is the same as computing everything."""
+    c = Config()
+    c.submap.length_m = 60.0
+    learn(read_manifest(write_line_flight(tmp_path, [10.0 * i for i in range(40)], "a.csv")), tmp_path / "map", c,
+          describer, progress=False)
+    first = Localiser(tmp_path / "map", describer)
+    assert (tmp_path / "map" / outside.CACHE).exists()
+    learn(read_manifest(write_line_flight(tmp_path, [10.0 * i for i in range(40, 60)], "b.csv")), tmp_path / "map",
+          c, describer, progress=False)
+    compared = []
+    add = OwnMatches.add
+    monkeypatch.setattr(OwnMatches, "add", lambda own, f, n: (compared.append(len(f)), add(own, f, n)))
+    second = Localiser(tmp_path / "map", describer)  # only the second flight's sub-maps are compared
+    new = second.submaps[len(first.submaps):]
+    assert new and compared == [len(s.features) for s in new]
+    compared.clear()
+    assert Localiser(tmp_path / "map", describer).calibration == second.calibration and not compared
+    (tmp_path / "map" / outside.CACHE).unlink()
+    scratch = Localiser(tmp_path / "map", describer)
+    assert len(compared) == len(scratch.submaps)
+    np.testing.assert_allclose(scratch.own_matches.best, second.own_matches.best, rtol=1e-6)
+    assert scratch.calibration == second.calibration and scratch.calibration.n == sum(len(s.features) for s in new) \
+        + sum(len(s.features) for s in first.submaps)
+    mapstore.atomic_write(tmp_path / "map" / outside.CACHE, b"not an npz")  # unreadable: computed again
+    compared.clear()
+    assert Localiser(tmp_path / "map", describer).calibration == scratch.calibration
+    assert len(compared) == len(scratch.submaps)
 
 
 @pytest.mark.slow

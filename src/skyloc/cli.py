@@ -42,7 +42,8 @@ def cmd_learn(args: argparse.Namespace) -> None:
     flight = read_flight(args.flight, altitude=args.altitude)
     report = learn(flight, args.map, config, progress=not args.quiet)
     ids = [r.id for r in report.new_submaps]
-    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m) into {args.map}: "
+    closer = f", {report.too_close} not learnt: within submap.min_spacing_m" if report.too_close else ""
+    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m{closer}) into {args.map}: "
           f"{len(ids)} new sub-maps ({ids[0]}–{ids[-1]}), "
           f"{report.describe_ms:.1f} ms/frame to describe, "
           f"max {max(report.train_ms):.1f} ms from sub-map close to models on disk")

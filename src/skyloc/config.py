@@ -33,6 +33,12 @@ class SubmapConfig:
     length_m: float = 100.0
     min_frames: int = 5
     keyframes: int = 3  # first, middle, last (METHOD.md; 5 on long trajectories)
+    # A frame is learnt only once the UAV has flown this far from the last learnt frame (the others are counted,
+    # not learnt); 0 learns every frame (the papers'). Video at 10 frames/s puts frames 0.6 m apart: learning
+    # each costs CPU and map for near-duplicates, and registration's GPS baselines (frame to neighbouring frame)
+    # drown in the camera's attitude jitter (1° at 80 m moves the view 1.4 m). Sparse flights (the demo's 10 m,
+    # Seneca's ~50 m, Brighton's ~15 m) are untouched. `benchmarks/bench_live.py` measured 5 m (README).
+    min_spacing_m: float = 5.0
 
 
 @dataclass
@@ -114,6 +120,7 @@ class Config:
         config.search.method = "histogram"
         config.descriptor.learn_rotations = (0,)
         config.estimator.refine = False
+        config.submap.min_spacing_m = 0.0
         return config
 
     def to_dict(self) -> dict[str, Any]:
@@ -122,8 +129,9 @@ class Config:
     def validate(self) -> Config:
         """Raise SkylocError for values no stage can use; return self."""
         s, d = self.submap, self.descriptor
-        if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1:
-            raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1 (got {s})")
+        if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1 or not s.min_spacing_m >= 0:
+            raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1, "
+                              f"min_spacing_m >= 0 (got {s})")
         from skyloc.search import SEARCHES
 
         if self.search.method not in SEARCHES:

@@ -40,6 +40,7 @@ class LearnReport:
     describe_ms: float  # mean per frame
     train_ms: list[float] = field(default_factory=list)  # per new sub-map: close → models on disk
     global_train_ms: float | None = None  # whole-map estimators: the refit at the end of the flight
+    too_close: int = 0  # frames not learnt: nearer the last learnt frame than submap.min_spacing_m
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
@@ -85,7 +86,9 @@ class Learner:
         self.next_id = max((s.id for s in self.manifest.submaps), default=-1) + 1
         self.new_submaps: list[mapstore.SubmapRecord] = []
         self.path_length_m = 0.0  # of the frames added so far, across sub-maps
-        self._previous: np.ndarray | None = None
+        self._previous: np.ndarray | None = None  # the last added frame's position
+        self.last_learnt: np.ndarray | None = None  # ENU of the last learnt frame (set by a caller that resumes)
+        self.too_close = 0  # frames `wants` turned away (nearer the last learnt frame than submap.min_spacing_m)
         self._rotations = tuple(config.descriptor.learn_rotations)
         self._names: list[str] = []
         self._positions: list[np.ndarray] = []
@@ -98,13 +101,24 @@ class Learner:
         self._relations: dict[tuple[int, int], complex] = {}  # (i, j): m with factor_i = factor_j · m
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
 
+    def wants(self, frame: Frame) -> bool:
+        """Whether `frame` is to be learnt: at least `submap.min_spacing_m` from the last learnt frame (asked
+        before the image is even read; a frame turned away is counted in `too_close`)."""
+        spacing = self.config.submap.min_spacing_m
+        if self.last_learnt is None or spacing <= 0:
+            return True
+        if np.linalg.norm(self.anchor.to_enu(frame.lat, frame.lon, frame.alt) - self.last_learnt) >= spacing:
+            return True
+        self.too_close += 1
+        return False
+
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to the open sub-map; return the sub-map it closed, if any."""
         descriptions = self.describer.describe_turned(image, self._rotations)
         enu = self.anchor.to_enu(frame.lat, frame.lon, frame.alt)
         if self._previous is not None:
             self.path_length_m += float(np.linalg.norm(enu - self._previous))
-        self._previous = enu
+        self._previous = self.last_learnt = enu
         self._names.append(frame.path.name)
         self._positions.append(enu)
         self._descriptions.append(descriptions)
@@ -202,6 +216,8 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
     with mapstore.locked(map_dir):
         learner = Learner(map_dir, config, describer, flight.frames[0], flight.altitude_datum)
         for frame in tqdm(flight.frames, desc="learn", unit="frame", disable=not progress):
+            if not learner.wants(frame):
+                continue
             t0 = time.perf_counter()
             try:
                 image = describer.load(frame.path, longer_side)
@@ -214,9 +230,11 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
             raise SkylocError(f"{flight.source}: no frame of the flight could be read")
         length = learner.path_length_m
         learner.finish({"source": str(flight.source), "frames": len(describe_ms), "skipped": len(skipped),
+                        "too_close": learner.too_close,
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
                         "submaps": [r.id for r in learner.new_submaps],
                         "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
-                       float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps], learner.global_train_ms)
+                       float(np.mean(describe_ms)), [r.train_ms for r in learner.new_submaps], learner.global_train_ms,
+                       learner.too_close)

@@ -75,9 +75,8 @@ class Localiser:
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
         self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
-        self.own_matches = outside.OwnMatches(self.submaps[0].features.shape[1])  # for confidence and outside_map
-        for s in self.submaps:
-            self.own_matches.add(s.features, len(s.track))
+        # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
+        self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
         self.calibration = self.own_matches.calibration()
 
     def add_submap(self, record: mapstore.SubmapRecord) -> None:

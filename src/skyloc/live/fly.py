@@ -4,7 +4,8 @@ Three threads, data flowing one way:
 - the reader paces the source, decides the GPS state of each frame (`skyloc.live.gps`) and queues it;
 - the main thread takes frames in order: a frame with good GPS is written out (its position is the GPS's),
   puts the sequence filter on its fix and goes to the learning queue; a frame without is localised at once
-  (through `skyloc.search.sequence`), written out and sent to the autopilot;
+  (through `skyloc.search.sequence`), written out and sent to the autopilot. (Localising two frames at once on
+  two threads was measured no faster: OpenCV already spreads registration over both cores.)
 - the learning worker describes learning frames and closes sub-maps (`Learner`); each closed sub-map is handed
   back to the main thread, which adds it to its `Localiser` between two frames. Localisation never waits for
   training. When GPS is lost the open sub-map is closed at once, so the ground just flown is usable.
@@ -13,15 +14,25 @@ Overload (`speed = "realtime"`): both queues are bounded. When the input queue i
 in it is dropped, else the oldest localisation frame, never the newest; when the learning queue is full its
 oldest frame is dropped. Every drop is counted. With `speed = "max"` nothing is dropped: the reader waits.
 
+Learning frames nearer the last learnt one than `submap.min_spacing_m` are written out (their position is the
+GPS's) but not learnt, and counted (`FlyReport.too_close`): at video rates most frames are near-duplicates.
+
 Restart after a crash: the map holds every sub-map that had closed (`mapstore` writes atomically), and the
-rows already in positions.csv are not redone (frames learnt into a sub-map, and localised frames, are skipped;
-learning frames of the sub-map that was still open are learnt again).
+rows already in positions.csv are not redone (frames learnt into a sub-map, frames left out of a closed one as
+too close, and localised frames, are skipped; learning frames of the sub-map that was still open are learnt again).
+
+What the main thread spends besides localising is timed and kept small: a sub-map joining the localiser
+(`Localiser.add_submap`, incremental) and the GeoJSON, rebuilt from a few bytes a frame (`outputs.Track`) at most
+every `geojson_every_s` and rarely enough that it takes at most `geojson_share` of the time (its file is written
+and fsynced in a thread).
 """
 
 from __future__ import annotations
 
+import array
 import collections
 import contextlib
+import gc
 import math
 import os
 import queue
@@ -33,10 +44,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import threadpoolctl
 
-from skyloc import mapstore
+from skyloc import mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer
 from skyloc.errors import SkylocError
@@ -46,11 +58,31 @@ from skyloc.io.source import LiveFrame, Source, paced, with_gps_loss
 from skyloc.learner import Learner
 from skyloc.live.gps import GpsConfig, GpsState, Transition
 from skyloc.live.mavlink import MavlinkConfig, MavlinkOut, Position
-from skyloc.live.outputs import PositionsCsv, write_geojson
+from skyloc.live.outputs import PositionsCsv, Track, write_geojson
 from skyloc.localiser import Localiser
 from skyloc.search.sequence import FilterConfig, SequenceFilter
 
 _CLOSE = "close"  # learning-queue marker: GPS was lost, close the open sub-map now
+
+
+class ClahePerThread:
+    """`skyloc.register.CLAHE` with one OpenCV CLAHE object per thread. The module's single object is not
+    thread-safe (two threads applying it at once corrupt each other's output: 63 and 69 of 300 images in a
+    test), and fly detects keypoints on two threads at once: the main thread localising while the learning thread
+    still learns the frames queued before GPS was lost."""
+
+    def __init__(self, clip_limit: float, tiles: tuple[int, int]) -> None:
+        self.clip_limit, self.tiles = clip_limit, tiles
+        self.local = threading.local()
+
+    def apply(self, grey: np.ndarray) -> np.ndarray:
+        if not hasattr(self.local, "clahe"):
+            self.local.clahe = cv2.createCLAHE(clipLimit=self.clip_limit, tileGridSize=self.tiles)
+        return self.local.clahe.apply(grey)
+
+
+if not isinstance(register.CLAHE, ClahePerThread):
+    register.CLAHE = ClahePerThread(register.CLAHE.getClipLimit(), tuple(register.CLAHE.getTilesGridSize()))
 LEARN_NICE = 5  # the learning thread runs this much nicer than the rest
 
 
@@ -64,7 +96,8 @@ class FlyOptions:
     learn_queue: int = 64
     mavlink: MavlinkConfig | None = None
     status: bool = True  # the one-line live status on stderr
-    geojson_every_s: float = 2.0
+    geojson_every_s: float = 2.0  # rewrite track.geojson at most this often,
+    geojson_share: float = 0.02  # and no more often than keeps its rebuilding to this share of the time
 
 
 @dataclass
@@ -136,6 +169,8 @@ class FlyReport:
     out: Path
     frames: int = 0
     learnt: int = 0  # frames learnt (added to a sub-map by the learning thread)
+    too_close: int = 0  # learning frames not learnt: nearer the last learnt one than submap.min_spacing_m
+    learn_cpu_s: float = 0.0  # CPU time of the learning thread
     localised: int = 0
     no_map: int = 0  # frames without GPS before any sub-map existed
     resumed: int = 0  # frames already done by an earlier run
@@ -146,6 +181,8 @@ class FlyReport:
     transitions: list[Transition] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)  # per localised frame: read → position written
     learn_lag_s: list[float] = field(default_factory=list)  # per new sub-map: its last frame read → in the localiser
+    stage_ms: dict[str, array.array] = field(default_factory=dict)  # per localised frame (8 bytes each): wait (in
+    # the input queue), load, describe, search, refine, estimate, filter, write; per event: add_submap, geojson
     errors_m: list[float] = field(default_factory=list)  # filtered, where truth is known
     raw_errors_m: list[float] = field(default_factory=list)  # frame by frame
     outside_map: int = 0
@@ -154,7 +191,8 @@ class FlyReport:
 
     def summary(self) -> str:
         lines = [f"{self.frames} frames in {self.wall_s:.1f} s ({self.frames / max(self.wall_s, 1e-9):.1f} frames/s): "
-                 f"{self.learnt} learnt, {self.localised} localised, {self.no_map} without GPS before any sub-map, "
+                 f"{self.learnt} learnt ({self.too_close} too close to learn), {self.localised} localised, "
+                 f"{self.no_map} without GPS before any sub-map, "
                  f"{self.resumed} done by an earlier run; {self.new_submaps} new sub-maps ({self.submaps} in the map); "
                  f"drops: {self.drops['learn']} learning, {self.drops['localise']} localisation"]
         if self.latency_ms:
@@ -249,11 +287,13 @@ class _Flight:
                     self.learning.done()
             if self.learner is not None:
                 self.learner.finish({"source": self.source.description, "frames": self.report.learnt,
+                                     "too_close": self.report.too_close,
                                      "path_length_m": round(self.learner.path_length_m, 3),
                                      "submaps": [r.id for r in self.learner.new_submaps], "live": True,
                                      "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
                 for record in self.learner.new_submaps[handed:]:
                     self.closed.put((record, clock.monotonic()))
+            self.report.learn_cpu_s = clock.thread_time()
         except BaseException as exc:
             self.failure = exc
             self.learning.close()  # nobody takes from it any more: never block on it
@@ -270,6 +310,11 @@ class _Flight:
         frame = Frame(Path(q.frame.name), fix.lat, fix.lon, fix.alt, q.frame.time)
         if self.learner is None:
             self.learner = Learner(self.map_dir, self.config, self.learn_describer, frame, self.source.altitude_datum)
+            if self.last_learnt is not None:  # resuming: frames too close to the last learnt one stay unlearnt
+                self.learner.last_learnt = self.learner.anchor.to_enu(*self.last_learnt)
+        if not self.learner.wants(frame):
+            self.report.too_close += 1
+            return 0
         if image is None:
             try:
                 image = self.learn_describer.load(q.frame.path, self.longer_side)
@@ -286,19 +331,46 @@ class _Flight:
 
     def run(self) -> FlyReport:
         self.out.mkdir(parents=True, exist_ok=True)
+        self._gc_started = clock.perf_counter()
         # BLAS single-threaded too: a gemv over the map's features took 10 ms with threads spinning, 1.4 ms without
+        gc.callbacks.append(self._gc_timer)
+        try:
+            return self._run()
+        finally:
+            gc.callbacks.remove(self._gc_timer)
+
+    def _gc_timer(self, phase: str, info: dict) -> None:
+        """Time Python's cyclic collections (they stop every thread): stage "gc" in the report."""
+        if phase == "start":
+            self._gc_started = clock.perf_counter()
+        elif info.get("generation", 0) >= 1:  # the young generation's are too many and too quick to count
+            self._stage("gc", self._gc_started)
+
+    def _run(self) -> FlyReport:
         with mapstore.locked(self.map_dir), threadpoolctl.threadpool_limits(1):
             for folder in (self.map_dir, self.map_dir / "submaps", self.out):
                 remove_temporaries(folder)
             self.csv = PositionsCsv(self.out / "positions.csv")
-            self.rows = self.csv.rows
-            self.done = {r["file"] for r in self.rows}
+            self.track = Track()
+            self.done: set[str] = set()
+            # frames of this output learnt into the map up to this time: a learning frame done before it and not
+            # in the map was left out as too close (not to be learnt again)
+            self.learnt_until = -math.inf
+            self.last_learnt: tuple[float, float, float] | None = None  # its position: where learning resumes
+            for row in self.csv.take_earlier():
+                self.track.add(row)
+                self.done.add(row["file"])
+                if row["state"] == "learn" and Path(row["file"]).name in self.learnt_names \
+                        and float(row["time"]) > self.learnt_until:
+                    self.learnt_until = float(row["time"])
+                    self.last_learnt = (float(row["lat"]), float(row["lon"]), float(row["alt"]))
             self.mavlink = (MavlinkOut(self.options.mavlink, self.source.altitude_datum)
                             if self.options.mavlink else None)
             reader = threading.Thread(target=self._read, name="skyloc-reader", daemon=True)
             worker = threading.Thread(target=self._learn, name="skyloc-learner", daemon=True)
             start = clock.monotonic()
             self._last_status = self._last_geojson = 0.0
+            self._geojson_every = self.options.geojson_every_s
             self._geojson: threading.Thread | None = None
             reader.start()
             worker.start()
@@ -330,7 +402,7 @@ class _Flight:
                     self.mavlink.close()
                 if self._geojson:
                     self._geojson.join()
-            write_geojson(self.out / "track.geojson", self.rows)
+            write_geojson(self.out / "track.geojson", self.track.geojson())
         r = self.report
         r.wall_s = clock.monotonic() - start
         r.drops = {k: self.input.drops[k] + self.learning.drops[k] for k in ("learn", "localise")}
@@ -351,7 +423,9 @@ class _Flight:
                 self.localiser = Localiser(self.map_dir, self.describer)
                 self.filter = SequenceFilter(self.localiser, self.options.filter)
             elif record.id not in {s.id for s in self.localiser.submaps}:
+                t0 = clock.perf_counter()
                 self.localiser.add_submap(record)
+                self._stage("add_submap", t0)
             self.report.new_submaps += 1
             self.report.learn_lag_s.append(clock.monotonic() - last_read)
 
@@ -364,7 +438,7 @@ class _Flight:
             if not q.transition.good:
                 self.learning.put(_CLOSE, learning=False)
         learnt = Path(frame.name).name in self.learnt_names  # a map records frames by file name
-        if frame.name in self.done and (not q.good or learnt):
+        if frame.name in self.done and (not q.good or learnt or frame.time <= self.learnt_until):
             r.resumed += 1
             return
         row: dict[str, object] = {"time": frame.time, "file": frame.name, "gps": event}
@@ -396,26 +470,35 @@ class _Flight:
             self._write(row)
             return
         t0 = clock.perf_counter()
+        wait_ms = (clock.monotonic() - started) * 1e3
         try:
             image = frame.image if frame.image is not None else self.describer.load(frame.path, self.longer_side)
         except SkylocError as exc:
             r.unreadable.append((frame.name, str(exc)))
             return
         load_ms = (clock.perf_counter() - t0) * 1e3
+        t1 = clock.perf_counter()
         result = self.filter.localise(image, frame.time)
+        raw = result.raw
+        filter_ms = (clock.perf_counter() - t1) * 1e3 - raw.ms["total"]
         e = result.estimate
         row.update(lat=e.lat, lon=e.lon, alt=e.alt, east=e.enu[0], north=e.enu[1], up=e.enu[2], submap=e.submap,
                    confidence=round(e.confidence, 3), outside_map=e.outside_map,
-                   ms=round(load_ms + result.raw.ms["total"], 2))
+                   ms=round(load_ms + raw.ms["total"], 2))
         if truth is not None:
             true_enu = self.localiser.manifest.anchor.to_enu(truth.lat, truth.lon, truth.alt)
             row["error_m"] = round(float(np.linalg.norm(e.enu - true_enu)), 3)
             r.errors_m.append(float(row["error_m"]))
-            r.raw_errors_m.append(float(np.linalg.norm(result.raw.enu - true_enu)))
+            r.raw_errors_m.append(float(np.linalg.norm(raw.enu - true_enu)))
         r.localised += 1
         r.outside_map += e.outside_map
+        t2 = clock.perf_counter()
         self._write(row)
         r.latency_ms.append((clock.monotonic() - started) * 1e3)
+        for stage, ms in (("wait", wait_ms), ("load", load_ms), *((k, raw.ms[k]) for k in
+                          ("describe", "search", "refine", "estimate")), ("filter", filter_ms)):
+            r.stage_ms.setdefault(stage, array.array("d")).append(ms)
+        self._stage("write", t2)
         if self.mavlink:
             when = frame.time if frame.time > 1e9 else datetime.now(timezone.utc).timestamp()
             sigma_v = self.options.filter.sigma_m / max(e.confidence, self.options.filter.min_confidence)
@@ -424,15 +507,24 @@ class _Flight:
 
     def _write(self, row: dict[str, object]) -> None:
         self.csv.write(row)
-        self.rows.append({k: "" if row.get(k) is None else str(row.get(k)) for k in
-                          ("time", "file", "state", "lat", "lon", "alt", "true_lat", "true_lon", "true_alt", "gps")})
+        self.track.add(row)
         now = clock.monotonic()
         busy = self._geojson is not None and self._geojson.is_alive()
-        if now - self._last_geojson >= self.options.geojson_every_s and not busy:
-            self._geojson = threading.Thread(target=write_geojson, args=(self.out / "track.geojson", list(self.rows)),
+        if now - self._last_geojson >= self._geojson_every and not busy:
+            t0 = clock.perf_counter()
+            data = self.track.geojson()
+            self._geojson = threading.Thread(target=write_geojson, args=(self.out / "track.geojson", data),
                                              name="skyloc-geojson", daemon=True)  # its fsync is not the frame's
             self._geojson.start()
+            took = self._stage("geojson", t0)
             self._last_geojson = now
+            self._geojson_every = max(self.options.geojson_every_s, took / 1e3 / self.options.geojson_share)
+
+    def _stage(self, name: str, since: float) -> float:
+        """Record the milliseconds of stage `name` since `since` (perf_counter) and return them."""
+        ms = (clock.perf_counter() - since) * 1e3
+        self.report.stage_ms.setdefault(name, array.array("d")).append(ms)
+        return ms
 
     def _status(self, start: float) -> None:
         now = clock.monotonic()

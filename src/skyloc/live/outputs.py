@@ -20,21 +20,26 @@ COLUMNS = ["time", "file", "state", "lat", "lon", "alt", "east", "north", "up", 
 
 
 class PositionsCsv:
-    """positions.csv in `out`, appended to; `rows` holds what it held before (a restart resumes after them)."""
+    """positions.csv in `out`, appended to; `take_earlier` gives what it held before (a restart resumes after them)."""
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self.rows: list[dict[str, str]] = []
+        self._earlier: list[dict[str, str]] = []
         if self.path.exists():
             data = self.path.read_bytes()
             whole = data[:data.rfind(b"\n") + 1]
             if len(whole) != len(data):  # a torn last line: drop it
                 with open(self.path, "r+b") as fh:
                     fh.truncate(len(whole))
-            self.rows = list(csv.DictReader(io.StringIO(whole.decode("utf-8"))))
+            self._earlier = list(csv.DictReader(io.StringIO(whole.decode("utf-8"))))
         self.fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         if os.fstat(self.fd).st_size == 0:
             os.write(self.fd, (",".join(COLUMNS) + "\r\n").encode())
+
+    def take_earlier(self) -> list[dict[str, str]]:
+        """The rows the file held when opened (once: they are not kept)."""
+        rows, self._earlier = self._earlier, []
+        return rows
 
     def write(self, row: dict[str, object]) -> None:
         buffer = io.StringIO()
@@ -56,26 +61,54 @@ def _text(value: object) -> str:
     return str(value)
 
 
-def write_geojson(path: Path, rows: list[dict[str, str]]) -> None:
-    """The estimated track (GPS while learning, vision while localising) and the truth where known."""
-    def line(keys: tuple[str, str, str], which: list[dict[str, str]]) -> list[list[float]]:
-        return [[float(r[keys[1]]), float(r[keys[0]]), float(r[keys[2]] or 0.0)] for r in which if r[keys[0]]]
+class Track:
+    """What track.geojson draws, kept small: each position as its JSON text (some 40 bytes a frame, not the row)."""
 
-    features = []
-    estimate = line(("lat", "lon", "alt"), rows)
-    if len(estimate) >= 2:
-        features.append({"type": "Feature", "properties": {"name": "estimated track"},
-                         "geometry": {"type": "LineString", "coordinates": estimate}})
-    truth = line(("true_lat", "true_lon", "true_alt"), rows)
-    if len(truth) >= 2:
-        features.append({"type": "Feature", "properties": {"name": "truth"},
-                         "geometry": {"type": "LineString", "coordinates": truth}})
-    vision = [r for r in rows if r["state"] == "localise" and r["lat"]]
-    if vision:
-        features.append({"type": "Feature", "properties": {"name": "vision fixes"},
-                         "geometry": {"type": "MultiPoint", "coordinates": line(("lat", "lon", "alt"), vision)}})
-    for r in rows:
-        if r.get("gps") and r["lat"]:
-            features.append({"type": "Feature", "properties": {"name": f"GPS {r['gps']}", "time": r["time"]},
-                             "geometry": {"type": "Point", "coordinates": line(("lat", "lon", "alt"), [r])[0]}})
-    atomic_write(Path(path), json.dumps({"type": "FeatureCollection", "features": features}).encode())
+    def __init__(self) -> None:
+        self.estimate: list[str] = []  # GPS while learning, vision while localising
+        self.truth: list[str] = []
+        self.vision: list[str] = []
+        self.events: list[tuple[str, str, str]] = []  # GPS transitions: (what, time, position)
+
+    def add(self, row: dict[str, object]) -> None:
+        """One frame's row (as written to positions.csv, or as read back from it)."""
+        here = _coordinate(row.get("lat"), row.get("lon"), row.get("alt"))
+        if here is None:
+            return
+        self.estimate.append(here)
+        if row.get("state") == "localise":
+            self.vision.append(here)
+        truth = _coordinate(row.get("true_lat"), row.get("true_lon"), row.get("true_alt"))
+        if truth is not None:
+            self.truth.append(truth)
+        if row.get("gps"):
+            self.events.append((str(row["gps"]), str(row["time"]), here))
+
+    def geojson(self) -> bytes:
+        """The FeatureCollection (RFC 7946: [lon, lat, alt]) as UTF-8."""
+        def feature(name: str, kind: str, coordinates: str, extra: str = "") -> str:
+            return (f'{{"type": "Feature", "properties": {{"name": {json.dumps(name)}{extra}}}, '
+                    f'"geometry": {{"type": "{kind}", "coordinates": {coordinates}}}}}')
+
+        features = []
+        if len(self.estimate) >= 2:
+            features.append(feature("estimated track", "LineString", f"[{','.join(self.estimate)}]"))
+        if len(self.truth) >= 2:
+            features.append(feature("truth", "LineString", f"[{','.join(self.truth)}]"))
+        if self.vision:
+            features.append(feature("vision fixes", "MultiPoint", f"[{','.join(self.vision)}]"))
+        for what, time, here in self.events:
+            features.append(feature(f"GPS {what}", "Point", here, f', "time": {json.dumps(time)}'))
+        return f'{{"type": "FeatureCollection", "features": [{", ".join(features)}]}}'.encode()
+
+
+def _coordinate(lat: object, lon: object, alt: object) -> str | None:
+    """[lon, lat, alt] as JSON text; None where the row has no position."""
+    if lat is None or lat == "" or lon is None or lon == "":
+        return None
+    return f"[{float(lon):.8f},{float(lat):.8f},{float(alt or 0.0):.3f}]"
+
+
+def write_geojson(path: Path, data: bytes) -> None:
+    """Replace track.geojson atomically (readers see the old or the new file)."""
+    atomic_write(Path(path), data)

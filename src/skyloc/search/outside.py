@@ -1,20 +1,30 @@
 """Is a query on the mapped ground at all? Its best match in the map, against the map's own frames' best matches.
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
-rotation). Calibration (per map, from the stored training features, recomputed on load and kept up to date
-as sub-maps join): every training sample's distance to the nearest sample of *another* frame of the map is a
+rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every training sample's distance to the nearest sample of *another* frame of the map is a
 match the map's own ground gave. A query whose best match is worse than the worst of them (`worst`) matches
 worse than any frame of the map ever did: `outside_map`. `confidence` falls linearly from 1 at the map's typical
 own match (the median) to 0 at `worst`. Measured on the CNN feature, whichever sub-map search is configured.
+
+Adding a sub-map costs O(its samples × map samples); computing a whole map's calibration from scratch would be
+O(map samples²) (seconds for a long flight), so `open_own_matches` keeps each sample's best match in
+MAP/outside.npz (written atomically, keyed by the sub-maps' ids and hashes) and computes only what it lacks.
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from skyloc import mapstore
 from skyloc.descriptor import normalise
+from skyloc.errors import SkylocError
+
+CACHE = "outside.npz"  # in the map folder: each sample's best match, for the sub-maps it names
+CACHE_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -28,36 +38,93 @@ class OwnMatches:
     """The map's training samples (normalised features) and each one's best match among the other frames."""
 
     def __init__(self, dim: int) -> None:
-        self.features = np.zeros((0, dim), np.float32)
+        self._features = np.zeros((0, dim), np.float32)  # grown by doubling: adding stays O(new samples × map)
+        self.n = 0
         self.frame = np.zeros(0, np.int64)  # which frame each sample is (a frame has one sample per rotation)
         self.best = np.zeros(0, np.float32)
         self._frames = 0
 
-    def add(self, features: np.ndarray, n_frames: int) -> None:
-        """One sub-map's samples (rotation-major, `n_frames` frames): O(samples × map samples) to update."""
-        f = normalise(features)
-        frame = self._frames + np.arange(len(f)) % max(n_frames, 1)
-        within = np.clip(1.0 - f @ f.T, 0.0, 2.0)
-        within[frame[:, None] == frame[None, :]] = np.inf
-        best = within.min(1) if len(f) else np.zeros(0, np.float32)
-        if len(self.features) and len(f):
-            cross = np.clip(1.0 - f @ self.features.T, 0.0, 2.0)
-            best = np.minimum(best, cross.min(1))
-            self.best = np.minimum(self.best, cross.min(0))
-        self.features = np.concatenate([self.features, f])
-        self.frame = np.concatenate([self.frame, frame])
+    @property
+    def features(self) -> np.ndarray:
+        return self._features[:self.n]
+
+    def _append(self, f: np.ndarray, n_frames: int, best: np.ndarray) -> None:
+        if self.n + len(f) > len(self._features):
+            grown = np.zeros((max(2 * len(self._features), self.n + len(f), 64), f.shape[1]), np.float32)
+            grown[:self.n] = self.features
+            self._features = grown
+        self._features[self.n:self.n + len(f)] = f
+        self.n += len(f)
+        self.frame = np.concatenate([self.frame, self._frames + np.arange(len(f)) % max(n_frames, 1)])
         self.best = np.concatenate([self.best, best]).astype(np.float32)
         self._frames += n_frames
 
+    def add(self, features: np.ndarray, n_frames: int) -> None:
+        """One sub-map's samples (rotation-major, `n_frames` frames): O(samples × map samples) to update."""
+        f = normalise(features)
+        frame = np.arange(len(f)) % max(n_frames, 1)
+        within = np.clip(1.0 - f @ f.T, 0.0, 2.0)
+        within[frame[:, None] == frame[None, :]] = np.inf
+        best = within.min(1) if len(f) else np.zeros(0, np.float32)
+        if self.n and len(f):
+            cross = np.clip(1.0 - f @ self.features.T, 0.0, 2.0)
+            best = np.minimum(best, cross.min(1))
+            self.best = np.minimum(self.best, cross.min(0))
+        self._append(f, n_frames, best)
+
+    def restore(self, features: np.ndarray, n_frames: int, best: np.ndarray) -> None:
+        """One sub-map's samples with their best matches known (`open_own_matches`): no comparison made."""
+        self._append(normalise(features), n_frames, best)
+
     def nearest(self, feature: np.ndarray) -> float:
         """A query's match: 1 − cosine to the nearest training sample."""
-        return float(np.clip(1.0 - (self.features @ normalise(feature)).max(), 0.0, 2.0)) if len(self.features) else 2.0
+        return float(np.clip(1.0 - (self.features @ normalise(feature)).max(), 0.0, 2.0)) if self.n else 2.0
 
     def calibration(self) -> Calibration:
         finite = self.best[np.isfinite(self.best)]
         if len(finite) == 0:  # a map of one frame: nothing to compare with
             return Calibration(0.0, float("inf"), 0)
         return Calibration(float(np.median(finite)), float(finite.max()), len(finite))
+
+
+def open_own_matches(map_dir: Path, records: list[mapstore.SubmapRecord],
+                     submaps: list[mapstore.Submap]) -> OwnMatches:
+    """The map's own matches: the best matches stored in MAP/outside.npz for the leading sub-maps it covers
+    (same ids and hashes, in order), computed for the others, and the file rewritten when any was computed
+    (best effort: a read-only map is calibrated again at the next opening)."""
+    own = OwnMatches(submaps[0].features.shape[1])
+    stored = _read_cache(Path(map_dir) / CACHE)
+    covered, start = 0, 0
+    if stored is not None:
+        for record, s, count in zip(records, submaps, stored["counts"]):
+            if (record.id, record.sha256, len(s.features)) != (stored["ids"][covered], stored["sha256"][covered],
+                                                              count):
+                break
+            own.restore(s.features, len(s.track), stored["best"][start:start + count])
+            covered, start = covered + 1, start + count
+    for s in submaps[covered:]:
+        own.add(s.features, len(s.track))
+    if covered < len(submaps):
+        arrays = {"version": np.array(CACHE_VERSION), "ids": np.array([r.id for r in records], np.int64),
+                  "sha256": np.array([r.sha256 for r in records]), "best": own.best,
+                  "counts": np.array([len(s.features) for s in submaps], np.int64)}
+        with contextlib.suppress(OSError):
+            mapstore.atomic_write(Path(map_dir) / CACHE, mapstore.npz_bytes(arrays))
+    return own
+
+
+def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
+    """MAP/outside.npz, or None when it is missing, unreadable, of another version or inconsistent."""
+    if not path.exists():
+        return None
+    try:
+        a = mapstore.read_npz(path)
+        if int(a["version"]) != CACHE_VERSION or not len(a["ids"]) == len(a["sha256"]) == len(a["counts"]) \
+                or int(a["counts"].sum()) != len(a["best"]):
+            return None
+        return a
+    except (SkylocError, KeyError, ValueError, TypeError):
+        return None
 
 
 def confidence(distance: float, calibration: Calibration) -> float:
