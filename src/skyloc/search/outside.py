@@ -1,8 +1,9 @@
 """Is a query on the mapped ground at all? Its best match in the map, against the map's own frames' best matches.
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
-rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every training sample's distance to the nearest sample of *another* frame of the map is a
-match the map's own ground gave. A query whose best match is worse than the worst of them (`worst`) matches
+rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every
+training sample's distance to the nearest sample of *another* frame of the map is a match the map's own ground
+gave. A query whose best match is worse than the worst of them (`worst`) matches
 worse than any frame of the map ever did: `outside_map`. `confidence` falls linearly from 1 at the map's typical
 own match (the median) to 0 at `worst`. Measured on the CNN feature, whichever sub-map search is configured.
 
