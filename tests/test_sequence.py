@@ -5,6 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.evaluate import evaluate
 from skyloc.flight import Anchor
@@ -12,7 +13,6 @@ from skyloc.io.image import load_image
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
-from skyloc import mapstore
 from skyloc.search import outside
 from skyloc.search.outside import Calibration, OwnMatches, confidence
 from skyloc.search.sequence import FilterConfig, SequenceFilter
