@@ -45,7 +45,8 @@ def cmd_learn(args: argparse.Namespace) -> None:
     ids = [r.id for r in report.new_submaps]
     new = f"{len(ids)} new sub-maps" + (f" ({ids[0]}–{ids[-1]})" if ids else "")
     refits = f", {report.refits} refits of revisited cells" if report.refits else ""
-    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m) into {args.map}: {new}{refits}, "
+    closer = f", {report.too_close} not learnt: within submap.min_spacing_m" if report.too_close else ""
+    print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m{closer}) into {args.map}: {new}{refits}, "
           f"{report.describe_ms:.1f} ms/frame to describe, "
           f"max {max(report.train_ms):.1f} ms from sub-map close to models on disk")
     report_skips(report.skipped)

@@ -47,6 +47,7 @@ class LearnReport:
     train_ms: list[float] = field(default_factory=list)  # per new sub-map: close → models on disk
     global_train_ms: float | None = None  # whole-map estimators: the refit at the end of the flight
     refits: int = 0  # cells: times a cell's sub-map was refitted on a revisit
+    too_close: int = 0  # frames not learnt: nearer the last learnt frame than submap.min_spacing_m
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
@@ -126,7 +127,9 @@ class Learner:
         self.written: list[mapstore.SubmapRecord] = []  # every sub-map write, new or refitted, in order
         self.refits = 0
         self.path_length_m = 0.0  # of the frames added so far, across sub-maps
-        self._previous: np.ndarray | None = None
+        self._previous: np.ndarray | None = None  # the last added frame's position
+        self.last_learnt: np.ndarray | None = None  # ENU of the last learnt frame (set by a caller that resumes)
+        self.too_close = 0  # frames `wants` turned away (nearer the last learnt frame than submap.min_spacing_m)
         self._rotations = tuple(config.descriptor.learn_rotations)
         self._open = Group()  # along the track
         self._groups: dict[Cell, Group] = {}  # in cells: the cells with frames not yet written
@@ -138,13 +141,24 @@ class Learner:
         self._yaw_offsets: list[float] = []  # their yaw less the flight direction (radians)
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
 
+    def wants(self, frame: Frame) -> bool:
+        """Whether `frame` is to be learnt: at least `submap.min_spacing_m` from the last learnt frame (asked
+        before the image is even read; a frame turned away is counted in `too_close`)."""
+        spacing = self.config.submap.min_spacing_m
+        if self.last_learnt is None or spacing <= 0:
+            return True
+        if np.linalg.norm(self.anchor.to_enu(frame.lat, frame.lon, frame.alt) - self.last_learnt) >= spacing:
+            return True
+        self.too_close += 1
+        return False
+
     def add(self, frame: Frame, image: np.ndarray) -> mapstore.SubmapRecord | None:
         """Describe one frame and add it to its sub-map; return the sub-map its arrival closed, if any (along the
         track the frame itself closes the open sub-map; in cells, entering a cell closes the one just left)."""
         enu = self.anchor.to_enu(frame.lat, frame.lon, frame.alt)
         if self._previous is not None:
             self.path_length_m += float(np.linalg.norm(enu - self._previous))
-        self._previous = enu
+        self._previous = self.last_learnt = enu
         keypoints = self._registrar.detect(image) if self.keep_keypoints else None
         focal = camera.focal_for(frame.path, frame.fov_deg, self.config.estimator.camera_fov_deg) \
             if self._camera else float("nan")
@@ -326,6 +340,8 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
     with mapstore.locked(map_dir):
         learner = Learner(map_dir, config, describer, flight.frames[0], flight.altitude_datum)
         for frame in tqdm(flight.frames, desc="learn", unit="frame", disable=not progress):
+            if not learner.wants(frame):
+                continue
             t0 = time.perf_counter()
             try:
                 image = describer.load(frame.path, longer_side)
@@ -338,9 +354,10 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
             raise SkylocError(f"{flight.source}: no frame of the flight could be read")
         length = learner.path_length_m
         learner.finish({"source": str(flight.source), "frames": len(describe_ms), "skipped": len(skipped),
+                        "too_close": learner.too_close,
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
                         "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
                        float(np.mean(describe_ms)), [r.train_ms for r in learner.written], learner.global_train_ms,
-                       learner.refits)
+                       learner.refits, learner.too_close)

@@ -19,6 +19,7 @@ registrations. A query needs fewer keypoints than a training frame (`refine_quer
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -40,7 +41,8 @@ MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
 # corners in a frame of smooth fields (8 of 23 such frames registered); with it 824 (23 of 23).
 RELATION_WEIGHT = 30.0  # see _joint_factors
-CLAHE = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
+_LOCAL = threading.local()  # one CLAHE object per thread: OpenCV's is not thread-safe (two threads applying one at
+# once corrupted 63 and 69 of 300 images in a test), and `skyloc fly` detects on its learning and main threads
 # ORB's scale pyramid (factor 1.2): a registration must keep the scale within SCALE_RANGE, so levels past 1.2³
 # only cost time. Measured against OpenCV's 8: detection ~15 % cheaper, as many frames registered and as
 # accurate (Seneca median 17.1 → 14.7 m, demo 2.2 → 2.1 m, Brighton 1.1 → 1.2 m).
@@ -87,7 +89,7 @@ class Registrar:
         """Keypoints of an RGB uint8 frame."""
         grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         if self.clahe:  # local contrast: corners in flat fields too
-            grey = CLAHE.apply(grey)
+            grey = equalise(grey)
         if self.method == "orb":
             detector = cv2.ORB_create(self.n_features, nlevels=ORB_LEVELS)
         else:
@@ -136,6 +138,13 @@ class Registrar:
             return None
         keep = inliers.ravel().astype(bool)
         return Registration(M, int(keep.sum()), pa[keep], pb[keep])
+
+
+def equalise(grey: np.ndarray) -> np.ndarray:
+    """Contrast-limited histogram equalisation (clip 2, 8 × 8 tiles) of a grey uint8 image, safe on any thread."""
+    if not hasattr(_LOCAL, "clahe"):
+        _LOCAL.clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
+    return _LOCAL.clahe.apply(grey)
 
 
 def make_registrar(estimator: EstimatorConfig, clahe: bool = True, query: bool = False) -> Registrar:
