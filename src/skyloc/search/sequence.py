@@ -2,9 +2,9 @@
 
 Two filters over a sequence of frames, wrapping `Localiser`:
 - a constant-velocity Kalman filter on ENU position (white-acceleration process noise), whose measurement
-  noise grows as the match's confidence falls (a fix placed by registration has its own, smaller noise); a vision fix farther from the prediction than the UAV could
-  have flown (`max_speed_mps` × time since the last accepted fix, plus `gate_sigma` standard deviations) is
-  rejected, and after `reset_after` rejections in a row the filter restarts on the vision fix (it was the
+  noise grows as the match's confidence falls (a fix placed by registration has its own, smaller noise); a
+  vision fix farther from the prediction than the UAV could have flown (`max_speed_mps` × time since the last
+  accepted fix, plus `gate_sigma` standard deviations) is rejected, and after `reset_after` rejections in a row the filter restarts on the vision fix (it was the
   track that was wrong);
 - a forward filter over sub-maps: each sub-map's prior is a Gaussian of its distance from the predicted
   position (σ from the filter's covariance), floored at `prior_floor` so strong evidence can still jump;
