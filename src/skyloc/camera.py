@@ -146,8 +146,7 @@ class Poses:
 def _cast(centre: np.ndarray, R: np.ndarray, K: np.ndarray, xy: np.ndarray, ground_z: float) -> np.ndarray:
     """Rays through pixels (k, 2) from a camera at `centre` onto the plane up = ground_z: (k, 3) ENU (NaN for rays
     that do not point down)."""
-    uv1 = np.column_stack([np.asarray(xy, float), np.ones(len(xy))])
-    rays = uv1 @ np.linalg.inv(K).T @ R.T
+    rays = _rays(np.asarray(xy, float), K) @ R.T
     down = rays[:, 2] < -1e-6
     t = np.where(down, (ground_z - centre[2]) / np.where(down, rays[:, 2], -1.0), np.nan)
     return centre + t[:, None] * rays

@@ -69,9 +69,8 @@ class Localiser:
         self.refine = e.refine
         self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints", query=True)
         self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.verify_enough, e.placement)
-        for s in (s for s in self.submaps if self.refine and s.refine):
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                              camera.unpack(s.refine))
+        for s in self.submaps:
+            self._verify_with(s)
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
@@ -99,13 +98,17 @@ class Localiser:
         self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
         if self.scope == "submap":
             self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
-        if self.refine and s.refine:
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                              camera.unpack(s.refine))
+        self._verify_with(s)
         self._frame_submap = np.concatenate([[t.id] * len(t.positions) for t in self.submaps])
         self.own_matches.add(s.features, len(s.track), s.id)
         self.calibration = self.own_matches.calibration()
         self.revision += 1
+
+    def _verify_with(self, s: mapstore.Submap) -> None:
+        """A sub-map's frames join the verifier (maps learnt with keypoints, when refining)."""
+        if self.refine and s.refine:
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
+                              camera.unpack(s.refine))
 
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""
@@ -144,7 +147,7 @@ class Localiser:
         else:
             enu = model.predict(inputs)[0]
         if verified is not None:  # east/north from registration; the height stays the estimator's, which learnt the
-            # flight's GPS heights: the camera pose's height (`verified.up`) was 0.6-0.8 m off on Brighton and 0.12 m on
+            # flight's GPS heights: the camera pose's height (`verified.pose.centre[2]`) was 0.6-0.8 m off on Brighton and 0.12 m on
             # the demo, where the SVRs' was 0.05 and 0.00 m (only Seneca's banking fixed-wing favoured it, 2.6 vs 3.1 m)
             enu = np.array([verified.en[0], verified.en[1], enu[2]])
         t4 = time.perf_counter()

@@ -179,6 +179,15 @@ def _submap_bytes(submap: Submap) -> bytes:
     return npz_bytes(arrays)
 
 
+def _record(submap: Submap, name: str, data: bytes, frames: list[str], path_length_m: float, train_ms: float,
+            cell: list[int] | None, cell_m: float | None, revision: int) -> SubmapRecord:
+    """What the manifest says of a sub-map file just written."""
+    return SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
+                        keyframes=[int(k) for k in submap.keyframes if submap.rotations[k] == 0], frames=frames,
+                        path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3), cell=cell, cell_m=cell_m,
+                        revision=revision)
+
+
 def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[str],
                 path_length_m: float, train_ms: float, cell: tuple[int, int] | None = None,
                 cell_m: float | None = None) -> SubmapRecord:
@@ -186,10 +195,8 @@ def save_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: list[
     data = _submap_bytes(submap)
     name = f"submaps/{submap.id:06d}.npz"
     atomic_write(map_dir / name, data)
-    record = SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
-                          keyframes=[int(k) for k in submap.keyframes if submap.rotations[k] == 0], frames=frames,
-                          path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3),
-                          cell=None if cell is None else [int(c) for c in cell], cell_m=cell_m)
+    record = _record(submap, name, data, frames, path_length_m, train_ms,
+                     None if cell is None else [int(c) for c in cell], cell_m, 0)
     manifest.submaps.append(record)
     write_manifest(map_dir, manifest)
     return record
@@ -203,10 +210,7 @@ def replace_submap(map_dir: Path, manifest: Manifest, submap: Submap, frames: li
     data = _submap_bytes(submap)
     name = f"submaps/{submap.id:06d}-{old.revision + 1}.npz"
     atomic_write(map_dir / name, data)
-    record = SubmapRecord(id=submap.id, file=name, sha256=hashlib.sha256(data).hexdigest(), n_frames=len(frames),
-                          keyframes=[int(k) for k in submap.keyframes if submap.rotations[k] == 0], frames=frames,
-                          path_length_m=round(path_length_m, 3), train_ms=round(train_ms, 3), cell=old.cell,
-                          cell_m=old.cell_m, revision=old.revision + 1)
+    record = _record(submap, name, data, frames, path_length_m, train_ms, old.cell, old.cell_m, old.revision + 1)
     manifest.submaps[index] = record
     write_manifest(map_dir, manifest)
     (map_dir / old.file).unlink(missing_ok=True)

@@ -269,8 +269,9 @@ class _Flight:
                 finally:
                     self.learning.done()
             if self.learner is not None:
+                self.report.too_close = self.learner.too_close
                 self.learner.finish({"source": self.source.description, "frames": self.report.learnt,
-                                     "too_close": self.report.too_close,
+                                     "too_close": self.learner.too_close,
                                      "path_length_m": round(self.learner.path_length_m, 3),
                                      "live": True,
                                      "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
@@ -295,8 +296,7 @@ class _Flight:
             self.learner = Learner(self.map_dir, self.config, self.learn_describer, frame, self.source.altitude_datum)
             if self.last_learnt is not None:  # resuming: frames too close to the last learnt one stay unlearnt
                 self.learner.last_learnt = self.learner.anchor.to_enu(*self.last_learnt)
-        if not self.learner.wants(frame):
-            self.report.too_close += 1
+        if not self.learner.wants(frame):  # counted by the learner
             return 0
         if image is None:
             try:

@@ -41,8 +41,7 @@ class Verified:
     heading_deg: float
     inliers: int  # of the best registration
     registered: int  # candidates that registered and agree
-    up: float = float("nan")  # camera height (ENU up, metres) from the PnP pose; nan when placed by similarity
-    pose: camera.QueryPose | None = None  # the PnP pose, when it placed the query
+    pose: camera.QueryPose | None = None  # the PnP pose (centre with height, attitude), when it placed the query
 
 
 @dataclass
@@ -117,7 +116,7 @@ class Verifier:
         if pose is None:
             return Verified(best_c.submap, best_c.frame, fused.en, fused.heading_deg, best.inliers, len(agree))
         return Verified(best_c.submap, best_c.frame, pose.centre[:2].copy(), pose.heading_deg, best.inliers,
-                        len(agree), float(pose.centre[2]), pose)
+                        len(agree), pose)
 
     def _pose(self, query: register.Keypoints,
               agree: list[tuple[Candidate, register.Placement, register.Registration]]) -> camera.QueryPose | None:
