@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 
 from skyloc import camera, mapstore, register
-from skyloc.config import Config, load_config
+from skyloc.config import Config
+from skyloc.configure import load_config
 from skyloc.descriptor import colour_histogram
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn

@@ -238,7 +238,7 @@ def test_cells_config_is_checked():
 @pytest.mark.slow
 def test_seneca_cells_find_the_ground_more_often_than_track_sub_maps(tmp_path):
     """Seneca's lawnmower: track sub-maps of neighbouring lines overlap, cells do not (configs/survey.toml)."""
-    from skyloc.config import load_config
+    from skyloc.configure import load_config
     from skyloc.describe import make_describer
     from skyloc.evaluate import evaluate
 

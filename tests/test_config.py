@@ -2,7 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from skyloc.config import Config, load_config
+from skyloc.config import Config
+from skyloc.configure import load_config, validate
 from skyloc.errors import SkylocError
 
 
@@ -43,7 +44,7 @@ def test_bad_value_from_the_command_line_names_the_config():
     c = Config()
     c.search.method = "sift"
     with pytest.raises(SkylocError, match="^config: search.method"):
-        c.validate()
+        validate(c)
 
 
 def test_missing_config_file(tmp_path: Path):
@@ -57,6 +58,6 @@ def test_registration_knobs_are_checked_and_papers_preset_is_one_setting_away():
         c = Config()
         setattr(getattr(c, part), key, value)
         with pytest.raises(SkylocError):
-            c.validate()
+            validate(c)
     papers = load_config(Path(__file__).resolve().parents[1] / "configs" / "papers.toml")
     assert papers == Config.papers() and not papers.estimator.refine and Config().estimator.refine

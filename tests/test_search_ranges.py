@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from skyloc.config import Config
+from skyloc.configure import validate
 from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
@@ -35,7 +36,7 @@ def test_registry_names_every_search_and_the_config_checks_them():
     c = Config()
     c.search.method = "nope"
     with pytest.raises(SkylocError, match="ranges"):
-        c.validate()
+        validate(c)
 
 
 def test_ranges_find_the_sub_map_far_better_than_chance(tmp_path, line_flight, describer):

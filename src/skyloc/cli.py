@@ -10,8 +10,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from skyloc import __version__, mapstore
-from skyloc.config import Config, load_config
+from skyloc import __version__, configure, mapstore
+from skyloc.config import Config
+from skyloc.configure import load_config
 from skyloc.errors import SkylocError
 from skyloc.estimators import ESTIMATORS
 from skyloc.search import SEARCHES
@@ -20,7 +21,7 @@ from skyloc.search import SEARCHES
 def resolve_config(args: argparse.Namespace) -> Config:
     """Defaults ← the existing map's config (when appending) or --config FILE ← command-line options."""
     if args.config is None and (args.map / mapstore.MANIFEST).exists():
-        config = Config.from_dict(mapstore.read_manifest(args.map).config, where=str(args.map))
+        config = configure.from_dict(mapstore.read_manifest(args.map).config, where=str(args.map))
     else:
         config = load_config(args.config)
     overrides = {("search", "method"): args.search, ("estimator", "kind"): args.estimator,
@@ -32,7 +33,7 @@ def resolve_config(args: argparse.Namespace) -> Config:
     for (part, key), value in overrides.items():
         if value is not None:
             setattr(getattr(config, part), key, value)
-    return config.validate()
+    return configure.validate(config)
 
 
 def cmd_learn(args: argparse.Namespace) -> None:

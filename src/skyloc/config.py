@@ -1,20 +1,15 @@
 """Typed configuration, one dataclass per stage, with the papers' values (or ours, said why) as defaults.
 
-Loadable from TOML (`[submap]`, `[descriptor]`, `[search]`, `[estimator]` tables) and printed in full with
-every result so that a run can be repeated.
+Loadable from TOML (`[submap]`, `[descriptor]`, `[search]`, `[estimator]` tables; `skyloc.configure.load_config`)
+and printed in full with every result so that a run can be repeated. This module imports no stage: the stages
+read it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
 
 from skyloc.errors import SkylocError
 
@@ -145,7 +140,10 @@ class Config:
         return dataclasses.asdict(self)
 
     def validate(self) -> Config:
-        """Raise SkylocError for values no stage can use; return self."""
+        """Raise SkylocError for values no stage can use; return self.
+
+        Only plain values: the names of searches, estimators and registration methods belong to the modules
+        that define them and are checked by `skyloc.configure.validate`, which also calls this."""
         s, d = self.submap, self.descriptor
         if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1 or not s.min_spacing_m >= 0:
             raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1, "
@@ -153,15 +151,6 @@ class Config:
         if s.kind not in ("track", "cells") or not s.cell_m > 0:
             raise SkylocError(f"config: submap.kind must be 'track' or 'cells' and cell_m > 0 "
                               f"(got {s.kind!r}, {s.cell_m})")
-        from skyloc.search import SEARCHES
-
-        if self.search.method not in SEARCHES:
-            raise SkylocError(f"config: search.method must be one of {', '.join(SEARCHES)}, not {self.search.method!r}")
-        from skyloc.estimators import ESTIMATORS
-
-        if self.estimator.kind not in ESTIMATORS:
-            raise SkylocError(f"config: estimator.kind must be one of {', '.join(ESTIMATORS)}, "
-                              f"not {self.estimator.kind!r}")
         if d.runtime not in ("auto", "onnx", "torch"):
             raise SkylocError(f"config: descriptor.runtime must be 'auto', 'onnx' or 'torch', not {d.runtime!r}")
         if 0 not in d.learn_rotations or len(set(d.learn_rotations)) != len(d.learn_rotations) \
@@ -174,11 +163,6 @@ class Config:
             raise SkylocError(f"config: search.histogram_rotations must be 1, 2 or 4, "
                               f"not {self.search.histogram_rotations!r}")
         e = self.estimator
-        from skyloc.register import MATCHING, METHODS, MODELS
-
-        if e.refine_method not in METHODS or e.refine_matching not in MATCHING or e.refine_model not in MODELS:
-            raise SkylocError(f"config: estimator.refine_method must be one of {', '.join(METHODS)}, refine_matching "
-                              f"one of {', '.join(MATCHING)}, refine_model one of {', '.join(MODELS)}")
         if e.placement not in ("camera", "similarity") or not 0 <= e.camera_fov_deg < 180:
             raise SkylocError(f"config: estimator.placement must be 'camera' or 'similarity' (got {e.placement!r}) "
                               f"and camera_fov_deg in [0, 180) (got {e.camera_fov_deg!r})")
@@ -221,16 +205,3 @@ class Config:
             return cls(**parts).validate()
         except SkylocError as exc:  # validate() says "config: …"; name the file the values came from
             raise SkylocError(str(exc).replace("config:", f"{where}:", 1)) from None
-
-
-def load_config(path: Path | None) -> Config:
-    """The defaults, overridden by a TOML file when given."""
-    if path is None:
-        return Config()
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SkylocError(f"{path}: config file not found") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SkylocError(f"{path}: not valid TOML ({exc})") from None
-    return Config.from_dict(data, where=str(path))

@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import camera, mapstore, register
-from skyloc.config import Config
+from skyloc import camera, configure, mapstore, register
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
@@ -42,10 +41,10 @@ class Localiser:
         self.manifest = mapstore.read_manifest(self.map_dir)
         if not self.manifest.submaps:
             raise SkylocError(f"{map_dir}: map has no sub-maps yet")
-        self.config = Config.from_dict(self.manifest.config, where=str(self.map_dir / mapstore.MANIFEST))
+        self.config = configure.from_dict(self.manifest.config, where=str(self.map_dir / mapstore.MANIFEST))
         if search is not None:
             self.config.search.method = search
-            self.config.validate()
+            configure.validate(self.config)
         self.kind = self.config.estimator.kind
         estimator = make_estimator(self.config.estimator)
         self.scope = estimator.scope

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable
 
+from skyloc.errors import SkylocError
 from skyloc.estimators.base import ContinualEstimator, Estimator, Model
 from skyloc.estimators.bitnet import NetEstimator
 from skyloc.estimators.ewc import EwcEstimator
@@ -82,4 +83,6 @@ ESTIMATORS: dict[str, tuple[Callable[[EstimatorConfig], Estimator], str]] = {
 
 def make_estimator(config: EstimatorConfig) -> Estimator:
     """The estimator of the configured kind."""
+    if config.kind not in ESTIMATORS:
+        raise SkylocError(f"config: estimator.kind must be one of {', '.join(ESTIMATORS)}, not {config.kind!r}")
     return ESTIMATORS[config.kind][0](config)

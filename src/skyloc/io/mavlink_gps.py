@@ -17,7 +17,7 @@ from typing import Iterator
 import cv2
 
 from skyloc.errors import SkylocError
-from skyloc.io.source import Fix, LiveFrame
+from skyloc.io.frames import Fix, LiveFrame
 
 
 class MavlinkGps:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from skyloc.errors import SkylocError
-from skyloc.io.source import Fix, LiveFrame
+from skyloc.io.frames import Fix, LiveFrame
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 FIX_TYPE = "sensor_msgs/msg/NavSatFix"

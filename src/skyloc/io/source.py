@@ -1,56 +1,24 @@
-"""One protocol for everything `skyloc fly` reads: frames in time order, each with the GPS fix of its moment.
+"""Everything `skyloc fly` reads, picked by `open_source`: frames in time order, each with the GPS fix of its moment.
 
-A source yields `LiveFrame`s: the time (seconds, POSIX where the recording says so), the image (decoded, or
-a file to decode), the GPS `Fix` the UAV had then (None: no fix) and, for recordings, the truth. Readers:
-manifest CSV and image folder (here), ROS bags (`skyloc.io.rosbag`), video + DJI SRT (`skyloc.io.video`),
-camera + MAVLink GPS (`skyloc.io.mavlink_gps`). `paced` replays a recording at its recorded speed.
+The frame types and the `Source` protocol are in `skyloc.io.frames` (re-exported here). Readers: manifest CSV
+and image folder (here), ROS bags (`skyloc.io.rosbag`), video + DJI SRT (`skyloc.io.video`), camera + MAVLink
+GPS (`skyloc.io.mavlink_gps`). `paced` replays a recording at its recorded speed.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import time as clock
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Protocol
-
-import numpy as np
+from typing import Iterator
 
 from skyloc.errors import SkylocError
+from skyloc.io.frames import Fix, LiveFrame, Source, paced, with_gps_loss
 from skyloc.io.sources import manifest_rows, read_image_folder
 
+__all__ = ["Fix", "FolderSource", "LiveFrame", "ManifestSource", "Source", "VIDEO_SUFFIXES", "open_source", "paced",
+           "with_gps_loss"]
+
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".ts"}
-
-
-@dataclass(frozen=True)
-class Fix:
-    """A GPS fix: WGS-84 degrees, metres (the source's altitude datum), its time, and its quality."""
-
-    lat: float
-    lon: float
-    alt: float
-    time: float
-    fix_type: int = 3  # 0–1 none, 2 2-D, 3 3-D and better (MAVLink GPS_FIX_TYPE numbering)
-    satellites: int | None = None
-
-
-@dataclass
-class LiveFrame:
-    time: float  # seconds
-    name: str  # a file name, or a made-up one for streams: what the CSV and the map record
-    fix: Fix | None  # what the UAV's GPS said at this frame (None: nothing)
-    image: np.ndarray | None = None  # RGB uint8, or None with `path` set (decoded by the consumer)
-    path: Path | None = None
-    truth: Fix | None = None  # where the frame really was, when a recording knows (replays keep it under --gps-loss)
-
-
-class Source(Protocol):
-    """A live or recorded stream of frames."""
-
-    description: str  # for messages: what is read
-    altitude_datum: str  # "msl", "takeoff", "ellipsoid" or "unknown"
-
-    def frames(self) -> Iterator[LiveFrame]: ...
 
 
 @dataclass
@@ -100,28 +68,6 @@ class FolderSource:
             t = f.time if f.time is not None else i * self.period_s
             fix = Fix(f.lat, f.lon, f.alt, t)
             yield LiveFrame(t, f.path.name, fix, path=f.path, truth=fix)
-
-
-def paced(frames: Iterable[LiveFrame], speed: str = "realtime") -> Iterator[LiveFrame]:
-    """Yield frames no sooner than their recorded times allow ("realtime"), or as fast as they come ("max")."""
-    start_wall = start_time = None
-    for frame in frames:
-        if speed == "realtime":
-            if start_wall is None:
-                start_wall, start_time = clock.monotonic(), frame.time
-            wait = (frame.time - start_time) - (clock.monotonic() - start_wall)
-            if wait > 0:
-                clock.sleep(wait)
-        yield frame
-
-
-def with_gps_loss(frames: Iterable[LiveFrame], start: float, end: float | None = None) -> Iterator[LiveFrame]:
-    """Cut GPS from `start` to `end` seconds after the first frame (open-ended without `end`); truth stays."""
-    first = None
-    for frame in frames:
-        first = frame.time if first is None else first
-        t = frame.time - first
-        yield dataclasses.replace(frame, fix=None) if t >= start and (end is None or t < end) else frame
 
 
 def open_source(path: Path | None, *, camera: str | None = None, gps: str | None = None,

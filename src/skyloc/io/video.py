@@ -18,7 +18,7 @@ from typing import Iterator
 import cv2
 
 from skyloc.errors import SkylocError
-from skyloc.io.source import Fix, LiveFrame
+from skyloc.io.frames import Fix, LiveFrame
 from skyloc.io.sources import parse_time
 
 _TIMING = re.compile(r"(\d+):(\d+):(\d+)[,.](\d+)\s*-->\s*(\d+):(\d+):(\d+)[,.](\d+)")

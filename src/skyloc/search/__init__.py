@@ -11,6 +11,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from skyloc.errors import SkylocError
 from skyloc.search.hierarchical import HierarchicalSearch
 from skyloc.search.keyframe import Match, Recogniser
 from skyloc.search.ranges import RangeSearch
@@ -37,6 +38,8 @@ SEARCHES: dict[str, tuple[Callable[[], Search], bool, str]] = {
 
 def make_search(name: str) -> Search:
     """An empty search of the named kind."""
+    if name not in SEARCHES:
+        raise SkylocError(f"config: search.method must be one of {', '.join(SEARCHES)}, not {name!r}")
     return SEARCHES[name][0]()
 
 

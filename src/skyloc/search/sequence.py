@@ -1,6 +1,7 @@
 """The UAV cannot teleport: filter vision positions frame to frame, and let the last position steer the search.
 
-Two filters over a sequence of frames, wrapping `Localiser`:
+Two filters over a sequence of frames, wrapping a localiser (`skyloc.localiser.Localiser`, given as a parameter:
+this module sits below it and reads it only through the small `Localises` protocol):
 - a constant-velocity Kalman filter on ENU position (white-acceleration process noise), whose measurement
   noise grows as the match's confidence falls (a fix placed by registration has its own, smaller noise); a
   vision fix farther from the prediction than the UAV could have flown (`max_speed_mps` × time since the last
@@ -16,10 +17,31 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from skyloc.localiser import Estimate, Localiser
+from skyloc.search.outside import Calibration
+
+
+class Placed(Protocol):
+    """What the localiser returns for a frame (`skyloc.localiser.Estimate`, a dataclass): the parts read here."""
+
+    enu: np.ndarray
+    confidence: float
+    refined: bool
+
+
+class Localises(Protocol):
+    """The parts of `skyloc.localiser.Localiser` the filter reads."""
+
+    submaps: Sequence[Any]  # each with `id` and `track` (n, ≥ 2) ENU metres
+    revision: int  # changes whenever `submaps` does
+    calibration: Calibration
+    manifest: Any  # with `anchor.to_geodetic(enu)`
+
+    def localise(self, image: np.ndarray, weigh: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 ) -> Placed: ...
 
 
 @dataclass
@@ -41,14 +63,14 @@ class FilterConfig:
 
 @dataclass
 class Filtered:
-    estimate: Estimate  # the filtered position (enu, lat/lon/alt, confidence, outside_map)
-    raw: Estimate  # frame by frame, as the localiser gave it
+    estimate: Placed  # the filtered position (an Estimate: enu, lat/lon/alt, confidence, outside_map)
+    raw: Placed  # frame by frame, as the localiser gave it
     sigma_m: float  # horizontal std of the filtered position
     rejected: bool  # the vision fix failed the gate (the position is the prediction)
 
 
 class SequenceFilter:
-    def __init__(self, localiser: Localiser, config: FilterConfig | None = None) -> None:
+    def __init__(self, localiser: Localises, config: FilterConfig | None = None) -> None:
         self.localiser = localiser
         self.config = config or FilterConfig()
         self.x: np.ndarray | None = None  # e, n, u, ve, vn, vu
