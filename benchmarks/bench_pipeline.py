@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc import camera, mapstore, register
+from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.configure import load_config
 from skyloc.descriptor import colour_histogram
@@ -80,15 +80,12 @@ def main() -> None:
         refining = {"default": Config(), "fast": load_config(FAST)}  # the map is learnt with keypoints (default)
         refiner, size = localisers["cnn"], backbone.input_size
         verifiers = {}
-        for name, config in refining.items():
-            e = config.estimator
-            assert e.refine_features == refining["default"].estimator.refine_features, "presets share the map"
-            registrar = register.make_registrar(e, query=True)
-            verifiers[name] = (registrar, Verifier(registrar, e.verify_k, e.verify_submaps, e.verify_enough,
-                                                    e.placement))
+        for name, config in refining.items():  # built as Localiser builds its own
+            assert config.estimator.refine_features == refining["default"].estimator.refine_features, \
+                "presets share the map"
+            verifiers[name] = Verifier.from_config(config.estimator)
             for s in refiner.submaps:
-                verifiers[name][1].add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                                       camera.unpack(s.refine))
+                verifiers[name].add_submap(s)
         refine_ms: dict[str, list[float]] = {"forward": [], "default": [], "fast": []}
         for _ in range(args.repeat):
             for frame in frames:
@@ -97,9 +94,9 @@ def main() -> None:
                 feature = backbone.forward_batch(backbone.preprocess([cv2.resize(image, (size, size),
                                                                                  interpolation=cv2.INTER_AREA)]))[0]
                 refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
-                for name, (registrar, verifier) in verifiers.items():
+                for name, verifier in verifiers.items():
                     t0 = time.perf_counter()
-                    verifier.verify(registrar.detect(image), feature)
+                    verifier.verify(verifier.registrar.detect(image), feature)
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
         scale = candidate_search_at_scale(backbone.dim)
@@ -145,7 +142,7 @@ def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
     rng = np.random.default_rng(0)
     n_sub, n_frames = SCALE
     config = Config()
-    verifier = Verifier(register.make_registrar(config.estimator), config.estimator.verify_k, config.estimator.verify_submaps)
+    verifier = Verifier.from_config(config.estimator)
     recogniser = Recogniser("cnn")
     turns = len(config.descriptor.learn_rotations)
     keyframe_rows = [r * n_frames + k for r in range(turns)

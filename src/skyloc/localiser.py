@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import camera, configure, mapstore, register
+from skyloc import configure, mapstore, register
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
@@ -66,8 +66,8 @@ class Localiser:
                 self.models[s.id] = estimator.load(s.model)
         e = self.config.estimator
         self.refine = e.refine
-        self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints", query=True)
-        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.verify_enough, e.placement)
+        self.verifier = Verifier.from_config(e, clahe=self.inputs != "keypoints")
+        self.registrar = self.verifier.registrar
         for s in self.submaps:
             self._verify_with(s)
         self.global_model: Model | None = None
@@ -105,9 +105,8 @@ class Localiser:
 
     def _verify_with(self, s: mapstore.Submap) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining)."""
-        if self.refine and s.refine:
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                              camera.unpack(s.refine))
+        if self.refine:
+            self.verifier.add_submap(s)
 
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""

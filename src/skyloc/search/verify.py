@@ -16,12 +16,17 @@ inliers (cheaper; the fusion of several registrations is what it gives up).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from skyloc import camera, register
 from skyloc.descriptor import normalise
 from skyloc.search.keyframe import Recogniser
+
+if TYPE_CHECKING:
+    from skyloc.config import EstimatorConfig
+    from skyloc.mapstore import Submap
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
 
@@ -67,6 +72,21 @@ class Verifier:
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
         self.frames: dict[int, FrameSet] = {}
+
+    @classmethod
+    def from_config(cls, estimator: EstimatorConfig, clahe: bool = True) -> Verifier:
+        """The verifier a map's `[estimator]` settings name, with the query's registrar (`Localiser` and
+        `benchmarks/bench_pipeline.py` both build theirs here). `clahe`: equalise before detection (not for
+        estimators that read keypoints themselves)."""
+        registrar = register.make_registrar(estimator, clahe=clahe, query=True)
+        return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
+                   estimator.placement)
+
+    def add_submap(self, s: Submap) -> None:
+        """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
+        if s.refine:
+            self.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
+                     camera.unpack(s.refine))
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
             keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray,
