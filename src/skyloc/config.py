@@ -39,7 +39,7 @@ class SubmapConfig:
     # not learnt); 0 learns every frame (the papers'). Video at 10 frames/s puts frames 0.6 m apart: learning
     # each costs CPU and map for near-duplicates, and registration's GPS baselines (frame to neighbouring frame)
     # drown in the camera's attitude jitter (1° at 80 m moves the view 1.4 m). Sparse flights (the demo's 10 m,
-    # Seneca's ~50 m, Brighton's ~15 m) are untouched. `benchmarks/bench_live.py` measured 5 m (README).
+    # Seneca's ~50 m, Brighton's ~15 m) are untouched. `benchmarks/bench_live.py` measured 5 m (docs/method.md).
     min_spacing_m: float = 5.0
 
 
@@ -82,7 +82,7 @@ class EstimatorConfig:
     kind: str = "svr"  # a name of skyloc.estimators.ESTIMATORS: "svr" | "single" | "nearest" | …
     C: float = 100.0
     epsilon_m: float = 0.1
-    # Beyond the papers, on by default (it wins on every flight measured; README "Refinement"): keep keypoints of
+    # Beyond the papers, on by default (it wins on every flight measured; docs/benchmarks.md): keep keypoints of
     # every training frame; register the query to the `verify_k` training frames most like it by CNN (from the
     # `verify_submaps` best sub-maps by keyframe); the verified inliers choose the sub-map, and the registrations
     # place the frame off the learnt track and give its heading (`skyloc.register`, `skyloc.search.verify`).

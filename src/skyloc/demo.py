@@ -5,21 +5,25 @@ GPS is lost at the turn; home on a leg offset to the side with the heading rever
 from its image alone through the sequence filter. Then the methods table: each estimator learnt on the out
 leg and evaluated frame by frame on the way home (SVR-multiple with CNN and histogram sub-map search and with
 refinement by registration, the SVR-single and nearest-frame baselines), plus the row of the live flight
-(filtered). The plot shows the learnt sub-maps, truth, the live estimates and where GPS was lost.
+(filtered). The plot draws the way home: the truth, the default pipeline frame by frame, the live filtered
+track and, faded, the papers' SVR-multiple, over the learnt sub-maps and where GPS was lost, with a close-up of
+one stretch where the 15 m between the learnt track and the way home shows. The methods it draws are one list,
+`DRAWN`: a new row of the table joins the plot by joining it.
 """
 
 from __future__ import annotations
 
 import csv
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
-from skyloc.evaluate import evaluate, format_table, method_name, plot
+from skyloc.evaluate import evaluate, format_table, method_name
 from skyloc.flight import Flight, flight_enu
 from skyloc.io.source import ManifestSource
 from skyloc.io.sources import read_manifest
@@ -30,6 +34,26 @@ from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
 
 LIVE = f"fly:svr-multiple/{Config().search.method}+sequence"  # the table's row of the live flight (filtered)
+DEFAULT = f"svr-multiple/{Config().search.method}+refine"  # the default pipeline, frame by frame
+PAPERS_SVR = f"svr-multiple/{Config().search.method}"  # the papers' estimator (SVRs, no registration)
+
+
+@dataclass(frozen=True)
+class Drawn:
+    """A row of the demo's table as the plot draws it: its method name, legend text and matplotlib style."""
+
+    method: str
+    label: str
+    style: dict[str, Any] = field(default_factory=dict)
+
+
+DRAWN = [  # drawn in this order (later on top); rows the run did not produce are left out
+    Drawn(PAPERS_SVR, "papers' SVR-multiple, frame by frame (for comparison)",
+          {"ls": "none", "marker": "o", "ms": 4, "color": "tab:red", "alpha": 0.25, "mec": "none"}),
+    Drawn(DEFAULT, "skyloc default (registration + camera model), frame by frame",
+          {"ls": "none", "marker": "x", "ms": 5, "mew": 1.2, "color": "tab:red"}),
+    Drawn(LIVE, "live flight through skyloc fly, filtered track", {"ls": "-", "lw": 1.8, "color": "tab:blue"}),
+]
 
 
 @dataclass
@@ -119,12 +143,71 @@ def run_demo(out: Path, quick: bool = False, progress: bool = True, world: Path 
     live, live_result, _ = fly_flight(sim.csv, back, out, describer, progress)
     results, localisers = compare_methods(outbound, back, out, progress, describer)
     results[LIVE] = live_result
-    best = f"svr-multiple/{Config().search.method}"
-    lost = np.array(live_result["frames"][0]["truth"])
-    filtered = np.array([f["estimate"] for f in live_result["frames"]])
-    figure = plot(localisers[best], results[best], out / "demo.png", lost_at=lost,
-                  tracks={f"live flight through fly, filtered ({live_result['error_m']['mean']:.1f} m mean)": filtered},
-                  title=f"skyloc demo: GPS lost at the turn, home on vision; SVR-multiple frame by frame "
-                        f"({results[best]['error_m']['mean']:.1f} m mean)")
+    figure = plot_demo(results, [s.track for s in localisers[PAPERS_SVR].submaps], out / "demo.png",
+                       demo_flight(quick).lateral_offset_m)
     return DemoReport(format_table(list(results.items())), figure, results, len(outbound.frames), len(back.frames),
                       live)
+
+
+def plot_demo(results: dict[str, dict], tracks: list[np.ndarray], out: Path, offset_m: float,
+              zoom_m: float = 120.0) -> Path:
+    """The way home against its truth for each row of `DRAWN` in `results`, over the learnt sub-maps' `tracks`
+    (ENU, one per sub-map), where GPS was lost, and a close-up `zoom_m` wide at the middle of the way home
+    (flown `offset_m` beside the learnt track)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(d, results[d.method]) for d in DRAWN if d.method in results]
+    truth = np.array([f["truth"] for f in rows[0][1]["frames"]])
+    everything = np.concatenate(tracks + [truth])[:, :2]
+    low, high = everything.min(0) - 25.0, everything.max(0) + 25.0
+    wide = float(np.clip((high[0] - low[0]) / (high[1] - low[1]), 1.0, 6.0))  # the whole flight's aspect
+    fig = plt.figure(figsize=(13, 13 / wide + 6.2))
+    grid = fig.add_gridspec(2, 2, height_ratios=[13 / wide, 5.4], width_ratios=[1.0, 1.4], hspace=0.25, wspace=0.05)
+    whole, close, key = fig.add_subplot(grid[0, :]), fig.add_subplot(grid[1, 0]), fig.add_subplot(grid[1, 1])
+    centre = truth[len(truth) // 2, :2]
+    for ax in (whole, close):
+        for i, track in enumerate(tracks):
+            ax.plot(track[:, 0], track[:, 1], "-", color="0.55" if i % 2 else "0.78", lw=6, solid_capstyle="butt",
+                    label="learnt on the way out, with GPS (one grey shade per sub-map)" if i == 0 else None)
+        ax.plot(truth[:, 0], truth[:, 1], "-", color="k", lw=2.6, label="truth of the way home, flown without GPS")
+        for drawn, result in rows:
+            estimate = np.array([f["estimate"] for f in result["frames"]])
+            e = result["error_m"]
+            ax.plot(estimate[:, 0], estimate[:, 1], **drawn.style,
+                    label=f"{drawn.label}: mean {e['mean']:.1f} m, median {e['median']:.1f} m")
+        ax.plot(*truth[0, :2], "*", color="orange", mec="k", ms=16, zorder=5, label="GPS lost here, at the turn")
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("east of the first frame (m)")
+        ax.set_ylabel("north (m)")
+    whole.set_xlim(low[0], high[0])
+    whole.set_ylim(low[1], high[1])
+    whole.set_aspect("equal", adjustable="box")
+    whole.add_patch(plt.Rectangle(centre - zoom_m / 2, zoom_m, zoom_m, fill=False, ec="tab:green", lw=1.8))
+    whole.set_title("the whole flight: out along the grey track with GPS, home along the black one on the camera alone",
+                    fontsize=10)
+    close.set_xlim(centre[0] - zoom_m / 2, centre[0] + zoom_m / 2)
+    close.set_ylim(centre[1] - zoom_m / 2, centre[1] + zoom_m / 2)
+    close.set_aspect("equal", adjustable="box")
+    close.set_title(f"close-up of the green square: home flown {offset_m:g} m beside the learnt track", fontsize=10)
+    for spine in close.spines.values():
+        spine.set_edgecolor("tab:green")
+    handles, labels = whole.get_legend_handles_labels()
+    key.axis("off")
+    key.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 0.42), fontsize=9.5, frameon=False,
+               borderaxespad=0.0)
+    key.text(0.0, 0.36, f"The papers' SVRs answer positions they learnt: their frames land on or between the grey\n"
+                        f"track, {offset_m:g} m from where the UAV is. The default registers each frame to its most\n"
+                        f"similar training frames and places it by a camera model fitted in flight: on the black\n"
+                        f"truth. The live flight filters those fixes frame to frame.",
+             transform=key.transAxes, va="top", fontsize=9.5, color="0.25")
+    fig.suptitle(f"skyloc demo: a UAV learns the ground with GPS on the way out, loses GPS at the turn and flies "
+                 f"home ({len(truth)} frames) on its camera alone", fontsize=12)
+    fig.subplots_adjust(left=0.06, right=0.98, top=0.93, bottom=0.06)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
