@@ -14,12 +14,12 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # Earlier layers never import later ones; a module may import its own layer as long as no circle forms.
 # A module is placed by its longest matching prefix (a package places everything in it).
 LAYERS: list[tuple[str, ...]] = [
-    ("skyloc", "skyloc.errors", "skyloc.config", "skyloc.flight"),  # plain values every stage reads
+    ("skyloc", "skyloc.errors", "skyloc.config", "skyloc.flight", "skyloc.hint", "skyloc.strict_json"),  # plain values
     ("skyloc.io", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulated flights
     ("skyloc.descriptor", "skyloc.backbone", "skyloc.describe", "skyloc.heading"),  # a frame → its description
     ("skyloc.submap", "skyloc.register", "skyloc.features", "skyloc.camera"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
-    ("skyloc.configure", "skyloc.learner", "skyloc.prior"),  # a whole config checked; learning a map
+    ("skyloc.configure", "skyloc.confidence", "skyloc.learner", "skyloc.sim.prior"),  # checked configs; learning
     ("skyloc.localiser",),  # a map → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
     ("skyloc.cli",),
