@@ -1,35 +1,35 @@
-"""Break the method on purpose and list the real-data tests (`pytest -m slow`) that notice.
+"""Break the method on purpose and list the tests that notice, by an assertion.
 
-    PYTHONPATH=$PWD/src .venv/bin/python tests/mutations.py [BREAK ...]      # default: every break
+    PYTHONPATH=$PWD/src .venv/bin/python tests/mutations.py [BREAK ...]          # default: every break
+    PYTHONPATH=$PWD/src .venv/bin/python tests/mutations.py --fast [BREAK ...]       # only their fast tests
+    PYTHONPATH=$PWD/src .venv/bin/python tests/mutations.py --all-tests [BREAK ...]  # the whole suite per break
 
-Each break wraps one piece of the method: the position `Localiser.localise` returns, the sub-map search, or
-the sub-maps' SVRs. The runner runs `pytest -m slow` once unbroken and once per break, with the break applied
-in every Python process of the run (pytest itself and the `skyloc` commands the tests start) through a
-`sitecustomize` put first on PYTHONPATH, and prints the tests that failed under each. A break that no test
-catches is a hole in the suite.
+Each break wraps one piece of the method (`*args, **kwargs`, so it takes whatever the real one takes) and is
+applied in every Python process of the run (pytest itself, the `skyloc` commands the tests start and the Ray
+workers, whose PYTHONPATH extends the one given) through a `sitecustomize` put first on PYTHONPATH. Per break the
+runner runs the tests named in it (those that can catch it; fast and slow alike, `--fast`: the fast ones only,
+a minute or two in all), or with `--all-tests` the whole suite (`-m "slow or not slow"`: about 10 minutes a break
+on 2 cores), once unbroken and once broken, and prints
+which tests failed on an assertion (`assert`, `pytest.fail`, numpy's `assert_*`) and, apart, which raised another
+exception. Only an assertion counts as caught: a break that only crashes tests or that no test notices is a hole.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import subprocess
 import sys
 import tempfile
-import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-BREAKS = {
-    "centre": "every estimate is the centre of the map's training track",
-    "first": "every estimate is the map's first training frame",
-    "swap": "east and north swapped",
-    "offset": "every estimate 10 m east of the method's",
-    "random-submap": "the sub-map search returns a random sub-map",
-    "svr-nearest": "each SVR replaced by the position of its most similar training frame",
-}
 ENV = "SKYLOC_MUTATION"
+REPORT_ENV = "SKYLOC_MUTATION_REPORT"
 TESTS = Path(__file__).resolve().parent
 SITE = f"""import os, sys
 if os.environ.get({ENV!r}, "none") != "none":
@@ -37,21 +37,93 @@ if os.environ.get({ENV!r}, "none") != "none":
     import mutations
     mutations.apply(os.environ[{ENV!r}])
 """
+PLUGIN = f"""import json, os
+import pytest
+
+OUTCOMES = {{}}
 
 
-def _move_estimates(change: Callable) -> None:
-    """Wrap Localiser.localise so that its ENU estimate goes through change(localiser, enu)."""
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    report = (yield).get_result()
+    if report.failed:
+        asserted = call.when == "call" and call.excinfo is not None and call.excinfo.errisinstance(
+            (AssertionError, pytest.fail.Exception))
+        kind = "assertion" if asserted else f"error: {{call.when}} {{call.excinfo.typename if call.excinfo else '?'}}"
+        OUTCOMES.setdefault(item.nodeid, kind)
+    elif report.skipped:
+        OUTCOMES.setdefault(item.nodeid, "skipped")
+    elif call.when == "call":
+        OUTCOMES.setdefault(item.nodeid, "passed")
+
+
+def pytest_sessionfinish(session):
+    with open(os.environ[{REPORT_ENV!r}], "w") as f:
+        json.dump(OUTCOMES, f)
+"""
+
+# tests that can catch a break of the estimated position (fast ones first; the slow ones run on ../shared/data)
+POSITION = ["tests/test_verify.py::test_return_leg_aside_and_turned_gets_position_and_heading",
+            "tests/test_live.py::test_fly_learns_out_and_localises_home_better_than_trivial_answers",
+            "tests/test_search_ranges.py::test_ranges_find_the_sub_map_far_better_than_chance",
+            "tests/test_search_hierarchical.py::test_hierarchical_beats_the_trivial_answer_and_reports_timing"]
+
+
+@dataclass
+class Break:
+    what: str
+    tests: list[str]  # pytest node ids (or files) that can catch it
+
+
+BREAKS = {
+    "centre": Break("every estimate is the centre of the map's training track", POSITION),
+    "first": Break("every estimate is the map's first training frame", POSITION),
+    "swap": Break("east and north swapped", POSITION),
+    "offset": Break("every estimate 10 m east of the method's", POSITION),
+    "random-submap": Break("every sub-map search returns a random sub-map",
+                           ["tests/test_search_ranges.py", "tests/test_search_hierarchical.py",
+                            "tests/test_sequence.py::test_localise_follows_the_search_weighing"]),
+    "svr-nearest": Break("each SVR replaced by the position of its most similar training frame",
+                         ["tests/test_real_data.py::test_svr_places_test_frames_between_training_frames",
+                          "tests/test_real_data.py::test_svr_beats_the_nearest_frame_on_brighton"]),
+    "verify-offset": Break("the verifier's placement 7 m east of what it registered",
+                           ["tests/test_verify.py", "tests/test_camera.py::test_learnt_map_places_a_tilted_query_by_its_camera"]),
+    "verify-second": Break("the verifier places the query by its second-best registered candidate alone",
+                           ["tests/test_verify.py"]),
+    "camera-similarity": Break("the camera model never used: always the similarity placement",
+                               ["tests/test_camera.py"]),
+    "plausible-always": Break("camera.plausible accepts every pose", ["tests/test_camera.py"]),
+    "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
+    "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
+    "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
+    "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
+    "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
+    "mavlink-swap": Break("MAVLink output has latitude and longitude (north and east) swapped",
+                          ["tests/test_mavlink.py"]),
+}
+
+
+def _change_estimates(change: Callable) -> None:
+    """Wrap Localiser.localise so that its estimate goes through change(localiser, estimate)."""
     from skyloc.localiser import Localiser
 
     real = Localiser.localise
 
-    def localise(self, image):
-        estimate = real(self, image)
-        estimate.enu = np.asarray(change(self, estimate.enu.copy()), float)
-        estimate.lat, estimate.lon, estimate.alt = map(float, self.manifest.anchor.to_geodetic(estimate.enu))
+    def localise(self, *args, **kwargs):
+        estimate = real(self, *args, **kwargs)
+        change(self, estimate)
         return estimate
 
     Localiser.localise = localise
+
+
+def _move_estimates(move: Callable) -> None:
+    """Every ENU estimate goes through move(localiser, enu); lat/lon/alt follow."""
+    def change(loc, estimate) -> None:
+        estimate.enu = np.asarray(move(loc, estimate.enu.copy()), float)
+        estimate.lat, estimate.lon, estimate.alt = map(float, loc.manifest.anchor.to_geodetic(estimate.enu))
+
+    _change_estimates(change)
 
 
 class _NearestFrame:
@@ -68,6 +140,146 @@ class _NearestFrame:
         return self.positions[np.argmax(normalise(np.atleast_2d(features)) @ self.features.T, axis=1)]
 
 
+def _random_submap() -> None:
+    """Every registered search (`skyloc.search.SEARCHES`) answers a random one of the sub-maps added to it."""
+    from skyloc.search import SEARCHES, make_search
+    from skyloc.search.keyframe import Match
+
+    rng = np.random.default_rng(0)
+    for cls in {type(make_search(name)) for name in SEARCHES}:
+        def add(self, submap, *args, _real=cls.add, **kwargs):
+            self.__dict__.setdefault("_broken_ids", set()).add(int(submap))
+            return _real(self, submap, *args, **kwargs)
+
+        def search(self, *args, _real=cls.search, **kwargs):
+            match = _real(self, *args, **kwargs)
+            return Match(int(rng.choice(sorted(self._broken_ids))), match.distance)
+
+        cls.add, cls.search = add, search
+
+
+def _svr_nearest() -> None:
+    from skyloc.estimators import SvrModel
+    from skyloc.localiser import Localiser
+
+    real = Localiser.__init__
+
+    def init(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        for s in self.submaps:
+            if isinstance(self.models.get(s.id), SvrModel):
+                self.models[s.id] = _NearestFrame(s.features, s.positions)
+        if isinstance(self.global_model, SvrModel):
+            self.global_model = _NearestFrame(np.concatenate([s.features for s in self.submaps]),
+                                              np.concatenate([s.positions for s in self.submaps]))
+
+    Localiser.__init__ = init
+
+
+def _verify_offset() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier.verify
+
+    def verify(self, *args, **kwargs):
+        v = real(self, *args, **kwargs)
+        return None if v is None else dataclasses.replace(v, en=np.asarray(v.en, float) + [7.0, 0.0])
+
+    Verifier.verify = verify
+
+
+def _verify_second() -> None:
+    """The placement of the candidate with the second most inliers (where two registered), not the best one's."""
+    from skyloc import register
+    from skyloc.search.verify import Verifier
+
+    real = Verifier.verify
+
+    def verify(self, *args, **kwargs):
+        placed, place = [], register.place
+
+        def logged(*a, **k):
+            p = place(*a, **k)
+            if p is not None:
+                placed.append(p)
+            return p
+
+        register.place = logged
+        try:
+            v = real(self, *args, **kwargs)
+        finally:
+            register.place = place
+        if v is None or len(placed) < 2:
+            return v
+        second = sorted(placed, key=lambda p: -p.inliers)[1]
+        return dataclasses.replace(v, en=np.asarray(second.en, float).copy(), heading_deg=second.heading_deg,
+                                   inliers=second.inliers, pose=None)
+
+    Verifier.verify = verify
+
+
+def _camera_similarity() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier.__init__
+
+    def init(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        self.placement = "similarity"
+
+    Verifier.__init__ = init
+
+
+def _plausible_always() -> None:
+    from skyloc import camera
+
+    camera.plausible = lambda *args, **kwargs: True
+
+
+def _sequence_raw() -> None:
+    from skyloc.search.sequence import SequenceFilter
+
+    real = SequenceFilter.localise
+
+    def localise(self, *args, **kwargs):
+        filtered = real(self, *args, **kwargs)
+        return dataclasses.replace(filtered, estimate=filtered.raw, rejected=False)
+
+    SequenceFilter.localise = localise
+
+
+def _sequence_noweigh() -> None:
+    from skyloc.localiser import Localiser
+
+    real = Localiser.localise
+
+    def localise(self, *args, **kwargs):
+        kwargs.pop("weigh", None)
+        return real(self, *args[:1], **kwargs)
+
+    Localiser.localise = localise
+
+
+def _gps_never_lost() -> None:
+    from skyloc.live.gps import GpsState
+
+    GpsState.update = lambda self, *args, **kwargs: True
+
+
+def _mavlink_swap() -> None:
+    from skyloc.live.mavlink import MavlinkOut
+
+    for name in ("send_gps_input", "send_vision"):
+        real = getattr(MavlinkOut, name)
+
+        def send(self, position, *args, _real=real, **kwargs):
+            enu = np.asarray(position.enu, float)[[1, 0, 2]]
+            return _real(self, dataclasses.replace(position, lat=position.lon, lon=position.lat, enu=enu),
+                         *args, **kwargs)
+
+        setattr(MavlinkOut, name, send)
+
+
 def apply(name: str) -> None:
     """Break the method in this process (see BREAKS)."""
     if name == "centre":
@@ -78,71 +290,59 @@ def apply(name: str) -> None:
         _move_estimates(lambda loc, enu: enu[[1, 0, 2]])
     elif name == "offset":
         _move_estimates(lambda loc, enu: enu + np.array([10.0, 0.0, 0.0]))
-    elif name == "random-submap":
-        from skyloc.search.keyframe import Match, Recogniser
-
-        real_search, rng = Recogniser.search, np.random.default_rng(0)
-
-        def search(self, histogram, feature):
-            match = real_search(self, histogram, feature)
-            return Match(int(rng.choice(sorted(set(self._owners)))), match.distance)
-
-        Recogniser.search = search
-    elif name == "svr-nearest":
-        from skyloc.estimators import SvrModel
-        from skyloc.localiser import Localiser
-
-        real_init = Localiser.__init__
-
-        def init(self, *args, **kwargs):
-            real_init(self, *args, **kwargs)
-            for s in self.submaps:
-                if isinstance(self.models.get(s.id), SvrModel):
-                    self.models[s.id] = _NearestFrame(s.features, s.positions)
-            if isinstance(self.global_model, SvrModel):
-                self.global_model = _NearestFrame(np.concatenate([s.features for s in self.submaps]),
-                                                  np.concatenate([s.positions for s in self.submaps]))
-
-        Localiser.__init__ = init
+    elif name == "outside-never":
+        _change_estimates(lambda loc, e: setattr(e, "outside_map", False))
+    elif name == "confidence-one":
+        _change_estimates(lambda loc, e: setattr(e, "confidence", 1.0))
+    elif name in BREAKS:
+        {"random-submap": _random_submap, "svr-nearest": _svr_nearest, "verify-offset": _verify_offset,
+         "verify-second": _verify_second, "camera-similarity": _camera_similarity,
+         "plausible-always": _plausible_always, "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
+         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 
 
-def run_slow_tests(name: str, hook: Path, report: Path) -> tuple[list[str], int]:
-    """Run `pytest -m slow` with one break applied everywhere; the failed tests and the number run."""
+def run_tests(name: str, tests: list[str], hook: Path, marks: str = "slow or not slow") -> dict[str, str]:
+    """Run these tests (all: the whole suite) with one break applied everywhere: node id → outcome."""
     path = os.pathsep.join(p for p in (str(hook), os.environ.get("PYTHONPATH", "")) if p)
-    env = {**os.environ, ENV: name, "PYTHONPATH": path}
-    subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "slow", "-p", "no:cacheprovider",
-                    f"--junitxml={report}"], cwd=TESTS.parent, env=env,
+    report = hook / f"{name}.json"
+    env = {**os.environ, ENV: name, REPORT_ENV: str(report), "PYTHONPATH": path}
+    subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", marks, "-p", "no:cacheprovider",
+                    "-p", "mutation_plugin", *tests], cwd=TESTS.parent, env=env,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    cases = ET.parse(report).getroot().iter("testcase")
-    failed, n = [], 0
-    for case in cases:
-        n += 1
-        if case.find("failure") is not None or case.find("error") is not None:
-            failed.append(f"{Path(case.get('classname', '').replace('.', '/')).name}::{case.get('name')}")
-    return failed, n
+    return json.loads(report.read_text()) if report.exists() else {}
 
 
-def main(names: list[str]) -> int:
+def main(argv: list[str]) -> int:
+    every, marks = "--all-tests" in argv, "not slow" if "--fast" in argv else "slow or not slow"
+    names = [a for a in argv if a not in ("--all-tests", "--fast")] or list(BREAKS)
     unknown = [n for n in names if n not in BREAKS]
     if unknown:
         print(f"unknown break(s) {', '.join(unknown)}; known: {', '.join(BREAKS)}", file=sys.stderr)
         return 2
-    holes = 0
+    holes = []
     with tempfile.TemporaryDirectory() as tmp:
         hook = Path(tmp)
         (hook / "sitecustomize.py").write_text(SITE)
-        baseline, n = run_slow_tests("none", hook, hook / "none.xml")
-        print(f"unbroken: {n} slow tests, {len(baseline)} failed{': ' + ', '.join(baseline) if baseline else ''}",
+        (hook / "mutation_plugin.py").write_text(PLUGIN)
+        wanted = [] if every else list(dict.fromkeys(t for n in names for t in BREAKS[n].tests))
+        baseline = run_tests("none", wanted, hook, marks)
+        bad = sorted(t for t, o in baseline.items() if o not in ("passed", "skipped"))
+        print(f"unbroken: {len(baseline)} tests, {len(bad)} failed{': ' + ', '.join(bad) if bad else ''}",
               flush=True)
-        for name in names or list(BREAKS):
-            failed, _ = run_slow_tests(name, hook, hook / f"{name}.xml")
-            caught = [t for t in failed if t not in baseline]
-            holes += not caught
-            print(f"\n{name} ({BREAKS[name]}): {len(caught)} of {n} failed" + "".join(f"\n  {t}" for t in caught),
-                  flush=True)
-    print(f"\n{holes} break(s) caught by no test" if holes else "\nevery break is caught")
+        for name in names:
+            outcomes = run_tests(name, [] if every else BREAKS[name].tests, hook, marks)
+            fresh = {t: o for t, o in outcomes.items() if baseline.get(t) == "passed"}
+            caught = sorted(t for t, o in fresh.items() if o == "assertion")
+            crashed = sorted(f"{t} ({o})" for t, o in fresh.items() if o.startswith("error"))
+            if not caught:
+                holes.append(name)
+            print(f"\n{name} ({BREAKS[name].what}): {len(caught)} of {len(outcomes)} tests failed on an assertion"
+                  + "".join(f"\n  {t}" for t in caught)
+                  + (f"\n  raised (not counted): {len(crashed)}" + "".join(f"\n    {t}" for t in crashed)
+                     if crashed else ""), flush=True)
+    print(f"\nnot caught by any assertion: {', '.join(holes)}" if holes else "\nevery break is caught by an assertion")
     return 1 if holes else 0
 
 

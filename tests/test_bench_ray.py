@@ -38,7 +38,8 @@ def local_ray(monkeypatch):
     token = Path(temp) / "auth_token"
     token.write_text(secrets.token_hex(32))
     monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), str(ROOT / "tests")])}
+    extra = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]  # keeps a mutation's sitecustomize
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([*extra, str(ROOT / "src"), str(ROOT / "tests")])}
     head = subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", "--head", "--block",
                              f"--port={port}", "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats",
                              f"--temp-dir={temp}"],

@@ -2,6 +2,7 @@
 similarity placement (GPS under the image centre) is off by about h·tan(tilt)."""
 
 import csv
+import dataclasses
 import math
 
 import cv2
@@ -136,7 +137,13 @@ def test_pose_fit_recovers_tilts_and_pnp_places_a_tilted_query(ortho):
     assert pose.centre[2] == pytest.approx(HEIGHT, abs=1.5)  # the height from vision
     assert pose.heading_deg == pytest.approx(yaw, abs=1.0)
     np.testing.assert_allclose(np.degrees(pose.angles[:2]), [roll, pitch], atol=1.5)
-    assert camera.plausible(pose, poses.centres[:, 2] - poses.ground_z, poses.ground_z)
+    heights = poses.centres[:, 2] - poses.ground_z
+    assert camera.plausible(pose, heights, poses.ground_z)
+    high = dataclasses.replace(pose, centre=pose.centre + [0.0, 0.0, 2.0 * HEIGHT])  # three times the training height
+    for bad in (high, dataclasses.replace(pose, tilt_deg=camera.MAX_TILT_DEG + 5.0),
+                dataclasses.replace(pose, rms_px=camera.MAX_RMS_PX * 2.0),
+                dataclasses.replace(pose, inliers=camera.MIN_PNP_INLIERS - 1)):
+        assert not camera.plausible(bad, heights, poses.ground_z)
 
 
 def test_learnt_map_places_a_tilted_query_by_its_camera(tmp_path, ortho, describer):

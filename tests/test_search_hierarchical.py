@@ -30,6 +30,7 @@ def test_hierarchical_beats_the_trivial_answer_and_reports_timing(tmp_path, line
     train, test = line_flight
     c = Config()
     c.search.method = "hierarchical"
+    c.estimator.refine = False  # registration would choose the sub-map itself: this tests the search
     learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
     results = {}
     for method in ("histogram", "cnn", "hierarchical"):

@@ -10,6 +10,8 @@ from skyloc.localiser import Localiser
 from skyloc.search import SEARCHES, make_search
 from skyloc.search.ranges import RangeSearch
 
+from conftest import results_arrays, trivial_errors
+
 
 def test_query_goes_to_the_box_it_fits():
     s = RangeSearch()
@@ -43,10 +45,14 @@ def test_ranges_find_the_sub_map_far_better_than_chance(tmp_path, line_flight, d
     c = Config()
     c.search.method = "ranges"
     c.submap.keyframes = 5
+    c.estimator.refine = False  # registration would choose the sub-map itself: this tests the search
     learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
     localiser = Localiser(tmp_path / "map", describer)
     results = evaluate(localiser, read_manifest(test), progress=False)
     first = np.mean([r["true_submap"] == localiser.submaps[0].id for r in results["frames"]])  # trivial answer
     assert results["search"] == "ranges"
     assert results["submap_accuracy"] >= 0.6 > first + 0.4
-    assert results["error_m"]["median"] < 10.0
+    truth, estimate = results_arrays(results)
+    track = np.concatenate([s.track for s in localiser.submaps])
+    trivial = {k: float(np.median(v)) for k, v in trivial_errors(truth, track).items()}
+    assert results["error_m"]["median"] < 0.2 * min(trivial.values())

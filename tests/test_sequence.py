@@ -17,7 +17,7 @@ from skyloc.search import outside
 from skyloc.search.outside import Calibration, OwnMatches, confidence
 from skyloc.search.sequence import FilterConfig, SequenceFilter
 
-from conftest import ground_texture, write_line_flight
+from conftest import ground_texture, results_arrays, write_line_flight
 
 ANCHOR = Anchor(46.0, 7.0, 500.0)
 
@@ -104,13 +104,41 @@ def test_prior_favours_sub_maps_near_the_predicted_position(line_map):
     assert weighed[far].min() > weighed[owners == near.id].max() + 5  # far sub-maps are nearly ruled out
 
 
+def test_localise_follows_the_search_weighing(tmp_path, describer):
+    """The filter steers the search through `weigh`: the sub-map it favours is the one the localiser uses (no
+    registration, which would choose the sub-map itself)."""
+    c = Config()
+    c.search.method = "cnn"
+    c.submap.length_m = 60.0
+    c.estimator.refine = False
+    train = read_manifest(write_line_flight(tmp_path, [10.0 * i for i in range(60)], "train.csv"))
+    learn(train, tmp_path / "plain.map", c, describer, progress=False)
+    localiser = Localiser(tmp_path / "plain.map", describer)
+    image = load_image(train.frames[5].path)
+    plain = localiser.localise(image)
+    target = localiser.submaps[-1]
+    seen = []
+
+    def weigh(owners, distances):
+        seen.append(len(owners))
+        return np.where(owners == target.id, 0.0, 1.0) + 0.01 * distances
+
+    steered = localiser.localise(image, weigh)
+    assert seen and plain.submap != target.id and steered.submap == target.id
+    assert np.linalg.norm(plain.enu[:2] - [50.0, 0.0]) < 15.0  # unsteered: near the frame's own place (x = 50)
+    assert np.linalg.norm(steered.enu[:2] - [50.0, 0.0]) > 100.0  # steered: in the far sub-map's model
+
+
 def test_sequence_evaluation_on_a_return_leg(tmp_path, line_map):
     back = write_line_flight(tmp_path, [10.0 * (58 - i) + 5 for i in range(59)], "back.csv", westward=True, north=5)
     frame = evaluate(line_map, read_manifest(back), progress=False)
     filtered = evaluate(line_map, read_manifest(back), progress=False, sequence=True)
     assert filtered["sequence"] and not frame["sequence"]
     assert filtered["error_m"]["mean"] <= frame["error_m"]["mean"] + 0.5
-    assert filtered["error_m"]["median"] < 10.0
+    truth, _ = results_arrays(filtered)
+    track = np.concatenate([s.track for s in line_map.submaps])
+    nearest = np.median(np.linalg.norm(truth[:, None, :2] - track[None, :, :2], axis=2).min(1))  # 7.1 m: 5 m aside
+    assert filtered["error_m"]["median"] < 0.5 * nearest
     assert filtered["submap_accuracy"] >= frame["submap_accuracy"] - 0.05
 
 
@@ -119,9 +147,11 @@ def test_outside_map_fires_on_another_place_not_on_the_mapped_ground(tmp_path, l
     mapped = write_line_flight(tmp_path, [10.0 * i + 5 for i in range(0, 59, 3)], "mapped.csv")
     flags = [line_map.localise(load_image(f.path)).outside_map for f in read_manifest(other).frames]
     home = [line_map.localise(load_image(f.path)) for f in read_manifest(mapped).frames]
-    assert np.mean(flags) == 1.0
+    away = [line_map.localise(load_image(f.path)) for f in read_manifest(other).frames]
+    assert np.mean(flags) == 1.0 and all(e.outside_map for e in away)
     assert not any(e.outside_map for e in home)
     assert np.mean([e.confidence for e in home]) > 0.9
+    assert np.mean([e.confidence for e in away]) < 0.2  # another place: the match is worse than the map's own
 
 
 def test_calibration_leaves_each_frame_out_across_sub_maps():

@@ -41,6 +41,24 @@ def test_verification_overrules_a_wrong_cnn_match():
     assert verified.heading_deg == pytest.approx(0.0, abs=2.0) or verified.heading_deg == pytest.approx(360, abs=2)
 
 
+def test_the_best_supported_registration_places_the_query_not_a_weaker_lookalike():
+    """Sub-map 1 holds a view of the same ground, overlapping the query less, recorded 500 m away (a lookalike
+    place): it registers too, with fewer inliers, and must not move the query there."""
+    a = ground_texture(seed=3)
+    verifier = Verifier(R, k=4, submaps=2)
+    kp, f, track = _submap(a, [200, 360, 520])
+    verifier.add(0, np.ones((1, 8)), np.ones((3, 8)), kp, f, track)
+    kp, f, track = _submap(a, [400])
+    verifier.add(1, np.ones((1, 8)), np.ones((1, 8)), kp, f, track + [500.0, 0.0, 0.0])
+    query = R.detect(a[86:214, 296:424])  # around column 360
+    verified = verifier.verify(query, np.ones(8))
+    assert verified is not None and verified.submap == 0
+    np.testing.assert_allclose(verified.en, [360.0, 0.0], atol=1.0)
+    lookalike = register.place(R.register(query, kp[0]), query, kp[0], f[0], track[0] + [500.0, 0.0, 0.0])
+    assert lookalike is not None and lookalike.inliers < verified.inliers  # it registered, with less support
+    assert np.linalg.norm(lookalike.en - [360.0, 0.0]) > 400.0
+
+
 def test_verification_stops_at_the_first_registration_with_enough_inliers(monkeypatch):
     texture = ground_texture(seed=3)
     kp, f, track = _submap(texture, [300, 320, 340, 360])
