@@ -18,6 +18,18 @@ ANCHOR = Anchor(46.0, 7.0, 500.0)
 DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")  # ../shared/data
 
 
+def need_data(path: Path) -> Path:
+    """A file of ../shared/data that a slow test needs. Missing, the test fails (a run without the data must not
+    pass); with SKYLOC_ALLOW_MISSING_DATA=1 it is skipped instead."""
+    path = Path(path)
+    if not path.exists():
+        why = f"no shared data at {path} (set SKYLOC_DATA, or SKYLOC_ALLOW_MISSING_DATA=1 to skip)"
+        if os.environ.get("SKYLOC_ALLOW_MISSING_DATA") == "1":
+            pytest.skip(why)
+        pytest.fail(why, pytrace=False)
+    return path
+
+
 def load_split(root: Path, split: str) -> tuple[list[np.ndarray], np.ndarray]:
     """RGB frames and their (north, east) metres from a flight folder's manifest."""
     with open(root / f"{split}.csv", newline="") as f:

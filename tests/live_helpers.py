@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 from skyloc.config import Config
@@ -26,6 +27,12 @@ def out_and_back(folder: Path, length: int = 40, step: float = 10.0) -> Path:
         for i, r in enumerate(rows):
             w.writerow({**r, "time": f"{1000 + i}"})
     return path
+
+
+def nearest_training_m(step: float = 10.0) -> float:
+    """How far each frame of `out_and_back`'s way home is from the nearest frame learnt on the way out (5 m aside,
+    half a step along): what answering the nearest training frame's position scores; 7.1 m at 10 m steps."""
+    return math.hypot(5.0, step / 2)
 
 
 def small_config() -> Config:

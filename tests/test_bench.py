@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 
 from skyloc import cli
@@ -14,11 +15,15 @@ from skyloc.search import SEARCHES
 from conftest import write_line_flight
 
 
+TRAIN_X = [10.0 * i for i in range(50)]
+TEST_X = [10.0 * i + 5 for i in range(0, 49, 4)]
+
+
 @pytest.fixture
 def pair(tmp_path):
     folder = tmp_path / "line"
-    write_line_flight(folder, [10.0 * i for i in range(50)], "train.csv")
-    write_line_flight(folder, [10.0 * i + 5 for i in range(0, 49, 4)], "test.csv")
+    write_line_flight(folder, TRAIN_X, "train.csv")
+    write_line_flight(folder, TEST_X, "test.csv")
     return folder
 
 
@@ -68,7 +73,13 @@ def test_every_method_in_one_table_and_a_failure_shows_in_its_row(pair, tmp_path
     svr = rows["svr/cnn"]
     # the papers' finding on a long line, and the trivial answer (the track's centre) is far worse
     assert svr["error_m"]["mean"] < rows["single"]["error_m"]["mean"] / 2
-    assert svr["error_m"]["mean"] < 10 and svr["submap_accuracy"] > 0.6
+    centre = np.mean(np.abs(np.array(TEST_X) - np.mean(TRAIN_X)))  # the track's centre as the answer: 123 m
+    first = np.mean(np.abs(np.array(TEST_X) - TRAIN_X[0]))
+    # on this toy line the nearest frame (5 m: test frames lie half-way) beats the SVRs (7.6 m measured); the
+    # real-data tests check interpolation (test_real_data.py); here the claim is against the trivial answers
+    assert svr["error_m"]["mean"] < 0.15 * min(centre, first) and rows["nearest"]["error_m"]["mean"] < 0.15 * centre
+    first_submap = 1 / svr["n_submaps"]  # sub-map accuracy of always answering one sub-map, about
+    assert svr["submap_accuracy"] > first_submap + 0.5
     assert svr["total_pct"] == pytest.approx(100 * svr["error_m"]["mean"] / svr["path_length_m"])
     assert svr["axis_pct"][0] == pytest.approx(100 * svr["axis_mae_m"][0] / svr["path_length_m"])
     assert svr["trains_in_flight"] is True and svr["model_bytes"] > 0 and svr["fps"] > 0

@@ -25,7 +25,7 @@ from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.sim.render import Camera, Ortho, Pose, camera_rotation, render_frame
 
-from conftest import DATA, ground_texture, results_arrays, trivial_errors
+from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors
 
 LAT0, LON0, HEIGHT = 45.0, 3.0, 50.0
 ANCHOR = Anchor(LAT0, LON0, 0.0)
@@ -182,8 +182,7 @@ def test_learnt_map_places_a_tilted_query_by_its_camera(tmp_path, ortho, describ
 @pytest.mark.slow
 def test_seneca_camera_placement_beats_the_similarity_one(tmp_path):
     """Seneca (fixed-wing, no gimbal, ~55 m): measured median 17.1 m by similarity, 8.3 m by camera model."""
-    if not (DATA / "seneca" / "train.csv").is_file():
-        pytest.skip(f"no shared data at {DATA / 'seneca'}")
+    need_data(DATA / "seneca" / "train.csv")
     describer = make_describer(Config().descriptor)
     test = read_manifest(DATA / "seneca" / "test.csv")
     medians, results = {}, {}

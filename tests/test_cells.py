@@ -242,10 +242,9 @@ def test_seneca_cells_find_the_ground_more_often_than_track_sub_maps(tmp_path):
     from skyloc.describe import make_describer
     from skyloc.evaluate import evaluate
 
-    from conftest import DATA
+    from conftest import DATA, need_data
 
-    if not (DATA / "seneca" / "train.csv").is_file():
-        pytest.skip(f"no shared data at {DATA / 'seneca'}")
+    need_data(DATA / "seneca" / "train.csv")
     describer = make_describer(Config().descriptor)
     survey = load_config(Path(__file__).resolve().parents[1] / "configs" / "survey.toml")
     results, localisers = {}, {}

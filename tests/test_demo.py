@@ -50,7 +50,7 @@ def test_quick_demo_runs_end_to_end(tmp_path: Path, capsys, monkeypatch, figures
     trivial = trivial_errors(back, outbound)
     mean = {name: float(cells[3]) for name, cells in rows.items()}
     assert all(int(cells[1]) == len(back) for cells in rows.values())
-    assert mean["svr-multiple/cnn"] < 0.3 * trivial["centre"].mean()  # measured 35.7 m vs MEASURE m
+    assert mean["svr-multiple/cnn"] < 0.3 * trivial["centre"].mean(), (mean, trivial["centre"].mean())
     assert mean["svr-multiple/cnn"] < 0.15 * trivial["first"].mean()
     assert mean["svr-multiple/cnn"] < 0.85 * mean["single"]  # measured 35.7 vs 146.4 m: the papers' finding
     # the plot shows the return leg's truth and the estimates whose mean error the table gives

@@ -8,7 +8,7 @@ import pytest
 from skyloc.heading import heading_error, true_headings
 from skyloc.io.sources import read_manifest
 
-from conftest import DATA, write_line_flight
+from conftest import DATA, need_data, write_line_flight
 
 
 def test_heading_error_wraps_round_north():
@@ -38,8 +38,7 @@ def test_no_heading_truth_gives_nothing(tmp_path):
 
 @pytest.mark.slow
 def test_brighton_xmp_yaws():
-    if not (DATA / "brighton" / "test.csv").is_file():
-        pytest.skip(f"no shared data at {DATA / 'brighton'}")
+    need_data(DATA / "brighton" / "test.csv")
     found = true_headings(read_manifest(DATA / "brighton" / "test.csv"))
     assert set(found) == {"GimbalYawDegree", "FlightYawDegree"}
     assert np.isfinite(found["GimbalYawDegree"]).all() and found["GimbalYawDegree"][0] == pytest.approx(44.2)

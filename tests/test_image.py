@@ -10,7 +10,7 @@ from PIL import Image
 from skyloc.errors import SkylocError
 from skyloc.io.image import image_size, load_image, pick_reduce
 
-from conftest import DATA
+from conftest import DATA, need_data
 
 
 def _colour_image(h: int = 48, w: int = 64) -> np.ndarray:
@@ -157,7 +157,7 @@ def test_shared_jpegs_load_reduced():
     """Real JPEGs decode at a quarter scale (their speed is for benchmarks/, not for a timed test on a busy machine)."""
     files = sorted((DATA / "seneca" / "images").glob("*.jpg"))[:20]
     if not files:
-        pytest.skip(f"no shared data at {DATA}")
+        need_data(DATA / "seneca" / "images" / "*.jpg")
     for path in files:
         img = load_image(path, 4)
         assert img.shape == (192, 256, 3) and img.dtype == np.uint8

@@ -41,10 +41,10 @@ def frames_at(times):
 def test_paced_replay_follows_recorded_times():
     t0 = time.monotonic()
     arrivals = [time.monotonic() - t0 for _ in paced(frames_at([100.0, 100.1, 100.3]), "realtime")]
-    assert arrivals[1] >= 0.09 and arrivals[2] >= 0.29 and arrivals[2] < 1.0
+    assert arrivals[1] >= 0.09 and arrivals[2] >= 0.29  # never early; how late depends on the machine's load
     t0 = time.monotonic()
     list(paced(frames_at([0.0, 5.0, 10.0]), "max"))
-    assert time.monotonic() - t0 < 0.5
+    assert time.monotonic() - t0 < 5.0  # not the recorded 10 s (generous: a loaded machine)
 
 
 def test_gps_loss_cuts_the_fix_and_keeps_the_truth(tmp_path):

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from live_helpers import out_and_back, small_config
+from live_helpers import nearest_training_m, out_and_back, small_config
 from rosbags.typesys import Stores, get_typestore
 
 from skyloc.errors import SkylocError
@@ -90,4 +90,4 @@ def test_fly_a_bag(tmp_path, describer):
     write_bag(tmp_path / "bag", frames, ros1=False, compressed=True)
     report = fly(BagSource(tmp_path / "bag"), tmp_path / "map", tmp_path / "out", small_config(),
                  FlyOptions(gps_loss=(39.5, None), status=False), describer)
-    assert report.learnt == 40 and report.localised == 40 and np.median(report.errors_m) < 10.0
+    assert report.learnt == 40 and report.localised == 40 and np.median(report.errors_m) < 0.5 * nearest_training_m()

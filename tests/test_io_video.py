@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from live_helpers import out_and_back, small_config
+from live_helpers import nearest_training_m, out_and_back, small_config
 
 from skyloc.errors import SkylocError
 from skyloc.io.image import load_image
@@ -101,4 +101,4 @@ def test_fly_a_video(tmp_path, describer):
     video = write_video(tmp_path, frames, fps=2.0)  # 10 m per 0.5 s: 20 m/s
     report = fly(VideoSource(video, rate_hz=2.0), tmp_path / "map", tmp_path / "out", small_config(),
                  FlyOptions(gps_loss=(19.9, None), status=False), describer)
-    assert report.learnt == 40 and report.localised == 40 and np.median(report.errors_m) < 10.0
+    assert report.learnt == 40 and report.localised == 40 and np.median(report.errors_m) < 0.5 * nearest_training_m()

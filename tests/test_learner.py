@@ -38,7 +38,7 @@ def test_learn_closes_sub_maps_and_stores_models(tmp_path, line_flight, describe
     np.testing.assert_array_equal(sub.rotations, [0] * 11 + [180] * 11)
     np.testing.assert_allclose(sub.positions[11:], sub.positions[:11])
     assert {"support", "dual", "intercept", "centre", "gamma"} <= set(sub.model)
-    assert all(ms < 1000 for ms in report.train_ms)
+    assert len(report.train_ms) == 10 and all(ms > 0 for ms in report.train_ms)  # how fast: benchmarks/, trains_in_flight
 
 
 @pytest.mark.parametrize("kind, search", [("svr", "histogram"), ("svr", "cnn"), ("nearest", "histogram")])

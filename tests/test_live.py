@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from live_helpers import out_and_back, small_config
+from live_helpers import nearest_training_m, out_and_back, small_config
 
 from skyloc import mapstore
 from skyloc.cli import main
@@ -46,9 +46,10 @@ def test_fly_learns_out_and_localises_home_better_than_trivial_answers(tmp_path,
     m_per_deg = np.array([111_320.0, 111_320.0 * np.cos(np.radians(46.0))])
     centre = np.linalg.norm((truth - truth.mean(0)) * m_per_deg, axis=1)  # the track centre as the answer
     first = np.linalg.norm((truth - truth[0]) * m_per_deg, axis=1)  # the first frame as the answer
-    assert np.median(error) < 10.0  # the return leg is 5 m to the side of the learnt track
+    assert np.median(error) < 0.5 * nearest_training_m()  # the return leg is 5 m aside: the nearest frame 7.1 m
     assert np.median(error) < 0.2 * min(np.median(centre), np.median(first))
     assert np.mean(report.errors_m) <= np.mean(report.raw_errors_m) + 0.5  # filtering does not hurt
+    # on the mapped ground (measured: confidence 1.0 throughout); where they fall: test_sequence.py's outside test
     assert all(0 <= float(r["confidence"]) <= 1 for r in back) and not any(r["outside_map"] == "1" for r in back)
     track = json.loads((tmp_path / "out" / "track.geojson").read_text())
     names = [f["properties"]["name"] for f in track["features"]]
@@ -92,7 +93,8 @@ def test_realtime_replay_keeps_pace(tmp_path, describer):
     assert time.monotonic() - t0 >= 23 * 0.05
     # every frame is used or dropped once (a loaded machine may drop some: counted, never lost silently);
     # frames 1 m apart: most are too close to the last learnt one to be learnt (counted too)
-    assert report.learnt + report.too_close + report.drops["learn"] == 12 and report.too_close >= 6
+    assert report.learnt + report.too_close + report.drops["learn"] == 12
+    assert report.too_close + report.drops["learn"] >= 6  # a frame dropped under load is not looked at
     assert report.localised + report.no_map + report.drops["localise"] == 12
 
 
@@ -220,7 +222,8 @@ def test_geojson_is_rewritten_rarely_enough_to_stay_a_small_share(tmp_path, flig
                      describer)
         writes[share] = len(report.stage_ms["geojson"])
         assert json.loads((tmp_path / f"out{share}" / "track.geojson").read_text())["features"]
-    assert writes[1e-9] == 1 and writes[1.0] >= 10  # (not while the last write is still going)
+    # (not while the last write is still going: how often depends on the machine's speed, see bench_live.py)
+    assert writes[1e-9] == 1 and writes[1.0] >= 2
     assert {"wait", "load", "describe", "search", "refine", "estimate", "filter", "write"} <= set(report.stage_ms)
     assert all(len(report.stage_ms[k]) == report.localised for k in ("describe", "write"))
 

@@ -29,7 +29,8 @@ PERIOD_S = 0.015  # the replay's frame period: 60 frames in 0.9 s
 def run_child(flight, map_dir, out, describer, kill_after: float | None, cells: bool = False) -> int:
     """Fly in a forked child (no re-import: quick), at the recorded pace (a restart also replays the frames done
     before, quickly skipping them, so a kill at t lands at frame t / PERIOD_S), or at full speed when it is not
-    killed; SIGKILL it after `kill_after` s. Its exit status. With `cells`, sub-maps by place, and GPS lost half-way
+    killed; SIGKILL it `kill_after` s into the flight (counted in frames written, see `wait_for_rows`). Its exit
+    status. With `cells`, sub-maps by place, and GPS lost half-way
     home: the way home until then revisits the cells of the way out, whose sub-maps are refitted."""
     pid = os.fork()
     if pid == 0:
@@ -46,9 +47,27 @@ def run_child(flight, map_dir, out, describer, kill_after: float | None, cells: 
         except BaseException:
             os._exit(3)
     if kill_after is not None:
-        time.sleep(kill_after)
+        status = wait_for_rows(out / "positions.csv", pid, int(kill_after // PERIOD_S))
+        if status is not None:
+            return status
+        time.sleep(kill_after % PERIOD_S)  # somewhere within the frame
         os.kill(pid, signal.SIGKILL)
     return os.waitpid(pid, 0)[1]
+
+
+def wait_for_rows(path, pid: int, rows: int, timeout_s: float = 120.0) -> int | None:
+    """Until positions.csv holds `rows` frames (the moment `rows` × PERIOD_S into the flight, however loaded the
+    machine is) or the timeout: None; the child's exit status when it finished first. The kill then lands at a
+    point of the flight, not of the clock."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return status
+        if path.exists() and path.read_bytes().count(b"\n") - 1 >= rows:
+            return None
+        time.sleep(0.002)
+    return None
 
 
 def learnt_frames(cells: bool) -> int:

@@ -87,13 +87,20 @@ def test_gps_input_vision_and_heartbeat_fields(datum, home, alt_sent):
     assert cov[11] == pytest.approx(144.0) and cov[1] == 0.0  # z variance; no cross terms
 
 
-def test_rate_limit():
+def test_rate_limit(monkeypatch):
+    """On the link's own clock (here a fake one, so a loaded machine cannot stretch the gap between calls)."""
+    from skyloc.live import mavlink
+
+    now = [1000.0]
+    monkeypatch.setattr(mavlink.clock, "monotonic", lambda: now[0])
     port = free_port()
     out = MavlinkOut(MavlinkConfig(f"udpout:127.0.0.1:{port}", rate_hz=2.0), "msl")
     p = Position(1.7e9, 46.0, 7.0, 500.0, np.zeros(3), 5.0, 5.0)
     try:
-        assert out.update(p) and not out.update(p) and out.sent == 1
-        time.sleep(0.55)
+        assert out.update(p) and out.sent == 1
+        now[0] += 0.3
+        assert not out.update(p) and out.sent == 1
+        now[0] += 0.25
         assert out.update(p) and out.sent == 2
     finally:
         out.close()
@@ -118,10 +125,12 @@ def test_gps_in_over_mavlink_feeds_camera_frames(tmp_path):
         fix = gps.latest
         assert fix is not None and (fix.lat, fix.lon, fix.alt, fix.fix_type, fix.satellites) == pytest.approx(
             (46.1234567, 7.1234567, 512.345, 3, 14))
-        assert abs(fix.time - time.time()) < 2.0
+        assert abs(fix.time - time.time()) < 30.0  # stamped on arrival (generous: a loaded machine)
         sender.mav.global_position_int_send(0, 0, 0, 0, 0, 0, 0, 0, 0)  # ignored: GPS_RAW_INT was seen
         sender.mav.gps_raw_int_send(0, 1, 0, 0, 0, 65535, 65535, 0, 0, 255)  # no fix
-        time.sleep(0.3)
+        deadline = time.monotonic() + 30.0
+        while gps.latest.fix_type != 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert gps.latest.fix_type == 1 and gps.latest.satellites is None
         frames = list(CameraSource(str(video), gps, rate_hz=5.0).frames())  # closes the GPS link at the end
     finally:

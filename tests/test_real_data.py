@@ -23,7 +23,7 @@ from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.localiser import Localiser
 
-from conftest import DATA, geodetic_distance, results_arrays, trivial_errors
+from conftest import DATA, geodetic_distance, need_data, results_arrays, trivial_errors
 
 pytestmark = pytest.mark.slow
 
@@ -52,8 +52,7 @@ class Maps:
         c = config(**settings)
         key = (flight, json.dumps(c.to_dict(), sort_keys=True))
         if key not in self._done:
-            if not (DATA / flight / "train.csv").is_file():
-                pytest.skip(f"no shared data at {DATA / flight}")
+            need_data(DATA / flight / "train.csv")
             map_dir = self.folder / f"{flight}-{len(self._done)}.map"
             learn(read_manifest(DATA / flight / "train.csv"), map_dir, c, self.describer, progress=False)
             localiser = Localiser(map_dir, self.describer)
@@ -113,6 +112,9 @@ def test_svr_places_test_frames_between_training_frames(maps):
     _, estimate = results_arrays(results)
     off_track = np.linalg.norm(estimate[:, None] - track(localiser)[None], axis=2).min(1)
     assert np.median(off_track) > 3.0  # measured 9.9 m; a nearest-frame answer is 0
+    truth, _ = results_arrays(results)
+    centre = trivial_errors(truth, track(localiser))["centre"]  # off the track too, but far from the truth
+    assert results["error_m"]["mean"] < 0.6 * centre.mean()  # measured 50.1 m against 125.5 m
 
 
 def test_svr_beats_the_nearest_frame_on_brighton(maps):

@@ -13,7 +13,7 @@ from PIL.TiffImagePlugin import IFDRational
 from skyloc.errors import SkylocError
 from skyloc.io.sources import parse_time, read_flight, read_image_folder, read_manifest
 
-from conftest import DATA, geodetic_distance
+from conftest import DATA, geodetic_distance, need_data
 
 XMP_HEADER = b"http://ns.adobe.com/xap/1.0/\x00"
 
@@ -243,8 +243,7 @@ def test_read_flight_dispatch(tmp_path):
 
 def _gps_csv(name: str) -> dict[str, dict]:
     path = DATA / name / "gps.csv"
-    if not path.is_file():
-        pytest.skip(f"no shared data at {DATA}")
+    need_data(path)
     with open(path, newline="") as fh:
         return {row["file"]: row for row in csv.DictReader(fh)}
 

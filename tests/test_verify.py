@@ -150,11 +150,10 @@ def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path
     from skyloc.describe import make_describer
     from skyloc.flight import flight_enu
 
-    from conftest import DATA
+    from conftest import DATA, need_data
 
     root = DATA / "brighton"
-    if not (root / "train.csv").is_file():
-        pytest.skip(f"no shared data at {root}")
+    need_data(root / "train.csv")
     train, test = read_manifest(root / "train.csv"), read_manifest(root / "test.csv")
     describer = make_describer(Config().descriptor)
     medians = {}
