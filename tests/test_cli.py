@@ -218,3 +218,24 @@ def test_a_second_learn_is_refused_while_the_map_is_locked(tmp_path, capsys, lin
         code = main(["learn", str(line_flight[0]), "--map", str(tmp_path / "m"), "--quiet"])
     one_line_error(capsys, code, str(tmp_path / "m"), "being written by another skyloc process")
     assert not (tmp_path / "m" / "manifest.json").exists()
+
+
+def strict_loads(text: str):
+    """json.loads that refuses NaN and infinities (Python's reader takes them; JSON does not)."""
+    def refuse(constant: str):
+        raise ValueError(f"not JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_evaluate_json_is_strict_json(tmp_path, capsys, line_flight):
+    """Unregistered frames have no heading (NaN in memory): null in the file, which a strict parser reads."""
+    train, test = line_flight
+    assert main(["learn", str(train), "--map", str(tmp_path / "m"), "--no-refine", "--quiet"]) == 0
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", str(tmp_path / "m"), str(test), "--json", str(out), "--sequence", "--quiet"]) == 0
+    with pytest.raises(ValueError, match="not JSON"):
+        strict_loads('{"x": NaN}')
+    data = strict_loads(out.read_text())
+    assert data["frames"][0]["heading_deg"] is None and data["filtered"]["frames"][0]["heading_deg"] is None
+    assert data["n"] == len(data["frames"]) > 0 and data["error_m"]["mean"] > 0

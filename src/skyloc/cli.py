@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
-from skyloc import __version__, mapstore
+from skyloc import __version__, mapstore, strict_json
 from skyloc.config import Config, load_config
 from skyloc.errors import SkylocError
 from skyloc.estimators import ESTIMATORS
@@ -111,7 +110,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
           f"training path {results['path_length_m']:.0f} m{refined})")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+        args.json.write_text(strict_json.dumps(results))
         print(f"metrics: {args.json}")
     if args.plot:
         print(f"plot: {plot(localiser, results, args.plot)}")

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import io
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from skyloc import strict_json
 from skyloc.bench.metrics import SPEED_MPS
 from skyloc.mapstore import atomic_write
 
@@ -23,21 +23,6 @@ FORMULAS = {
                         "(whole-map methods: the refit at the end <= the whole flight's time)",
     "model_bytes": "per-sub-map methods: mean bytes of one sub-map's model arrays; whole-map: the one model's",
 }
-
-
-def clean(value: Any) -> Any:
-    """NaN and infinities as null, NumPy scalars as Python ones: strict JSON."""
-    if isinstance(value, dict):
-        return {k: clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [clean(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
 
 
 def _f(value: Any, spec: str = ".1f") -> str:
@@ -155,5 +140,5 @@ def write(out: Path, rows: list[dict[str, Any]], flights: list[dict[str, Any]], 
     md, js = out / "benchmark.md", out / "benchmark.json"
     atomic_write(md, markdown(rows, flights).encode())
     data = {"formulas": FORMULAS, "flights": flights, "config": config, "rows": rows}
-    atomic_write(js, json.dumps(clean(data), indent=1, allow_nan=False).encode())
+    atomic_write(js, strict_json.dumps(data).encode())
     return {"markdown": md, "json": js, "figure": summary_figure(rows, flights, out / "summary.png")}
