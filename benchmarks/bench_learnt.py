@@ -77,7 +77,7 @@ def run(flight: Path, method: str, out: Path, overrides: dict[str, str]) -> dict
         state = mapstore.load_global_model(map_dir, manifest)
         frames = results["frames"]
         row["topological"] = topological_accuracy(state, np.array([f["truth"] for f in frames]),
-                                                  np.array([f["estimate"] for f in frames]))
+                                                  np.array([f["class"] for f in frames]))
     return row
 
 

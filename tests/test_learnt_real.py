@@ -37,7 +37,7 @@ def test_seneca_feature_estimators_beat_the_track_centre(tmp_path, kind):
         assert len(state["centres"]) == 2 * len(manifest.submaps)
         frames = results["frames"]
         accuracy = topological_accuracy(state, np.array([f["truth"] for f in frames]),
-                                        np.array([f["estimate"] for f in frames]))
+                                        np.array([f["class"] for f in frames]))
         assert accuracy > 0.1  # measured 0.21; 50 classes of 2–3 frames, chance 0.02
 
 

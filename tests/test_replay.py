@@ -49,7 +49,7 @@ def forgetting(memory: int) -> tuple[float, float]:
 
 def accuracy_on_first(estimator, state, batch) -> float:
     features, positions = batch
-    return topological_accuracy(state, positions, estimator.load(state).predict(features))
+    return topological_accuracy(state, positions, estimator.load(state).classify(features))
 
 
 def test_replay_memory_prevents_forgetting_the_first_classes():
@@ -106,4 +106,5 @@ def test_learnt_in_flight_continues_on_append_and_localises(tmp_path, describer,
     track = state["frame_positions"]
     centre = np.linalg.norm(truth - track.mean(0), axis=1).mean()
     assert results["error_m"]["mean"] < 0.3 * min(centre, np.linalg.norm(truth - track[0], axis=1).mean())
-    assert topological_accuracy(state, truth, estimate) > 0.6
+    given = np.array([r["class"] for r in results["frames"]])
+    assert topological_accuracy(state, truth, given) > 0.6

@@ -125,7 +125,8 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
         raise SkylocError(f"--workers must be at least 1, not {args.workers}")
     config = load_config(args.config)
     pairs = flight_pairs(args.flights, args.altitude)
-    report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray)
+    report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray,
+                           quiet=args.quiet)
     print(report.files["markdown"].read_text())
     failed = sum(r["status"] != "ok" for r in report.rows)
     print(f"tables: {report.files['markdown']}, {report.files['json']}; summary figure: {report.files['figure']}; "
@@ -263,8 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("flights", type=Path, nargs="+", metavar="TRAIN TEST | FOLDER",
                    help="pairs of training and test flights, or folders holding train.csv and test.csv")
     p.add_argument("--methods", default="all",
-                   help="'all' (default) or a comma-separated list of estimators (each per-sub-map one with every "
-                        "search) and estimator/search, e.g. svr/cnn,single,orb")
+                   help="'all' (default: the papers' methods as published and ours over every estimator), 'papers', "
+                        "'skyloc', or a comma-separated list of estimators (each per-sub-map one with every search) "
+                        "and estimator/search, 'papers:' before one for the papers' pipeline, e.g. "
+                        "papers:svr/histogram,svr/cnn,single,orb")
     p.add_argument("--out", type=Path, default=Path("benchmark"), help="output folder (default ./benchmark)")
     p.add_argument("--config", type=Path, help="TOML base configuration for every method")
     p.add_argument("--workers", type=int, default=1, help="runs at a time in local processes (default 1)")

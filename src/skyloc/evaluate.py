@@ -61,6 +61,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                      "hit": estimate.submap is not None and bool(
                          np.linalg.norm(submap_positions[estimate.submap] - truth, axis=1).min() <= hit_m),
                      "heading_deg": estimate.heading_deg, "inliers": estimate.inliers,
+                     "class": getattr(estimate, "klass", None),
                      "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")

@@ -32,6 +32,7 @@ class Estimate:
     outside_map: bool = False  # the best match is worse than any of the map's own training frames' ever was
     heading_deg: float = float("nan")  # compass azimuth of the image's "up" from registration; nan when unknown
     inliers: int = 0  # of the registration that verified the sub-map (0: nothing verified)
+    klass: int | None = None  # the class a classifier chose (topological estimators: AR1* replay), else None
 
 
 class Localiser:
@@ -141,11 +142,14 @@ class Localiser:
             if verified is not None and self.scope == "submap":
                 submap, model = verified.submap, self.models[verified.submap]
         t3 = time.perf_counter()
+        klass = None
         if isinstance(model, NearestModel):
             index = int(model.nearest(description.feature)[0])
             enu, submap = model.positions[index], int(self._frame_submap[index])
         else:
             enu = model.predict(inputs)[0]
+            if hasattr(model, "classify"):  # what topological accuracy is judged on, whatever placed x and y
+                klass = int(model.classify(inputs)[0])
         if verified is not None:  # east/north from registration; the height stays the estimator's, which learnt the
             # flight's GPS heights: the camera pose's height (`verified.pose.centre[2]`) was 0.6-0.8 m off on Brighton and 0.12 m on
             # the demo, where the SVRs' was 0.05 and 0.00 m (only Seneca's banking fixed-wing favoured it, 2.6 vs 3.1 m)
@@ -158,9 +162,10 @@ class Localiser:
         nearest = self.own_matches.nearest(description.feature)
         confidence, outside_map = outside.confidence(nearest, self.calibration), nearest > self.calibration.worst
         if verified is None:
-            return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, confidence, outside_map)
+            return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, confidence, outside_map,
+                            klass=klass)
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, confidence, outside_map,
-                        verified.heading_deg, verified.inliers)
+                        verified.heading_deg, verified.inliers, klass)
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""

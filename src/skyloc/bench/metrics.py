@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from skyloc import mapstore
-from skyloc.estimators import make_estimator
+from skyloc.estimators import make_estimator, replay
 from skyloc.learner import LearnReport
 from skyloc.localiser import Localiser
 
@@ -49,29 +49,28 @@ def training_in_flight(localiser: Localiser, learnt: LearnReport) -> dict[str, A
 
 
 def topological_accuracy(localiser: Localiser, results: dict[str, Any]) -> float | None:
-    """Classifiers (a model with class `centres`, e.g. replay): share of placed test frames given the class whose
-    mean coordinate is nearest their GPS, among every class learnt; None for other estimators."""
-    models = list(localiser.models.values()) if localiser.scope == "submap" else [localiser.global_model]
-    centres = [np.asarray(m.centres) for m in models if hasattr(m, "centres")]
-    if not centres:
+    """Classifiers (AR1* replay: estimates with the `class` they chose): share of placed test frames whose class
+    is the class of the training frame nearest their GPS; None for other estimators. Judged on the classifier's own
+    class, not on the position (registration may have placed x and y)."""
+    frames = [f for f in results["frames"] if f.get("class") is not None and np.isfinite(f["estimate"]).all()]
+    if not frames or localiser.manifest.global_model is None:
         return None
-    classes = np.unique(np.concatenate(centres), axis=0)
-    frames = [f for f in results["frames"] if np.isfinite(f["estimate"]).all()]
-    if not frames:
+    state = mapstore.load_global_model(localiser.map_dir, localiser.manifest)
+    if "frame_class" not in state:
         return None
-    truth, estimate = np.array([f["truth"] for f in frames]), np.array([f["estimate"] for f in frames])
-    right = classes[np.argmin(np.linalg.norm(truth[:, None] - classes[None], axis=2), axis=1)]
-    return float(np.mean(np.linalg.norm(estimate - right, axis=1) < 1e-6))
+    return replay.topological_accuracy(state, np.array([f["truth"] for f in frames]),
+                                       np.array([f["class"] for f in frames]))
 
 
 def row(flight: str, method: str, results: dict[str, Any], localiser: Localiser, learnt: LearnReport,
-        learn_s: float) -> dict[str, Any]:
+        learn_s: float, pipeline: str = "skyloc") -> dict[str, Any]:
     """Everything the tables show of one run."""
     path_m = results["path_length_m"]
     axis = results["axis_mae_m"]
     ms = results["ms_per_frame"]
     return {
-        "flight": flight, "method": method, "status": "ok",
+        "flight": flight, "method": method, "pipeline": pipeline, "status": "ok",
+        "refine": localiser.refine, "placement": localiser.config.estimator.placement if localiser.refine else None,
         "estimator": results["estimator"], "search": results["search"], "scope": localiser.scope,
         "n": results["n"], "breaks": results.get("breaks", 0),
         "submap_accuracy": results["submap_accuracy"],
@@ -89,9 +88,9 @@ def row(flight: str, method: str, results: dict[str, Any], localiser: Localiser,
     }
 
 
-def failed(flight: str, method: str, why: str) -> dict[str, Any]:
+def failed(flight: str, method: str, why: str, pipeline: str = "skyloc") -> dict[str, Any]:
     """The row of a run that did not finish: the reason, and no figures."""
-    return {"flight": flight, "method": method, "status": f"failed: {why}"}
+    return {"flight": flight, "method": method, "pipeline": pipeline, "status": f"failed: {why}"}
 
 
 TIMINGS = ("feature_ms", "search_ms", "estimate_ms", "total_ms", "fps", "train_ms_mean", "train_ms_max",

@@ -22,6 +22,10 @@ FORMULAS = {
     "trains_in_flight": f"every sub-map's training time <= the time to fly it at {SPEED_MPS:g} m/s "
                         "(whole-map methods: the refit at the end <= the whole flight's time)",
     "model_bytes": "per-sub-map methods: mean bytes of one sub-map's model arrays; whole-map: the one model's",
+    "pipeline": "papers: the method as published (their search, their estimator, no registration: Config.papers()); "
+                "skyloc: ours over the estimator (the base configuration: search + verification + camera model)",
+    "topological_accuracy": "classifiers: share of placed test frames whose class (the one the classifier chose) "
+                            "is the class whose centre is nearest their GPS",
 }
 
 
@@ -39,29 +43,34 @@ def _table(header: list[str], lines: list[list[str]]) -> list[str]:
 
 
 def search_table(rows: list[dict[str, Any]]) -> list[str]:
-    """Sub-map search accuracy and ms per search, from the first per-sub-map estimator (they share sub-maps)."""
-    ok = [r for r in rows if r["status"] == "ok" and r.get("search")]
-    if not ok:
-        return []
-    first = ok[0]["estimator"]
-    lines = [[r["search"], _f(r["submap_accuracy"], ".2f"), _f(r["search_ms"], ".2f"), _f(r["total_pct"], ".2f")]
-             for r in ok if r["estimator"] == first]
-    return [f"Sub-map search (sub-maps of `{first}`; hierarchical = histogram shortlist → CNN, against each "
-            "stage alone):", ""] + _table(["search", "sub-map accuracy", "search ms", f"{first} total %"], lines)
+    """Sub-map search accuracy and ms per search, per pipeline from its first per-sub-map estimator (they share
+    sub-maps)."""
+    out: list[str] = []
+    for pipeline in dict.fromkeys(r.get("pipeline", "skyloc") for r in rows):
+        ok = [r for r in rows if r["status"] == "ok" and r.get("search") and r.get("pipeline", "skyloc") == pipeline]
+        if not ok:
+            continue
+        first = ok[0]["estimator"]
+        lines = [[r["search"], _f(r["submap_accuracy"], ".2f"), _f(r["search_ms"], ".2f"), _f(r["total_pct"], ".2f")]
+                 for r in ok if r["estimator"] == first]
+        out += [f"Sub-map search, {pipeline} pipeline (sub-maps of `{first}`; hierarchical = histogram shortlist → "
+                "CNN, against each stage alone):", ""]
+        out += _table(["search", "sub-map accuracy", "search ms", f"{first} total %"], lines) + [""]
+    return out[:-1]
 
 
 def accuracy_table(rows: list[dict[str, Any]]) -> list[str]:
     lines = []
     for r in rows:
         if r["status"] != "ok":
-            lines.append([r["method"]] + ["-"] * 11 + [r["status"]])
+            lines.append([r["method"], r.get("pipeline", "skyloc")] + ["-"] * 11 + [r["status"]])
             continue
         e = r["error_m"]
-        lines.append([r["method"], str(r["n"]), str(r["breaks"]), _f(r["submap_accuracy"], ".2f"),
+        lines.append([r["method"], r.get("pipeline", "skyloc"), str(r["n"]), str(r["breaks"]), _f(r["submap_accuracy"], ".2f"),
                       _f(r["topological_accuracy"], ".2f"), " / ".join(_f(v) for v in r["axis_mae_m"]),
                       " / ".join(_f(v, ".2f") for v in r["axis_pct"]), _f(r["total_pct"], ".2f"),
                       _f(e["mean"]), _f(e["median"]), _f(e["p90"]), _f(e["rmse"]), "ok"])
-    return _table(["method", "n", "breaks", "sub-map acc", "topo acc", "x / y / z m", "x / y / z %", "total %",
+    return _table(["method", "pipeline", "n", "breaks", "sub-map acc", "topo acc", "x / y / z m", "x / y / z %", "total %",
                    "mean m", "median m", "p90 m", "RMSE m", "status"], lines)
 
 
@@ -79,7 +88,9 @@ def markdown(rows: list[dict[str, Any]], flights: list[dict[str, Any]]) -> str:
     out = ["# skyloc benchmark", "",
            "Percentage errors: per axis 100 · mean|â − a| / L, total 100 · mean‖p̂ − p‖ / L, L = training path "
            "length (m). Errors are over the frames placed; `breaks` counts the others. Train ms per sub-map is "
-           "from its close to its models on disk; whole-map methods show their refit at the end of `learn`.", ""]
+           "from its close to its models on disk; whole-map methods show their refit at the end of `learn`.", "",
+           "Pipeline `papers`: the method as published (`papers:` names: their search, their estimator, no "
+           "registration); `skyloc`: our pipeline (search + verification + camera model) over the estimator.", ""]
     for flight in flights:
         mine = [r for r in rows if r["flight"] == flight["name"]]
         first = next((r for r in mine if r["status"] == "ok"), None)

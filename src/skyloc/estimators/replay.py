@@ -153,11 +153,9 @@ class ReplayEstimator:
         return ReplayModel.from_arrays(arrays)
 
 
-def topological_accuracy(state: dict[str, np.ndarray], truth: np.ndarray, estimate: np.ndarray) -> float:
-    """Share of test frames given the right class: the class of the training frame nearest the frame's GPS.
-
-    An estimate is a class's mean coordinate, so its class is the one whose coordinate it is."""
-    truth, estimate = np.atleast_2d(truth), np.atleast_2d(estimate)
+def topological_accuracy(state: dict[str, np.ndarray], truth: np.ndarray, given: np.ndarray) -> float:
+    """Share of test frames given the right class: the class of the training frame nearest the frame's GPS,
+    against the class the classifier gave (`ReplayModel.classify`)."""
+    truth = np.atleast_2d(truth)
     nearest = np.argmin(np.linalg.norm(truth[:, None] - state["frame_positions"][None], axis=2), axis=1)
-    given = np.argmin(np.linalg.norm(estimate[:, None] - state["centres"][None], axis=2), axis=1)
-    return float(np.mean(state["frame_class"][nearest] == given))
+    return float(np.mean(state["frame_class"][nearest] == np.asarray(given)))
