@@ -14,6 +14,12 @@ rows starting at zero. The replay memory holds `memory` latent patterns balanced
 mini-batch every class keeps memory // classes of them at random (old classes are thinned, new ones sampled
 from their patterns), the class-balanced form of AR1*'s "replace memory/i patterns after batch i".
 
+An epoch is counted over a full memory plus the new mini-batch (ceil((memory + new) / 128) SGD steps), whatever the
+memory holds yet: the papers' 4 epochs at lr 1e-3 assume mini-batches of hundreds of video frames and a full
+1500-pattern memory, where a sub-map here brings 10–40 patterns, so 4 passes over what there is are 4–12 steps
+and leave the classifier near its zero start (measured on the demo flight, 35 classes of 55 m: topological
+accuracy 0.51 single-model with 4 passes, 0.80 with 4 full-memory epochs; see docs/papers-vs-ours.md).
+
 AR1*'s other two parts are not here: the lower layers are frozen rather than slowed by Synaptic
 Intelligence (nothing below the latent layer learns), and the output layer is trained directly, without
 CWR*'s consolidated class weights.
@@ -74,19 +80,25 @@ def frame_ranks(positions: np.ndarray) -> np.ndarray:
     return rank_of_unique[inverse.ravel()]
 
 
-def train(model: ReplayModel, x: np.ndarray, y: np.ndarray, epochs: int, lr: float, batch: int) -> ReplayModel:
-    """SGD on cross-entropy over every class, shuffled mini-batches."""
+def train(model: ReplayModel, x: np.ndarray, y: np.ndarray, epochs: int, lr: float, batch: int,
+          epoch_patterns: int = 0) -> ReplayModel:
+    """SGD on cross-entropy over every class, shuffled mini-batches; an epoch is ceil(max(len(x), epoch_patterns) /
+    batch) steps (passes over x repeat, each reshuffled, until the epoch's steps are done)."""
     layer = nn.Linear(x.shape[1], len(model.centres))
     with torch.no_grad():
         layer.weight.copy_(torch.from_numpy(model.weight))
         layer.bias.copy_(torch.from_numpy(model.bias))
     optimiser = torch.optim.SGD(layer.parameters(), lr=lr)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y.astype(np.int64))
-    for _ in range(epochs):
+    steps, done = epochs * -(-max(len(xt), epoch_patterns) // batch), 0
+    while done < steps:
         for index in torch.randperm(len(xt)).split(batch):
             optimiser.zero_grad()
             nn.functional.cross_entropy(layer(xt[index]), yt[index]).backward()
             optimiser.step()
+            done += 1
+            if done == steps:
+                break
     return ReplayModel(layer.weight.detach().numpy().copy(), layer.bias.detach().numpy().copy(), model.centres)
 
 
@@ -137,8 +149,8 @@ class ReplayEstimator:
         x = np.concatenate([x_new, state["memory"]]).astype(np.float32)
         y = np.concatenate([y_new, state["memory_class"]])
         batches = int(state["batches"]) + 1
-        with seeded(self.seed + batches):
-            model = train(model, x, y, self.epochs, self.lr, self.batch)
+        with seeded(self.seed + batches):  # epochs as over a full memory plus the new patterns (see the docstring)
+            model = train(model, x, y, self.epochs, self.lr, self.batch, self.memory + len(x_new))
         keep = balanced_memory(x, y, self.memory, np.random.default_rng(self.seed + batches))
         frames = np.unique(ranks, return_index=True)[1]  # one sample per frame, in flight order
         return {**model.to_arrays(), "memory": x[keep], "memory_class": y[keep],
