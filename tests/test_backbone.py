@@ -14,7 +14,7 @@ from skyloc.backbone import Backbone, ResNet18Features, make_backbone
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 
-from conftest import DATA, load_split
+from conftest import DATA, load_split, need_data
 
 _MPL = importlib.util.find_spec("matplotlib")
 HOPPER = Path(_MPL.origin).parent / "mpl-data" / "sample_data" / "grace_hopper.jpg" if _MPL else Path("missing")
@@ -214,7 +214,7 @@ def test_bad_arguments():
 @pytest.mark.slow
 def test_lite0_finds_nearby_frames_on_seneca(lite_onnx):
     """The nearest training frame by feature cosine lies far closer to a test frame than a random one."""
-    train, train_xy = load_split(DATA / "seneca", "train")
+    train, train_xy = load_split(need_data(DATA / "seneca" / "train.csv").parent, "train")
     test, test_xy = load_split(DATA / "seneca", "test")
     refs = lite_onnx.describe(train)
     nearest = np.argmax(normalise(lite_onnx.describe(test)) @ normalise(refs).T, axis=1)

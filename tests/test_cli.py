@@ -12,7 +12,7 @@ import pytest
 
 from skyloc.cli import main
 
-from conftest import DATA, colour_pixels, geodetic_distance, trivial_errors
+from conftest import DATA, colour_pixels, geodetic_distance, need_data, trivial_errors
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -74,7 +74,7 @@ def test_brighton_end_to_end(tmp_path):
     from skyloc import mapstore
     from skyloc.io.sources import read_manifest
 
-    data = DATA / "brighton"
+    data = need_data(DATA / "brighton" / "train.csv").parent
     map_dir = tmp_path / "map"
     learnt = run_cli("learn", str(data / "train.csv"), "--map", str(map_dir), "--quiet")
     assert learnt.returncode == 0, learnt.stderr

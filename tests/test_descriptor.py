@@ -6,7 +6,7 @@ import pytest
 from skyloc.descriptor import chi2_distances, colour_histogram, normalise
 from skyloc.errors import SkylocError
 
-from conftest import DATA, load_split
+from conftest import DATA, load_split, need_data
 
 RED = (255, 0, 0)  # HSV (0, 255, 255)
 BLUE = (0, 0, 255)  # HSV (120, 255, 255)
@@ -132,7 +132,7 @@ def test_distance_size_mismatch_raises():
 @pytest.mark.slow
 def test_histogram_finds_nearby_frames_on_seneca():
     """The nearest training frame by chi-squared lies far closer to a test frame than a random one."""
-    train, train_xy = load_split(DATA / "seneca", "train")
+    train, train_xy = load_split(need_data(DATA / "seneca" / "train.csv").parent, "train")
     test, test_xy = load_split(DATA / "seneca", "test")
     refs = np.stack([colour_histogram(f) for f in train])
     nearest = [int(np.argmin(chi2_distances(colour_histogram(f), refs))) for f in test]

@@ -11,14 +11,14 @@ from skyloc.io.sources import read_flight
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 
-from conftest import DATA
+from conftest import DATA, need_data
 
 
 def learn_and_evaluate(tmp_path, flight: str, kind: str) -> tuple[dict, float]:
     """Results on test.csv, and the trivial answer's mean error: every test frame at the training track's centre."""
     config = Config()
     config.estimator.kind, config.estimator.refine = kind, False  # the estimator alone, not the registration
-    learn(read_flight(DATA / flight / "train.csv"), tmp_path / kind, config, progress=False)
+    learn(read_flight(need_data(DATA / flight / "train.csv")), tmp_path / kind, config, progress=False)
     localiser = Localiser(tmp_path / kind)
     results = evaluate(localiser, read_flight(DATA / flight / "test.csv"), progress=False)
     track = np.concatenate([s.track for s in localiser.submaps])

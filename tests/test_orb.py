@@ -72,9 +72,9 @@ def test_vocabulary_words_are_bitwise_majorities_of_their_descriptors():
 
 @pytest.mark.slow
 def test_orb_relocalises_the_real_seneca_test_flight(tmp_path):
-    from conftest import DATA
+    from conftest import DATA, need_data
 
-    train, test = read_manifest(DATA / "seneca" / "train.csv"), read_manifest(DATA / "seneca" / "test.csv")
+    train, test = read_manifest(need_data(DATA / "seneca" / "train.csv")), read_manifest(DATA / "seneca" / "test.csv")
     learn(train, tmp_path / "map", orb_config(), progress=False)
     localiser = Localiser(tmp_path / "map")
     results = evaluate(localiser, test, progress=False)

@@ -210,9 +210,9 @@ def test_own_matches_are_kept_in_the_map_and_computed_only_for_new_sub_maps(tmp_
 def test_seneca_sequence_filter_and_outside_map_on_real_frames(tmp_path):
     """Seneca: the filtered test flight is no worse than frame by frame and beats the track centre; Brighton's
     frames are outside the Seneca map, Seneca's own test frames are not."""
-    from conftest import DATA
+    from conftest import DATA, need_data
 
-    learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / "seneca.map", Config(), progress=False)
+    learn(read_manifest(need_data(DATA / "seneca" / "train.csv")), tmp_path / "seneca.map", Config(), progress=False)
     localiser = Localiser(tmp_path / "seneca.map")
     test = read_manifest(DATA / "seneca" / "test.csv")
     frame = evaluate(localiser, test, progress=False)

@@ -18,7 +18,7 @@ from skyloc.errors import SkylocError
 from skyloc.sim.render import Camera, Ortho, Pose, ground_to_image, load_ortho, render_frame
 from skyloc.sim.simulate import SimConfig, simulate, split_legs
 
-from conftest import DATA
+from conftest import DATA, need_data
 
 UTM = CRS.from_epsg(32631)
 MERC = CRS.from_epsg(3857)
@@ -331,7 +331,7 @@ def test_bad_inputs_raise_skyloc_error(tmp_path):
 
 @pytest.mark.slow
 def test_out_and_back_over_callas_orthomosaic(tmp_path):
-    tif = DATA / "ortho" / "callas.tif"
+    tif = need_data(DATA / "ortho" / "callas.tif")
     report = simulate(tif, tmp_path / "callas", SimConfig(speed_mps=25.0), progress=False)
     rows = _rows(report.csv)
     assert report.n_written > 40 and report.n_dropped <= 0.1 * (report.n_written + report.n_dropped)
@@ -342,7 +342,7 @@ def test_out_and_back_over_callas_orthomosaic(tmp_path):
 
 @pytest.mark.slow
 def test_lawnmower_over_naip(tmp_path):
-    tif = DATA / "naip" / "m_4709963_se_14_1_20200831.tif"
+    tif = need_data(DATA / "naip" / "m_4709963_se_14_1_20200831.tif")
     report = simulate(tif, tmp_path / "naip", SimConfig(trajectory="lawnmower", altitude_m=600.0, speed_mps=80.0),
                       progress=False)
     assert report.n_written > 50 and report.n_dropped == 0
