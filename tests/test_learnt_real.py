@@ -38,7 +38,7 @@ def test_seneca_feature_estimators_beat_the_track_centre(tmp_path, kind):
         frames = results["frames"]
         accuracy = topological_accuracy(state, np.array([f["truth"] for f in frames]),
                                         np.array([f["class"] for f in frames]))
-        assert accuracy > 0.1  # measured 0.21; 50 classes of 2–3 frames, chance 0.02
+        assert accuracy > 0.1  # 50 classes of 2–3 frames, chance 0.02; measured: docs/papers-vs-ours.md
 
 
 @pytest.mark.slow
