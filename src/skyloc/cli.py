@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
-from skyloc import __version__, configure, mapstore
+from skyloc import __version__, configure, mapstore, strict_json
 from skyloc.config import Config
 from skyloc.configure import load_config
 from skyloc.errors import SkylocError
@@ -112,7 +111,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
           f"training path {results['path_length_m']:.0f} m{refined})")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+        args.json.write_text(strict_json.dumps(results))
         print(f"metrics: {args.json}")
     if args.plot:
         print(f"plot: {plot(localiser, results, args.plot)}")
@@ -127,7 +126,8 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
         raise SkylocError(f"--workers must be at least 1, not {args.workers}")
     config = load_config(args.config)
     pairs = flight_pairs(args.flights, args.altitude)
-    report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray)
+    report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray,
+                           quiet=args.quiet)
     print(report.files["markdown"].read_text())
     failed = sum(r["status"] != "ok" for r in report.rows)
     print(f"tables: {report.files['markdown']}, {report.files['json']}; summary figure: {report.files['figure']}; "
@@ -265,8 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("flights", type=Path, nargs="+", metavar="TRAIN TEST | FOLDER",
                    help="pairs of training and test flights, or folders holding train.csv and test.csv")
     p.add_argument("--methods", default="all",
-                   help="'all' (default) or a comma-separated list of estimators (each per-sub-map one with every "
-                        "search) and estimator/search, e.g. svr/cnn,single,orb")
+                   help="'all' (default: the papers' methods as published and ours over every estimator), 'papers', "
+                        "'skyloc', or a comma-separated list of estimators (each per-sub-map one with every search) "
+                        "and estimator/search, 'papers:' before one for the papers' pipeline, e.g. "
+                        "papers:svr/histogram,svr/cnn,single,orb")
     p.add_argument("--out", type=Path, default=Path("benchmark"), help="output folder (default ./benchmark)")
     p.add_argument("--config", type=Path, help="TOML base configuration for every method")
     p.add_argument("--workers", type=int, default=1, help="runs at a time in local processes (default 1)")
