@@ -97,7 +97,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
     localiser = Localiser(args.map, search=args.search)
     test = read_flight(args.test_flight, altitude=args.altitude)
-    results = evaluate(localiser, test, progress=not args.quiet)
+    results = evaluate(localiser, test, progress=not args.quiet, hints=not args.no_hints)
     table = [(method_name(results), results)]
     if args.sequence:
         filtered = evaluate(localiser, test, progress=not args.quiet, sequence=True)
@@ -257,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
     p.add_argument("--sequence", action="store_true",
                    help="also run the flight through the sequence filter (Kalman + sub-map prior) and compare")
+    p.add_argument("--no-hints", action="store_true",
+                   help="localise from the images alone: no altitude or heading from the manifest (skyloc.hint)")
     common(p)
     p.set_defaults(func=cmd_evaluate)
 

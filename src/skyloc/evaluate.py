@@ -23,15 +23,18 @@ from tqdm import tqdm
 from skyloc.errors import SkylocError
 from skyloc.flight import Flight, flight_enu
 from skyloc.heading import heading_error, true_headings
+from skyloc.hint import Hint
 from skyloc.localiser import Localiser
 
 HIT_M = 20.0  # a chosen sub-map "hits" when it holds a training frame this close to the truth
 
 
 def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False,
-             hit_m: float = HIT_M) -> dict[str, Any]:
+             hit_m: float = HIT_M, hints: bool = True) -> dict[str, Any]:
     """Localise every frame of a test flight and compare with its GPS; with `sequence`, through the sequence
-    filter (`skyloc.search.sequence`: frames in order, a second apart where they have no time)."""
+    filter (`skyloc.search.sequence`: frames in order, a second apart where they have no time). With `hints`,
+    each frame goes with what the aircraft would know (`skyloc.hint.Hint`): the manifest's altitude, and its
+    heading where the manifest has a `yaw_deg` column (frame by frame; the sequence filter takes none)."""
     if not test.frames:
         raise SkylocError(f"{test.source}: test flight has no frames")
     truth_all = flight_enu(test, localiser.manifest.anchor)
@@ -47,8 +50,11 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         track = SequenceFilter(localiser)
     frames = tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress)
     for i, (frame, truth) in enumerate(frames):
+        hint = Hint(frame.alt, float(headings["yaw_deg"][i]) if "yaw_deg" in headings else float("nan")) \
+            if hints else None
         try:
-            estimate = localiser.localise_file(frame.path) if track is None else _filtered(localiser, track, frame, i)
+            estimate = localiser.localise_file(frame.path, hint) if track is None \
+                else _filtered(localiser, track, frame, i)
         except SkylocError as exc:
             skipped.append((frame.path.name, str(exc)))
             continue
@@ -93,6 +99,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "ms_per_frame": ms,
         "n_submaps": len(localiser.submaps),
         "sequence": sequence,
+        "hints": hints,
         "outside_map_share": float(np.mean([r["outside_map"] for r in rows])),
         "map": str(localiser.map_dir),
         "test_flight": str(test.source),

@@ -13,6 +13,7 @@ from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
+from skyloc.hint import Hint
 from skyloc.search import make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier
@@ -68,7 +69,8 @@ class Localiser:
         e = self.config.estimator
         self.refine = e.refine
         self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints", query=True)
-        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.verify_enough, e.placement)
+        self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.verify_enough, e.placement,
+                                 e.refine_search)
         for s in self.submaps:
             self._verify_with(s)
         self.global_model: Model | None = None
@@ -114,11 +116,13 @@ class Localiser:
         """Whether the map in memory already has this sub-map at this revision or a later one."""
         return any(r.id == record.id and r.revision >= record.revision for r in self.manifest.submaps)
 
-    def localise(self, image: np.ndarray, weigh=None) -> Estimate:
+    def localise(self, image: np.ndarray, weigh=None, *, hint: Hint | None = None) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8.
 
         `weigh(owners, distances)` may re-score the keyframe distances of the sub-map search (the sequence
         filter's prior, `skyloc.search.sequence`); the nearest keyframe after re-scoring picks the sub-map.
+        `hint`: the aircraft's altitude (the map's GPS datum) and heading, when known: the query is scaled and
+        turned to each candidate frame before registration (`skyloc.search.verify`).
         """
         if self.inputs == "keypoints":
             return self._relocalise(image)
@@ -137,7 +141,10 @@ class Localiser:
         t2 = time.perf_counter()
         verified = None
         if self.refine and self.verifier.frames:  # the sub-map the image geometrically agrees with
-            verified = self.verifier.verify(self.registrar.detect(image), description.feature)
+            hint = hint or Hint()
+            up = hint.alt - self.manifest.anchor.alt if hint.has_alt else float("nan")  # ENU up, near the anchor
+            verified = self.verifier.verify(self.registrar.detect(image, first_only=True), description.feature, image,
+                                            up, hint.heading_deg)
             if verified is not None and self.scope == "submap":
                 submap, model = verified.submap, self.models[verified.submap]
         t3 = time.perf_counter()
@@ -174,12 +181,12 @@ class Localiser:
         ms["total"] = sum(ms.values())
         return Estimate(enu, float(lat), float(lon), float(alt), None, float("nan"), ms)
 
-    def localise_file(self, path: Path) -> Estimate:
+    def localise_file(self, path: Path, hint: Hint | None = None) -> Estimate:
         t0 = time.perf_counter()
         keypoints = self.refine or self.inputs == "keypoints"
         image = self.describer.load(Path(path), self.config.estimator.refine_image_px if keypoints else 0)
         load_ms = (time.perf_counter() - t0) * 1e3
-        estimate = self.localise(image)
+        estimate = self.localise(image, hint=hint)
         estimate.ms["load"] = load_ms
         estimate.ms["total"] += load_ms
         return estimate

@@ -26,37 +26,29 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from skyloc import features
 from skyloc.errors import SkylocError
+from skyloc.features import Keypoints
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
 
+__all__ = ["Keypoints", "Registrar", "Registration"]
+
 MIN_INLIERS = 15
-SCALE_RANGE = (0.7, 1.4)  # query vs training frame: the same camera at about the same height
-RATIO = 0.8  # Lowe's ratio test, when matching = "ratio"
-METHODS = ("orb", "sift")  # AKAZE is not in opencv-python-headless 5.x
+SCALE_RANGE = (0.7, 1.4)  # query vs training frame, after the query's preparation: the same ground resolution
+# "a+b" is a cascade: a (cheap) first, b (learned) where a registers nowhere (`skyloc.search.verify`) or, between
+# training frames, where a pair does not register with a
+METHODS = ("orb", "sift", "xfeat", "orb+xfeat", "sift+xfeat")  # AKAZE is not in opencv-python-headless 5.x
 MATCHING = ("nearest", "cross", "ratio")
-NEAREST_MAX = 64  # matching = "nearest": Hamming distance (of 256 bits) beyond which a nearest match is no match
+NEAREST_MAX = features.NEAREST_MAX
 MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
 # corners in a frame of smooth fields (8 of 23 such frames registered); with it 824 (23 of 23).
 RELATION_WEIGHT = 30.0  # see _joint_factors
 _LOCAL = threading.local()  # one CLAHE object per thread: OpenCV's is not thread-safe (two threads applying one at
 # once corrupted 63 and 69 of 300 images in a test), and `skyloc fly` detects on its learning and main threads
-# ORB's scale pyramid (factor 1.2): a registration must keep the scale within SCALE_RANGE, so levels past 1.2³
-# only cost time. Measured against OpenCV's 8: detection ~15 % cheaper, as many frames registered and as
-# accurate (Seneca median 17.1 → 14.7 m, demo 2.2 → 2.1 m, Brighton 1.1 → 1.2 m).
-ORB_LEVELS = 4
-
-
-@dataclass
-class Keypoints:
-    """Keypoints of one frame: positions (k, 2) in pixels of an image of `size` (w, h), descriptors (k, d) uint8
-    (binary for ORB, SIFT's 128 values, which OpenCV saturates to 0–255 integers, stored losslessly)."""
-
-    xy: np.ndarray
-    descriptors: np.ndarray
-    size: tuple[int, int]
+ORB_LEVELS = features.ORB_LEVELS
 
 
 @dataclass
@@ -72,7 +64,7 @@ class Registration:
 
 @dataclass(frozen=True)
 class Registrar:
-    """One choice of features, matching and model (see the module docstring)."""
+    """One choice of features (or a cascade of two), matching and model (see the module docstring)."""
 
     method: str = "orb"
     n_features: int = 1000
@@ -85,45 +77,76 @@ class Registrar:
             raise SkylocError(f"registration: method must be one of {METHODS}, matching one of {MATCHING}, model "
                               f"one of {MODELS} (got {self.method!r}, {self.matching!r}, {self.model!r})")
 
-    def detect(self, image: np.ndarray) -> Keypoints:
-        """Keypoints of an RGB uint8 frame."""
-        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        if self.clahe:  # local contrast: corners in flat fields too
-            grey = equalise(grey)
-        if self.method == "orb":
-            detector = cv2.ORB_create(self.n_features, nlevels=ORB_LEVELS)
-        else:
-            detector = cv2.SIFT_create(self.n_features)
-        points, descriptors = detector.detectAndCompute(grey, None)
-        width = {"orb": 32, "sift": 128}[self.method]
-        if descriptors is None:
-            descriptors = np.zeros((0, width), np.uint8)
-        xy = np.array([p.pt for p in points], np.float32).reshape(-1, 2)
-        return Keypoints(xy, np.ascontiguousarray(descriptors).astype(np.uint8), (grey.shape[1], grey.shape[0]))
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The feature methods in the order they are tried (one, or a cascade of two)."""
+        return tuple(self.method.split("+"))
 
-    def _matches(self, a: Keypoints, b: Keypoints) -> tuple[np.ndarray, np.ndarray]:
-        binary = self.method != "sift"
-        da, db = (a.descriptors, b.descriptors) if binary else (a.descriptors.astype(np.float32),
-                                                                 b.descriptors.astype(np.float32))
-        norm = cv2.NORM_HAMMING if binary else cv2.NORM_L2
-        if self.matching == "nearest":
-            pairs = [(m.queryIdx, m.trainIdx) for m in cv2.BFMatcher(norm).match(da, db)
-                     if not binary or m.distance <= NEAREST_MAX]
-        elif self.matching == "cross":
-            pairs = [(m.queryIdx, m.trainIdx) for m in cv2.BFMatcher(norm, crossCheck=True).match(da, db)]
-        else:
-            pairs = [(m[0].queryIdx, m[0].trainIdx) for m in cv2.BFMatcher(norm).knnMatch(da, db, k=2)
-                     if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
-        if not pairs:
+    @property
+    def cascade(self) -> bool:
+        return len(self.methods) > 1
+
+    def grey(self, image: np.ndarray) -> np.ndarray:
+        """The grey (equalised) image every method detects on."""
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        return equalise(grey) if self.clahe else grey  # local contrast: corners in flat fields too
+
+    def detect(self, image: np.ndarray, first_only: bool = False, warp: np.ndarray | None = None,
+               scale: float = 1.0) -> Keypoints:
+        """Keypoints of an RGB uint8 frame (or a grey one), by every method of the cascade unless `first_only`.
+        `warp` (2×3, frame → detection image of the same size, enlarging by `scale`): detect on the warped image
+        (the query turned and scaled to a candidate, `skyloc.search.verify`); positions stay the frame's pixels."""
+        grey = self.grey(image)
+        size = (grey.shape[1], grey.shape[0])
+        if warp is not None:
+            grey = cv2.warpAffine(grey, warp, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        sets = []
+        for name in self.methods[:1] if first_only else self.methods:
+            xy, descriptors = features.get(name).detect(grey, self.n_features)
+            if warp is not None and len(xy):
+                xy, descriptors = _unwarp(xy, descriptors, warp, size)
+            sets.append(Keypoints(xy, descriptors, size, scale))
+        for later, earlier in zip(sets[:0:-1], sets[-2::-1]):
+            earlier.second = later
+        return sets[0]
+
+    def with_second(self, image: np.ndarray, keypoints: Keypoints, warp: np.ndarray | None = None) -> Keypoints:
+        """The same keypoints with the cascade's second method's detected too (a query whose cheap method failed)."""
+        if not self.cascade or keypoints.second is not None:
+            return keypoints
+        grey = self.grey(image)
+        if warp is not None:
+            grey = cv2.warpAffine(grey, warp, keypoints.size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        xy, descriptors = features.get(self.methods[1]).detect(grey, self.n_features)
+        if warp is not None and len(xy):
+            xy, descriptors = _unwarp(xy, descriptors, warp, keypoints.size)
+        return Keypoints(keypoints.xy, keypoints.descriptors, keypoints.size, keypoints.scale,
+                         Keypoints(xy, descriptors, keypoints.size, keypoints.scale))
+
+    def _matches(self, a: Keypoints, b: Keypoints, method: str) -> tuple[np.ndarray, np.ndarray]:
+        pairs = features.get(method).match(a.descriptors, b.descriptors, self.matching)
+        if not len(pairs):
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
-        i, j = np.array(pairs).T
-        return a.xy[i], b.xy[j]
+        return a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
 
     def register(self, a: Keypoints, b: Keypoints) -> Registration | None:
-        """The map taking pixels of frame a to pixels of frame b, or None if they do not register."""
+        """The map taking pixels of frame a to pixels of frame b, or None if they do not register. A cascade tries
+        its first method, then, where both frames have them, the second method's keypoints."""
+        r = self._register(a, b, self.methods[0])
+        if r is None and self.cascade and a.second is not None and b.second is not None:
+            r = self._register(a.second, b.second, self.methods[1])
+        return r
+
+    def second_stage(self) -> Registrar:
+        """The cascade's second method alone (it registers the `second` keypoints of frames)."""
+        return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe)
+
+    def _register(self, a: Keypoints, b: Keypoints, method: str) -> Registration | None:
         if len(a.xy) < MIN_INLIERS or len(b.xy) < MIN_INLIERS:
             return None
-        pa, pb = self._matches(a, b)
+        if a.descriptors.shape[1] != features.get(method).width or b.descriptors.shape[1] != a.descriptors.shape[1]:
+            return None  # keypoints of another method (a map learnt with other features)
+        pa, pb = self._matches(a, b, method)
         if len(pa) < MIN_INLIERS:
             return None
         if self.model == "similarity":
@@ -133,11 +156,20 @@ class Registrar:
         if M is None or int(inliers.sum()) < MIN_INLIERS:
             return None
         linear = M[:2, :2] / (M[2, 2] if M.shape[0] == 3 else 1.0)
-        scale = float(np.sqrt(abs(np.linalg.det(linear))))
+        scale = float(np.sqrt(abs(np.linalg.det(linear)))) * b.scale / a.scale  # at the prepared resolution
         if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1] or np.linalg.det(linear) <= 0:
             return None
         keep = inliers.ravel().astype(bool)
         return Registration(M, int(keep.sum()), pa[keep], pb[keep])
+
+
+def _unwarp(xy: np.ndarray, descriptors: np.ndarray, warp: np.ndarray,
+            size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints detected on a warped image back in the frame's pixels, those outside the frame dropped."""
+    back = cv2.invertAffineTransform(warp)
+    xy = (xy @ back[:, :2].T + back[:, 2]).astype(np.float32)
+    inside = (xy[:, 0] >= 0) & (xy[:, 1] >= 0) & (xy[:, 0] <= size[0] - 1) & (xy[:, 1] <= size[1] - 1)
+    return xy[inside], descriptors[inside]
 
 
 def equalise(grey: np.ndarray) -> np.ndarray:
@@ -333,13 +365,21 @@ def refine(query: Keypoints, reference: Keypoints, factor: complex, reference_en
 
 
 def pack(keypoints: list[Keypoints], factors: np.ndarray) -> dict[str, np.ndarray]:
-    """A sub-map's keypoints and factors as plain arrays for the map file."""
+    """A sub-map's keypoints and factors as plain arrays for the map file (a cascade's second keypoints under
+    "second_*"; descriptors keep their type: uint8 for ORB and SIFT, float16 for XFeat)."""
+    arrays = _pack_sets(keypoints) | {"size": np.array([k.size for k in keypoints], np.int32),
+                                      "factors": np.stack([factors.real, factors.imag], axis=1)}
+    if keypoints and all(k.second is not None for k in keypoints):
+        arrays |= {f"second_{k}": v for k, v in _pack_sets([k.second for k in keypoints]).items()}
+    return arrays
+
+
+def _pack_sets(keypoints: list[Keypoints]) -> dict[str, np.ndarray]:
     width = max((k.descriptors.shape[1] for k in keypoints), default=32)
-    return {"xy": np.concatenate([k.xy for k in keypoints]).astype(np.float32),
-            "descriptors": np.concatenate([k.descriptors.reshape(-1, width) for k in keypoints]).astype(np.uint8),
-            "offsets": np.cumsum([0] + [len(k.xy) for k in keypoints]),
-            "size": np.array([k.size for k in keypoints], np.int32),
-            "factors": np.stack([factors.real, factors.imag], axis=1)}
+    dtype = keypoints[0].descriptors.dtype if keypoints else np.uint8
+    return {"xy": np.concatenate([k.xy for k in keypoints]).astype(np.float32).reshape(-1, 2),
+            "descriptors": np.concatenate([k.descriptors.reshape(-1, width) for k in keypoints]).astype(dtype),
+            "offsets": np.cumsum([0] + [len(k.xy) for k in keypoints])}
 
 
 Pairs = dict[tuple[int, int], complex]
@@ -367,7 +407,14 @@ def unpack_pairs(arrays: dict[str, np.ndarray]) -> tuple[Pairs, Pairs]:
 
 
 def unpack(arrays: dict[str, np.ndarray]) -> tuple[list[Keypoints], np.ndarray]:
-    o = arrays["offsets"]
-    keypoints = [Keypoints(arrays["xy"][a:b], arrays["descriptors"][a:b], (int(w), int(h)))
-                 for a, b, (w, h) in zip(o[:-1], o[1:], arrays["size"])]
+    """(keypoints, factors) as `pack` stored them; maps from before the cascade have no "second_*" arrays."""
+    keypoints = _unpack_sets(arrays, "")
+    if "second_offsets" in arrays:
+        for k, second in zip(keypoints, _unpack_sets(arrays, "second_")):
+            k.second = second
     return keypoints, arrays["factors"][:, 0] + 1j * arrays["factors"][:, 1]
+
+
+def _unpack_sets(arrays: dict[str, np.ndarray], prefix: str) -> list[Keypoints]:
+    o, xy, descriptors = arrays[prefix + "offsets"], arrays[prefix + "xy"], arrays[prefix + "descriptors"]
+    return [Keypoints(xy[a:b], descriptors[a:b], (int(w), int(h))) for a, b, (w, h) in zip(o[:-1], o[1:], arrays["size"])]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from skyloc import camera, register
@@ -24,6 +25,10 @@ from skyloc.descriptor import normalise
 from skyloc.search.keyframe import Recogniser
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
+ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
+PYRAMID = (1.5, 0.7)  # without a height, where nothing registers: the query enlarged by these (it flew higher, lower)
+SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
+TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
 
 
 @dataclass
@@ -55,17 +60,29 @@ class FrameSet:
     track: np.ndarray
     poses: camera.Poses | None = None  # the frames' fitted cameras (maps learnt with placement "camera")
 
+    def heading_deg(self, i: int) -> float:
+        """Compass azimuth of frame i's image "up" (from its pixel → ground factor; NaN where unknown)."""
+        up = self.factors[i] * 1j  # image up is +north in east/north-positive pixels
+        return float(np.degrees(np.arctan2(up.real, up.imag))) if np.isfinite(up) else float("nan")
+
+    def height(self, i: int) -> float:
+        """Frame i's camera height above the sub-map's fitted ground (NaN without a fitted pose)."""
+        if self.poses is None or not self.poses.known(i):
+            return float("nan")
+        return float(self.poses.centres[i, 2] - self.poses.ground_z)
+
 
 class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera") -> None:
+                 placement: str = "camera", search: bool = True) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
+        self.search = search  # where nothing registers and no hint says: try a pyramid of scales and quarter turns
         self.frames: dict[int, FrameSet] = {}
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
@@ -93,32 +110,80 @@ class Verifier:
         found.sort(key=lambda c: -c.similarity)
         return found[:self.k]
 
-    def verify(self, query: register.Keypoints, feature: np.ndarray) -> Verified | None:
-        """Register the query to each candidate frame; None when none registers with a known pixel → ground map."""
+    def verify(self, query: register.Keypoints, feature: np.ndarray, image: np.ndarray | None = None,
+               up: float = float("nan"), heading_deg: float = float("nan")) -> Verified | None:
+        """Register the query to each candidate frame; None when none registers with a known pixel → ground map.
+
+        With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
+        (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
+        resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
+        first registers nowhere; where nothing registers and no hint says, a small pyramid of scales and (for
+        methods that are not rotation-invariant) the quarter turns are tried (`search`)."""
+        candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
-        for c in self.candidates(feature):
-            frames = self.frames[c.submap]
-            registration = self.registrar.register(query, frames.keypoints[c.frame])
-            if registration is None:
-                continue
-            placement = register.place(registration, query, frames.keypoints[c.frame], frames.factors[c.frame],
-                                       frames.track[c.frame])
-            if placement is not None:
-                placed.append((c, placement, registration))
-                if self.enough and placement.inliers >= self.enough:
+        if image is None:
+            self._register(candidates, lambda c: query, self.registrar, False, placed)
+        else:
+            for registrar, second, scales, turns in self._stages(up, heading_deg):
+                prepared = _Prepared(self, registrar, image, query, second, up, heading_deg)
+                for scale in scales:
+                    for turn in turns:
+                        self._register(candidates, lambda c: prepared.keypoints(c, scale, turn), registrar, second,
+                                       placed)
+                        if placed:
+                            break
+                    if placed:
+                        break
+                if placed:
                     break
         if not placed:
             return None
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
-        pose = self._pose(query, agree) if self.placement == "camera" else None
+        pose = self._pose(query.size, agree) if self.placement == "camera" else None
         if pose is None:
             return Verified(best_c.submap, best_c.frame, fused.en, fused.heading_deg, best.inliers, len(agree))
         return Verified(best_c.submap, best_c.frame, pose.centre[:2].copy(), pose.heading_deg, best.inliers,
                         len(agree), pose)
 
-    def _pose(self, query: register.Keypoints,
+    def _stages(self, up: float, heading_deg: float):
+        """(registrar, use the second keypoints, scales, turns) in the order tried: the first method as hinted;
+        a cascade's second method as hinted; without a hint, the search over scale and rotation."""
+        first = self.registrar.methods[0]
+        stages = [(self.registrar, False, [1.0], [0.0])]
+        if self.registrar.cascade:
+            stages.append((self.registrar.second_stage(), True, [1.0], [0.0]))
+        if not self.search:
+            return stages
+        last, second = stages[-1][0], stages[-1][1]
+        if not np.isfinite(heading_deg) and last.methods[0] not in ROTATION_INVARIANT:
+            stages.append((last, second, [1.0], [90.0, 180.0, 270.0]))
+        if not np.isfinite(up):
+            stages.append((self.registrar if first in ROTATION_INVARIANT else last,
+                           False if first in ROTATION_INVARIANT else second, list(PYRAMID), [0.0]))
+        return stages
+
+    def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
+                  placed: list[tuple[Candidate, register.Placement, register.Registration]]) -> None:
+        """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
+        `second`: against the training frames' second (cascade) keypoints."""
+        for c in candidates:
+            frames = self.frames[c.submap]
+            reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
+            query = query_for(c) if reference is not None else None
+            if query is None:
+                continue
+            registration = registrar.register(query, reference)
+            if registration is None:
+                continue
+            placement = register.place(registration, query, reference, frames.factors[c.frame], frames.track[c.frame])
+            if placement is not None:
+                placed.append((c, placement, registration))
+                if self.enough and placement.inliers >= self.enough:
+                    return
+
+    def _pose(self, query_size: tuple[int, int],
               agree: list[tuple[Candidate, register.Placement, register.Registration]]) -> camera.QueryPose | None:
         """One PnP over every agreeing candidate's inlier matches (query pixels ↔ ground points through the
         candidate frame's pose); None where no candidate has a pose or the pose is not plausible."""
@@ -137,9 +202,40 @@ class Verifier:
         if not pixels:
             return None
         pose = camera.locate(np.concatenate(pixels), np.concatenate(ground),
-                             camera.matrix(float(np.median(focal)), query.size),
+                             camera.matrix(float(np.median(focal)), query_size),
                              float(np.median(tilts)) if tilts else float("nan"))
         if pose is None or not camera.plausible(pose, np.array(heights), float(np.median(ground_z))):
             return None
         return pose
 
+
+
+class _Prepared:
+    """One stage's query keypoints per preparation: the image turned to a candidate's heading and scaled to its
+    ground resolution, each preparation detected once (rounded to SCALE_STEP and TURN_STEP_DEG)."""
+
+    def __init__(self, verifier: Verifier, registrar: register.Registrar, image: np.ndarray,
+                 query: register.Keypoints, second: bool, up: float, heading_deg: float) -> None:
+        self.verifier, self.registrar, self.image = verifier, registrar, image
+        self.up, self.heading_deg = up, heading_deg
+        self.turns = registrar.methods[0] not in ROTATION_INVARIANT
+        self.cache: dict[tuple[int, int], register.Keypoints] = {}
+        if not second:  # the first method's unprepared keypoints: already detected
+            self.cache[0, 0] = query
+
+    def keypoints(self, c: Candidate, scale: float, turn: float) -> register.Keypoints:
+        frames = self.verifier.frames[c.submap]
+        size = frames.keypoints[c.frame].size
+        if np.isfinite(self.up) and frames.poses is not None:
+            height, above = frames.height(c.frame), self.up - frames.poses.ground_z
+            if height > 0 and above > 0:  # ground per pixel ∝ height / image width (one camera, one focal length)
+                scale *= above / height * size[0] / self.image.shape[1]
+        if self.turns and np.isfinite(self.heading_deg) and np.isfinite(frames.heading_deg(c.frame)):
+            turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
+        key = (int(round(np.log(scale) / np.log(SCALE_STEP))), int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
+        if key not in self.cache:
+            s, angle = SCALE_STEP ** key[0], key[1] * TURN_STEP_DEG
+            h, w = self.image.shape[:2]
+            warp = None if key == (0, 0) else cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -angle, s)
+            self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
+        return self.cache[key]

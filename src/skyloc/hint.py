@@ -1,0 +1,30 @@
+"""What the aircraft knows about a query frame besides its image: its altitude and its heading.
+
+In flight both are known when GPS is lost: the altitude from the barometer, the last GPS fix or MAVLink
+`ALTITUDE` / `GLOBAL_POSITION_INT`, the heading from the compass (`ATTITUDE` yaw) or the filter's track. The
+registration uses them to turn and scale the query to each candidate training frame before matching
+(`skyloc.search.verify`): a UAV that comes home 50 % higher than it learnt sees the ground at two thirds of the
+resolution, and learned features (XFeat) are neither rotation- nor much scale-invariant. Unknown is NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Hint:
+    """`alt`: metres, in the same datum as the map's GPS altitudes (the map's manifest altitudes); `heading_deg`:
+    compass azimuth (degrees clockwise from north) of the image's "up" (for a camera fixed nadir, the nose)."""
+
+    alt: float = math.nan
+    heading_deg: float = math.nan
+
+    @property
+    def has_alt(self) -> bool:
+        return math.isfinite(self.alt)
+
+    @property
+    def has_heading(self) -> bool:
+        return math.isfinite(self.heading_deg)
