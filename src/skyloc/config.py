@@ -60,8 +60,11 @@ class DescriptorConfig:
     # Each training frame is also learnt turned by these angles (degrees; 0 must be one). A UAV flying home
     # over its outbound track sees the ground turned by 180°, which a CNN feature is not invariant to: on the
     # return legs of `skyloc demo` learning (0, 180) cut SVR-multiple's mean error from 47 to 36 m (Callas 51 → 46).
-    # (0,) is the papers' method. Costs one more backbone pass per training frame, none per query.
-    learn_rotations: tuple[int, ...] = (0, 180)
+    # Every quarter turn (the default) finds the sub-map under any heading (crossing the learnt lines, a turned
+    # survey): a query turned 90° is as near its frames as one turned 180° (docs/registration.md). (0,) is the
+    # papers' method, (0, 180) the earlier default (configs/orb.toml). Each costs one more backbone pass per
+    # training frame, none per query.
+    learn_rotations: tuple[int, ...] = (0, 90, 180, 270)
 
 
 @dataclass

@@ -1,0 +1,77 @@
+"""Local features behind one protocol: ORB, XFeat, the cascade, their storage, and the query's preparation."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from skyloc import features, register
+from skyloc.errors import SkylocError
+from tests.conftest import ground_texture
+
+TEXTURE = ground_texture(seed=3)
+
+
+def crop(x: int, y: int = 86, size: int = 128) -> np.ndarray:
+    return np.ascontiguousarray(TEXTURE[y:y + size, x:x + size])
+
+
+@pytest.mark.parametrize("method", ["orb", "xfeat"])
+def test_each_method_registers_a_shifted_view(method):
+    r = register.Registrar(method)
+    a, b = r.detect(crop(300)), r.detect(crop(320))
+    reg = r.register(a, b)
+    assert reg is not None and reg.inliers >= register.MIN_INLIERS
+    assert abs(register.centre_in(reg.M, a, b) - complex(-20, 0)) < 1.5  # a's centre lies 20 px west in b
+
+
+def test_xfeat_descriptors_are_float16_and_unit_length():
+    xy, d = features.get("xfeat").detect(cv2.cvtColor(crop(300), cv2.COLOR_RGB2GRAY), 200)
+    assert d.dtype == np.float16 and d.shape == (len(xy), 64) and 0 < len(xy) <= 200
+    assert np.allclose(np.linalg.norm(d.astype(np.float32), axis=1), 1.0, atol=1e-2)
+
+
+def test_the_cascade_keeps_both_sets_and_they_survive_the_map_file():
+    r = register.Registrar("orb+xfeat")
+    keypoints = [r.detect(crop(x)) for x in (300, 330)]
+    assert all(k.second is not None and k.second.descriptors.dtype == np.float16 for k in keypoints)
+    back, _ = register.unpack(register.pack(keypoints, np.ones(2, complex)))
+    for k, b in zip(keypoints, back):
+        assert np.array_equal(k.descriptors, b.descriptors) and np.array_equal(k.second.descriptors, b.second.descriptors)
+        assert b.descriptors.dtype == np.uint8 and b.second.descriptors.dtype == np.float16
+    older = {k: v for k, v in register.pack(keypoints, np.ones(2, complex)).items() if not k.startswith("second_")}
+    assert all(k.second is None for k in register.unpack(older)[0])  # maps from before the cascade still open
+
+
+def test_the_cascade_falls_back_to_its_second_method_only_where_the_first_fails():
+    r = register.Registrar("orb+xfeat")
+    a, b = r.detect(crop(300)), r.detect(crop(320))
+    calls = []
+    original = r._register
+
+    def spy(x, y, method):
+        calls.append(method)
+        return None if method == "orb" else original(x, y, method)
+
+    object.__setattr__(r, "_register", spy)
+    assert r.register(a, b) is not None and calls == ["orb", "xfeat"]
+    assert r.register(register.Keypoints(a.xy, a.descriptors, a.size), b) is None  # no XFeat set on the query
+
+
+def test_a_warped_detection_keeps_the_frames_pixels():
+    """Detecting on the frame turned by 90° and enlarged 1.2× still gives keypoints in the frame's own pixels."""
+    r = register.Registrar("xfeat")
+    image = crop(300, size=160)
+    warp = cv2.getRotationMatrix2D((79.5, 79.5), 90, 1.2)
+    k = r.detect(image, warp=warp, scale=1.2)
+    assert k.scale == 1.2 and k.size == (160, 160)
+    assert (k.xy >= 0).all() and (k.xy <= 159).all()
+    reference = r.detect(cv2.warpAffine(crop(310, size=160), warp, (160, 160)), scale=1.0)
+    reg = r.register(k, reference)
+    assert reg is not None  # the query prepared like the reference (turned, scaled) matches it
+
+
+def test_an_unknown_method_is_one_clear_error():
+    with pytest.raises(SkylocError, match="method must be one of"):
+        register.Registrar("superpoint")

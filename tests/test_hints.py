@@ -1,0 +1,116 @@
+"""Query hints and learned features on real frames: a higher frame registers once scaled by its height, a
+turned frame finds its sub-map, XFeat registers NAIP years that ORB cannot (slow: real data, the real CNN)."""
+
+from __future__ import annotations
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+
+from skyloc import register
+from skyloc.config import Config
+from skyloc.flight import flight_enu
+from skyloc.hint import Hint
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from tests.conftest import DATA
+
+pytestmark = pytest.mark.slow
+SENECA = DATA / "seneca"
+FIRST = 40  # training frames learnt (the first lines of the survey): a cheap map of real frames
+
+
+def higher(image: np.ndarray, factor: float = 1.5) -> np.ndarray:
+    """The same camera `factor` times higher: the frame shrunk into a black border of its own size."""
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (round(w / factor), round(h / factor)), interpolation=cv2.INTER_AREA)
+    out = np.zeros_like(image)
+    y, x = (h - small.shape[0]) // 2, (w - small.shape[1]) // 2
+    out[y:y + small.shape[0], x:x + small.shape[1]] = small
+    return out
+
+
+@pytest.fixture(scope="module")
+def seneca(tmp_path_factory):
+    if not (SENECA / "train.csv").is_file():
+        pytest.skip(f"no shared data at {SENECA}")
+    folder = tmp_path_factory.mktemp("seneca")
+    with open(SENECA / "train.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    manifest = folder / "train.csv"
+    with open(manifest, "w", newline="") as f:
+        csv.writer(f).writerows(rows[:FIRST + 1])
+    (folder / "images").symlink_to(SENECA / "images")
+    learn(read_manifest(manifest), folder / "map", Config(), progress=False)
+    localiser = Localiser(folder / "map")
+    test = read_manifest(SENECA / "test.csv")
+    truth = flight_enu(test, localiser.manifest.anchor)
+    train = np.concatenate([s.track for s in localiser.submaps])
+    near = np.array([np.linalg.norm(train[:, :2] - t[:2], axis=1).min() for t in truth]) < 15.0
+    frames = [(f, t) for f, t, n in zip(test.frames, truth, near) if n]  # test frames over the learnt lines
+    return localiser, frames, train
+
+
+def test_a_higher_query_registers_once_scaled_by_its_height(seneca):
+    localiser, frames, train = seneca
+    localiser.verifier.search = False  # the hint alone, not the search over scales
+    ground = float(np.median([f.poses.ground_z for f in localiser.verifier.frames.values()]))
+    plain, hinted, errors, nearest = [], [], [], []
+    for frame, truth in frames:
+        image = higher(localiser.describer.load(frame.path, localiser.config.estimator.refine_image_px))
+        alt = localiser.manifest.anchor.alt + ground + 1.5 * (truth[2] - ground)
+        plain.append(localiser.localise(image).refined)
+        estimate = localiser.localise(image, hint=Hint(alt))
+        hinted.append(estimate.refined)
+        if estimate.refined:
+            errors.append(np.linalg.norm(estimate.enu[:2] - truth[:2]))
+            nearest.append(np.linalg.norm(train[:, :2] - truth[:2], axis=1).min())
+    localiser.verifier.search = True
+    assert len(frames) >= 8
+    assert np.mean(hinted) >= np.mean(plain) + 0.3
+    centre = np.median([np.linalg.norm(t[:2] - train[:, :2].mean(0)) for _, t in frames])
+    assert np.median(errors) < 0.2 * centre
+    assert np.median(errors) < 0.7 * np.median(nearest)  # off the learnt positions, not on them
+
+
+def test_a_query_turned_90_degrees_finds_its_sub_map(seneca):
+    localiser, frames, _ = seneca
+    found = {0: [], 90: []}
+    for frame, truth in frames:
+        image = localiser.describer.load(frame.path, 0)
+        for turn, view in ((0, image), (90, cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE))):
+            feature = localiser.describer.describe(view).feature
+            match = localiser.recogniser.search(None, feature)
+            track = next(s.track for s in localiser.submaps if s.id == match.submap)
+            found[turn].append(np.linalg.norm(track[:, :2] - truth[:2], axis=1).min() < 20.0)
+    chance = np.mean([len(s.track) for s in localiser.submaps]) / sum(len(s.track) for s in localiser.submaps)
+    assert np.mean(found[90]) >= max(0.8 * np.mean(found[0]), 3 * chance)
+
+
+NAIP_PAIRS = [(142, 485, -29, -11), (66, 445, -53, -27), (286, 554, -49, 27)]  # crops where ORB found no match
+
+
+def _naip(year: str) -> np.ndarray:
+    path = next((DATA / "naip").glob(f"*_{year}*.tif"), None)
+    if path is None:
+        pytest.skip("no NAIP data")
+    return np.ascontiguousarray(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[:, :, [2, 1, 0]])
+
+
+def test_xfeat_registers_naip_years_that_orb_cannot():
+    """NAIP 2012 against 2018 (5 m/px, 300 px crops = 1.5 km), the 2018 crop shifted by (dx, dy) pixels."""
+    old, new = _naip("2012"), _naip("2018")
+    size, centre = 300, np.array([150.0, 150.0])
+
+    def error(method: str, y: int, x: int, dy: int, dx: int) -> float:
+        r = register.Registrar(method)
+        reg = r.register(r.detect(old[y:y + size, x:x + size]), r.detect(new[y + dy:y + dy + size, x + dx:x + dx + size]))
+        return np.inf if reg is None else float(np.linalg.norm(reg.M[:, :2] @ centre + reg.M[:, 2] - (centre - [dx, dy])))
+
+    for pair in NAIP_PAIRS:
+        assert error("orb", *pair) > 5.0
+        assert error("xfeat", *pair) < 5.0  # measured 1.3, 2.9, 1.2 px
+        assert error("orb+xfeat", *pair) < 5.0  # the cascade falls back to XFeat
