@@ -33,6 +33,10 @@ NEAREST_MAX = 64  # ORB, matching = "nearest": Hamming distance (of 256 bits) be
 RATIO = 0.8  # Lowe's ratio test, when matching = "ratio"
 XFEAT_MIN_COS = 0.82  # XFeat: a nearest match below this cosine is none (the package's own threshold)
 XFEAT_THRESHOLD = 0.05  # XFeat keypoint heat-map threshold (the package's)
+# RANSAC inliers a registration needs, by method. XFeat matches more of every pair, right or wrong: on Seneca's
+# fields its registrations with 15–50 inliers placed frames a median 24 m off (one 2.1 km), those with more
+# 8 m; its true NAIP registrations across years have 62–194.
+MIN_INLIERS = {"orb": 15, "sift": 15, "xfeat": 50}
 # ORB's scale pyramid (factor 1.2): a registration must keep the scale within register.SCALE_RANGE, so levels
 # past 1.2³ only cost time. Measured against OpenCV's 8: detection ~15 % cheaper, as many frames registered and as
 # accurate (Seneca median 17.1 → 14.7 m, demo 2.2 → 2.1 m, Brighton 1.1 → 1.2 m).
@@ -60,6 +64,7 @@ class Features(Protocol):
     name: str
     width: int  # descriptor length
     dtype: type
+    min_inliers: int  # RANSAC inliers a registration by these features needs
 
     def detect(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The strongest ≤ n keypoints of a grey uint8 image: positions (k, 2) float32, descriptors (k, width)."""
@@ -78,6 +83,7 @@ class OpenCVFeatures:
         self.width = 32 if name == "orb" else 128
         self.dtype = np.uint8
         self.binary = name == "orb"
+        self.min_inliers = MIN_INLIERS[name]
 
     def detect(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         detector = cv2.ORB_create(n, nlevels=ORB_LEVELS) if self.binary else cv2.SIFT_create(n)
@@ -102,12 +108,14 @@ class OpenCVFeatures:
 
 
 class XFeatFeatures:
-    """XFeat sparse keypoints (see the module docstring); matching by cosine: "nearest" (≥ XFEAT_MIN_COS),
-    "cross" (mutual nearest, ≥ XFEAT_MIN_COS, the package's) or "ratio"."""
+    """XFeat sparse keypoints (see the module docstring); matching by cosine, always mutual nearest neighbours at
+    ≥ XFEAT_MIN_COS (the package's matcher; a one-way nearest match, as ORB's "nearest", let chance registrations
+    through on Seneca's fields: a frame placed 1.9 km off), "ratio" adding Lowe's test."""
 
     name = "xfeat"
     width = 64
     dtype = np.float16
+    min_inliers = MIN_INLIERS["xfeat"]
 
     def __init__(self, runtime: str = "auto", threads: int = 2) -> None:
         self.runtime = runtime
@@ -147,10 +155,8 @@ class XFeatFeatures:
         cos = a.astype(np.float32) @ b.astype(np.float32).T
         best = cos.argmax(1)
         i = np.arange(len(a))
-        good = cos[i, best] >= XFEAT_MIN_COS
-        if matching == "cross":
-            good &= cos.argmax(0)[best] == i
-        elif matching == "ratio" and cos.shape[1] > 1:
+        good = (cos[i, best] >= XFEAT_MIN_COS) & (cos.argmax(0)[best] == i)  # mutual: see the class docstring
+        if matching == "ratio" and cos.shape[1] > 1:
             second = np.partition(cos, -2, axis=1)[:, -2]
             good &= (1 - cos[i, best]) < RATIO * (1 - second)  # on cosine distance
         return np.column_stack([i[good], best[good]])

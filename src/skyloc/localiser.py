@@ -110,7 +110,7 @@ class Localiser:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining)."""
         if self.refine and s.refine:
             self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                              camera.unpack(s.refine))
+                              camera.unpack(s.refine), s.rotations)
 
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""

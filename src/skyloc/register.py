@@ -8,11 +8,13 @@ GPS is known) give that frame's pixel → east/north map (scale and rotation, on
 camera's intrinsics nor its height need to be known. The same transform's rotation turns the training frame's
 image "up" (known in east/north from its factor) into the query's: the UAV's heading.
 
-Features: ORB (default: fastest, 32 bytes a keypoint) or SIFT (128 bytes; OpenCV, no downloaded weights).
-Matching: each query keypoint's nearest training descriptor within a Hamming radius (default: less than half
-the cost of a cross-check, and as accurate once RANSAC has sorted the matches), mutual nearest neighbours
-(cross-check) or Lowe's ratio test. Model: similarity (4 degrees of freedom) or homography (8, for tilted
-views); either way the scale must stay near 1 (same camera, about the same height), which rejects most chance
+Features (`skyloc.features`, one protocol): ORB (fastest, 32 bytes a keypoint), SIFT (128 bytes; OpenCV, no
+downloaded weights), XFeat (learned, 64 float16 values; registers across years, palettes and low texture) or a
+cascade "orb+xfeat" (ORB first; XFeat where ORB registers nowhere). Matching: each query keypoint's nearest
+training descriptor within a radius (default: less than half the cost of a cross-check, and as accurate once
+RANSAC has sorted the matches), mutual nearest neighbours (cross-check) or Lowe's ratio test. Model: similarity (4
+degrees of freedom) or homography (8, for tilted views); either way the scale, after the query's preparation
+(turned and scaled to the candidate, `skyloc.search.verify`), must stay near 1, which rejects most chance
 registrations. A query needs fewer keypoints than a training frame (`refine_query_features`): its strongest
 500 find their match among a training frame's 1,000 as often as all 1,000 do, at half the matching cost.
 """
@@ -35,7 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = ["Keypoints", "Registrar", "Registration"]
 
-MIN_INLIERS = 15
+MIN_INLIERS = features.MIN_INLIERS["orb"]  # ORB's and SIFT's; XFeat needs more (`skyloc.features.MIN_INLIERS`)
 SCALE_RANGE = (0.7, 1.4)  # query vs training frame, after the query's preparation: the same ground resolution
 # "a+b" is a cascade: a (cheap) first, b (learned) where a registers nowhere (`skyloc.search.verify`) or, between
 # training frames, where a pair does not register with a
@@ -142,18 +144,19 @@ class Registrar:
         return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe)
 
     def _register(self, a: Keypoints, b: Keypoints, method: str) -> Registration | None:
-        if len(a.xy) < MIN_INLIERS or len(b.xy) < MIN_INLIERS:
+        need = features.get(method).min_inliers
+        if len(a.xy) < need or len(b.xy) < need:
             return None
         if a.descriptors.shape[1] != features.get(method).width or b.descriptors.shape[1] != a.descriptors.shape[1]:
             return None  # keypoints of another method (a map learnt with other features)
         pa, pb = self._matches(a, b, method)
-        if len(pa) < MIN_INLIERS:
+        if len(pa) < need:
             return None
         if self.model == "similarity":
             M, inliers = cv2.estimateAffinePartial2D(pa, pb, method=cv2.RANSAC, ransacReprojThreshold=3.0)
         else:
             M, inliers = cv2.findHomography(pa, pb, cv2.RANSAC, 3.0)
-        if M is None or int(inliers.sum()) < MIN_INLIERS:
+        if M is None or int(inliers.sum()) < need:
             return None
         linear = M[:2, :2] / (M[2, 2] if M.shape[0] == 3 else 1.0)
         scale = float(np.sqrt(abs(np.linalg.det(linear)))) * b.scale / a.scale  # at the prepared resolution

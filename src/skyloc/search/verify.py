@@ -36,6 +36,7 @@ class Candidate:
     submap: int
     frame: int  # index in the sub-map's track (flight order)
     similarity: float  # cosine of CNN features (at the frame's best learnt rotation)
+    turn_deg: float = 0.0  # that rotation as the clockwise turn that brings the query to the frame's orientation
 
 
 @dataclass
@@ -59,6 +60,7 @@ class FrameSet:
     factors: np.ndarray
     track: np.ndarray
     poses: camera.Poses | None = None  # the frames' fitted cameras (maps learnt with placement "camera")
+    rotations: np.ndarray | None = None  # (r,) degrees of the learnt rotations, in the features' sample order
 
     def heading_deg(self, i: int) -> float:
         """Compass azimuth of frame i's image "up" (from its pixel → ground factor; NaN where unknown)."""
@@ -82,14 +84,16 @@ class Verifier:
         self.k, self.n_submaps = k, submaps
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
-        self.search = search  # where nothing registers and no hint says: try a pyramid of scales and quarter turns
+        self.search = search  # where nothing registers and no height is known: try a small pyramid of scales
         self.frames: dict[int, FrameSet] = {}
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
             keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray,
-            poses: camera.Poses | None = None) -> None:
+            poses: camera.Poses | None = None, rotations: np.ndarray | None = None) -> None:
+        """A sub-map's frames; `rotations`: the degrees each feature row was learnt turned by (rotation-major)."""
         self.recogniser.add(submap, keyframe_features, keyframe_features)
-        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track, poses)
+        turns = None if rotations is None else np.asarray(rotations, float)[::len(track)]
+        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track, poses, turns)
 
     def remove(self, submap: int) -> None:
         """Drop a sub-map's frames (a cell's sub-map refitted: it is added again)."""
@@ -105,8 +109,12 @@ class Verifier:
             if frames is None:
                 continue
             n = len(frames.track)
-            similarity = (frames.features @ q).reshape(-1, n).max(0)  # samples are rotation-major
-            found.extend(Candidate(match.submap, int(i), float(similarity[i])) for i in range(n))
+            by_turn = (frames.features @ q).reshape(-1, n)  # samples are rotation-major
+            best, similarity = by_turn.argmax(0), by_turn.max(0)
+            turns = frames.rotations if frames.rotations is not None else np.zeros(len(by_turn))
+            # the query looks like the frame turned clockwise by r: turning the query by −r brings it to the frame
+            found.extend(Candidate(match.submap, int(i), float(similarity[i]), float(-turns[best[i]] % 360))
+                         for i in range(n))
         found.sort(key=lambda c: -c.similarity)
         return found[:self.k]
 
@@ -117,8 +125,8 @@ class Verifier:
         With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
-        first registers nowhere; where nothing registers and no hint says, a small pyramid of scales and (for
-        methods that are not rotation-invariant) the quarter turns are tried (`search`)."""
+        first registers nowhere; where nothing registers and no height is known, a small pyramid of scales is
+        tried (`search`); see `_stages`."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
@@ -149,7 +157,9 @@ class Verifier:
 
     def _stages(self, up: float, heading_deg: float):
         """(registrar, use the second keypoints, scales, turns) in the order tried: the first method as hinted;
-        a cascade's second method as hinted; without a hint, the search over scale and rotation."""
+        a cascade's second method as hinted; without a height, a small pyramid of scales. (Without a heading, a
+        method that is not rotation-invariant turns the query by the quarter turn the CNN search matched best:
+        every training frame is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
         stages = [(self.registrar, False, [1.0], [0.0])]
         if self.registrar.cascade:
@@ -157,8 +167,6 @@ class Verifier:
         if not self.search:
             return stages
         last, second = stages[-1][0], stages[-1][1]
-        if not np.isfinite(heading_deg) and last.methods[0] not in ROTATION_INVARIANT:
-            stages.append((last, second, [1.0], [90.0, 180.0, 270.0]))
         if not np.isfinite(up):
             stages.append((self.registrar if first in ROTATION_INVARIANT else last,
                            False if first in ROTATION_INVARIANT else second, list(PYRAMID), [0.0]))
@@ -232,6 +240,8 @@ class _Prepared:
                 scale *= above / height * size[0] / self.image.shape[1]
         if self.turns and np.isfinite(self.heading_deg) and np.isfinite(frames.heading_deg(c.frame)):
             turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
+        elif self.turns:
+            turn += c.turn_deg  # the quarter turn the CNN matched best
         key = (int(round(np.log(scale) / np.log(SCALE_STEP))), int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
         if key not in self.cache:
             s, angle = SCALE_STEP ** key[0], key[1] * TURN_STEP_DEG
