@@ -33,6 +33,7 @@ from skyloc.search.verify import Verifier
 from skyloc.submap import keyframe_indices
 
 FAST = Path(__file__).resolve().parents[1] / "configs/fast.toml"  # the faster preset, timed beside the default
+ORB = Path(__file__).resolve().parents[1] / "configs/orb.toml"  # ORB alone (no learned fallback, no scale search)
 SCALE = (1000, 5)  # the synthetic map: sub-maps × frames each (3 keyframes each, at every learnt rotation)
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 
@@ -76,7 +77,7 @@ def main() -> None:
         model_bytes = np.mean([sum(a.nbytes for a in mapstore.load_submap(map_dir, r).model.values())
                                for r in localisers["cnn"].manifest.submaps])
 
-        refining = {"default": Config(), "fast": load_config(FAST)}  # the map is learnt with keypoints (default)
+        refining = {"default": Config(), "fast": load_config(FAST), "orb": load_config(ORB)}  # one map (default)
         refiner, size = localisers["cnn"], backbone.input_size
         verifiers = {}
         for name, config in refining.items():
@@ -84,11 +85,11 @@ def main() -> None:
             assert e.refine_features == refining["default"].estimator.refine_features, "presets share the map"
             registrar = register.make_registrar(e, query=True)
             verifiers[name] = (registrar, Verifier(registrar, e.verify_k, e.verify_submaps, e.verify_enough,
-                                                    e.placement))
+                                                    e.placement, e.refine_search))
             for s in refiner.submaps:
                 verifiers[name][1].add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                                       camera.unpack(s.refine))
-        refine_ms: dict[str, list[float]] = {"forward": [], "default": [], "fast": []}
+                                       camera.unpack(s.refine), s.rotations)
+        refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}}
         for _ in range(args.repeat):
             for frame in frames:
                 image = describer.load(frame.path, refining["default"].estimator.refine_image_px)
@@ -98,7 +99,7 @@ def main() -> None:
                 refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
                 for name, (registrar, verifier) in verifiers.items():
                     t0 = time.perf_counter()
-                    verifier.verify(registrar.detect(image), feature)
+                    verifier.verify(registrar.detect(image, first_only=True), feature, image)  # as Localiser does
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
         scale = candidate_search_at_scale(backbone.dim)

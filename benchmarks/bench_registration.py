@@ -8,8 +8,9 @@ then localise every test.csv frame, as is and stressed, with and without the hin
 - higher: the frame shrunk by 1.5 into a black border of the same size (the same camera 50 % higher; the ground
   outside the real frame is missing), hint altitude = ground + 1.5 × height;
 - lower: the centre 1/1.43 of the frame enlarged to full size (30 % lower), hint = ground + 0.7 × height;
-- yaw: turned by a seeded uniform angle (corners cut); the hint's heading is the nearest training frame's
-  heading (from its fitted factor) plus that angle — a compass as good as the map's own headings;
+- yaw: turned by a seeded uniform angle (corners cut). The hint's heading (plus that angle): DJI's
+  FlightYawDegree where the frames have it (thermal, Brighton), else the nearest training frame's heading from
+  its fitted factor (Seneca: its test frames lie between training frames on the same line, flown the same way);
 - thermal: grey, contrast inverted (white-hot of a colour flight).
 The ground and heights are the map's fitted camera poses. Prints per (flight, stressor, method, hint): registered
 share, horizontal error median / p90 / max (m), ms per frame (median); the trivial answers (the track centre,
@@ -31,6 +32,7 @@ import numpy as np
 from skyloc import register
 from skyloc.config import Config
 from skyloc.flight import flight_enu
+from skyloc.heading import true_headings
 from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
@@ -73,6 +75,7 @@ def run_flight(flight: str, methods: list[str], stressors: list[str], root: Path
     test = read_manifest(DATA / FLIGHTS[flight] / "test.csv")
     rng = np.random.default_rng(0)
     angles = rng.uniform(0, 360, len(test.frames))
+    compass = true_headings(test).get("FlightYawDegree")  # the nose: on the M2EA the map's headings agree with it
     for method in methods:
         loc = Localiser(learnt_map(flight, method, root))
         truth = flight_enu(test, loc.manifest.anchor)
@@ -94,7 +97,8 @@ def run_flight(flight: str, methods: list[str], stressors: list[str], root: Path
                     factor = {"higher": 1.5, "lower": 0.7}.get(kind, 1.0)
                     alt = loc.manifest.anchor.alt + ground + factor * (t[2] - ground)
                     near = int(np.argmin(np.linalg.norm(tracks[:, :2] - t[:2], axis=1)))
-                    heading = (headings[near] + (angles[i] if kind == "yaw" else 0.0)) % 360
+                    known = compass[i] if compass is not None and np.isfinite(compass[i]) else headings[near]
+                    heading = (known + (angles[i] if kind == "yaw" else 0.0)) % 360
                     hint = Hint(alt, heading) if hinted else None
                     start = time.perf_counter()
                     est = loc.localise(stress(image, kind, angles[i]), hint=hint)
