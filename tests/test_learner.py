@@ -34,9 +34,9 @@ def test_learn_closes_sub_maps_and_stores_models(tmp_path, line_flight, describe
     assert [s.n_frames for s in manifest.submaps] == [11] * 9 + [1]
     assert manifest.submaps[0].keyframes == [0, 5, 10]
     sub = mapstore.load_submap(tmp_path / "map", manifest.submaps[0])
-    assert sub.features.shape == (22, 48) and sub.keyframe_histograms.shape == (6, 1440)  # at 0° and 180°
-    np.testing.assert_array_equal(sub.rotations, [0] * 11 + [180] * 11)
-    np.testing.assert_allclose(sub.positions[11:], sub.positions[:11])
+    assert sub.features.shape == (44, 48) and sub.keyframe_histograms.shape == (12, 1440)  # at every quarter turn
+    np.testing.assert_array_equal(sub.rotations, [0] * 11 + [90] * 11 + [180] * 11 + [270] * 11)
+    np.testing.assert_allclose(sub.positions[11:22], sub.positions[:11])
     assert {"support", "dual", "intercept", "centre", "gamma"} <= set(sub.model)
     assert all(ms < 1000 for ms in report.train_ms)
 
