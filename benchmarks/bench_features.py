@@ -1,0 +1,58 @@
+"""The local features' own cost against the backbone's forward pass, measured interleaved in one run.
+
+    .venv/bin/python benchmarks/bench_features.py [--repeat 10]
+
+On a Seneca frame decoded at 512 px (as registration decodes it): the backbone's bare forward pass (224 px,
+onnxruntime), ORB detection (1000 keypoints), XFeat detection (1000 keypoints) through onnxruntime and through
+torch, and XFeat matching of 500 query against 1000 training descriptors. Prints medians and ratios to the forward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from skyloc import features, register
+from skyloc.backbone import make_backbone
+
+DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared/data")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--repeat", type=int, default=10)
+    args = p.parse_args()
+    path = sorted((DATA / "seneca" / "images").glob("*.jpg"))[0]
+    image = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+    image = cv2.resize(image, (512, round(512 * image.shape[0] / image.shape[1])), interpolation=cv2.INTER_AREA)
+    grey = register.Registrar().grey(image)
+    backbone = make_backbone(threads=2)
+    thumb = cv2.resize(image, (224, 224), interpolation=cv2.INTER_AREA)
+    onnx, torch_ = features.XFeatFeatures("onnx", 2), features.XFeatFeatures("torch", 2)
+    orb = features.get("orb")
+    _, d = onnx.detect(grey, 1000)
+    steps = {"forward": lambda: backbone.describe(thumb), "orb detect": lambda: orb.detect(grey, 1000),
+             "xfeat detect (onnx)": lambda: onnx.detect(grey, 1000),
+             "xfeat detect (torch)": lambda: torch_.detect(grey, 1000),
+             "xfeat match 500 × 1000": lambda: onnx.match(d[:500], d, "nearest")}
+    for step in steps.values():
+        step()
+    times: dict[str, list[float]] = {k: [] for k in steps}
+    for _ in range(args.repeat):
+        for name, step in steps.items():
+            t0 = time.perf_counter()
+            step()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    forward = float(np.median(times["forward"]))
+    print(f"{path.name} at {grey.shape[1]}×{grey.shape[0]}, {args.repeat} repeats, interleaved:")
+    for name, t in times.items():
+        print(f"  {name:24s} {np.median(t):8.1f} ms = {np.median(t) / forward:5.2f} × forward")
+
+
+if __name__ == "__main__":
+    main()
