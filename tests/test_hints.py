@@ -70,11 +70,10 @@ def test_a_higher_query_registers_once_scaled_by_its_height(seneca):
             error.append(np.linalg.norm(estimate.enu[:2] - truth[:2]))
     localiser.verifier.search = True
     assert len(frames) >= 8
-    print(f"registered {np.mean(hinted):.2f} vs {np.mean(plain):.2f} of {len(frames)}; median {np.median(errors):.1f} vs {np.median(plain_errors):.1f} m")
-    assert np.mean(hinted) >= np.mean(plain) + 0.3
+    assert np.mean(hinted) >= np.mean(plain) + 0.3  # measured 0.92 vs 0.54 of 13 frames
     centre = np.median([np.linalg.norm(t[:2] - train[:, :2].mean(0)) for _, t in frames])
     first = np.median([np.linalg.norm(t[:2] - train[0, :2]) for _, t in frames])
-    assert np.median(errors) < 0.5 * np.median(plain_errors)
+    assert np.median(errors) < 0.5 * np.median(plain_errors)  # measured 5.7 vs 13.6 m
     assert np.median(errors) < 0.1 * min(centre, first)
 
 

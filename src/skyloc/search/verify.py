@@ -28,6 +28,9 @@ AGREE_M = 10.0  # candidates placing the query within this of the best one's pla
 ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
 PYRAMID = (1.5, 0.7)  # without a height, where nothing registers: the query enlarged by these (it flew higher, lower)
 SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
+# ... and a query needing less than this change of scale is not rescaled (ORB's and SIFT's pyramids cover it:
+# one detection serves every candidate; XFeat has no pyramid)
+SCALE_TOLERANCE = {"orb": 1.25, "sift": 1.25, "xfeat": 1.1}
 TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
 
 
@@ -132,18 +135,11 @@ class Verifier:
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            for registrar, second, scales, turns in self._stages(up, heading_deg):
+            for registrar, second, scales in self._stages(up):
                 prepared = _Prepared(self, registrar, image, query, second, up, heading_deg)
                 for scale in scales:
-                    for turn in turns:
-                        self._register(candidates, lambda c: prepared.keypoints(c, scale, turn), registrar, second,
-                                       placed)
-                        if placed:
-                            break
-                    if placed:
-                        break
-                if placed:
-                    break
+                    if not placed:
+                        self._register(candidates, lambda c: prepared.keypoints(c, scale), registrar, second, placed)
         if not placed:
             return None
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
@@ -155,21 +151,21 @@ class Verifier:
         return Verified(best_c.submap, best_c.frame, pose.centre[:2].copy(), pose.heading_deg, best.inliers,
                         len(agree), pose)
 
-    def _stages(self, up: float, heading_deg: float):
-        """(registrar, use the second keypoints, scales, turns) in the order tried: the first method as hinted;
+    def _stages(self, up: float) -> list[tuple[register.Registrar, bool, list[float]]]:
+        """(registrar, use the second keypoints, scales) in the order tried: the first method as hinted;
         a cascade's second method as hinted; without a height, a small pyramid of scales. (Without a heading, a
         method that is not rotation-invariant turns the query by the quarter turn the CNN search matched best:
         every training frame is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
-        stages = [(self.registrar, False, [1.0], [0.0])]
+        stages = [(self.registrar, False, [1.0])]
         if self.registrar.cascade:
-            stages.append((self.registrar.second_stage(), True, [1.0], [0.0]))
+            stages.append((self.registrar.second_stage(), True, [1.0]))
         if not self.search:
             return stages
         last, second = stages[-1][0], stages[-1][1]
         if not np.isfinite(up):
             stages.append((self.registrar if first in ROTATION_INVARIANT else last,
-                           False if first in ROTATION_INVARIANT else second, list(PYRAMID), [0.0]))
+                           False if first in ROTATION_INVARIANT else second, list(PYRAMID)))
         return stages
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
@@ -227,12 +223,15 @@ class _Prepared:
         self.verifier, self.registrar, self.image = verifier, registrar, image
         self.up, self.heading_deg = up, heading_deg
         self.turns = registrar.methods[0] not in ROTATION_INVARIANT
+        self.tolerance = SCALE_TOLERANCE.get(registrar.methods[0], SCALE_STEP)
         self.cache: dict[tuple[int, int], register.Keypoints] = {}
         if not second:  # the first method's unprepared keypoints: already detected
             self.cache[0, 0] = query
 
-    def keypoints(self, c: Candidate, scale: float, turn: float) -> register.Keypoints:
+    def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints:
+        """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's)."""
         frames = self.verifier.frames[c.submap]
+        turn = 0.0
         size = frames.keypoints[c.frame].size
         if np.isfinite(self.up) and frames.poses is not None:
             height, above = frames.height(c.frame), self.up - frames.poses.ground_z
@@ -242,7 +241,8 @@ class _Prepared:
             turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
         elif self.turns:
             turn += c.turn_deg  # the quarter turn the CNN matched best
-        key = (int(round(np.log(scale) / np.log(SCALE_STEP))), int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
+        steps = 0 if abs(np.log(scale)) < np.log(self.tolerance) else int(round(np.log(scale) / np.log(SCALE_STEP)))
+        key = (steps, int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
         if key not in self.cache:
             s, angle = SCALE_STEP ** key[0], key[1] * TURN_STEP_DEG
             h, w = self.image.shape[:2]
