@@ -112,19 +112,6 @@ class Registrar:
             earlier.second = later
         return sets[0]
 
-    def with_second(self, image: np.ndarray, keypoints: Keypoints, warp: np.ndarray | None = None) -> Keypoints:
-        """The same keypoints with the cascade's second method's detected too (a query whose cheap method failed)."""
-        if not self.cascade or keypoints.second is not None:
-            return keypoints
-        grey = self.grey(image)
-        if warp is not None:
-            grey = cv2.warpAffine(grey, warp, keypoints.size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        xy, descriptors = features.get(self.methods[1]).detect(grey, self.n_features)
-        if warp is not None and len(xy):
-            xy, descriptors = _unwarp(xy, descriptors, warp, keypoints.size)
-        return Keypoints(keypoints.xy, keypoints.descriptors, keypoints.size, keypoints.scale,
-                         Keypoints(xy, descriptors, keypoints.size, keypoints.scale))
-
     def _matches(self, a: Keypoints, b: Keypoints, method: str) -> tuple[np.ndarray, np.ndarray]:
         pairs = features.get(method).match(a.descriptors, b.descriptors, self.matching)
         if not len(pairs):
