@@ -68,10 +68,10 @@ def test_every_method_in_one_table_and_a_failure_shows_in_its_row(pair, tmp_path
 
     monkeypatch.setattr("skyloc.estimators.orb.fit_orb", broken)
     out = tmp_path / "out"
-    # every search, and an estimator of each scope: per sub-map, whole map, continual with snapshots (a classifier);
+    # two searches, and an estimator of each scope: per sub-map, whole map, continual with snapshots (a classifier);
     # the papers' pipeline beside ours
-    methods = parse_methods("svr,single,nearest,replay/cnn,orb,papers:svr/histogram,papers:replay/histogram,"
-                            "papers:single")
+    methods = parse_methods("svr/cnn,svr/hierarchical,single,nearest,replay/cnn,orb,papers:svr/histogram,"
+                            "papers:replay/histogram,papers:single")
     config = small_config()
     config.estimator.refine = True  # ours registers; the papers' rows must not, whatever the base says
     report = run_benchmark(flight_pairs([pair]), methods, out, config, describer=describer, quiet=True)
@@ -82,7 +82,7 @@ def test_every_method_in_one_table_and_a_failure_shows_in_its_row(pair, tmp_path
     ok = {m: r for m, r in rows.items() if m != "orb"}
     assert all(r["status"] == "ok" for r in ok.values())
     assert [m for m, r in ok.items() if r["pipeline"] == "papers"] == [m for m in methods if m.startswith("papers:")]
-    assert not rows["papers:svr/histogram"]["refine"] and rows["svr/histogram"]["refine"]
+    assert not rows["papers:svr/histogram"]["refine"] and rows["svr/cnn"]["refine"]
     # without registration the papers' estimators place x and y themselves: they differ (the regression and the
     # classifier's class centres), where with it both would take the registered position
     assert abs(rows["papers:svr/histogram"]["error_m"]["mean"] - rows["papers:replay/histogram"]["error_m"]["mean"]) > 5
