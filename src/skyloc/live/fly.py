@@ -1,22 +1,18 @@
 """The live loop: one source of frames; learn while GPS is good, localise on vision while it is lost.
 
-Three threads, data flowing one way:
-- the reader paces the source, decides the GPS state of each frame (`skyloc.live.gps`) and queues it;
-- the main thread takes frames in order: a frame with good GPS is written out (its position is the GPS's),
-  puts the sequence filter on its fix and goes to the learning queue; a frame without is localised at once
-  (through `skyloc.search.sequence`), written out and sent to the autopilot. (Localising two frames at once on
-  two threads was measured no faster: OpenCV already spreads registration over both cores.)
-- the learning worker describes learning frames and closes sub-maps (`Learner`); each closed sub-map is handed
-  back to the main thread, which adds it to its `Localiser` between two frames (in cells, a refitted cell's
-  sub-map replaces the one held). Localisation never waits for training. When GPS is lost the open sub-map
-  (in cells: every cell with frames pending) is closed at once, so the ground just flown is usable.
-
-Overload (`speed = "realtime"`): both queues are bounded. When the input queue is full the oldest learning frame
-in it is dropped, else the oldest localisation frame, never the newest; when the learning queue is full its
-oldest frame is dropped. Every drop is counted. With `speed = "max"` nothing is dropped: the reader waits.
-
-Learning frames nearer the last learnt one than `submap.min_spacing_m` are written out (their position is the
-GPS's) but not learnt, and counted (`FlyReport.too_close`): at video rates most frames are near-duplicates.
+`_Flight` only wires the parts, each its own module, data flowing one way:
+- the reader thread (here) paces the source, decides the GPS state of each frame (`skyloc.live.gps`: loss and
+  regain) and queues it (`skyloc.live.queues`: bounded, dropping the oldest learning frame when overloaded);
+- the main thread (here) takes frames in order: a frame with good GPS is written out (its position is the
+  GPS's), puts the sequence filter on its fix and goes to the learning worker (`skyloc.live.learning`); a frame
+  without is localised at once (`skyloc.live.localise`, through `skyloc.search.sequence`) and written out; each
+  closed sub-map the worker hands back joins the `Localiser` between two frames. Localisation never waits for
+  training (with `speed = "max"` it does, to replay as if the computer kept up). When GPS is lost the open
+  sub-map is closed at once, so the ground just flown is usable.
+- the outputs: positions.csv and track.geojson (`skyloc.live.outputs`) a row per frame; after each frame the
+  filter's state goes to the stream (`skyloc.live.stream`), whose thread predicts it to the moment of sending and
+  hands each fix, at `--mavlink-rate`, to the autopilot routes: GPS_INPUT (`skyloc.live.gps_input`), external
+  navigation (`skyloc.live.extnav`), NMEA (`skyloc.live.nmea`), over one MAVLink link (`skyloc.io.mavlink_gps`).
 
 Restart after a crash: the map holds every sub-map that had closed (`mapstore` writes atomically), and the
 rows already in positions.csv are not redone (frames learnt into a sub-map, frames left out of a closed one as
@@ -31,19 +27,16 @@ and fsynced in a thread).
 from __future__ import annotations
 
 import array
-import collections
 import contextlib
+import copy
 import gc
 import math
-import os
 import queue
 import sys
 import threading
 import time as clock
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import threadpoolctl
@@ -53,19 +46,17 @@ from skyloc.config import Config
 from skyloc.describe import Describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import make_estimator
-from skyloc.flight import Anchor, Frame
-from skyloc.io.source import LiveFrame, Source, paced, with_gps_loss
-from skyloc.learner import Learner
-from skyloc.live.gps import GpsConfig, GpsState, Transition
-from skyloc.live.mavlink import MavlinkConfig, MavlinkOut, Position
+from skyloc.flight import Anchor
+from skyloc.io.source import Source, paced, with_gps_loss
+from skyloc.live.gps import GpsConfig, GpsState
+from skyloc.live.learning import CLOSE, LearningWorker
+from skyloc.live.localise import localise
+from skyloc.live.mavlink import MavlinkConfig
 from skyloc.live.outputs import PositionsCsv, Track, write_geojson
+from skyloc.live.queues import FrameQueue, Queued
+from skyloc.live.stream import Altitude, Snapshot, Stream
 from skyloc.localiser import Localiser
 from skyloc.search.sequence import FilterConfig, SequenceFilter
-
-_CLOSE = "close"  # learning-queue marker: GPS was lost, close the open sub-map now
-
-
-LEARN_NICE = 5  # the learning thread runs this much nicer than the rest
 
 
 @dataclass
@@ -76,74 +67,11 @@ class FlyOptions:
     filter: FilterConfig = field(default_factory=FilterConfig)
     input_queue: int = 4
     learn_queue: int = 64
-    mavlink: MavlinkConfig | None = None
+    mavlink: MavlinkConfig | None = None  # the autopilot link and its routes (and the stream's rules)
+    nmea: str | None = None  # NMEA out: tcp:HOST:PORT, udp:HOST:PORT or a serial DEVICE[,BAUD]
     status: bool = True  # the one-line live status on stderr
     geojson_every_s: float = 2.0  # rewrite track.geojson at most this often,
     geojson_share: float = 0.02  # and no more often than keeps its rebuilding to this share of the time
-
-
-@dataclass
-class Queued:
-    frame: LiveFrame
-    good: bool  # GPS state at this frame
-    transition: Transition | None
-    read_at: float  # monotonic seconds when the reader got it
-
-
-class FrameQueue:
-    """Bounded FIFO with the overload policy: drop the oldest learning item, else the oldest item."""
-
-    def __init__(self, size: int, block: bool) -> None:
-        self.size, self.block = size, block
-        self.items: collections.deque = collections.deque()
-        self.cond = threading.Condition()
-        self.closed = False
-        self.drops = {"learn": 0, "localise": 0}
-        self.unfinished = 0  # items put and neither dropped nor marked done
-
-    def put(self, item: Any, learning: bool) -> None:
-        with self.cond:
-            while self.block and len(self.items) >= self.size and not self.closed:
-                self.cond.wait(0.1)
-            if len(self.items) >= self.size:
-                victim = next((i for i, (_, was_learning) in enumerate(self.items) if was_learning), 0)
-                self.drops["learn" if self.items[victim][1] else "localise"] += 1
-                del self.items[victim]
-                self.unfinished -= 1
-            self.items.append((item, learning))
-            self.unfinished += 1
-            self.cond.notify_all()
-
-    def get(self, timeout: float) -> tuple[Any, bool]:
-        """(item, True), or (None, False) on timeout or once closed and empty."""
-        with self.cond:
-            if not self.items and not self.closed:
-                self.cond.wait(timeout)
-            if not self.items:
-                return None, False
-            item = self.items.popleft()[0]
-            self.cond.notify_all()
-            return item, True
-
-    def done(self) -> None:
-        """The consumer finished an item it got."""
-        with self.cond:
-            self.unfinished -= 1
-            self.cond.notify_all()
-
-    def wait_idle(self, failed) -> None:
-        """Until every item put has been processed (or `failed()`)."""
-        with self.cond:
-            while self.unfinished > 0 and not failed():
-                self.cond.wait(0.1)
-
-    def close(self) -> None:
-        with self.cond:
-            self.closed = True
-            self.cond.notify_all()
-
-    def __len__(self) -> int:
-        return len(self.items)
 
 
 @dataclass
@@ -169,7 +97,10 @@ class FlyReport:
     errors_m: list[float] = field(default_factory=list)  # filtered, where truth is known
     raw_errors_m: list[float] = field(default_factory=list)  # frame by frame
     outside_map: int = 0
-    mavlink_sent: int = 0
+    streamed: int = 0  # fixes streamed to the autopilot routes (each route sends its messages per fix)
+    claimed: int = 0  # of which claimed a fix
+    restarts: int = 0  # sequence-filter restarts (the track jumped)
+    message_latency_ms: list[float] = field(default_factory=list)  # per localised frame: read → first message out
     wall_s: float = 0.0
 
     def summary(self) -> str:
@@ -181,6 +112,10 @@ class FlyReport:
         if self.latency_ms:
             lines.append(f"localisation latency p50 {np.percentile(self.latency_ms, 50):.1f} ms, "
                          f"p99 {np.percentile(self.latency_ms, 99):.1f} ms")
+        if self.message_latency_ms:
+            lines.append(f"frame to message latency p50 {np.percentile(self.message_latency_ms, 50):.1f} ms, "
+                         f"p99 {np.percentile(self.message_latency_ms, 99):.1f} ms; {self.streamed} fixes streamed, "
+                         f"{self.claimed} claimed")
         for t in self.transitions:
             lines.append(f"GPS {'regained' if t.good else 'lost'} at {t.time:.2f} s: {t.reason}")
         if self.errors_m:
@@ -214,10 +149,11 @@ class _Flight:
         # one single-threaded backbone each for localising and learning: on a companion computer's few cores,
         # runtimes spinning several threads per call lose more to contention than they gain (measured 2x slower)
         self.describer = describer or self._single_threaded(self.config)
-        self.learn_describer = describer or self._single_threaded(self.config)
+        learn_describer = describer or self._single_threaded(self.config)
         self.localiser = Localiser(map_dir, self.describer) if manifest and manifest.submaps else None
         self.learnt_names = {n for r in manifest.submaps for n in r.frames} if manifest else set()
-        self.filter = SequenceFilter(self.localiser, options.filter) if self.localiser else None
+        # the filter follows GPS from the start (the stream predicts from it); it localises once a map exists
+        self.filter = SequenceFilter(self.localiser, options.filter)
         self.longer_side = self.config.estimator.refine_image_px if self.config.estimator.refine else 0
         self.report = FlyReport(out)
         self.block = options.speed == "max"
@@ -225,8 +161,11 @@ class _Flight:
         self.learning = FrameQueue(options.learn_queue, self.block)
         self.closed: queue.Queue = queue.Queue()
         self.failure: BaseException | None = None
-        self.learner: Learner | None = None
+        self.worker = LearningWorker(map_dir, self.config, learn_describer, source, self.learning, self.closed,
+                                     self.longer_side, self.report, self._fail)
         self.gps = GpsState(options.gps)
+        self.stream: Stream | None = None
+        self.link = None
 
     @staticmethod
     def _single_threaded(config: Config) -> Describer:
@@ -236,9 +175,11 @@ class _Flight:
         backbone = make_backbone(d.backbone, Path(d.weights) if d.weights else None, d.runtime, d.input_size, threads=1)
         return Describer(backbone, tuple(d.histogram_bins))
 
-    # --- threads ------------------------------------------------------------------------------
+    def _fail(self, exc: BaseException) -> None:
+        self.failure = exc
 
     def _read(self) -> None:
+        """The reader thread: pace the source, decide each frame's GPS state, queue it."""
         try:
             frames = self.source.frames()
             if self.options.gps_loss is not None:
@@ -252,63 +193,6 @@ class _Flight:
             self.failure = exc
         finally:
             self.input.close()
-
-    def _learn(self) -> None:
-        handed = 0  # sub-maps handed to the main thread
-        with contextlib.suppress(OSError, AttributeError):  # Linux: a thread has its own nice; localising comes first
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(os.PRIO_PROCESS, 0) + LEARN_NICE)
-        try:
-            while True:
-                item, ok = self.learning.get(0.1)
-                if not ok:
-                    if self.learning.closed:
-                        break
-                    continue
-                try:
-                    handed += self._learn_one(item)
-                finally:
-                    self.learning.done()
-            if self.learner is not None:
-                self.report.too_close = self.learner.too_close
-                self.learner.finish({"source": self.source.description, "frames": self.report.learnt,
-                                     "too_close": self.learner.too_close,
-                                     "path_length_m": round(self.learner.path_length_m, 3),
-                                     "live": True,
-                                     "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-                for record in self.learner.written[handed:]:
-                    self.closed.put((record, clock.monotonic()))
-            self.report.learn_cpu_s = clock.thread_time()
-        except BaseException as exc:
-            self.failure = exc
-            self.learning.close()  # nobody takes from it any more: never block on it
-
-    def _learn_one(self, item) -> int:
-        """Learn one frame (or close what is open); the number of sub-maps written and handed on."""
-        if item == _CLOSE:
-            records = self.learner.close() if self.learner else []
-            for record in records:
-                self.closed.put((record, clock.monotonic()))
-            return len(records)
-        q, image = item
-        fix = q.frame.fix
-        frame = Frame(Path(q.frame.name), fix.lat, fix.lon, fix.alt, q.frame.time)
-        if self.learner is None:
-            self.learner = Learner(self.map_dir, self.config, self.learn_describer, frame, self.source.altitude_datum)
-            if self.last_learnt is not None:  # resuming: frames too close to the last learnt one stay unlearnt
-                self.learner.last_learnt = self.learner.anchor.to_enu(*self.last_learnt)
-        if not self.learner.wants(frame):  # counted by the learner
-            return 0
-        if image is None:
-            try:
-                image = self.learn_describer.load(q.frame.path, self.longer_side)
-            except SkylocError as exc:
-                self.report.unreadable.append((q.frame.name, str(exc)))
-                return 0
-        record = self.learner.add(frame, image)
-        self.report.learnt += 1
-        if record:
-            self.closed.put((record, q.read_at))
-        return int(record is not None)
 
     # --- main thread --------------------------------------------------------------------------
 
@@ -329,6 +213,46 @@ class _Flight:
         elif info.get("generation", 0) >= 1:  # the young generation's are too many and too quick to count
             self._stage("gc", self._gc_started)
 
+    def _open_outputs(self) -> None:
+        """The autopilot routes on one link, and the stream that feeds them (none without --mavlink / --nmea)."""
+        o = self.options
+        if o.mavlink is None and o.nmea is None:
+            return
+        from skyloc.live.extnav import ExtNav
+        from skyloc.live.gps_input import GpsInput
+        from skyloc.live.nmea import NmeaOut
+
+        config = o.mavlink or MavlinkConfig("")
+        routes = []
+        try:
+            if o.mavlink is not None:
+                from skyloc.io.mavlink_gps import MavlinkLink
+
+                self.link = MavlinkLink.open(config.url, system=config.system, component=config.component)
+                if config.gps_input:
+                    self.link.own_gps = config.gps_id  # its echo of skyloc's instance is not a fix
+                    routes.append(GpsInput(self.link, config))
+                if config.extnav != "none":
+                    routes.append(ExtNav(self.link, config))
+            if o.nmea is not None:
+                routes.append(NmeaOut(o.nmea, config.satellites, config.geoid_separation))
+        except BaseException:
+            for route in routes:
+                route.close()
+            if self.link is not None:
+                self.link.close()
+            raise
+        self.stream = Stream(config, routes, Altitude(self.source.altitude_datum, config, self.link))
+
+    def _close_outputs(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
+            r = self.report
+            r.streamed, r.claimed = self.stream.sent, self.stream.claimed
+            r.message_latency_ms = list(self.stream.latency_ms)
+        if self.link is not None:
+            self.link.close()
+
     def _run(self) -> FlyReport:
         with mapstore.locked(self.map_dir), threadpoolctl.threadpool_limits(1):
             for folder in (self.map_dir, self.map_dir / "submaps", self.out):
@@ -339,30 +263,30 @@ class _Flight:
             # frames of this output learnt into the map up to this time: a learning frame done before it and not
             # in the map was left out as too close (not to be learnt again)
             self.learnt_until = -math.inf
-            self.last_learnt: tuple[float, float, float] | None = None  # its position: where learning resumes
             for row in self.csv.take_earlier():
                 self.track.add(row)
                 self.done.add(row["file"])
                 if row["state"] == "learn" and Path(row["file"]).name in self.learnt_names \
                         and float(row["time"]) > self.learnt_until:
                     self.learnt_until = float(row["time"])
-                    self.last_learnt = (float(row["lat"]), float(row["lon"]), float(row["alt"]))
-            self.mavlink = (MavlinkOut(self.options.mavlink, self.source.altitude_datum)
-                            if self.options.mavlink else None)
+                    self.worker.last_learnt = (float(row["lat"]), float(row["lon"]), float(row["alt"]))
             reader = threading.Thread(target=self._read, name="skyloc-reader", daemon=True)
-            worker = threading.Thread(target=self._learn, name="skyloc-learner", daemon=True)
+            worker = threading.Thread(target=self.worker.run, name="skyloc-learner", daemon=True)
             start = clock.monotonic()
             self._last_status = self._last_geojson = 0.0
             self._geojson_every = self.options.geojson_every_s
             self._geojson: threading.Thread | None = None
-            reader.start()
-            worker.start()
             try:
+                self._open_outputs()
+                reader.start()
+                worker.start()
                 while True:
                     self._take_submaps()
                     q, ok = self.input.get(0.05)
                     if self.failure:
                         raise self.failure
+                    if self.stream is not None and self.stream.failure:
+                        raise self.stream.failure
                     if not ok:
                         if self.input.closed and not len(self.input):
                             break
@@ -380,9 +304,7 @@ class _Flight:
                 self.learning.close()
                 self.input.close()
                 self.csv.close()
-                if self.mavlink:
-                    self.report.mavlink_sent = self.mavlink.sent
-                    self.mavlink.close()
+                self._close_outputs()
                 if self._geojson:
                     self._geojson.join()
             write_geojson(self.out / "track.geojson", self.track.geojson())
@@ -404,7 +326,7 @@ class _Flight:
                 return
             if self.localiser is None:
                 self.localiser = self._open_localiser()
-                self.filter = SequenceFilter(self.localiser, self.options.filter)
+                self.filter.localiser = self.localiser
             elif not self.localiser.holds(record):  # new, or a cell's sub-map refitted
                 t0 = clock.perf_counter()
                 try:
@@ -428,6 +350,15 @@ class _Flight:
                 return Localiser(self.map_dir, self.describer)
         return Localiser(self.map_dir, self.describer)
 
+    def _publish(self, source: str, read_at: float, **kwargs) -> None:
+        """The filter after this frame, to the stream (the autopilot routes predict from it until the next)."""
+        if self.stream is None:
+            return
+        ready = self.filter.x is not None and self.anchor is not None
+        self.stream.update(Snapshot(copy.copy(self.filter) if ready else None, self.anchor,
+                                    source if ready else "none", read_at, self.filter.t_accepted,
+                                    resets=self.report.restarts, **kwargs))
+
     def _frame(self, q: Queued) -> None:
         frame, r = q.frame, self.report
         r.frames += 1
@@ -435,7 +366,7 @@ class _Flight:
         if q.transition:
             event = ("regained: " if q.transition.good else "lost: ") + q.transition.reason
             if not q.transition.good:
-                self.learning.put(_CLOSE, learning=False)
+                self.learning.put(CLOSE, learning=False)
         learnt = Path(frame.name).name in self.learnt_names  # a map records frames by file name
         if frame.name in self.done and (not q.good or learnt or frame.time <= self.learnt_until):
             r.resumed += 1
@@ -445,19 +376,28 @@ class _Flight:
         if truth is not None:
             row.update(true_lat=truth.lat, true_lon=truth.lon, true_alt=truth.alt)
         if q.good:
-            fix = frame.fix
-            if self.anchor is None:
-                self.anchor = Anchor(fix.lat, fix.lon, fix.alt)
-            enu = self.anchor.to_enu(fix.lat, fix.lon, fix.alt)
-            row.update(state="learn", lat=fix.lat, lon=fix.lon, alt=fix.alt, east=enu[0], north=enu[1], up=enu[2],
-                       confidence=1.0, outside_map=False)
-            if self.filter:
-                self.filter.reset(enu, frame.time)
-            if not learnt:
-                self.learning.put((q, frame.image), learning=True)
-            if frame.name not in self.done:
-                self._write(row)
-            return
+            self._learn_frame(q, row, learnt)
+        else:
+            self._localise_frame(q, row)
+
+    def _learn_frame(self, q: Queued, row: dict[str, object], learnt: bool) -> None:
+        frame, fix = q.frame, q.frame.fix
+        if self.anchor is None:
+            self.anchor = Anchor(fix.lat, fix.lon, fix.alt)
+        enu = self.anchor.to_enu(fix.lat, fix.lon, fix.alt)
+        row.update(state="learn", lat=fix.lat, lon=fix.lon, alt=fix.alt, east=enu[0], north=enu[1], up=enu[2],
+                   confidence=1.0, outside_map=False)
+        self.filter.reset(enu, frame.time)
+        if self.stream is not None:
+            self.stream.altitude.learn(fix.alt)
+        self._publish("gps", q.read_at if not self.block else clock.monotonic())
+        if not learnt:
+            self.learning.put((q, frame.image), learning=True)
+        if frame.name not in self.done:
+            self._write(row)
+
+    def _localise_frame(self, q: Queued, row: dict[str, object]) -> None:
+        frame, r = q.frame, self.report
         row["state"] = "localise"
         started = q.read_at  # realtime: the latency counts the wait in the input queue
         if self.block:  # "max": replay as if the computer kept up with learning (realtime never waits)
@@ -467,42 +407,35 @@ class _Flight:
         if self.localiser is None:
             r.no_map += 1
             self._write(row)
+            self._publish("none", started, reason="GPS lost before any sub-map was learnt")
             return
-        t0 = clock.perf_counter()
         wait_ms = (clock.monotonic() - started) * 1e3
         try:
-            image = frame.image if frame.image is not None else self.describer.load(frame.path, self.longer_side)
+            done = localise(self.filter, self.describer, frame, self.longer_side)
         except SkylocError as exc:
             r.unreadable.append((frame.name, str(exc)))
+            self._publish("vision", started)  # coasting on what the filter had
             return
-        load_ms = (clock.perf_counter() - t0) * 1e3
-        t1 = clock.perf_counter()
-        result = self.filter.localise(image, frame.time)
-        raw = result.raw
-        filter_ms = (clock.perf_counter() - t1) * 1e3 - raw.ms["total"]
-        e = result.estimate
-        row.update(lat=e.lat, lon=e.lon, alt=e.alt, east=e.enu[0], north=e.enu[1], up=e.enu[2], submap=e.submap,
-                   confidence=round(e.confidence, 3), outside_map=e.outside_map,
-                   ms=round(load_ms + raw.ms["total"], 2))
-        if truth is not None:
+        e, raw = done.filtered.estimate, done.filtered.raw
+        r.restarts += done.restarted
+        row.update(done.row)
+        if frame.truth is not None:
+            truth = frame.truth
             true_enu = self.localiser.manifest.anchor.to_enu(truth.lat, truth.lon, truth.alt)
             row["error_m"] = round(float(np.linalg.norm(e.enu - true_enu)), 3)
             r.errors_m.append(float(row["error_m"]))
             r.raw_errors_m.append(float(np.linalg.norm(raw.enu - true_enu)))
         r.localised += 1
         r.outside_map += e.outside_map
+        self._publish("vision", started, outside_map=bool(e.outside_map),
+                      fix_sigma=float(getattr(raw, "sigma_m", math.nan)),
+                      heading_deg=float(getattr(e, "heading_deg", math.nan)), vision=True)
         t2 = clock.perf_counter()
         self._write(row)
         r.latency_ms.append((clock.monotonic() - started) * 1e3)
-        for stage, ms in (("wait", wait_ms), ("load", load_ms), *((k, raw.ms[k]) for k in
-                          ("describe", "search", "refine", "estimate")), ("filter", filter_ms)):
+        for stage, ms in (("wait", wait_ms), *done.stage_ms.items()):
             r.stage_ms.setdefault(stage, array.array("d")).append(ms)
         self._stage("write", t2)
-        if self.mavlink:
-            when = frame.time if frame.time > 1e9 else datetime.now(timezone.utc).timestamp()
-            sigma_v = self.options.filter.sigma_m / max(e.confidence, self.options.filter.min_confidence)
-            self.mavlink.update(Position(when, e.lat, e.lon, e.alt, e.enu, result.sigma_m, sigma_v,
-                                         getattr(e, "heading_deg", None)))
 
     def _write(self, row: dict[str, object]) -> None:
         self.csv.write(row)
@@ -535,8 +468,13 @@ class _Flight:
         drops = sum(self.input.drops.values()) + sum(self.learning.drops.values())
         submaps = len(self.localiser.submaps) if self.localiser else 0
         gps = "good" if self.gps.good else "LOST"
+        sent = ""
+        if self.stream is not None:
+            fix = self.stream.navfix()
+            sent = f", autopilot: {'fix' if fix.claimed else 'NO FIX (' + fix.reason + ')'} ±{fix.sigma_h:.0f} m"
         print(f"\rfly {now - start:6.1f} s: {r.frames} frames, {submaps} sub-maps, GPS {gps}, "
-              f"learning queue {len(self.learning)}, drops {drops}, {ms:.0f} ms/frame   ", end="", file=sys.stderr)
+              f"learning queue {len(self.learning)}, drops {drops}, {ms:.0f} ms/frame{sent}   ", end="",
+              file=sys.stderr)
 
 
 def remove_temporaries(folder: Path) -> None:
@@ -557,4 +495,3 @@ def parse_gps_loss(text: str) -> tuple[float, float | None]:
     if len(parts) == 2 and parts[1] > parts[0]:
         return parts[0], parts[1]
     raise SkylocError(f"--gps-loss: expected T0 or T0:T1 with T1 > T0, got {text!r}")
-
