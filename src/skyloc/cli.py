@@ -141,13 +141,20 @@ def cmd_fly(args: argparse.Namespace) -> None:
     from skyloc.search.sequence import FilterConfig
 
     config = resolve_config(args)
-    source = open_source(args.source, camera=args.camera, gps=args.gps, image_topic=args.image_topic,
+    gps = args.gps or (f"mavlink:{args.mavlink}" if args.camera and args.mavlink else None)  # one link, both ways
+    source = open_source(args.source, camera=args.camera, gps=gps, image_topic=args.image_topic,
                          fix_topic=args.fix_topic, rate_hz=args.fps, altitude=args.altitude)
+    if args.mavlink_rate <= 0 or args.gps_id not in (0, 1, 2):
+        raise SkylocError("--mavlink-rate must be positive and --gps-id 0, 1 or 2")
+    mavlink = MavlinkConfig(args.mavlink or "", rate_hz=args.mavlink_rate, gps_input=args.gps_input != "off",
+                            gps_id=args.gps_id, satellites=args.satellites, extnav=args.extnav,
+                            switch_source=args.switch_source, max_coast_s=args.max_coast, max_sigma_m=args.max_sigma,
+                            home_alt_msl=args.home_alt_msl, geoid_separation=args.geoid_separation)
     options = FlyOptions(speed=args.speed, gps_loss=parse_gps_loss(args.gps_loss) if args.gps_loss else None,
                          gps=GpsConfig(timeout_s=args.gps_timeout, max_speed_mps=args.max_speed,
                                        regain_fixes=args.regain_fixes),
                          filter=FilterConfig(max_speed_mps=args.max_speed), status=not args.quiet,
-                         mavlink=MavlinkConfig(args.mavlink, rate_hz=args.mavlink_rate) if args.mavlink else None)
+                         mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea)
     out = args.out or Path(f"{args.map}.fly")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
@@ -279,9 +286,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="manifest CSV, image folder, ROS 1/2 bag, or video with its DJI .SRT beside it")
     p.add_argument("--map", type=Path, required=True, help="map directory (created, or used and appended to)")
     p.add_argument("--out", type=Path, help="output folder for positions.csv and track.geojson (default MAP.fly)")
-    p.add_argument("--mavlink", metavar="URL", help="send GPS_INPUT + VISION_POSITION_ESTIMATE here "
-                   "(pymavlink URL: udpout:HOST:PORT, /dev/ttyUSB0, ...)")
-    p.add_argument("--mavlink-rate", type=float, default=5.0, metavar="HZ", help="messages per second (default 5)")
+    p.add_argument("--mavlink", metavar="URL", help="the autopilot link, both ways: GPS_INPUT (and --extnav) out, "
+                   "its GPS in (pymavlink URL: tcp:HOST:PORT, udpout:HOST:PORT, /dev/ttyUSB0[,BAUD], ...)")
+    p.add_argument("--mavlink-rate", type=float, default=5.0, metavar="HZ",
+                   help="fixes streamed per second (default 5: ArduPilot wants a GPS at 5 Hz)")
+    p.add_argument("--gps-id", type=int, default=1, metavar="N",
+                   help="the autopilot's GPS instance skyloc is: 0 GPS1, 1 GPS2 beside its receiver (default 1)")
+    p.add_argument("--gps-input", choices=["on", "off"], default="on", help="send GPS_INPUT (default on)")
+    p.add_argument("--extnav", choices=["none", "vision", "px4"], default="none",
+                   help="external navigation: vision (ArduPilot VISION_POSITION_ESTIMATE), px4 (ODOMETRY)")
+    p.add_argument("--switch-source", action="store_true",
+                   help="ArduPilot 4.1+: EKF source set 2 when GPS is lost, 1 when regained")
+    p.add_argument("--satellites", type=int, default=10, help="satellites_visible of a vision fix (default 10)")
+    p.add_argument("--max-coast", type=float, default=10.0, metavar="S",
+                   help="no fix claimed once the last vision fix is older than this (default 10)")
+    p.add_argument("--max-sigma", type=float, default=15.0, metavar="M",
+                   help="no fix claimed above this 1-sigma horizontal uncertainty (default 15)")
+    p.add_argument("--home-alt-msl", type=float, metavar="M", help="take-off altitude above MSL (relative sources)")
+    p.add_argument("--geoid-separation", type=float, metavar="M", help="ellipsoid minus MSL height (ellipsoid sources)")
+    p.add_argument("--nmea", metavar="TARGET", help="NMEA GGA/RMC/GSA/VTG out: tcp:HOST:PORT, udp:HOST:PORT, DEVICE[,BAUD]")
     p.add_argument("--gps-loss", metavar="T0[:T1]", help="cut GPS from T0 to T1 s after the start (open-ended)")
     p.add_argument("--speed", choices=["realtime", "max"], default="realtime",
                    help="replay at the recorded pace (default) or as fast as possible")

@@ -73,7 +73,7 @@ class ExtNav:
                            resets)
             speed_var = fix.sigma_speed ** 2 / 3
             self.link.send("vision_speed_estimate", usec, *map(float, fix.vel_ned),
-                           upper_triangle(np.eye(3) * speed_var), resets)
+                           [float(v) for v in (np.eye(3) * speed_var).ravel()], resets)  # 3 × 3, row-major
         self.sent += 1
 
     def _set_origin(self, fix: NavFix) -> None:

@@ -67,7 +67,7 @@ class FlyOptions:
     filter: FilterConfig = field(default_factory=FilterConfig)
     input_queue: int = 4
     learn_queue: int = 64
-    mavlink: MavlinkConfig | None = None  # the autopilot link and its routes (and the stream's rules)
+    mavlink: MavlinkConfig | None = None  # the autopilot link (url "" for none) and its routes, the stream's rules
     nmea: str | None = None  # NMEA out: tcp:HOST:PORT, udp:HOST:PORT or a serial DEVICE[,BAUD]
     status: bool = True  # the one-line live status on stderr
     geojson_every_s: float = 2.0  # rewrite track.geojson at most this often,
@@ -225,7 +225,7 @@ class _Flight:
         config = o.mavlink or MavlinkConfig("")
         routes = []
         try:
-            if o.mavlink is not None:
+            if config.url:  # empty: NMEA only
                 from skyloc.io.mavlink_gps import MavlinkLink
 
                 self.link = MavlinkLink.open(config.url, system=config.system, component=config.component)

@@ -32,7 +32,7 @@ def enu_to_ned(enu: np.ndarray) -> np.ndarray:
 
 @dataclass
 class MavlinkConfig:
-    url: str
+    url: str  # pymavlink URL of the autopilot link; "" for none (NMEA only: the stream's rules still apply)
     rate_hz: float = 5.0  # streamed fixes a second (ArduPilot wants a GPS at ≥ 5 Hz to call it healthy)
     system: int = 1  # the vehicle's system id (a companion computer shares it)
     component: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
