@@ -130,8 +130,8 @@ class Autopilot:
                 self._fail("VISION_POSITION_ESTIMATE position/angle error not finite")
         if not all(math.isfinite(v) for v in (m.x, m.y, m.z)):
             self._fail("VISION_POSITION_ESTIMATE position not finite")
-        if not (math.isfinite(m.roll) and math.isfinite(m.pitch)):
-            self._fail("VISION_POSITION_ESTIMATE roll/pitch not finite (the attitude quaternion would be NaN)")
+        if not (math.isfinite(m.roll) and math.isfinite(m.pitch) and math.isfinite(m.yaw)):  # SITL: SIGFPE, dead
+            self._fail("VISION_POSITION_ESTIMATE angle not finite (the attitude quaternion would be NaN)")
         if m.usec <= self._last_vision_usec:
             self._fail("VISION_POSITION_ESTIMATE timestamps not increasing (jitter correction)")
         self._last_vision_usec = m.usec

@@ -4,7 +4,7 @@
 - in: the autopilot's own receiver from GPS_RAW_INT (instance 0) or GPS2_RAW (instance 1), never the instance
   skyloc itself feeds (`own_gps`: the autopilot echoes skyloc's fixes back there, which would read as a GPS
   regained); GLOBAL_POSITION_INT is never taken for a fix (it is the EKF's output and outlives a dead GPS).
-  GPS_GLOBAL_ORIGIN (the EKF origin, for external navigation), HEARTBEAT (the autopilot's ids), TIMESYNC (answered,
+  GPS_GLOBAL_ORIGIN (the EKF origin, for external navigation), ATTITUDE (its yaw), HEARTBEAT (the autopilot's ids), TIMESYNC (answered,
   so PX4 can map skyloc's timestamps to its clock) and STATUSTEXT are read too.
 - out: HEARTBEAT at 1 Hz from the moment the link opens (MAV_TYPE_ONBOARD_CONTROLLER), the requests for the messages
   above (SET_MESSAGE_INTERVAL, and REQUEST_DATA_STREAM for older firmware), and whatever the output routes `send`.
@@ -27,8 +27,7 @@ from skyloc.errors import SkylocError
 from skyloc.io.source import Fix, LiveFrame
 
 GPS_MESSAGES = {"GPS_RAW_INT": 0, "GPS2_RAW": 1}  # message → the autopilot's GPS instance it reports
-REQUESTED = {24: 5.0, 124: 5.0, 49: 1.0, 1: 1.0, 193: 1.0}  # GPS_RAW_INT, GPS2_RAW, GPS_GLOBAL_ORIGIN, SYS_STATUS,
-# EKF_STATUS_REPORT: message id → Hz
+REQUESTED = {24: 5.0, 124: 5.0, 49: 1.0, 30: 5.0}  # GPS_RAW_INT, GPS2_RAW, GPS_GLOBAL_ORIGIN, ATTITUDE: id → Hz
 
 
 @dataclass
@@ -80,6 +79,7 @@ class MavlinkLink:
         self.receiver: Receiver | None = None
         self.origin: tuple[float, float, float] | None = None  # EKF origin: lat, lon, alt MSL
         self.target: tuple[int, int] | None = None  # the autopilot's system and component ids
+        self.yaw: float | None = None  # the autopilot's own yaw (ATTITUDE), radians
         self.statustext: list[str] = []
         self.messages = 0  # GPS messages taken
         self.sent = 0
@@ -150,6 +150,8 @@ class MavlinkLink:
         elif kind == "HEARTBEAT":
             if msg.autopilot != 8 and self.target is None:  # 8: MAV_AUTOPILOT_INVALID (a GCS, a companion)
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+        elif kind == "ATTITUDE":
+            self.yaw = float(msg.yaw)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif kind == "TIMESYNC" and msg.tc1 == 0:  # a request: answer with our clock (PX4 maps our timestamps)

@@ -3,7 +3,9 @@
 - ArduPilot (`extnav = "vision"`, `VISO_TYPE 1`): VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE. Covariances
   are the filter's (upper triangle, row-major); ArduPilot takes only the yaw from the attitude (roll/pitch come
   from its IMU) and folds the three angle variances into one angle error, so roll/pitch are sent 0 with the yaw's
-  variance; an unknown yaw is NaN with a variance of π² (ArduPilot clamps its angle error at 1.5 rad).
+  variance. An unknown yaw cannot be NaN there (ArduPilot makes a quaternion of it; its SITL traps the NaN and the
+  vehicle process dies, measured): it is the autopilot's own yaw (ATTITUDE) echoed with a variance of π², no
+  information (ArduPilot clamps the angle error at 1.5 rad), 0 before any ATTITUDE came.
 - PX4 (`extnav = "px4"`, `EKF2_EV_CTRL`): ODOMETRY, frame MAV_FRAME_LOCAL_NED, child MAV_FRAME_BODY_FRD,
   quaternion NaN when the yaw is unknown, velocity NaN (PX4 fuses the position; set `EKF2_EV_CTRL` to position
   only), quality 100. Timestamps are skyloc's monotonic clock, which the link's TIMESYNC answers map to PX4's.
@@ -69,6 +71,8 @@ class ExtNav:
                            velocity_cov, resets, MAV_ESTIMATOR_TYPE_VISION, 100)
         else:
             pose = np.diag([h_var, h_var, v_var, yaw_var, yaw_var, yaw_var])
+            if math.isnan(yaw):
+                yaw = self.link.yaw if self.link.yaw is not None and math.isfinite(self.link.yaw) else 0.0
             self.link.send("vision_position_estimate", usec, *map(float, pos), 0.0, 0.0, yaw, upper_triangle(pose),
                            resets)
             speed_var = fix.sigma_speed ** 2 / 3
