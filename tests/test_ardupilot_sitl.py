@@ -7,8 +7,9 @@ over the line's middle (ArduPilot's simulated vehicle sits there, at home), GPS 
 loses its GPS in the replay (`--gps-loss`) when the harness sets SIM_GPS_DISABLE 1 on the autopilot.
 
 Three setups, each one SITL boot (about a minute each):
-- GPS2 + auto-switch (GPS1 the simulated receiver, skyloc GPS2, `GPS_AUTO_SWITCH 1`): pre-arm passes (arming in
-  LOITER accepted), the GPS stays healthy through the loss (the switch to skyloc) and after it (the switch back);
+- GPS2 + auto-switch (GPS1 the simulated receiver, skyloc GPS2 — `GPS_TYPE2 14` in this 4.0 build, `GPS2_TYPE`
+  from 4.2 — and `GPS_AUTO_SWITCH 1`): pre-arm passes (arming in LOITER accepted), and with GPS1 without a fix the
+  EKF keeps an absolute position through the loss (it flies on skyloc's GPS2) and after it;
 - skyloc as the only GPS (`GPS_TYPE 14`, gps_id 0): healthy 3-D GPS ≥ 95 % of the loss, GPS_RAW_INT within
   skyloc's 2 σ of the truth ≥ 90 % of its samples;
 - external navigation (`VISO_TYPE 1`, `EK2_GPS_TYPE 3`): the EKF says it uses external nav data.
@@ -69,6 +70,7 @@ class Sitl:
         self.conn = mavutil.mavlink_connection("tcp:127.0.0.1:5760", source_system=255, dialect="ardupilotmega")
         self.conn.wait_heartbeat(timeout=30)
         self.conn.mav.request_data_stream_send(1, 0, 0, 5, 1)  # every stream at 5 Hz
+        self.conn.mav.command_long_send(1, 0, 511, 0, 124, 200_000, 0, 0, 0, 0, 0)  # GPS2_RAW at 5 Hz
         self.log: list[tuple[float, object]] = []
         self.texts: list[tuple[float, str]] = []
         self.acks: list[object] = []
@@ -147,13 +149,13 @@ class Sitl:
 
 @pytest.fixture(scope="module")
 def mapped(tmp_path_factory, describer_module):
-    """A map learnt along 300 m of the synthetic ground, and a hover over its middle (jitter ± 2 m)."""
+    """A map learnt along 300 m of the synthetic ground, and a hover over its middle (jitter ± 0.3 m)."""
     folder = tmp_path_factory.mktemp("sitl")
     line = write_line_flight(folder, [10.0 * i for i in range(31)], "line.csv")
     fly(ManifestSource(line), folder / "map", folder / "learn", small_config(), FlyOptions(status=False),
         describer_module)
     rng = np.random.default_rng(5)
-    xs = list(HOVER_X + rng.uniform(-2, 2, GOOD_S + LOSS_S + AFTER_S))
+    xs = list(HOVER_X + rng.uniform(-0.3, 0.3, GOOD_S + LOSS_S + AFTER_S))  # SITL's vehicle is still
     hover = write_line_flight(folder, xs, "hover.csv")
     lines = hover.read_text().splitlines()
     hover.write_text("\n".join([lines[0]] + [",".join(r.split(",")[:4] + [f"{i:.1f}"])
@@ -195,7 +197,7 @@ def within_2_sigma(samples, truth, start) -> float:
         i = min(max(int(t - start), 0), len(truth) - 1)
         e, n, _ = ANCHOR.to_enu(m.lat / 1e7, m.lon / 1e7, ANCHOR.alt) - ANCHOR.to_enu(*truth[i][:2], ANCHOR.alt)
         sigma = m.h_acc / 1000 if getattr(m, "h_acc", 0) else m.eph / 100 * 3.0
-        ok.append(math.hypot(e, n) <= 2 * sigma + 2.0)  # + the hover's jitter between frames
+        ok.append(math.hypot(e, n) <= 2 * sigma + 0.3)  # + the hover's jitter between frames
     return float(np.mean(ok)) if ok else 0.0
 
 
@@ -206,7 +208,7 @@ def home():
 
 def test_gps2_with_auto_switch_prearm_and_switch_both_ways(tmp_path, mapped, describer_module):
     folder, hover, truth = mapped
-    sitl = Sitl(tmp_path / "sitl", {"GPS_TYPE": 1, "GPS2_TYPE": 14, "GPS_AUTO_SWITCH": 1, "SERIAL1_PROTOCOL": 2},
+    sitl = Sitl(tmp_path / "sitl", {"GPS_TYPE": 1, "GPS_TYPE2": 14, "GPS_AUTO_SWITCH": 1, "SERIAL1_PROTOCOL": 2},
                 home())
     try:
         assert sitl.wait_text("origin set", 60) and sitl.wait_position(90)
@@ -234,6 +236,9 @@ def test_gps2_with_auto_switch_prearm_and_switch_both_ways(tmp_path, mapped, des
               f"{sorted({m.fix_type for _, m in gps1_lost})}; GPS healthy during loss {healthy_loss:.1%}, after "
               f"{healthy_after:.1%}; EKF absolute horizontal position during loss {abs_loss:.1%}, after "
               f"{abs_after:.1%}; {result['report'].summary()}")
+        gps2 = [(m.fix_type, m.satellites_visible) for _, m in sitl.of("GPS2_RAW", start)]
+        print("GPS2_RAW (fix type, satellites) from the start, every 4 s:", gps2[::20],
+              "STATUSTEXT:", [(round(t - start), x) for t, x in sitl.texts if t > start])
         assert sitl.alive() and armed, texts
         assert gps1_lost and all(m.fix_type < 3 for _, m in gps1_lost)  # the receiver really was lost
         assert healthy_loss >= 0.95 and healthy_after >= 0.95
