@@ -1,7 +1,7 @@
 """`skyloc fly` on a long simulated flight at 10 frames/s: learning on the way out, localising on the way home.
 
     nice .venv/bin/python benchmarks/bench_live.py [--speed-mps 6] [--fps 10] [--size 256x192] [--out DIR]
-                                                   [--min-spacing M]
+                                                   [--min-spacing M] [--no-autopilot]
 
 Simulates (`skyloc.sim.simulate`) an out-and-back flight over the demo world (`skyloc.sim.world`) at `--fps`,
 slow enough to last at least 10 minutes, then replays it through `fly` at the recorded pace with GPS cut at
@@ -12,8 +12,11 @@ localiser holds of the map, the map's size per minute of learning, the learning 
 localised frame's time went (median and p99 per stage, and the stages of the frames beyond the p99), the main
 thread's other work (sub-maps joining, GeoJSON), then the ratio of the live p50 latency to a bare
 `Localiser.localise_file` on the same frames measured in the same run (the live loop's overhead: the pacing, the
-queues, the filter, the CSV). `--min-spacing 0` learns every frame (the papers'). Targets on 2 cores: 10 frames/s
-sustained, no localisation frame dropped, p99 latency under 100 ms.
+queues, the filter, the CSV). With the autopilot routes on (default: GPS_INPUT + VISION_POSITION_ESTIMATE over
+MAVLink and NMEA, each to a UDP port on 127.0.0.1 that a thread drains), the frame → first message latency
+(frame read → the first streamed fix after its position went out) p50/p99 and the fixes streamed per second.
+`--min-spacing 0` learns every frame (the papers'). Targets on 2 cores: 10 frames/s sustained, no localisation frame
+dropped, p99 latency under 100 ms.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.io.source import ManifestSource
 from skyloc.live.fly import FlyOptions, fly
+from skyloc.live.mavlink import MavlinkConfig
 from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
@@ -53,6 +57,7 @@ def main() -> None:
     parser.add_argument("--replay", choices=["realtime", "max"], default="realtime")
     parser.add_argument("--out", type=Path, help="keep the flight, map and outputs here (default: a temp folder)")
     parser.add_argument("--min-spacing", type=float, help="submap.min_spacing_m (default: the config's)")
+    parser.add_argument("--no-autopilot", action="store_true", help="no MAVLink / NMEA streaming")
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
 
@@ -85,10 +90,22 @@ def main() -> None:
         config = Config()
         if args.min_spacing is not None:
             config.submap.min_spacing_m = args.min_spacing
+        sinks = [] if args.no_autopilot else [UdpSink(), UdpSink()]
+        mavlink = (MavlinkConfig(f"udpout:127.0.0.1:{sinks[0].port}", extnav="vision", max_coast_s=1e9)
+                   if sinks else None)
         report = fly(ManifestSource(sim.csv), map_dir, out, config,
-                     FlyOptions(speed=args.replay, gps_loss=(turn, None), status=False))
+                     FlyOptions(speed=args.replay, gps_loss=(turn, None), status=False, mavlink=mavlink,
+                                nmea=f"udp:127.0.0.1:{sinks[1].port}" if sinks else None))
         stop.set()
         sampler.join()
+        for sink in sinks:
+            sink.close()
+        if sinks:
+            message = np.array(report.message_latency_ms)
+            print(f"autopilot routes: {report.streamed} fixes streamed = {report.streamed / report.wall_s:.2f}/s "
+                  f"({report.claimed} claimed), {sinks[0].datagrams} MAVLink and {sinks[1].datagrams} NMEA datagrams; "
+                  f"frame → message latency p50 {np.percentile(message, 50):.1f} ms, "
+                  f"p99 {np.percentile(message, 99):.1f} ms (n = {len(message)})")
 
         latency, lag = np.array(report.latency_ms), np.array(report.learn_lag_s)
         print(f"fly ({args.replay}): {report.frames} frames in {report.wall_s:.0f} s = "
@@ -126,6 +143,34 @@ def main() -> None:
             bare.append((time.perf_counter() - t1) * 1e3)
         print(f"baseline, bare Localiser.localise_file on {len(bare)} return frames: p50 {np.median(bare):.1f} ms; "
               f"live p50 / bare p50 = {np.percentile(latency, 50) / np.median(bare):.2f}")
+
+
+class UdpSink:
+    """A UDP port on 127.0.0.1 whose datagrams a thread counts and drops (the autopilot's end, not decoded)."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port, self.datagrams = self.sock.getsockname()[1], 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.sock.recv(65536)
+                self.datagrams += 1
+            except OSError:
+                continue
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.sock.close()
 
 
 def stage_table(stage_ms: dict[str, Sequence[float]], latency: np.ndarray) -> None:
