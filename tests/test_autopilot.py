@@ -153,3 +153,40 @@ def test_unknown_altitude_is_no_fix_and_home_alt_fixes_it(tmp_path, describer, d
     assert math.isnan(Altitude(datum, config).msl(10.0))
     config.home_alt_msl, config.geoid_separation = 400.0, 50.0
     assert Altitude(datum, config).msl(10.0) == (410.0 if datum == "takeoff" else -40.0)
+
+
+def test_cli_streams_nmea_and_rejects_a_bad_gps_id(tmp_path, capsys):
+    pynmea2 = pytest.importorskip("pynmea2")
+    from skyloc.cli import main
+
+    flight = compressed(tmp_path)
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(0.1)
+    got: list[bytes] = []
+    stop = threading.Event()
+
+    def drain():
+        while not stop.is_set():
+            try:
+                got.append(sink.recv(4096))
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=drain, daemon=True)
+    thread.start()
+    try:
+        assert main(["fly", str(flight), "--map", str(tmp_path / "m0"), "--gps-id", "5", "--quiet"]) == 2
+        assert "--gps-id" in capsys.readouterr().err
+        assert main(["fly", str(flight), "--map", str(tmp_path / "map"), "--nmea", f"udp:127.0.0.1:{sink.getsockname()[1]}",
+              "--gps-loss", str(LOST * PERIOD_S), "--max-speed", "1000", "--quiet"]) == 0
+    finally:
+        stop.set()
+        thread.join(1.0)
+        sink.close()
+    lines = [line for data in got for line in data.decode().split("\r\n") if line]
+    parsed = [pynmea2.parse(line, check=True) for line in lines]
+    assert {type(p).__name__ for p in parsed} == {"GGA", "RMC", "GSA", "VTG"}
+    gga = [p for p in parsed if type(p).__name__ == "GGA"]
+    assert len(gga) >= 10 and sum(int(p.gps_qual) == 1 for p in gga) >= 0.8 * len(gga)
+    assert "fixes streamed" in capsys.readouterr().out
