@@ -178,7 +178,8 @@ def test_cli_streams_nmea_and_rejects_a_bad_gps_id(tmp_path, capsys):
     try:
         assert main(["fly", str(flight), "--map", str(tmp_path / "m0"), "--gps-id", "5", "--quiet"]) == 2
         assert "--gps-id" in capsys.readouterr().err
-        assert main(["fly", str(flight), "--map", str(tmp_path / "map"), "--nmea", f"udp:127.0.0.1:{sink.getsockname()[1]}",
+        nmea = f"udp:127.0.0.1:{sink.getsockname()[1]}"
+        assert main(["fly", str(flight), "--map", str(tmp_path / "map"), "--nmea", nmea,
               "--gps-loss", str(LOST * PERIOD_S), "--max-speed", "1000", "--quiet"]) == 0
     finally:
         stop.set()

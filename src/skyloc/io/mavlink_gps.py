@@ -4,8 +4,8 @@
 - in: the autopilot's own receiver from GPS_RAW_INT (instance 0) or GPS2_RAW (instance 1), never the instance
   skyloc itself feeds (`own_gps`: the autopilot echoes skyloc's fixes back there, which would read as a GPS
   regained); GLOBAL_POSITION_INT is never taken for a fix (it is the EKF's output and outlives a dead GPS).
-  GPS_GLOBAL_ORIGIN (the EKF origin, for external navigation), ATTITUDE (its yaw), HEARTBEAT (the autopilot's ids), TIMESYNC (answered,
-  so PX4 can map skyloc's timestamps to its clock) and STATUSTEXT are read too.
+  GPS_GLOBAL_ORIGIN (the EKF origin, for external navigation), ATTITUDE (its yaw), HEARTBEAT (the autopilot's
+  ids), TIMESYNC (answered, so PX4 can map skyloc's timestamps to its clock) and STATUSTEXT are read too.
 - out: HEARTBEAT at 1 Hz from the moment the link opens (MAV_TYPE_ONBOARD_CONTROLLER), the requests for the messages
   above (SET_MESSAGE_INTERVAL, and REQUEST_DATA_STREAM for older firmware), and whatever the output routes `send`.
 One link per URL in a process (`MavlinkLink.open`): `--gps mavlink:URL` and `--mavlink URL` naming the same URL share
@@ -67,9 +67,9 @@ class MavlinkLink:
         os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2: v1 drops extension fields (alt_ellipsoid, h_acc, ...)
         from pymavlink import mavutil
 
-        url, _, baud = url.partition(",")
+        device, _, baud = url.partition(",")
         try:
-            self.link = mavutil.mavlink_connection(url, baud=int(baud or 57600), source_system=system,
+            self.link = mavutil.mavlink_connection(device, baud=int(baud or 57600), source_system=system,
                                                    source_component=component, dialect="ardupilotmega")
         except Exception as exc:  # pymavlink raises assorted errors for a bad URL or device
             raise SkylocError(f"{url}: cannot open MAVLink connection ({exc})") from None

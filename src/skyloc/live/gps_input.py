@@ -22,6 +22,8 @@ from __future__ import annotations
 import math
 import time as clock
 
+import numpy as np
+
 from skyloc.live.mavlink import MavlinkConfig, finite, gps_week
 from skyloc.live.stream import NavFix
 
@@ -55,8 +57,6 @@ class GpsInput:
                        fix.vel_ned, fix.sigma_speed, self.config.satellites)
 
     def _forward(self, fix: NavFix, r) -> None:
-        import numpy as np
-
         h_acc = r.h_acc if r.h_acc is not None else (r.hdop * UERE_M if r.hdop is not None else fix.sigma_h)
         v_acc = r.v_acc if r.v_acc is not None else (r.vdop * UERE_M if r.vdop is not None else fix.sigma_v)
         if r.ground_speed is not None and r.course_deg is not None:
