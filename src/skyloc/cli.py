@@ -141,11 +141,11 @@ def cmd_fly(args: argparse.Namespace) -> None:
     from skyloc.search.sequence import FilterConfig
 
     config = resolve_config(args)
+    if args.mavlink_rate <= 0 or args.gps_id not in (0, 1, 2):
+        raise SkylocError("--mavlink-rate must be positive and --gps-id 0, 1 or 2")
     gps = args.gps or (f"mavlink:{args.mavlink}" if args.camera and args.mavlink else None)  # one link, both ways
     source = open_source(args.source, camera=args.camera, gps=gps, image_topic=args.image_topic,
                          fix_topic=args.fix_topic, rate_hz=args.fps, altitude=args.altitude)
-    if args.mavlink_rate <= 0 or args.gps_id not in (0, 1, 2):
-        raise SkylocError("--mavlink-rate must be positive and --gps-id 0, 1 or 2")
     mavlink = MavlinkConfig(args.mavlink or "", rate_hz=args.mavlink_rate, gps_input=args.gps_input != "off",
                             gps_id=args.gps_id, satellites=args.satellites, extnav=args.extnav,
                             switch_source=args.switch_source, max_coast_s=args.max_coast, max_sigma_m=args.max_sigma,
@@ -304,7 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no fix claimed above this 1-sigma horizontal uncertainty (default 15)")
     p.add_argument("--home-alt-msl", type=float, metavar="M", help="take-off altitude above MSL (relative sources)")
     p.add_argument("--geoid-separation", type=float, metavar="M", help="ellipsoid minus MSL height (ellipsoid sources)")
-    p.add_argument("--nmea", metavar="TARGET", help="NMEA GGA/RMC/GSA/VTG out: tcp:HOST:PORT, udp:HOST:PORT, DEVICE[,BAUD]")
+    p.add_argument("--nmea", metavar="TARGET",
+                   help="NMEA GGA/RMC/GSA/VTG out: tcp:HOST:PORT, udp:HOST:PORT or DEVICE[,BAUD]")
     p.add_argument("--gps-loss", metavar="T0[:T1]", help="cut GPS from T0 to T1 s after the start (open-ended)")
     p.add_argument("--speed", choices=["realtime", "max"], default="realtime",
                    help="replay at the recorded pace (default) or as fast as possible")
