@@ -98,8 +98,8 @@ BREAKS = {
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
     "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
     "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
-    "mavlink-swap": Break("MAVLink output has latitude and longitude (north and east) swapped",
-                          ["tests/test_mavlink.py"]),
+    "mavlink-swap": Break("every autopilot route (GPS_INPUT, ExtNav, NMEA) has latitude and longitude swapped",
+                          ["tests/test_mavlink.py", "tests/test_autopilot.py"]),
 }
 
 
@@ -267,17 +267,15 @@ def _gps_never_lost() -> None:
 
 
 def _mavlink_swap() -> None:
-    from skyloc.live.mavlink import MavlinkOut
+    from skyloc.live.extnav import ExtNav
+    from skyloc.live.gps_input import GpsInput
+    from skyloc.live.nmea import NmeaOut
 
-    for name in ("send_gps_input", "send_vision"):
-        real = getattr(MavlinkOut, name)
+    for route in (GpsInput, ExtNav, NmeaOut):
+        def send(self, fix, *args, _real=route.send, **kwargs):
+            return _real(self, dataclasses.replace(fix, lat=fix.lon, lon=fix.lat), *args, **kwargs)
 
-        def send(self, position, *args, _real=real, **kwargs):
-            enu = np.asarray(position.enu, float)[[1, 0, 2]]
-            return _real(self, dataclasses.replace(position, lat=position.lon, lon=position.lat, enu=enu),
-                         *args, **kwargs)
-
-        setattr(MavlinkOut, name, send)
+        route.send = send
 
 
 def apply(name: str) -> None:
