@@ -156,9 +156,11 @@ def cmd_fly(args: argparse.Namespace) -> None:
 
 
 def floats(n: int):
-    """argparse type: 'a,b,c' (or one value for all n) → a tuple of n floats."""
+    """argparse type: 'a,b,c' (or one value for all n) → a tuple of n floats (n = 0: of any number)."""
     def parse(text: str) -> tuple[float, ...]:
         values = [float(v) for v in text.split(",")]
+        if n == 0:  # any number
+            return tuple(values)
         if len(values) == 1:
             values *= n
         if len(values) != n:
@@ -192,6 +194,22 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     legs = "".join(f", {leg} leg: {path}" for leg, path in report.leg_csvs.items())
     print(f"wrote {report.n_written} frames ({report.path_length_m:.0f} m planned, {report.gsd_m:.2f} m/px) to "
           f"{report.csv}{legs}; dropped {report.n_dropped} whose view left the orthophoto's valid area")
+
+
+def cmd_prior(args: argparse.Namespace) -> None:
+    from skyloc.sim.prior import PriorConfig, build_prior
+
+    config = load_config(args.config) if args.config else None
+    if config is not None:
+        config.submap.kind = "cells"
+    for raster in args.rasters:
+        prior = PriorConfig(altitude_m=args.altitude, fov_deg=args.fov, image_size=args.size, spacing_m=args.spacing,
+                            headings_deg=args.headings, ground_alt=args.ground_alt, area=args.area, dem=args.dem,
+                            workers=args.workers)
+        r = build_prior(raster, args.map, prior, config, progress=not args.quiet)
+        resumed = f" ({r.skipped_cells} cells already built)" if r.skipped_cells else ""
+        print(f"{raster}: {r.views} views at {prior.altitude_m:g} m every {r.spacing_m:.1f} m into {r.cells} cells "
+              f"of {args.map}{resumed} in {r.seconds:.1f} s")
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -326,6 +344,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     common(p)
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("prior", help="a prior map from orthophotos / satellite rasters: rendered nadir views "
+                       "learnt into cells, so a flight is localised from take-off")
+    p.add_argument("rasters", type=Path, nargs="+", metavar="RASTER", help="GeoTIFF, VRT, ... in any CRS")
+    p.add_argument("--map", type=Path, required=True, help="map directory (created, or the rasters added to it)")
+    p.add_argument("--altitude", type=float, default=80.0, help="planned height above ground, m (default 80)")
+    p.add_argument("--fov", type=float, default=60.0, help="the camera's horizontal field of view (default 60)")
+    p.add_argument("--size", type=pixels, default=(512, 384), metavar="WxH", help="view size (default 512x384)")
+    p.add_argument("--spacing", type=float, metavar="M", help="between views (default 40%% of the footprint)")
+    p.add_argument("--headings", type=floats(0), default=(0.0, 90.0), metavar="DEG[,DEG..]",
+                   help="views' headings at each place (default 0,90: with the learnt 0/180 rotations, every "
+                        "quarter turn)")
+    p.add_argument("--area", type=Path, help="GeoJSON polygon(s) or CSV lat,lon of the area (default: the raster)")
+    p.add_argument("--ground-alt", type=float, default=0.0, help="altitude of the flat ground, m (default 0)")
+    p.add_argument("--dem", type=Path, help="DEM/DSM raster for the ground height (else flat at --ground-alt)")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering cells at once (default 1)")
+    p.add_argument("--config", type=Path, help="TOML config for a new map (sub-maps are cells)")
+    common(p)
+    p.set_defaults(func=cmd_prior)
 
     p = sub.add_parser("demo", help="learn a flight out over the bundled synthetic world, fly home on vision alone")
     p.add_argument("--out", type=Path, default=Path("skyloc-demo"), help="working folder (default ./skyloc-demo)")

@@ -73,6 +73,8 @@ class LearntFrame:
     descriptions: list[Description]
     keypoints: register.Keypoints | None
     focal: float = float("nan")  # focal length in image widths (placement "camera")
+    angles: np.ndarray | None = None  # exact attitude (roll, pitch, yaw radians) of a rendered view, whose `enu` is
+    # the exact camera centre (a prior map, `skyloc.sim.prior`): its pose is stored as it is, never fitted
 
 
 @dataclass
@@ -88,6 +90,7 @@ class Group:
     pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # inlier pixels i, j
     record: mapstore.SubmapRecord | None = None  # the cell's sub-map as on disk
     old: int = 0  # frames that came from that sub-map
+    ground_z: float | None = None  # the ground's height (ENU up) where frames with exact poses say it
 
 
 class Learner:
@@ -190,6 +193,32 @@ class Learner:
                     group.pairs[j, i] = (r.query_xy, r.train_xy)
         group.frames.append(learnt)
 
+    def add_posed(self, cell: Cell, frames: list[LearntFrame], ground_z: float) -> mapstore.SubmapRecord:
+        """Frames with exact poses (`LearntFrame.angles`: a prior map's rendered views) join their cell's sub-map
+        at once: written new, or the cell's sub-map refitted with them (a second raster, or a cell flown before).
+        Not registered with each other: their poses are known, so nothing is fitted for them."""
+        if not self.cells:
+            raise SkylocError(f"{self.map_dir}: posed frames (a prior map) need sub-maps by place ([submap] kind = "
+                              f"\"cells\"), not {self.config.submap.kind!r}")
+        group = self._cell_group(cell)  # a learner given posed frames is given no flown ones: nothing is pending
+        for frame in frames:
+            self._join(group, frame, [])
+        if group.ground_z is None:
+            group.ground_z = ground_z
+        del self._groups[cell]
+        return self._write(group, cell)
+
+    def _keyframes(self, group: Group, track: np.ndarray) -> list[int]:
+        """A cell's keyframes spread over its ground, separately among the flown frames and among the rendered
+        views of each heading (a prior's views at several headings: each heading is then searched)."""
+        k = self.config.submap.keyframes
+        yaw = [None if f.angles is None else round(float(np.degrees(f.angles[2])) % 360.0, 1) for f in group.frames]
+        picks: list[int] = []
+        for heading in sorted(set(yaw), key=lambda h: -1.0 if h is None else h):
+            members = np.array([i for i, h in enumerate(yaw) if h == heading])
+            picks += members[spread_keyframes(track[members], k)].tolist()
+        return sorted(picks)
+
     def _cell_group(self, cell: Cell) -> Group:
         """The cell's group: pending frames, or on entering a cell that has a sub-map, its frames read back."""
         if cell in self._groups:
@@ -202,14 +231,16 @@ class Learner:
             keypoints = register.unpack(submap.refine)[0] if submap.refine else [None] * n
             poses = camera.unpack(submap.refine) if submap.refine else None
             focal = poses.focal if poses is not None else np.full(n, np.nan)
+            fixed = submap.refine.get("pose_fixed", np.zeros(n, bool))
             for k in range(n):
                 samples = [r * n + k for r in range(len(self._rotations))]
                 descriptions = [Description(submap.features[i], None if submap.histograms is None
                                             else submap.histograms[i], thumbnail=None if submap.thumbnails is None
                                             else submap.thumbnails[i]) for i in samples]
                 group.frames.append(LearntFrame(record.frames[k], submap.track[k], descriptions, keypoints[k],
-                                                float(focal[k])))
+                                                float(focal[k]), poses.angles[k].copy() if fixed[k] else None))
             group.offsets, group.relations = register.unpack_pairs(submap.refine)
+            group.ground_z = poses.ground_z if fixed.any() else None
             group.record, group.old = record, n
         self._groups[cell] = group
         return group
@@ -222,8 +253,7 @@ class Learner:
         samples = [f.descriptions[r] for r in range(turns) for f in group.frames]  # rotation-major
         features = np.array([d.feature for d in samples], np.float32)
         positions = np.tile(track, (turns, 1))
-        picks = spread_keyframes(track, self.config.submap.keyframes) if self.cells \
-            else keyframe_indices(n, self.config.submap.keyframes)
+        picks = self._keyframes(group, track) if self.cells else keyframe_indices(n, self.config.submap.keyframes)
         keyframes = np.array([r * n + k for r in range(turns) for k in picks])
         keep_thumbnails = self.estimator.scope == "map" or self.cells
         thumbnails = np.array([d.thumbnail for d in samples]) if self.estimator.inputs == "thumbnails" else None
@@ -243,6 +273,9 @@ class Learner:
             factors = register.factors_from_pairs(track, group.offsets, group.relations)
             poses = self._poses(group, track, factors) if self._camera else None  # fills factors from prior poses
             refine = register.pack([f.keypoints for f in group.frames], factors) | (camera.pack(poses) if poses else {})
+            fixed = np.array([f.angles is not None for f in group.frames])
+            if fixed.any():
+                refine["pose_fixed"] = fixed
             if self.cells:
                 refine.update(register.pack_pairs(group.offsets, group.relations))
         submap = mapstore.Submap(submap_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
@@ -273,8 +306,16 @@ class Learner:
         """The sub-map's fitted cameras; frames without a registration get a prior pose from what earlier
         sub-maps fitted (`skyloc.camera.with_priors`), and then a factor from it."""
         sizes = np.array([f.keypoints.size for f in group.frames])
+        fixed = np.array([f.angles is not None for f in group.frames])
         poses = camera.fit_submap(track, group.pairs, sizes, np.array([f.focal for f in group.frames]), factors)
-        fitted = np.isfinite(poses.angles).all(axis=1)
+        if fixed.any():  # rendered views: their exact poses, over the ground they were rendered on
+            poses.angles[fixed] = np.array([f.angles for f in group.frames if f.angles is not None])
+            poses.centres[fixed] = track[fixed]
+            poses.ground_z = group.ground_z
+            factors[fixed] = camera.factors(poses, sizes)[fixed]
+            if not np.isfinite(poses.tilt_rms):
+                poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fixed, :2] ** 2)))
+        fitted = np.isfinite(poses.angles).all(axis=1) & ~fixed
         if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
             offset = float(np.angle(np.mean(np.exp(1j * np.array(self._yaw_offsets)))))
             poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset)

@@ -69,6 +69,7 @@ class Localiser:
         self.refine = e.refine
         self.registrar = register.make_registrar(e, clahe=self.inputs != "keypoints", query=True)
         self.verifier = Verifier(self.registrar, e.verify_k, e.verify_submaps, e.verify_enough, e.placement)
+        self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
         for s in self.submaps:
             self._verify_with(s)
         self.global_model: Model | None = None
@@ -106,6 +107,8 @@ class Localiser:
 
     def _verify_with(self, s: mapstore.Submap) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining)."""
+        if "pose_fixed" in s.refine:
+            self._fixed[s.id] = s.refine["pose_fixed"]
         if self.refine and s.refine:
             self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
                               camera.unpack(s.refine))
@@ -113,6 +116,11 @@ class Localiser:
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""
         return any(r.id == record.id and r.revision >= record.revision for r in self.manifest.submaps)
+
+    def _rendered(self, verified) -> bool:
+        """Whether the verified candidate is a view rendered from a raster (exact pose, no flight's height)."""
+        fixed = self._fixed.get(verified.submap)
+        return fixed is not None and bool(fixed[verified.frame])
 
     def localise(self, image: np.ndarray, weigh=None) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8.
@@ -148,8 +156,10 @@ class Localiser:
             enu = model.predict(inputs)[0]
         if verified is not None:  # east/north from registration; the height stays the estimator's, which learnt the
             # flight's GPS heights: the camera pose's height (`verified.pose.centre[2]`) was 0.6-0.8 m off on Brighton and 0.12 m on
-            # the demo, where the SVRs' was 0.05 and 0.00 m (only Seneca's banking fixed-wing favoured it, 2.6 vs 3.1 m)
-            enu = np.array([verified.en[0], verified.en[1], enu[2]])
+            # the demo, where the SVRs' was 0.05 and 0.00 m (only Seneca's banking fixed-wing favoured it, 2.6 vs 3.1 m).
+            # A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's height: there the pose's height is taken
+            z = verified.pose.centre[2] if verified.pose is not None and self._rendered(verified) else enu[2]
+            enu = np.array([verified.en[0], verified.en[1], z])
         t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t4 - t3) * 1e3,

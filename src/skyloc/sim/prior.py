@@ -1,0 +1,344 @@
+"""A prior map from orthophotos or satellite imagery: virtual nadir views rendered at the planned height, each
+with its exact camera pose, learnt into sub-maps by place (cells), so a flight is localised from take-off.
+
+Why: skyloc learns places from GPS-tagged frames, so it has nothing over ground not flown yet. A raster of the
+area (GeoTIFF, a VRT mosaic of tiles, any CRS) gives views of it before the flight: the simulator's renderer
+(`skyloc.sim.render`) draws what a nadir camera at `altitude_m` sees, on a grid of places `spacing_m` apart
+(default 40 % of the footprint's shorter side: a query anywhere overlaps some view by at least ~60 %, which
+registration needs), at each of `headings_deg` (with the map's learnt rotations, 0/180 by default, the views at
+0° and 90° give every quarter turn to the CNN search; local features are rotation invariant). A view that shows
+one pixel of nodata, alpha 0 or off the raster is not rendered. Each view's camera is exact (position, attitude,
+ground height), so it is stored as the sub-map's camera poses (`refine.pose_*`, flagged `refine.pose_fixed`)
+and nothing is fitted. Views go into the map's square cells (`skyloc.submap.cell_of`, about the map's anchor),
+one sub-map per cell, through `skyloc.learner.Learner.add_posed`: a second raster (another year) and the frames
+of flights learnt later join the same cells, and a query registers to whichever frame of a cell it matches best.
+
+Safety: cells are written one at a time by `skyloc.mapstore` (atomic files, the manifest last), so a kill at
+any moment leaves a map that opens; running the same raster again resumes (cells holding its views are skipped).
+Cells are independent: `workers` processes render and describe them in parallel, and the main process writes
+them in cell order, so the map is the same whatever the number of workers.
+
+Ground: flat at `ground_alt` (the datum of the flights' altitudes), or a DEM's height under each view's nadir;
+a cell's ground plane is the median under its views (the camera model has one plane per sub-map).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import re
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from rasterio.errors import RasterioError
+from rasterio.warp import transform as warp_transform
+from tqdm import tqdm
+
+from skyloc import camera, mapstore, register
+from skyloc.config import Config
+from skyloc.describe import Describer, make_describer
+from skyloc.errors import SkylocError
+from skyloc.flight import Anchor, Frame
+from skyloc.learner import Learner, LearntFrame
+from skyloc.submap import Cell, cell_of
+from skyloc.sim.render import Camera, Ortho, Pose, load_ortho, render_frame
+
+MAX_ALTITUDE_M = 20_000.0  # above this a "flight height" is not one (a typo: feet, or centimetres)
+MIN_ALTITUDE_M = 5.0
+
+
+@dataclass
+class PriorConfig:
+    """Every option of a prior build: the planned flight's camera and height, the grid of views, the ground."""
+
+    altitude_m: float = 80.0  # planned height above ground
+    fov_deg: float = 60.0  # horizontal field of view of the views (the flight camera's)
+    image_size: tuple[int, int] = (512, 384)  # width, height of a view, pixels
+    spacing_m: float | None = None  # between places; None: 40 % of the footprint's shorter side
+    headings_deg: tuple[float, ...] = (0.0, 90.0)  # the views' yaw (image "up" azimuth) at every place
+    ground_alt: float = 0.0  # altitude of the flat ground (same datum as the flights' alt)
+    area: Path | None = None  # GeoJSON polygon(s) or CSV lat,lon of a polygon's vertices; None: the whole raster
+    dem: Path | None = None  # a DEM/DSM raster (metres, same datum as ground_alt) for the ground under each view
+    workers: int = 1
+
+
+@dataclass
+class PriorReport:
+    map_dir: Path
+    raster: Path
+    views: int  # rendered and learnt by this run
+    cells: int  # written by this run
+    skipped_cells: int  # already holding this raster's views (a resumed run)
+    places: int  # planned places inside the area
+    seconds: float
+    spacing_m: float
+
+
+def footprint(config: PriorConfig) -> tuple[float, float]:
+    """Ground width and height (metres) of a nadir view at the planned height."""
+    width = 2.0 * config.altitude_m * math.tan(math.radians(config.fov_deg) / 2.0)
+    return width, width * config.image_size[1] / config.image_size[0]
+
+
+def check(config: PriorConfig) -> None:
+    if not MIN_ALTITUDE_M <= config.altitude_m <= MAX_ALTITUDE_M:
+        raise SkylocError(f"prior: altitude {config.altitude_m!r} m is not a flight height above ground "
+                          f"({MIN_ALTITUDE_M:g}–{MAX_ALTITUDE_M:g} m)")
+    if not 1 <= config.fov_deg <= 150:
+        raise SkylocError(f"prior: fov {config.fov_deg!r}° must be in [1, 150]")
+    if min(config.image_size) < 64:
+        raise SkylocError(f"prior: view size {config.image_size} is too small (at least 64 px a side)")
+    if config.spacing_m is not None and not config.spacing_m > 0:
+        raise SkylocError(f"prior: spacing {config.spacing_m!r} m must be > 0")
+    if not config.headings_deg or config.workers < 1:
+        raise SkylocError("prior: at least one heading and one worker are needed")
+
+
+def raster_date(path: Path) -> str | None:
+    """The acquisition date of a raster, when its tags or its file name say (YYYY-MM-DD), else None."""
+    try:
+        with rasterio.open(path) as ds:
+            tags = ds.tags()
+    except RasterioError:
+        tags = {}
+    for key in ("ACQUISITION_DATE", "ACQUISITIONDATE", "DATE", "TIFFTAG_DATETIME"):
+        m = re.search(r"((?:19|20)\d\d)[-:/]?(\d\d)[-:/]?(\d\d)", tags.get(key, ""))
+        if m:
+            return "-".join(m.groups())
+    m = re.search(r"(?<!\d)((?:19|20)\d\d)-?(0[1-9]|1[0-2])-?(0[1-9]|[12]\d|3[01])(?!\d)", Path(path).stem)
+    return "-".join(m.groups()) if m else None
+
+
+def read_area(path: Path) -> list[np.ndarray]:
+    """Polygons (each (k, 2) lon, lat) from a GeoJSON file (Polygon, MultiPolygon, Feature[Collection]) or a
+    CSV with columns lat,lon (one polygon's vertices)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SkylocError(f"{path}: cannot read the area file ({exc})") from None
+    polygons: list[np.ndarray] = []
+    if path.suffix.lower() in (".json", ".geojson"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise SkylocError(f"{path}: area is not valid GeoJSON ({exc})") from None
+        stack = [data]
+        while stack:
+            item = stack.pop()
+            kind = item.get("type") if isinstance(item, dict) else None
+            if kind == "FeatureCollection":
+                stack.extend(item.get("features", []))
+            elif kind == "Feature":
+                stack.append(item.get("geometry") or {})
+            elif kind == "Polygon":
+                polygons.append(np.asarray(item["coordinates"][0], float)[:, :2])
+            elif kind == "MultiPolygon":
+                polygons.extend(np.asarray(p[0], float)[:, :2] for p in item["coordinates"])
+    else:
+        rows = [r.split(",") for r in text.splitlines() if r.strip()]
+        header = [h.strip().lower() for h in rows[0]] if rows else []
+        if "lat" not in header or "lon" not in header:
+            raise SkylocError(f"{path}: an area CSV needs a header with columns lat,lon")
+        try:
+            polygons.append(np.array([[float(r[header.index("lon")]), float(r[header.index("lat")])]
+                                      for r in rows[1:]]))
+        except (ValueError, IndexError):
+            raise SkylocError(f"{path}: a lat/lon of the area is not a number") from None
+    polygons = [p for p in polygons if len(p) >= 3]
+    if not polygons:
+        raise SkylocError(f"{path}: no polygon of at least three vertices in the area file")
+    return polygons
+
+
+def plan(ortho: Ortho, anchor: Anchor, config: PriorConfig, cell_m: float,
+         area: list[np.ndarray] | None = None) -> tuple[dict[Cell, list[np.ndarray]], float]:
+    """Places (ENU east, north about the anchor) by cell: a lattice `spacing` apart about the anchor, inside the
+    raster's bounds (and the area), the ones whose views might all be valid; and the spacing."""
+    width, height = footprint(config)
+    spacing = config.spacing_m or 0.4 * min(width, height)
+    h, w = ortho.valid.shape
+    corners = ortho.px_to_crs @ np.array([[0, w - 1, w - 1, 0], [0, 0, h - 1, h - 1], [1, 1, 1, 1]], float)
+    lon, lat = warp_transform(ortho.crs, "EPSG:4326", corners[0].tolist(), corners[1].tolist())
+    en = anchor.to_enu(np.array(lat), np.array(lon), anchor.alt)[:, :2]
+    lo, hi = np.floor(en.min(0) / spacing), np.ceil(en.max(0) / spacing)
+    ge, gn = np.meshgrid(np.arange(lo[0], hi[0] + 1) * spacing, np.arange(lo[1], hi[1] + 1) * spacing)
+    places = np.stack([ge.ravel(), gn.ravel()], -1)
+    inside = _in_polygon(places, en)
+    if area is not None:
+        polys = [anchor.to_enu(p[:, 1], p[:, 0], anchor.alt)[:, :2] for p in area]
+        inside &= np.any([_in_polygon(places, p) for p in polys], axis=0)
+        if not inside.any():
+            raise SkylocError("prior: the area lies outside the raster")
+    cells: dict[Cell, list[np.ndarray]] = {}
+    for p in places[inside]:
+        cells.setdefault(cell_of(p, cell_m), []).append(p)
+    return dict(sorted(cells.items())), spacing
+
+
+def _in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    from matplotlib.path import Path as Polygon
+
+    return Polygon(polygon).contains_points(points)
+
+
+# ---- rendering and describing one cell (in the main process or a worker)
+
+_STATE: dict = {}
+
+
+def _start(raster: str, config_dict: dict, prior: PriorConfig, anchor: Anchor, describer: Describer | None) -> None:
+    config = Config.from_dict(config_dict)
+    _STATE.update(ortho=load_ortho(Path(raster)), config=config, prior=prior, anchor=anchor,
+                  camera=Camera(prior.image_size[0], prior.image_size[1], prior.fov_deg),
+                  describer=describer or _single_threaded(config),
+                  registrar=register.make_registrar(config.estimator), dem=_open_dem(prior.dem))
+
+
+def _single_threaded(config: Config) -> Describer:
+    from skyloc.backbone import make_backbone
+
+    d = config.descriptor
+    backbone = make_backbone(d.backbone, Path(d.weights) if d.weights else None, d.runtime, d.input_size, threads=1)
+    return Describer(backbone, tuple(d.histogram_bins))
+
+
+def _open_dem(path: Path | None):
+    if path is None:
+        return None
+    try:
+        return rasterio.open(path)
+    except RasterioError as exc:
+        raise SkylocError(f"{path}: cannot read the DEM ({exc})") from None
+
+
+def _ground(lat: float, lon: float) -> float:
+    dem, prior = _STATE["dem"], _STATE["prior"]
+    if dem is None:
+        return prior.ground_alt
+    x, y = warp_transform("EPSG:4326", dem.crs, [lon], [lat])
+    value = next(dem.sample([(x[0], y[0])], masked=True))[0]
+    return prior.ground_alt if np.ma.is_masked(value) else float(value)
+
+
+def _views(task: tuple[Cell, list[np.ndarray], str]) -> tuple[Cell, list[LearntFrame], float]:
+    """Render, describe and detect the views of one cell's places: the frames (exact poses) and the ground."""
+    cell, places, tag = task
+    s = _STATE
+    config, prior, anchor = s["config"], s["prior"], s["anchor"]
+    rotations = tuple(config.descriptor.learn_rotations)
+    keep = config.estimator.refine
+    focal = camera.focal_from_fov(prior.fov_deg)
+    frames, grounds = [], []
+    for e, n in places:
+        lat, lon, _ = anchor.to_geodetic(np.array([e, n, 0.0]))
+        ground = _ground(float(lat), float(lon))
+        for heading in prior.headings_deg:
+            image, valid = render_frame(s["ortho"], Pose(float(lat), float(lon), prior.altitude_m, 0.0, 0.0,
+                                                         float(heading)), s["camera"])
+            if not valid.all():  # never a view of nodata, alpha 0 or off the raster
+                continue
+            centre = np.array([e, n, ground - anchor.alt + prior.altitude_m])
+            name = f"prior/{tag}/{e:+.1f}_{n:+.1f}_{heading:05.1f}"
+            frames.append(LearntFrame(name, centre, s["describer"].describe_turned(image, rotations),
+                                      s["registrar"].detect(image) if keep else None, focal,
+                                      np.array([0.0, 0.0, math.radians(heading)])))
+            grounds.append(ground - anchor.alt)
+    return cell, frames, float(np.median(grounds)) if grounds else 0.0
+
+
+def _default_config() -> Config:
+    config = Config()
+    config.submap.kind = "cells"
+    return config
+
+
+def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config | None = None,
+                describer: Describer | None = None, progress: bool = True) -> PriorReport:
+    """Render `raster` into the map `map_dir` (created, or the raster's views added to its cells)."""
+    started = time.perf_counter()
+    check(prior)
+    raster, map_dir = Path(raster), Path(map_dir)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ortho = load_ortho(raster)
+    exists = (map_dir / mapstore.MANIFEST).exists()
+    if exists:
+        config = Config.from_dict(mapstore.read_manifest(map_dir).config, where=str(map_dir / mapstore.MANIFEST))
+    config = (config or _default_config()).validate()
+    if config.submap.kind != "cells":
+        raise SkylocError(f"{map_dir}: a prior map needs sub-maps by place ([submap] kind = \"cells\"), "
+                          f"not {config.submap.kind!r}")
+    width, height = footprint(prior)
+    reach = math.hypot(width, height) / 2
+    if reach > 0.5 * max(ortho.valid.shape) * ortho.gsd_m:
+        raise SkylocError(f"{raster}: a view at {prior.altitude_m:g} m ({width:.0f} × {height:.0f} m) is larger "
+                          f"than the raster ({ortho.valid.shape[1] * ortho.gsd_m:.0f} × "
+                          f"{ortho.valid.shape[0] * ortho.gsd_m:.0f} m)")
+    area = read_area(prior.area) if prior.area is not None else None
+    tag = raster.stem
+    with mapstore.locked(map_dir):
+        first = Frame(raster, ortho.centre[0], ortho.centre[1], prior.ground_alt)
+        learner = Learner(map_dir, config, describer or make_describer(config.descriptor), first, "unknown")
+        cells, spacing = plan(ortho, learner.anchor, prior, config.submap.cell_m, area)
+        done = {tuple(r.cell) for r in learner.manifest.submaps
+                if r.cell is not None and any(f.startswith(f"prior/{tag}/") for f in r.frames)}
+        todo = [(cell, places, tag) for cell, places in cells.items() if cell not in done]
+        entry = {"source": str(raster.resolve()), "prior": True, "date": raster_date(raster),
+                 "gsd_m": round(ortho.gsd_m, 4), "crs": ortho.crs.to_string(), "settings": _jsonable(asdict(prior)),
+                 "spacing_m": round(spacing, 3), "built_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                 "path_length_m": 0.0, "complete": False}
+        learner.manifest.flights.append(entry)  # written with the first cell: a killed build says so
+        views = 0
+        with _pool(raster, config, prior, learner.anchor, describer, len(todo)) as results:
+            for cell, frames, ground_z in tqdm(results(todo), total=len(todo), desc="prior", unit="cell",
+                                               disable=not progress):
+                if frames:
+                    learner.add_posed(cell, frames, ground_z)
+                    views += len(frames)
+        entry.update(complete=True, views=views + sum(e.get("views", 0) for e in learner.manifest.flights
+                                                      if e is not entry and e.get("source") == entry["source"]))
+        entry["submaps"] = learner.submap_ids()
+        mapstore.write_manifest(map_dir, learner.manifest)
+    if not views and not done:
+        raise SkylocError(f"{raster}: no view at {prior.altitude_m:g} m fits inside the raster's valid area"
+                          + (" and the area" if area is not None else ""))
+    return PriorReport(map_dir, raster, views, len(learner.written), len(done), sum(map(len, cells.values())),
+                       time.perf_counter() - started, spacing)
+
+
+class _pool:
+    """The cells' views, in cell order: computed here, or by `workers` processes (each loads the raster once)."""
+
+    def __init__(self, raster: Path, config: Config, prior: PriorConfig, anchor: Anchor,
+                 describer: Describer | None, tasks: int) -> None:
+        self.args = (str(raster), config.to_dict(), prior, anchor)
+        self.workers = min(prior.workers, max(tasks, 1))
+        self.describer = describer
+        self.pool = None
+
+    def __enter__(self):
+        if self.workers <= 1:
+            _start(*self.args, self.describer)
+            return lambda tasks: map(_views, tasks)
+        self.pool = multiprocessing.get_context("spawn").Pool(self.workers, _start, (*self.args, None))
+        return lambda tasks: self.pool.imap(_views, tasks)
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+        _STATE.clear()
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return str(value) if isinstance(value, Path) else value
