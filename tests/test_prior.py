@@ -1,0 +1,214 @@
+"""The prior map (`skyloc prior`): rendered views with exact poses in cells, localising frames never flown."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+from rasterio.crs import CRS
+from rasterio.transform import Affine
+from rasterio.warp import Resampling, calculate_default_transform, reproject
+
+from skyloc import camera, mapstore
+from skyloc.cli import main
+from skyloc.config import Config
+from skyloc.flight import Anchor
+from skyloc.learner import Learner
+from skyloc.localiser import Localiser
+from skyloc.sim.prior import PriorConfig, build_prior
+from skyloc.sim.render import Camera, Pose, load_ortho, photometric, render_frame
+from skyloc.sim.world import CRS_WORLD, ORIGIN, world_image
+
+GSD = 0.5
+SIZE = (440, 440)  # 220 × 220 m
+PRIOR = PriorConfig(altitude_m=40.0, image_size=(192, 144), headings_deg=(0.0,))
+
+
+def _config() -> Config:
+    config = Config()
+    config.submap.kind, config.submap.cell_m = "cells", 60.0
+    return config
+
+
+def _write(path: Path, image: np.ndarray, nodata: int | None = None, alpha: np.ndarray | None = None) -> Path:
+    bands = image.transpose(2, 0, 1)
+    if alpha is not None:
+        bands = np.concatenate([bands, alpha[None]])
+    profile = {"driver": "GTiff", "width": image.shape[1], "height": image.shape[0], "count": len(bands),
+               "dtype": "uint8", "crs": CRS_WORLD, "transform": Affine(GSD, 0, ORIGIN[0], 0, -GSD, ORIGIN[1])}
+    if nodata is not None:
+        profile["nodata"] = nodata
+    if alpha is not None:
+        profile["photometric"] = "RGB"
+        profile["alpha"] = "YES"
+    with rasterio.open(path, "w", **profile) as ds:
+        ds.write(bands)
+    return path
+
+
+@pytest.fixture(scope="module")
+def world() -> np.ndarray:
+    return world_image(SIZE, GSD, seed=3)
+
+
+@pytest.fixture
+def raster(tmp_path: Path, world: np.ndarray) -> Path:
+    return _write(tmp_path / "area_20120731.tif", world)
+
+
+def _queries(raster: Path, n: int = 10, seed: int = 0) -> tuple[list[np.ndarray], np.ndarray, list[Pose]]:
+    """Frames rendered from the raster 20 % higher than the prior, at other headings, darker and blurred."""
+    ortho = load_ortho(raster)
+    rng = np.random.default_rng(seed)
+    cam = Camera(192, 144)
+    images, truth, poses = [], [], []
+    anchor = Anchor(ortho.centre[0], ortho.centre[1], 0.0)
+    while len(images) < n:
+        e, nn = rng.uniform(-60, 60, 2)
+        lat, lon, _ = anchor.to_geodetic(np.array([e, nn, 0.0]))
+        pose = Pose(float(lat), float(lon), 48.0, rng.normal(0, 1), rng.normal(0, 1), rng.uniform(-25, 25))
+        image, valid = render_frame(ortho, pose, cam)
+        if not valid.all():
+            continue
+        images.append(photometric(image, brightness=-30, contrast=0.8, blur_sigma_px=0.8))
+        truth.append((lat, lon))
+        poses.append(pose)
+    return images, np.array(truth), poses
+
+
+def _placed(localiser: Localiser, images: list[np.ndarray]) -> np.ndarray:
+    return np.array([[e.lat, e.lon] for e in map(localiser.localise, images)])
+
+
+def _metres(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    dlat = (a[:, 0] - b[:, 0]) * 111_320.0
+    dlon = (a[:, 1] - b[:, 1]) * 111_320.0 * math.cos(math.radians(b[0, 0]))
+    return np.hypot(dlat, dlon)
+
+
+def test_prior_localises_frames_beating_trivial_answers(tmp_path: Path, raster: Path, describer) -> None:
+    report = build_prior(raster, tmp_path / "p.map", PRIOR, _config(), describer, progress=False)
+    assert report.views > 20 and report.cells >= 4
+    localiser = Localiser(tmp_path / "p.map", describer)
+    images, truth, _ = _queries(raster)
+    error = _metres(_placed(localiser, images), truth)
+    centre = load_ortho(raster).centre
+    centre_error = _metres(np.tile(centre, (len(truth), 1)), truth)
+    views = np.concatenate([s.track for s in localiser.submaps])
+    true_enu = localiser.manifest.anchor.to_enu(truth[:, 0], truth[:, 1], 0.0)
+    nearest_view = np.linalg.norm(views[None, :, :2] - true_enu[:, None, :2], axis=2).min(1)
+    assert np.median(error) < 0.35 * np.median(nearest_view), (error, nearest_view)
+    assert np.median(error) < 0.1 * np.median(centre_error)
+    assert np.percentile(error, 80) < 3.0
+    # the exact poses are stored, flagged, never fitted
+    s = localiser.submaps[0]
+    poses = camera.unpack(s.refine)
+    assert s.refine["pose_fixed"].all() and np.allclose(poses.angles, 0.0)
+    assert np.allclose(poses.centres[:, 2] - poses.ground_z, 40.0)
+    entry = localiser.manifest.flights[0]
+    assert entry["prior"] and entry["date"] == "2012-07-31" and entry["crs"] == "EPSG:32631"
+    assert entry["gsd_m"] == pytest.approx(GSD, rel=0.01) and entry["complete"]
+
+
+def test_second_raster_joins_the_same_cells(tmp_path: Path, raster: Path, world: np.ndarray, describer) -> None:
+    map_dir = tmp_path / "p.map"
+    first = build_prior(raster, map_dir, PRIOR, _config(), describer, progress=False)
+    other = _write(tmp_path / "area_2018-07-16.tif", photometric(world, brightness=20, hue_shift_deg=10))
+    second = build_prior(other, map_dir, PRIOR, None, describer, progress=False)
+    manifest = mapstore.read_manifest(map_dir)
+    assert len(manifest.submaps) == first.cells == second.cells
+    assert all(r.revision == 1 for r in manifest.submaps)
+    for r in manifest.submaps:
+        tags = {f.split("/")[1] for f in r.frames}
+        assert tags == {"area_20120731", "area_2018-07-16"}
+    assert [e["date"] for e in manifest.flights] == ["2012-07-31", "2018-07-16"]
+    again = build_prior(other, map_dir, PRIOR, None, describer, progress=False)  # already there: nothing redone
+    assert again.cells == 0 and again.skipped_cells == second.cells
+
+
+def test_killed_build_leaves_a_map_that_opens_and_resumes(tmp_path: Path, raster: Path, describer,
+                                                         monkeypatch) -> None:
+    full = build_prior(raster, tmp_path / "full.map", PRIOR, _config(), describer, progress=False)
+    real = Learner.add_posed
+    calls = []
+
+    def dying(self, *args, **kwargs):
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # killed between two cells' writes
+        calls.append(1)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Learner, "add_posed", dying)
+    with pytest.raises(KeyboardInterrupt):
+        build_prior(raster, tmp_path / "p.map", PRIOR, _config(), describer, progress=False)
+    monkeypatch.setattr(Learner, "add_posed", real)
+    opened = Localiser(tmp_path / "p.map", describer)
+    assert len(opened.submaps) == 3 and not opened.manifest.flights[0]["complete"]
+    resumed = build_prior(raster, tmp_path / "p.map", PRIOR, None, describer, progress=False)
+    assert resumed.skipped_cells == 3 and resumed.cells == full.cells - 3
+    manifest, whole = mapstore.read_manifest(tmp_path / "p.map"), mapstore.read_manifest(tmp_path / "full.map")
+    assert sorted(f for r in manifest.submaps for f in r.frames) == sorted(f for r in whole.submaps for f in r.frames)
+
+
+def test_raster_in_another_crs_gives_the_same_positions(tmp_path: Path, raster: Path, describer) -> None:
+    geo = tmp_path / "geo.tif"
+    with rasterio.open(raster) as src:
+        dst_crs = CRS.from_epsg(4326)
+        transform, width, height = calculate_default_transform(src.crs, dst_crs, src.width, src.height, *src.bounds)
+        profile = src.profile | {"crs": dst_crs, "transform": transform, "width": width, "height": height,
+                                 "nodata": 0}
+        with rasterio.open(geo, "w", **profile) as dst:
+            for b in range(1, src.count + 1):
+                reproject(rasterio.band(src, b), rasterio.band(dst, b), dst_crs=dst_crs, resampling=Resampling.bilinear)
+    images, truth, _ = _queries(raster, n=6, seed=1)
+    placed = []
+    for name, r in (("utm", raster), ("geo", geo)):
+        build_prior(r, tmp_path / f"{name}.map", PRIOR, _config(), describer, progress=False)
+        placed.append(_placed(Localiser(tmp_path / f"{name}.map", describer), images))
+    assert np.median(_metres(placed[0], truth)) < 1.5 and np.median(_metres(placed[1], truth)) < 1.5
+    assert np.median(_metres(placed[0], placed[1])) < 1.0
+
+
+@pytest.mark.parametrize("how", ["nodata", "alpha"])
+def test_nodata_is_never_in_a_view(tmp_path: Path, world: np.ndarray, describer, how: str) -> None:
+    hole = np.zeros(world.shape[:2], bool)
+    hole[150:300, 100:260] = True  # 75 × 80 m
+    image = world.copy()
+    if how == "nodata":
+        image = np.maximum(image, 1)
+        image[hole] = 0
+        path = _write(tmp_path / "holed.tif", image, nodata=0)
+    else:
+        path = _write(tmp_path / "holed.tif", image, alpha=np.where(hole, 0, 255).astype(np.uint8))
+    report = build_prior(path, tmp_path / "p.map", PRIOR, _config(), describer, progress=False)
+    assert report.views > 10
+    ortho = load_ortho(path)
+    assert not ortho.valid[hole].any()
+    manifest = mapstore.read_manifest(tmp_path / "p.map")
+    cam = Camera(*PRIOR.image_size, PRIOR.fov_deg)
+    for record in manifest.submaps:
+        submap = mapstore.load_submap(tmp_path / "p.map", record)
+        poses = camera.unpack(submap.refine)
+        for centre, angles in zip(poses.centres, poses.angles):
+            lat, lon, _ = manifest.anchor.to_geodetic(np.array([centre[0], centre[1], 0.0]))
+            _, valid = render_frame(ortho, Pose(lat, lon, centre[2] - poses.ground_z, *np.degrees(angles)), cam)
+            assert valid.all()
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, raster: Path, capsys) -> None:
+    text = tmp_path / "notes.tif"
+    text.write_text("not a raster")
+    plain = tmp_path / "plain.tif"
+    with rasterio.open(plain, "w", driver="GTiff", width=64, height=64, count=3, dtype="uint8") as ds:
+        ds.write(np.zeros((3, 64, 64), np.uint8))
+    far = tmp_path / "far.csv"
+    far.write_text("lat,lon\n10.0,10.0\n10.001,10.0\n10.001,10.001\n")
+    cases = [[str(text)], [str(plain)], [str(raster), "--area", str(far)], [str(raster), "--altitude", "90000"],
+             [str(tmp_path / "missing.tif")]]
+    for args in cases:
+        assert main(["prior", *args, "--map", str(tmp_path / "bad.map"), "--quiet"]) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("skyloc: error:"), err
