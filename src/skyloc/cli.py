@@ -201,7 +201,7 @@ def cmd_prior(args: argparse.Namespace) -> None:
 
     config = load_config(args.config) if args.config else None
     if config is not None:
-        config.submap.kind = "cells"
+        config.submap.kind = "cells"  # its cell_m as the file says
     for raster in args.rasters:
         prior = PriorConfig(altitude_m=args.altitude, fov_deg=args.fov, image_size=args.size, spacing_m=args.spacing,
                             headings_deg=args.headings, ground_alt=args.ground_alt, area=args.area, dem=args.dem,

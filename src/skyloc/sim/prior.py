@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from skyloc import camera, mapstore, register
 from skyloc.config import Config
-from skyloc.describe import Describer, make_describer
+from skyloc.describe import Describer
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, Frame
 from skyloc.learner import Learner, LearntFrame
@@ -253,9 +253,13 @@ def _views(task: tuple[Cell, list[np.ndarray], str]) -> tuple[Cell, list[LearntF
     return cell, frames, float(np.median(grounds)) if grounds else 0.0
 
 
-def _default_config() -> Config:
+def _default_config(prior: PriorConfig) -> Config:
+    """A new prior map's config: the defaults, in cells of at least 100 m holding about 4 × 4 places (at 80 m:
+    100 m; at 200 m: 280 m; at 1,300 m: 1,800 m), so a cell stays a few footprints wide at any height."""
     config = Config()
-    config.submap.kind = "cells"
+    width, height = footprint(prior)
+    spacing = prior.spacing_m or 0.4 * min(width, height)
+    config.submap.kind, config.submap.cell_m = "cells", max(100.0, 10.0 * round(4 * spacing / 10.0))
     return config
 
 
@@ -271,7 +275,7 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
     exists = (map_dir / mapstore.MANIFEST).exists()
     if exists:
         config = Config.from_dict(mapstore.read_manifest(map_dir).config, where=str(map_dir / mapstore.MANIFEST))
-    config = (config or _default_config()).validate()
+    config = (config or _default_config(prior)).validate()
     if config.submap.kind != "cells":
         raise SkylocError(f"{map_dir}: a prior map needs sub-maps by place ([submap] kind = \"cells\"), "
                           f"not {config.submap.kind!r}")
@@ -285,7 +289,8 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
     tag = raster.stem
     with mapstore.locked(map_dir):
         first = Frame(raster, ortho.centre[0], ortho.centre[1], prior.ground_alt)
-        learner = Learner(map_dir, config, describer or make_describer(config.descriptor), first, "unknown")
+        describer = describer or _single_threaded(config)  # as in the workers: the same map whatever their number
+        learner = Learner(map_dir, config, describer, first, "unknown")
         cells, spacing = plan(ortho, learner.anchor, prior, config.submap.cell_m, area)
         done = {tuple(r.cell) for r in learner.manifest.submaps
                 if r.cell is not None and any(f.startswith(f"prior/{tag}/") for f in r.frames)}

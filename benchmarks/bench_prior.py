@@ -1,0 +1,228 @@
+"""A prior map from orthophotos (`skyloc prior`): flights localised with GPS lost from take-off, and its cost.
+
+    nice .venv/bin/python benchmarks/bench_prior.py [--parts callas,naip,learn,scale] [--out DIR]
+                                                    [--method orb|xfeat]
+
+- callas: a prior of ../shared/data/ortho/callas.tif at 80 m; simulated flights over the same mosaic with GPS
+  never seen (`evaluate`, frame by frame; the nominal flight also through `fly --gps-loss 0`, filtered), each
+  under one stressor: 25 % higher, 25 % lower, a diagonal heading, dusk, blur. Target median <= 3 m, p90 <= 10 m.
+- naip: a prior of NAIP 2012 (and, second, 2009-2016 together) at 1,300 m (a frame spans 1.5 km), flights
+  rendered from 2018 and from 2020. Target median <= 15 m, registered >= 80 %.
+- learn: Callas, the out leg learnt with GPS into (a) the prior, (b) a map of its own; the way back (15 m to the
+  side, dusk) localised on the prior alone, the flown map alone, and both. Target: both at least as good as either.
+- scale: build time, views, MB per km² at 80 m (Callas) and 200 m (the demo world, 3 km²); opening time and
+  memory; sub-map search cost with thousands of sub-maps (the real keyframes, replicated). Targets: opening a
+  10 km² prior < 2 s (extrapolated from the sub-maps per km² measured), search < 2 ms.
+Errors are 3-D (what `evaluate` reports) and horizontal ("h"). Timing figures on shared cores are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from skyloc import mapstore
+from skyloc.config import Config
+from skyloc.evaluate import evaluate
+from skyloc.io.source import ManifestSource
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.live.fly import FlyOptions, fly
+from skyloc.localiser import Localiser
+from skyloc.search.keyframe import Recogniser
+from skyloc.sim.prior import PriorConfig, build_prior
+from skyloc.sim.render import load_ortho
+from skyloc.sim.simulate import SimConfig, simulate
+from skyloc.sim.world import ensure_world
+
+DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")  # ../shared/data
+CALLAS = DATA / "ortho" / "callas.tif"
+NAIP = DATA / "naip"
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def errors(result: dict) -> dict[str, float]:
+    truth = np.array([r["truth"] for r in result["frames"]])
+    estimate = np.array([r["estimate"] for r in result["frames"]])
+    h = np.linalg.norm((estimate - truth)[:, :2], axis=1)
+    return {"n": result["n"], "median": result["error_m"]["median"], "p90": result["error_m"]["p90"],
+            "h_median": float(np.median(h)), "h_p90": float(np.percentile(h, 90)),
+            "registered": result["refined_share"] or 0.0, "ms": result["ms_per_frame"]["total"]}
+
+
+def row(name: str, e: dict[str, float], target: str) -> str:
+    return (f"| {name} | {e['n']} | {e['median']:.1f} | {e['p90']:.1f} | {e['h_median']:.1f} | {e['h_p90']:.1f} | "
+            f"{100 * e['registered']:.0f} % | {e['ms']:.0f} | {target} |")
+
+
+HEADER = ("| run | frames | median m | p90 m | h median m | h p90 m | registered | ms/frame | target |\n"
+          "|---|---|---|---|---|---|---|---|---|")
+
+
+def callas(root: Path, method: str) -> list[str]:
+    map_dir = root / "callas-80.map"
+    t0 = time.perf_counter()
+    report = build_prior(CALLAS, map_dir, PriorConfig(altitude_m=80.0), base_config_cells(method, 80.0),
+                         progress=False)
+    lines = [f"callas prior: {report.views} views, {report.cells} cells in {time.perf_counter() - t0:.0f} s", "",
+             HEADER]
+    centre = load_ortho(CALLAS).centre
+    d = 300.0 / 111_320.0
+    diagonal = root / "diagonal.csv"
+    diagonal.write_text(f"lat,lon\n{centre[0] - 0.6 * d:.7f},{centre[1] - 0.5 * d / math.cos(math.radians(centre[0])):.7f}\n"
+                        f"{centre[0] + 0.6 * d:.7f},{centre[1] + 0.5 * d / math.cos(math.radians(centre[0])):.7f}\n")
+    flights = {"nominal 80 m": SimConfig(), "25 % higher (100 m)": SimConfig(altitude_m=100.0),
+               "25 % lower (60 m)": SimConfig(altitude_m=60.0),
+               "diagonal heading": SimConfig(trajectory="waypoints", waypoints=diagonal),
+               "dusk": SimConfig(brightness=-60.0, contrast=0.55, hue_shift_deg=8.0),
+               "blur 2 px + noise": SimConfig(blur_sigma_px=2.0, noise_std=4.0)}
+    localiser = Localiser(map_dir)
+    for i, (name, sim) in enumerate(flights.items()):
+        sim.speed_mps, sim.seed = 20.0, 10 + i
+        out = simulate(CALLAS, root / f"callas-{i}", sim, progress=False)
+        e = errors(evaluate(localiser, read_manifest(out.csv), progress=False))
+        lines.append(row(f"callas, {name}", e, "median <= 3, p90 <= 10"))
+        if i == 0:
+            live = root / "callas-live"
+            shutil.copytree(map_dir, root / "callas-fly.map")
+            fr = fly(ManifestSource(out.csv), root / "callas-fly.map", live, Config(),
+                     FlyOptions(gps_loss=(0.0, None), speed="max", status=False))
+            err = np.array(fr.errors_m)
+            lines.append(f"| callas, nominal, fly --gps-loss 0 (filtered) | {len(err)} | {np.median(err):.1f} | "
+                         f"{np.percentile(err, 90):.1f} | | | | | median <= 3, p90 <= 10 |")
+    return lines
+
+
+def base_config_cells(method: str, altitude: float) -> Config:
+    from skyloc.sim.prior import _default_config
+
+    config = _default_config(PriorConfig(altitude_m=altitude))
+    config.estimator.refine_method = method
+    return config
+
+
+def naip(root: Path, method: str) -> list[str]:
+    rasters = {int(p.stem.split("_")[-1][:4]): p for p in sorted(NAIP.glob("m_*.tif"))}
+    height = 1300.0  # 2 h tan 30° = 1,501 m across
+    lines = ["", HEADER]
+    flights = {}
+    for year in (2018, 2020):
+        sim = SimConfig(altitude_m=height, speed_mps=100.0, lateral_offset_m=200.0, seed=year)
+        flights[year] = read_manifest(simulate(rasters[year], root / f"naip-{year}", sim, progress=False).csv)
+    for name, years in (("2012", (2012,)), ("2009-2016", (2009, 2010, 2012, 2014, 2015, 2016))):
+        map_dir = root / f"naip-{name}.map"
+        t0 = time.perf_counter()
+        for year in years:
+            build_prior(rasters[year], map_dir, PriorConfig(altitude_m=height),
+                        base_config_cells(method, height), progress=False)
+        built = time.perf_counter() - t0
+        localiser = Localiser(map_dir)
+        for year, flight in flights.items():
+            e = errors(evaluate(localiser, flight, progress=False))
+            lines.append(row(f"naip prior {name} ({built:.0f} s), fly {year} at {height:.0f} m", e,
+                             "median <= 15, registered >= 80 %"))
+    return lines
+
+
+def learn_part(root: Path, method: str) -> list[str]:
+    prior = root / "learn-prior.map"
+    config = base_config_cells(method, 80.0)
+    build_prior(CALLAS, prior, PriorConfig(altitude_m=80.0), config, progress=False)
+    first = simulate(CALLAS, root / "learn-first", SimConfig(speed_mps=10.0, seed=21), progress=False)
+    second = simulate(CALLAS, root / "learn-second", SimConfig(speed_mps=10.0, seed=22, brightness=-35.0,
+                                                               contrast=0.75, attitude_jitter_deg=2.0),
+                      progress=False)
+    out_leg, back = read_manifest(first.leg_csvs["out"]), read_manifest(second.leg_csvs["back"])
+    both = root / "learn-both.map"
+    shutil.copytree(prior, both)
+    learn(out_leg, both, config, progress=False)
+    flown = root / "learn-flown.map"
+    learn(out_leg, flown, config, progress=False)
+    lines = ["", HEADER]
+    results = {}
+    for name, map_dir in (("prior alone", prior), ("flown out leg alone", flown), ("prior + flown out leg", both)):
+        results[name] = errors(evaluate(Localiser(map_dir), back, progress=False))
+        lines.append(row(f"callas way back (dusk), {name}", results[name], "both <= either"))
+    return lines
+
+
+def scale(root: Path, method: str) -> list[str]:
+    lines = ["", "| prior | views | cells | area km² | build s | ms/view | MB | MB/km² | open s (first, cached) | "
+             "RSS MB open | sub-maps/km² | 10 km² open s (extrap.) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    maps = {}
+    for name, raster, height in (("callas 80 m", CALLAS, 80.0), ("demo world 200 m", ensure_world(), 200.0)):
+        map_dir = root / f"scale-{height:.0f}.map"
+        if map_dir.exists():
+            shutil.rmtree(map_dir)
+        r = build_prior(raster, map_dir, PriorConfig(altitude_m=height), base_config_cells(method, height),
+                        progress=False)
+        km2 = r.places * r.spacing_m ** 2 / 1e6  # the places' lattice: what the views cover
+        mb = mapstore.map_bytes(map_dir) / 1e6
+        opened = []
+        for _ in range(2):
+            before = rss_mb()
+            t0 = time.perf_counter()
+            localiser = Localiser(map_dir)
+            opened.append(time.perf_counter() - t0)
+            held = rss_mb() - before
+            del localiser
+        per_km2 = r.cells / km2
+        extrapolated = opened[1] / r.cells * per_km2 * 10
+        lines.append(f"| {name} | {r.views} | {r.cells} | {km2:.2f} | {r.seconds:.0f} | {1e3 * r.seconds / r.views:.0f} "
+                     f"| {mb:.0f} | {mb / km2:.0f} | {opened[0]:.1f}, {opened[1]:.1f} | {held:.0f} | {per_km2:.0f} | "
+                     f"{extrapolated:.1f} (target < 2) |")
+        maps[name] = (map_dir, per_km2)
+    lines += ["", "| sub-maps | keyframe samples | search ms (median of 200) | target |", "|---|---|---|---|"]
+    localiser = Localiser(maps["callas 80 m"][0])
+    rng = np.random.default_rng(0)
+    queries = [s.features[i] for s in localiser.submaps for i in range(0, len(s.features), 7)][:200]
+    for n in (1000, 3000, 10000):
+        recogniser = Recogniser("cnn")
+        for k in range(n):
+            s = localiser.submaps[k % len(localiser.submaps)]
+            f = s.features[s.keyframes]
+            recogniser.add(k, s.keyframe_histograms, f + rng.normal(0, 0.05 * f.std(), f.shape).astype(np.float32))
+        recogniser.search(None, queries[0])
+        times = []
+        for q in queries:
+            t0 = time.perf_counter()
+            recogniser.top_submaps(None, q, localiser.config.estimator.verify_submaps)
+            times.append((time.perf_counter() - t0) * 1e3)
+        samples = sum(len(localiser.submaps[k % len(localiser.submaps)].keyframes) for k in range(n))
+        lines.append(f"| {n} | {samples} | {np.median(times):.2f} | < 2 ms |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--parts", default="callas,naip,learn,scale")
+    parser.add_argument("--out", type=Path, help="keep maps and flights here (default: a temp folder)")
+    parser.add_argument("--method", default="orb", help="estimator.refine_method of the prior maps (default orb)")
+    args = parser.parse_args()
+    parts = {"callas": callas, "naip": naip, "learn": learn_part, "scale": scale}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.out or Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        for name in args.parts.split(","):
+            t0 = time.perf_counter()
+            lines = parts[name](root / name, args.method)
+            print(f"\n## {name} ({args.method}, {time.perf_counter() - t0:.0f} s)\n")
+            print("\n".join(lines), flush=True)
+
+
+if __name__ == "__main__":
+    main()
