@@ -97,7 +97,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
     localiser = Localiser(args.map, search=args.search)
     test = read_flight(args.test_flight, altitude=args.altitude)
-    results = evaluate(localiser, test, progress=not args.quiet)
+    results = evaluate(localiser, test, progress=not args.quiet, hints=not args.no_hints)
     table = [(method_name(results), results)]
     if args.sequence:
         filtered = evaluate(localiser, test, progress=not args.quiet, sequence=True)
@@ -275,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps")
     p.add_argument("--sequence", action="store_true",
                    help="also run the flight through the sequence filter (Kalman + sub-map prior) and compare")
+    p.add_argument("--no-hints", action="store_true",
+                   help="localise from the images alone: no altitude or heading from the manifest (skyloc.hint)")
     common(p)
     p.set_defaults(func=cmd_evaluate)
 
@@ -353,9 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fov", type=float, default=60.0, help="the camera's horizontal field of view (default 60)")
     p.add_argument("--size", type=pixels, default=(512, 384), metavar="WxH", help="view size (default 512x384)")
     p.add_argument("--spacing", type=float, metavar="M", help="between views (default 40%% of the footprint)")
-    p.add_argument("--headings", type=floats(0), default=(0.0, 90.0), metavar="DEG[,DEG..]",
-                   help="views' headings at each place (default 0,90: with the learnt 0/180 rotations, every "
-                        "quarter turn)")
+    p.add_argument("--headings", type=floats(0), metavar="DEG[,DEG..]",
+                   help="views' headings at each place (default: 0 when the map learns every quarter turn, else "
+                        "0,90)")
     p.add_argument("--area", type=Path, help="GeoJSON polygon(s) or CSV lat,lon of the area (default: the raster)")
     p.add_argument("--ground-alt", type=float, default=0.0, help="altitude of the flat ground, m (default 0)")
     p.add_argument("--dem", type=Path, help="DEM/DSM raster for the ground height (else flat at --ground-alt)")

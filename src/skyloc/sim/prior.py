@@ -5,8 +5,9 @@ Why: skyloc learns places from GPS-tagged frames, so it has nothing over ground 
 area (GeoTIFF, a VRT mosaic of tiles, any CRS) gives views of it before the flight: the simulator's renderer
 (`skyloc.sim.render`) draws what a nadir camera at `altitude_m` sees, on a grid of places `spacing_m` apart
 (default 40 % of the footprint's shorter side: a query anywhere overlaps some view by at least ~60 %, which
-registration needs), at each of `headings_deg` (with the map's learnt rotations, 0/180 by default, the views at
-0° and 90° give every quarter turn to the CNN search; local features are rotation invariant). A view that shows
+registration needs), at each of `headings_deg`: by default 0° when the map learns every quarter turn
+(`descriptor.learn_rotations`), else 0° and 90° (with 0/180 learnt, every quarter turn again), so the CNN
+search finds a view under any heading; the local features' registration is rotation invariant. A view that shows
 one pixel of nodata, alpha 0 or off the raster is not rendered. Each view's camera is exact (position, attitude,
 ground height), so it is stored as the sub-map's camera poses (`refine.pose_*`, flagged `refine.pose_fixed`)
 and nothing is fitted. Views go into the map's square cells (`skyloc.submap.cell_of`, about the map's anchor),
@@ -61,7 +62,8 @@ class PriorConfig:
     fov_deg: float = 60.0  # horizontal field of view of the views (the flight camera's)
     image_size: tuple[int, int] = (512, 384)  # width, height of a view, pixels
     spacing_m: float | None = None  # between places; None: 40 % of the footprint's shorter side
-    headings_deg: tuple[float, ...] = (0.0, 90.0)  # the views' yaw (image "up" azimuth) at every place
+    headings_deg: tuple[float, ...] | None = None  # the views' yaw (image "up" azimuth) at every place; None: 0°
+    # when the map learns every quarter turn (descriptor.learn_rotations), else 0° and 90°
     ground_alt: float = 0.0  # altitude of the flat ground (same datum as the flights' alt)
     area: Path | None = None  # GeoJSON polygon(s) or CSV lat,lon of a polygon's vertices; None: the whole raster
     dem: Path | None = None  # a DEM/DSM raster (metres, same datum as ground_alt) for the ground under each view
@@ -96,7 +98,7 @@ def check(config: PriorConfig) -> None:
         raise SkylocError(f"prior: view size {config.image_size} is too small (at least 64 px a side)")
     if config.spacing_m is not None and not config.spacing_m > 0:
         raise SkylocError(f"prior: spacing {config.spacing_m!r} m must be > 0")
-    if not config.headings_deg or config.workers < 1:
+    if (config.headings_deg is not None and not config.headings_deg) or config.workers < 1:
         raise SkylocError("prior: at least one heading and one worker are needed")
 
 
@@ -233,13 +235,14 @@ def _views(task: tuple[Cell, list[np.ndarray], str]) -> tuple[Cell, list[LearntF
     s = _STATE
     config, prior, anchor = s["config"], s["prior"], s["anchor"]
     rotations = tuple(config.descriptor.learn_rotations)
+    headings = headings_for(prior, config)
     keep = config.estimator.refine
     focal = camera.focal_from_fov(prior.fov_deg)
     frames, grounds = [], []
     for e, n in places:
         lat, lon, _ = anchor.to_geodetic(np.array([e, n, 0.0]))
         ground = _ground(float(lat), float(lon))
-        for heading in prior.headings_deg:
+        for heading in headings:
             image, valid = render_frame(s["ortho"], Pose(float(lat), float(lon), prior.altitude_m, 0.0, 0.0,
                                                          float(heading)), s["camera"])
             if not valid.all():  # never a view of nodata, alpha 0 or off the raster
@@ -251,6 +254,13 @@ def _views(task: tuple[Cell, list[np.ndarray], str]) -> tuple[Cell, list[LearntF
                                       np.array([0.0, 0.0, math.radians(heading)])))
             grounds.append(ground - anchor.alt)
     return cell, frames, float(np.median(grounds)) if grounds else 0.0
+
+
+def headings_for(prior: PriorConfig, config: Config) -> tuple[float, ...]:
+    """The headings rendered at each place (see `PriorConfig.headings_deg`)."""
+    if prior.headings_deg is not None:
+        return tuple(prior.headings_deg)
+    return (0.0,) if 90 in config.descriptor.learn_rotations else (0.0, 90.0)
 
 
 def _default_config(prior: PriorConfig) -> Config:
