@@ -22,6 +22,8 @@ import argparse
 import math
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -170,16 +172,12 @@ def scale(root: Path, method: str) -> list[str]:
             shutil.rmtree(map_dir)
         r = build_prior(raster, map_dir, PriorConfig(altitude_m=height), base_config_cells(method, height),
                         progress=False)
-        km2 = r.places * r.spacing_m ** 2 / 1e6  # the places' lattice: what the views cover
+        km2 = r.covered_km2  # the places given views × spacing²: the ground the views cover
         mb = mapstore.map_bytes(map_dir) / 1e6
         opened = []
-        for _ in range(2):
-            before = rss_mb()
-            t0 = time.perf_counter()
-            localiser = Localiser(map_dir)
-            opened.append(time.perf_counter() - t0)
-            held = rss_mb() - before
-            del localiser
+        for _ in range(2):  # the first opening calibrates the map's own matches and stores them; then cached
+            seconds, held = open_cost(map_dir)
+            opened.append(seconds)
         per_km2 = r.cells / km2
         extrapolated = opened[1] / r.cells * per_km2 * 10
         lines.append(f"| {name} | {r.views} | {r.cells} | {km2:.2f} | {r.seconds:.0f} | {1e3 * r.seconds / r.views:.0f} "
@@ -205,6 +203,17 @@ def scale(root: Path, method: str) -> list[str]:
         samples = sum(len(localiser.submaps[k % len(localiser.submaps)].keyframes) for k in range(n))
         lines.append(f"| {n} | {samples} | {np.median(times):.2f} | < 2 ms |")
     return lines
+
+
+def open_cost(map_dir: Path) -> tuple[float, float]:
+    """Seconds to open the map in a fresh process (backbone loaded first) and the resident memory it adds, MB."""
+    code = ("import time, sys; sys.path[:0] = {path!r}; from skyloc.localiser import Localiser; "
+            "from skyloc.describe import make_describer; from skyloc.config import Config; "
+            "from bench_prior import rss_mb; d = make_describer(Config().descriptor); r = rss_mb(); "
+            "t = time.perf_counter(); l = Localiser({map!r}, d); print(time.perf_counter() - t, rss_mb() - r)")
+    out = subprocess.run([sys.executable, "-c", code.format(path=[str(Path(__file__).parent)], map=str(map_dir))],
+                         capture_output=True, text=True, check=True).stdout.split()
+    return float(out[-2]), float(out[-1])
 
 
 def main() -> None:

@@ -30,6 +30,7 @@ from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
 
 LIVE = f"fly:svr-multiple/{Config().search.method}+sequence"  # the table's row of the live flight (filtered)
+PRIOR = "prior:from-take-off"  # the way home on a prior map of the world's raster, GPS never seen
 
 
 @dataclass
@@ -110,6 +111,34 @@ def fly_flight(flight_csv: Path, back: Flight, out: Path, describer: Describer,
     return report, result, localiser
 
 
+def prior_flight(world: Path, out: Path, quick: bool, describer: Describer, progress: bool = True) -> dict:
+    """The way home with GPS lost from take-off, on a prior map rendered from the world's raster alone (`skyloc
+    prior`, over a corridor 30 m each side of the way home), at 80 m / 1.2: the flight is 20 % higher than the
+    prior, rendered darker, with less contrast and blurred. Its `evaluate` result."""
+    import json
+    import shutil as _shutil
+    from dataclasses import replace
+
+    from skyloc.sim.prior import PriorConfig, build_prior
+
+    sim = simulate(world, out / "prior-flight", replace(demo_flight(quick), brightness=-40.0, contrast=0.75,
+                                                        blur_sigma_px=1.2), progress=progress)
+    back = read_manifest(sim.leg_csvs["back"])
+    track = np.array([[f.lat, f.lon] for f in back.frames])
+    step = np.gradient(track, axis=0)
+    scale = np.array([1.0, np.cos(np.radians(track[0, 0]))])  # degrees → equal ground lengths
+    normal = np.stack([-step[:, 1] * scale[1], step[:, 0] / scale[1]], -1)
+    normal *= 30.0 / 111_320.0 / np.maximum(np.linalg.norm(normal * scale, axis=1, keepdims=True), 1e-12)
+    ring = np.concatenate([track + normal, (track - normal)[::-1], track[:1] + normal[:1]])
+    area = out / "prior-area.geojson"
+    area.write_text(json.dumps({"type": "Polygon", "coordinates": [ring[:, ::-1].tolist()]}))
+    map_dir = out / "prior.map"
+    if map_dir.exists():  # a rerun builds afresh
+        _shutil.rmtree(map_dir)
+    build_prior(world, map_dir, PriorConfig(altitude_m=80.0 / 1.2, area=area), describer=describer, progress=progress)
+    return evaluate(Localiser(map_dir, describer), back, progress=progress)
+
+
 def run_demo(out: Path, quick: bool = False, progress: bool = True, world: Path | None = None) -> DemoReport:
     out = Path(out)
     world = world or ensure_world()
@@ -119,6 +148,7 @@ def run_demo(out: Path, quick: bool = False, progress: bool = True, world: Path 
     live, live_result, _ = fly_flight(sim.csv, back, out, describer, progress)
     results, localisers = compare_methods(outbound, back, out, progress, describer)
     results[LIVE] = live_result
+    results[PRIOR] = prior_flight(world, out, quick, describer, progress)
     best = f"svr-multiple/{Config().search.method}"
     lost = np.array(live_result["frames"][0]["truth"])
     filtered = np.array([f["estimate"] for f in live_result["frames"]])

@@ -80,6 +80,7 @@ class PriorReport:
     places: int  # planned places inside the area
     seconds: float
     spacing_m: float
+    covered_km2: float = 0.0  # places given views by this run × spacing²: the ground its views cover
 
 
 def footprint(config: PriorConfig) -> tuple[float, float]:
@@ -310,13 +311,14 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
                  "spacing_m": round(spacing, 3), "built_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                  "path_length_m": 0.0, "complete": False}
         learner.manifest.flights.append(entry)  # written with the first cell: a killed build says so
-        views = 0
+        views, covered = 0, set()
         with _pool(raster, config, prior, learner.anchor, describer, len(todo)) as results:
             for cell, frames, ground_z in tqdm(results(todo), total=len(todo), desc="prior", unit="cell",
                                                disable=not progress):
                 if frames:
                     learner.add_posed(cell, frames, ground_z)
                     views += len(frames)
+                    covered.update(f.name.rsplit("_", 1)[0] for f in frames)
         entry.update(complete=True, views=views + sum(e.get("views", 0) for e in learner.manifest.flights
                                                       if e is not entry and e.get("source") == entry["source"]))
         entry["submaps"] = learner.submap_ids()
@@ -325,7 +327,7 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
         raise SkylocError(f"{raster}: no view at {prior.altitude_m:g} m fits inside the raster's valid area"
                           + (" and the area" if area is not None else ""))
     return PriorReport(map_dir, raster, views, len(learner.written), len(done), sum(map(len, cells.values())),
-                       time.perf_counter() - started, spacing)
+                       time.perf_counter() - started, spacing, len(covered) * spacing ** 2 / 1e6)
 
 
 class _pool:
