@@ -63,6 +63,8 @@ def test_quick_demo_runs_end_to_end(tmp_path: Path, capsys, monkeypatch, figures
     assert any(abs(e - mean["svr-multiple/cnn"]) < 0.5 for e in errors)
     live = "fly:svr-multiple/cnn+sequence"  # the live flight through fly, filtered
     assert live in rows and mean[live] < 0.3 * trivial["centre"].mean()
+    prior = "prior:from-take-off"  # the way home on a prior map of the world's raster, GPS never seen
+    assert prior in rows and float(rows[prior][4]) < 0.05 * np.median(trivial["centre"])  # median; measured 1.0 m
     assert list((tmp_path / "cache").glob("world-*.tif"))
 
 

@@ -212,3 +212,31 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, raster: Path, capsys) 
         assert main(["prior", *args, "--map", str(tmp_path / "bad.map"), "--quiet"]) == 2, args
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and err.startswith("skyloc: error:"), err
+
+
+@pytest.mark.slow
+def test_sigkill_during_prior_leaves_a_map_that_opens(tmp_path: Path, raster: Path) -> None:
+    """The real command killed (SIGKILL) once a few cells are written: the map opens; a rerun completes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    map_dir = tmp_path / "k.map"
+    cmd = [sys.executable, "-m", "skyloc.cli", "prior", str(raster), "--map", str(map_dir), "--altitude", "40",
+           "--size", "192x144", "--quiet"]
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if (map_dir / "manifest.json").exists() and len(mapstore.read_manifest(map_dir).submaps) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    opened = Localiser(map_dir)
+    assert len(opened.submaps) >= 2
+    assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
+    manifest = mapstore.read_manifest(map_dir)
+    assert manifest.flights[0]["complete"] and len(manifest.submaps) > len(opened.submaps)

@@ -310,7 +310,12 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
                  "gsd_m": round(ortho.gsd_m, 4), "crs": ortho.crs.to_string(), "settings": _jsonable(asdict(prior)),
                  "spacing_m": round(spacing, 3), "built_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                  "path_length_m": 0.0, "complete": False}
-        learner.manifest.flights.append(entry)  # written with the first cell: a killed build says so
+        unfinished = [e for e in learner.manifest.flights if e.get("prior") and not e.get("complete")
+                      and e.get("source") == entry["source"]]
+        if unfinished:  # a killed build of this raster resumed: its entry, completed below
+            entry = unfinished[-1]
+        else:
+            learner.manifest.flights.append(entry)  # written with the first cell: a killed build says so
         views, covered = 0, set()
         with _pool(raster, config, prior, learner.anchor, describer, len(todo)) as results:
             for cell, frames, ground_z in tqdm(results(todo), total=len(todo), desc="prior", unit="cell",
@@ -319,8 +324,8 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
                     learner.add_posed(cell, frames, ground_z)
                     views += len(frames)
                     covered.update(f.name.rsplit("_", 1)[0] for f in frames)
-        entry.update(complete=True, views=views + sum(e.get("views", 0) for e in learner.manifest.flights
-                                                      if e is not entry and e.get("source") == entry["source"]))
+        entry.update(complete=True, views=sum(f.startswith(f"prior/{tag}/") for r in learner.manifest.submaps
+                                              for f in r.frames))
         entry["submaps"] = learner.submap_ids()
         mapstore.write_manifest(map_dir, learner.manifest)
     if not views and not done:
