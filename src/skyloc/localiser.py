@@ -113,7 +113,7 @@ class Localiser:
             self._fixed[s.id] = s.refine["pose_fixed"]
         if self.refine and s.refine:
             self.verifier.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
-                              camera.unpack(s.refine))
+                              camera.unpack(s.refine), s.rotations)
 
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""
