@@ -163,8 +163,10 @@ def learn_part(root: Path, method: str) -> list[str]:
 
 
 def scale(root: Path, method: str) -> list[str]:
-    lines = ["", "| prior | views | cells | area km² | build s | ms/view | MB | MB/km² | open s (first, cached) | "
-             "RSS MB open | sub-maps/km² | 10 km² open s (extrap.) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["", "A large area has 1e6 / spacing² places per km² (edges aside); per-km² and 10 km² figures scale the "
+             "measured per-view figures by it.", "",
+             "| prior | views | cells | build s | ms/view | MB | kB/view | views/km² | MB/km² | build s/km² | "
+             "open s (first, cached) | RSS MB | 10 km²: MB, open s | target |", "|" + "---|" * 14]
     maps = {}
     for name, raster, height in (("callas 80 m", CALLAS, 80.0), ("demo world 200 m", ensure_world(), 200.0)):
         map_dir = root / f"scale-{height:.0f}.map"
@@ -172,17 +174,17 @@ def scale(root: Path, method: str) -> list[str]:
             shutil.rmtree(map_dir)
         r = build_prior(raster, map_dir, PriorConfig(altitude_m=height), base_config_cells(method, height),
                         progress=False)
-        km2 = r.covered_km2  # the places given views × spacing²: the ground the views cover
         mb = mapstore.map_bytes(map_dir) / 1e6
-        opened = []
+        opened, held = [], 0.0
         for _ in range(2):  # the first opening calibrates the map's own matches and stores them; then cached
             seconds, held = open_cost(map_dir)
             opened.append(seconds)
-        per_km2 = r.cells / km2
-        extrapolated = opened[1] / r.cells * per_km2 * 10
-        lines.append(f"| {name} | {r.views} | {r.cells} | {km2:.2f} | {r.seconds:.0f} | {1e3 * r.seconds / r.views:.0f} "
-                     f"| {mb:.0f} | {mb / km2:.0f} | {opened[0]:.1f}, {opened[1]:.1f} | {held:.0f} | {per_km2:.0f} | "
-                     f"{extrapolated:.1f} (target < 2) |")
+        per_km2 = r.views / r.covered_km2  # views per km² of a large area: headings × 1e6 / spacing²
+        per_view = r.seconds / r.views
+        lines.append(f"| {name} | {r.views} | {r.cells} | {r.seconds:.0f} | {1e3 * per_view:.0f} | {mb:.0f} | "
+                     f"{1e3 * mb / r.views:.0f} | {per_km2:.0f} | {mb / r.views * per_km2:.0f} | "
+                     f"{per_view * per_km2:.0f} | {opened[0]:.1f}, {opened[1]:.1f} | {held:.0f} | "
+                     f"{10 * mb / r.views * per_km2:.0f}, {10 * opened[1] / r.views * per_km2:.1f} | open < 2 s |")
         maps[name] = (map_dir, per_km2)
     lines += ["", "| sub-maps | keyframe samples | search ms (median of 200) | target |", "|---|---|---|---|"]
     localiser = Localiser(maps["callas 80 m"][0])
