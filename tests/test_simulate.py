@@ -347,3 +347,27 @@ def test_lawnmower_over_naip(tmp_path):
                       progress=False)
     assert report.n_written > 50 and report.n_dropped == 0
     assert report.gsd_m == pytest.approx(600 * math.tan(math.radians(30)) * 2 / 512)
+
+
+def test_return_height_uniform_yaw_and_thermal_look(tmp_path):
+    """The robustness benchmark's options: the back leg higher, any yaw, dusk gain and gamma, grey inverted."""
+    tif = _texture_tif(tmp_path)
+    wp = _waypoints(tmp_path, [(0.0, -60.0), (0.0, 60.0)])
+    base = simulate(tif, tmp_path / "base", _small(waypoints=wp, attitude_jitter_deg=0.0), progress=False)
+    varied = simulate(tif, tmp_path / "varied", _small(waypoints=wp, attitude_jitter_deg=0.0, return_height_factor=1.5,
+                                                       yaw_mode="uniform"), progress=False)
+    dusk = simulate(tif, tmp_path / "dusk", _small(waypoints=wp, attitude_jitter_deg=0.0, gain=0.5, gamma=1.4, grey=True,
+                                                   invert=True), progress=False)
+    rows = _rows(varied.csv)
+    height = {leg: {float(r["true_alt"]) for r in rows if r["leg"] == leg} for leg in ("out", "back")}
+    assert height["back"] == {1.5 * h for h in height["out"]}
+    yaw = np.array([float(r["yaw_deg"]) - float(r["heading_deg"]) for r in rows])
+    assert np.std(np.mod(yaw, 360.0)) > 60.0  # uniform on [0, 360): std 104°; the heading mode's: 0
+    first = _rows(base.csv)[0]["file"]
+    plain = cv2.imread(str(base.out / first)).astype(float)
+    look = cv2.imread(str(dusk.out / first)).astype(float)
+    assert np.abs(look[:, :, 0] - look[:, :, 2]).max() <= 2  # grey (JPEG leaves a grey level or two)
+    assert np.corrcoef(look[:, :, 1].ravel(), plain[:, :, 1].ravel())[0, 1] < -0.5  # inverted
+    assert 255 - look.mean() < 0.5 * plain.mean() + 20  # dusk: darker before the inversion
+    with pytest.raises(SkylocError, match="yaw_mode"):
+        simulate(tif, tmp_path / "bad", _small(waypoints=wp, yaw_mode="random"), progress=False)

@@ -25,7 +25,7 @@ axis, image "up" is the nose; aerospace roll, pitch, yaw (ZYX, north-east-down),
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -242,7 +242,9 @@ def _meet(centre: np.ndarray, rays: np.ndarray, ground_z: float) -> np.ndarray:
 @dataclass
 class QueryPose:
     """The query camera from PnP: centre (ENU metres), attitude (roll, pitch, yaw radians), heading (degrees,
-    compass azimuth of the image's "up"), tilt off nadir (degrees), PnP inliers and their RMS reprojection (px)."""
+    compass azimuth of the image's "up"), tilt off nadir (degrees), PnP inliers and their RMS reprojection (px),
+    and the centre's formal east/north covariance (m², from the fit's Jacobian and residuals: what the matches'
+    pixel noise alone would move it by; `skyloc.confidence` scales it into `sigma_m`)."""
 
     centre: np.ndarray
     angles: np.ndarray
@@ -250,6 +252,12 @@ class QueryPose:
     tilt_deg: float
     inliers: int
     rms_px: float
+    cov_en: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
+
+    @property
+    def sigma_en_m(self) -> float:
+        """Horizontal formal 1-σ (metres): the root of the east and north variances' sum."""
+        return float(np.sqrt(max(np.trace(self.cov_en), 0.0)))
 
 
 def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: float = float("nan")) -> QueryPose | None:
@@ -286,14 +294,14 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
         return None
     world_to_camera = cv2.Rodrigues(rvec)[0]
     sigma = float(np.clip(tilt_rms, *QUERY_TILT_RANGE_RAD)) if np.isfinite(tilt_rms) else QUERY_TILT_RANGE_RAD[1]
-    R, centre = _level_prior(obj, img, K, world_to_camera.T, (-world_to_camera.T @ tvec).ravel(), sigma)
+    R, centre, cov = _level_prior(obj, img, K, world_to_camera.T, (-world_to_camera.T @ tvec).ravel(), sigma)
     projected = _project(obj, K, R, centre)
     rms = float(np.sqrt(np.mean(np.sum((projected - img) ** 2, axis=1))))
     centre = origin + centre
     up = R @ [0.0, -1.0, 0.0]
     tilt = math.degrees(math.acos(float(np.clip(-R[2, 2], -1.0, 1.0))))
     return QueryPose(centre, angles(R), float(np.mod(math.degrees(math.atan2(up[0], up[1])), 360.0)), tilt,
-                     int(inliers.sum()), rms)
+                     int(inliers.sum()), rms, cov)
 
 
 def _project(points: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -303,15 +311,22 @@ def _project(points: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarra
 
 
 def _level_prior(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray,
-                 sigma: float) -> tuple[np.ndarray, np.ndarray]:
+                 sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pose (camera → ENU rotation, centre) minimising the inliers' reprojection errors (pixels) plus roll
-    and pitch over `sigma` (radians): a prior of a level camera, one pixel per standard deviation (soft L1)."""
+    and pitch over `sigma` (radians): a prior of a level camera, one pixel per standard deviation (soft L1).
+    Also the centre's east/north covariance: (JᵀJ)⁻¹ of the fit scaled by its residual variance per pixel."""
     def residuals(x: np.ndarray) -> np.ndarray:
         r = _project(points, K, rotation(*x[:3]), x[3:]) - pixels
         return np.concatenate([r.ravel(), x[:2] / sigma])
 
     fit = least_squares(residuals, np.concatenate([angles(R), centre]), loss="soft_l1", f_scale=1.0, max_nfev=100)
-    return rotation(*fit.x[:3]), fit.x[3:]
+    m = 2 * len(points)
+    variance = float(np.sum(fit.fun[:m] ** 2)) / max(m - 6, 1)
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac)[3:5, 3:5] * max(variance, 1e-6)
+    except np.linalg.LinAlgError:
+        cov = np.full((2, 2), np.nan)
+    return rotation(*fit.x[:3]), fit.x[3:], cov
 
 
 def plausible(pose: QueryPose, heights: np.ndarray, ground_z: float) -> bool:

@@ -124,11 +124,23 @@ class EstimatorConfig:
 
 
 @dataclass
+class ConfidenceConfig:
+    """The calibration of `sigma_m` (`skyloc.confidence`; fitted and confirmed as `docs/confidence.md` says)."""
+
+    registered_px: float = 3.0  # floor of a camera-pose placement, in ground pixels of the registered frame
+    similarity_px: float = 10.0  # floor of a similarity placement (GPS under the image centre)
+    formal_k: float = 3.0  # the PnP centre's formal 1-σ is this many times too small (matches are not independent)
+    unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate
+    unregistered_footprints: float = 0.5  # an unregistered estimate's σ is at least this many footprint widths
+
+
+@dataclass
 class Config:
     submap: SubmapConfig = field(default_factory=SubmapConfig)
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
 
     @classmethod
     def papers(cls) -> Config:
@@ -192,6 +204,8 @@ class Config:
                 or e.replay_classes < 1 or e.replay_batch < 1 or e.ewc_lambda < 0:
             raise SkylocError("config: estimator needs epochs >= 1, lr > 0, net_input_size >= 16, replay_memory >= 0, "
                               "replay_classes >= 1, replay_epochs >= 1, replay_batch >= 1 and ewc_lambda >= 0")
+        if min(dataclasses.astuple(self.confidence)) < 0:
+            raise SkylocError(f"config: every confidence value must be >= 0 (got {self.confidence})")
         return self
 
     @classmethod

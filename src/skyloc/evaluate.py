@@ -10,6 +10,14 @@ Definitions (the papers leave them open, these are ours):
   truth; unlike `submap_accuracy` it is not fooled by overlapping sub-maps (a survey's neighbouring lines).
 - `heading_error_deg`: |estimated − true heading| (median, p90, n) per truth source (the simulator's `yaw_deg`,
   DJI's `GimbalYawDegree` / `FlightYawDegree`), over the frames that have a heading.
+- `sigma_coverage`: share of frames whose horizontal error is within 1 and 2 × `sigma_m` (a calibrated 1-σ
+  should give about 0.68 / 0.95; `docs/confidence.md`).
+- `map_overlap` (per frame): share of the test frame's ground footprint that lies within the footprint of some
+  training frame: the truth of "over ground the map holds". Footprints are discs of the frame's ground area
+  (height over the map's fitted ground plane × the training camera's field of view and aspect), centred under
+  the camera; the test frame's height is its GPS height over the ground of the training frame nearest to it.
+  A frame with `map_overlap` < `OUTSIDE_OVERLAP` is truly outside; `outside_map_truth` gives the precision and
+  recall of the `outside_map` flag against it (NaN where undefined). None for maps without camera poses.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from skyloc.heading import heading_error, true_headings
 from skyloc.localiser import Localiser
 
 HIT_M = 20.0  # a chosen sub-map "hits" when it holds a training frame this close to the truth
+OUTSIDE_OVERLAP = 0.5  # a test frame less than half of whose footprint the training frames saw is outside the map
 
 
 def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False,
@@ -61,11 +70,16 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                      "hit": estimate.submap is not None and bool(
                          np.linalg.norm(submap_positions[estimate.submap] - truth, axis=1).min() <= hit_m),
                      "heading_deg": estimate.heading_deg, "inliers": estimate.inliers,
+                     "sigma_m": float(getattr(estimate, "sigma_m", float("nan"))),
+                     "sigma_terms": dict(getattr(estimate, "sigma_terms", {})),
                      "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
     truth = np.array([r["truth"] for r in rows])
     estimate = np.array([r["estimate"] for r in rows])
+    overlap = map_overlap(localiser, truth)
+    for r, share in zip(rows, overlap if overlap is not None else [None] * len(rows)):
+        r["map_overlap"] = share
     found = np.isfinite(estimate).all(1)  # estimators that can fail to place a frame (ORB) give NaN: a "break"
     truth, estimate = truth[found], estimate[found]
     error = np.linalg.norm(estimate - truth, axis=1) if found.any() else np.full(1, np.nan)
@@ -94,11 +108,65 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "n_submaps": len(localiser.submaps),
         "sequence": sequence,
         "outside_map_share": float(np.mean([r["outside_map"] for r in rows])),
+        "outside_map_truth": _outside_scores(rows) if overlap is not None else None,
+        "sigma_coverage": _coverage(rows),
         "map": str(localiser.map_dir),
         "test_flight": str(test.source),
         "config": localiser.config.to_dict(),
         "frames": rows,
     }
+
+
+def map_overlap(localiser: Localiser, truth: np.ndarray, samples: int = 7) -> list[float] | None:
+    """Per test position (n, 3 ENU), the share of its footprint within some training frame's footprint (see the
+    module docstring); None when the map's sub-maps have no camera poses (no fitted ground or focal length)."""
+    from skyloc import camera, register
+
+    centres, radius, ground = [], [], []
+    for s in localiser.submaps:
+        poses = camera.unpack(s.refine) if s.refine else None
+        if poses is None:
+            return None
+        keypoints, _ = register.unpack(s.refine)
+        aspect = np.array([k.size[1] / k.size[0] for k in keypoints])
+        height = np.maximum(s.track[:, 2] - poses.ground_z, 1e-3)
+        width = height / poses.focal
+        centres.append(s.track[:, :2])
+        radius.append(np.sqrt(width * width * aspect / np.pi))
+        ground.append(np.full(len(s.track), poses.ground_z))
+    centres, radius, ground = np.concatenate(centres), np.concatenate(radius), np.concatenate(ground)
+    height_of = radius / np.maximum(np.concatenate([s.track[:, 2] for s in localiser.submaps]) - ground, 1e-3)
+    nearest = np.argmin(np.linalg.norm(centres[None] - truth[:, None, :2], axis=2), axis=1)
+    r_test = np.maximum(truth[:, 2] - ground[nearest], 1e-3) * height_of[nearest]  # its camera's, at its height
+    u = (np.arange(samples) + 0.5) / samples * 2 - 1
+    grid = np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])  # even points in the unit disc
+    shares = []
+    for c, r in zip(truth[:, :2], r_test):
+        points = c + r * grid
+        inside = (np.linalg.norm(points[:, None] - centres[None], axis=2) <= radius[None]).any(axis=1)
+        shares.append(float(inside.mean()))
+    return shares
+
+
+def _outside_scores(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Precision and recall of `outside_map` against the footprint truth (NaN where a denominator is 0)."""
+    truth = np.array([r["map_overlap"] < OUTSIDE_OVERLAP for r in rows])
+    flag = np.array([bool(r["outside_map"]) for r in rows])
+    hits = float((truth & flag).sum())
+    return {"precision": hits / flag.sum() if flag.any() else float("nan"),
+            "recall": hits / truth.sum() if truth.any() else float("nan"),
+            "truly_outside": int(truth.sum()), "flagged": int(flag.sum()), "threshold": OUTSIDE_OVERLAP}
+
+
+def _coverage(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Share of placed frames whose horizontal error is within 1 σ and 2 σ (`sigma_m`), over frames with a σ."""
+    error = np.array([np.linalg.norm(np.subtract(r["estimate"][:2], r["truth"][:2])) for r in rows])
+    sigma = np.array([r["sigma_m"] for r in rows])
+    ok = np.isfinite(error) & np.isfinite(sigma)
+    if not ok.any():
+        return {"1": float("nan"), "2": float("nan"), "n": 0}
+    return {"1": float(np.mean(error[ok] <= sigma[ok])), "2": float(np.mean(error[ok] <= 2 * sigma[ok])),
+            "n": int(ok.sum())}
 
 
 def _filtered(localiser: Localiser, track, frame, index: int):

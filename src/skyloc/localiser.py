@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import camera, mapstore, register
+from skyloc import camera, confidence, mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
@@ -32,6 +32,10 @@ class Estimate:
     outside_map: bool = False  # the best match is worse than any of the map's own training frames' ever was
     heading_deg: float = float("nan")  # compass azimuth of the image's "up" from registration; nan when unknown
     inliers: int = 0  # of the registration that verified the sub-map (0: nothing verified)
+    # 1-σ horizontal uncertainty, metres (radial: √(σ_east² + σ_north²)), from the registration or the search
+    # (`skyloc.confidence`); NaN when unknown. sigma_terms: what it was computed from (for calibration)
+    sigma_m: float = float("nan")
+    sigma_terms: dict[str, float] = field(default_factory=dict)
 
 
 class Localiser:
@@ -156,11 +160,16 @@ class Localiser:
               "refine": (t3 - t2) * 1e3}
         ms["total"] = sum(ms.values())
         nearest = self.own_matches.nearest(description.feature)
-        confidence, outside_map = outside.confidence(nearest, self.calibration), nearest > self.calibration.worst
+        match, outside_map = outside.confidence(nearest, self.calibration), nearest > self.calibration.worst
         if verified is None:
-            return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, confidence, outside_map)
-        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, confidence, outside_map,
-                        verified.heading_deg, verified.inliers)
+            track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
+            terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track)
+            return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
+                            sigma_m=confidence.sigma_m(terms, self.config.confidence, False), sigma_terms=terms)
+        terms = confidence.registered_terms(verified)
+        return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
+                        verified.heading_deg, verified.inliers, confidence.sigma_m(terms, self.config.confidence, True),
+                        terms)
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""

@@ -42,6 +42,10 @@ class Verified:
     inliers: int  # of the best registration
     registered: int  # candidates that registered and agree
     pose: camera.QueryPose | None = None  # the PnP pose (centre with height, attitude), when it placed the query
+    spread_m: float = 0.0  # inlier-weighted RMS distance of the agreeing candidates' placements from `en`
+    rival_m: float = 0.0  # distance from `en` of the best-supported candidate that does not agree (0: none)
+    rival_share: float = 0.0  # its inliers over the best registration's (0: none)
+    m_per_px: float = float("nan")  # ground metres per query pixel of the best registration (its frame's factor)
 
 
 @dataclass
@@ -113,10 +117,11 @@ class Verifier:
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
         pose = self._pose(query, agree) if self.placement == "camera" else None
-        if pose is None:
-            return Verified(best_c.submap, best_c.frame, fused.en, fused.heading_deg, best.inliers, len(agree))
-        return Verified(best_c.submap, best_c.frame, pose.centre[:2].copy(), pose.heading_deg, best.inliers,
-                        len(agree), pose)
+        en = fused.en if pose is None else pose.centre[:2].copy()
+        heading = fused.heading_deg if pose is None else pose.heading_deg
+        return Verified(best_c.submap, best_c.frame, en, heading, best.inliers, len(agree), pose,
+                        *_agreement(placed, agree, en, best.inliers),
+                        abs(self.frames[best_c.submap].factors[best_c.frame]))
 
     def _pose(self, query: register.Keypoints,
               agree: list[tuple[Candidate, register.Placement, register.Registration]]) -> camera.QueryPose | None:
@@ -143,3 +148,16 @@ class Verifier:
             return None
         return pose
 
+
+
+def _agreement(placed: list, agree: list, en: np.ndarray, best_inliers: int) -> tuple[float, float, float]:
+    """How well the candidates agree on `en`: the agreeing ones' inlier-weighted RMS distance from it, and the
+    distance and relative support of the best-supported candidate placing the query elsewhere."""
+    weights = np.array([p.inliers for _, p, _ in agree], float)
+    gaps = np.array([np.linalg.norm(p.en - en) for _, p, _ in agree])
+    spread = float(np.sqrt(np.sum(weights * gaps ** 2) / weights.sum()))
+    others = [p for _, p, _ in placed if all(p is not q for _, q, _ in agree)]
+    if not others:
+        return spread, 0.0, 0.0
+    rival = max(others, key=lambda p: p.inliers)
+    return spread, float(np.linalg.norm(rival.en - en)), rival.inliers / max(best_inliers, 1)

@@ -235,9 +235,11 @@ def _read_raster(path: Path) -> tuple[np.ndarray, np.ndarray, CRS, Affine]:
 
 def photometric(image: np.ndarray, brightness: float = 0.0, contrast: float = 1.0, hue_shift_deg: float = 0.0,
                 blur_sigma_px: float = 0.0, noise_std: float = 0.0,
-                rng: np.random.Generator | None = None) -> np.ndarray:
-    """Lighting and sensor change on an RGB uint8 frame (hue, contrast about the mean, brightness, blur, noise)."""
-    if hue_shift_deg == 0 and brightness == 0 and contrast == 1 and blur_sigma_px <= 0 and noise_std <= 0:
+                rng: np.random.Generator | None = None, gain: float = 1.0, gamma: float = 1.0) -> np.ndarray:
+    """Lighting and sensor change on an RGB uint8 frame (hue, contrast about the mean, brightness, gain and gamma,
+    blur, noise)."""
+    if (hue_shift_deg == 0 and brightness == 0 and contrast == 1 and blur_sigma_px <= 0 and noise_std <= 0
+            and gain == 1 and gamma == 1):
         return image
     x = image.astype(np.float32)
     if hue_shift_deg:
@@ -246,6 +248,8 @@ def photometric(image: np.ndarray, brightness: float = 0.0, contrast: float = 1.
         x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
     if contrast != 1 or brightness:
         x = (x - x.mean()) * contrast + x.mean() + brightness
+    if gain != 1 or gamma != 1:
+        x = 255.0 * np.clip(x * (gain / 255.0), 0.0, 1.0) ** gamma
     if blur_sigma_px > 0:
         x = cv2.GaussianBlur(x, (0, 0), blur_sigma_px)
     if noise_std > 0:

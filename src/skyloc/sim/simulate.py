@@ -51,6 +51,7 @@ from skyloc.sim.render import (
 )
 
 TRAJECTORIES = ("out-and-back", "lawnmower", "waypoints")
+YAW_MODES = ("heading", "uniform")
 COLUMNS = ["file", "lat", "lon", "alt", "time", "true_lat", "true_lon", "true_alt",
            "roll_deg", "pitch_deg", "yaw_deg", "heading_deg", "fov_deg"]
 
@@ -66,6 +67,7 @@ class SimConfig:
     # None: the valid area shrunk so footprints stay inside
     line_spacing_m: float | None = None  # lawnmower line spacing; None: 70 % of the footprint width
     lateral_offset_m: float = 15.0  # out-and-back: the back leg is this far to the right of the out leg
+    return_height_factor: float = 1.0  # out-and-back: the back leg flies this many times higher (an RTH altitude: 1.5)
     altitude_m: float = 80.0  # camera height above the ground plane
     ground_alt: float = 0.0  # altitude of the ground plane; alt = ground_alt + altitude_m
     speed_mps: float = 10.0
@@ -74,12 +76,18 @@ class SimConfig:
     image_size: tuple[int, int] = (512, 384)  # width, height in pixels
     attitude_jitter_deg: float = 1.0  # std of per-frame gaussian roll, pitch and yaw-about-heading (a gimbal-less
     # multirotor in calm air; 0 gives exact nadir frames)
+    yaw_mode: str = "heading"  # "heading": the nose along the direction of travel (plus jitter); "uniform": any yaw,
+    # drawn uniformly per frame (a multirotor that does not turn its nose)
     gps_noise_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # std of the GPS error (east, north, up), per frame
     brightness: float = 0.0  # added to every pixel (0-255 scale)
     contrast: float = 1.0  # pixel values scaled about the frame's mean
     hue_shift_deg: float = 0.0  # hue rotation
     blur_sigma_px: float = 0.0  # gaussian blur (defocus, motion)
     noise_std: float = 0.0  # gaussian pixel noise (0-255 scale)
+    gain: float = 1.0  # pixel values multiplied by this (exposure: dusk 0.5), then
+    gamma: float = 1.0  # raised to this power on a 0-1 scale (dusk 1.4: darker shadows), before blur and noise
+    grey: bool = False  # one grey channel (repeated three times): a thermal camera's look
+    invert: bool = False  # contrast inverted (255 - v), with `grey` a thermal-like rendering (warm ground bright)
     brightness_std: float = 0.0  # per-frame random variation of brightness,
     contrast_std: float = 0.0  # of contrast (a factor exp(N(0, std))),
     hue_std_deg: float = 0.0  # and of the hue shift
@@ -273,7 +281,7 @@ def _sample(line: np.ndarray, heights: np.ndarray, step: float) -> tuple[np.ndar
 
 def _plan(ortho: Ortho, config: SimConfig, camera: Camera, anchor: Anchor) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Legs as (name, ENU polyline (N, 2), heights above ground (N,))."""
-    h = config.altitude_m
+    h = config.altitude_m * (max(config.return_height_factor, 1.0) if config.trajectory == "out-and-back" else 1.0)
     half_diag = h * math.tan(math.radians(config.fov_deg) / 2) * math.hypot(1, camera.height / camera.width)
     margin = half_diag + h * math.tan(math.radians(min(3 * config.attitude_jitter_deg, 30))) + 2.0
     if config.trajectory == "lawnmower":
@@ -288,14 +296,14 @@ def _plan(ortho: Ortho, config: SimConfig, camera: Camera, anchor: Anchor) -> li
     if config.waypoints is not None:
         latlon, heights = read_waypoints(config.waypoints, config.ground_alt)
         line = anchor.to_enu(latlon[:, 0], latlon[:, 1], config.ground_alt)[:, :2]
-        heights = heights if heights is not None else np.full(len(line), h)
+        heights = heights if heights is not None else np.full(len(line), config.altitude_m)
     else:
         line = _gentle_s(_grid(ortho, margin + abs(config.lateral_offset_m)))
-        heights = np.full(len(line), h)
+        heights = np.full(len(line), config.altitude_m)
     if config.trajectory == "waypoints":
         return [("out", line, heights)]
     back, back_heights = _offset_reversed(line, heights, config.lateral_offset_m)
-    return [("out", line, heights), ("back", back, back_heights)]
+    return [("out", line, heights), ("back", back, back_heights * config.return_height_factor)]
 
 
 def _check_config(c: SimConfig) -> None:
@@ -306,7 +314,9 @@ def _check_config(c: SimConfig) -> None:
         bad("trajectory", f"must be one of {', '.join(TRAJECTORIES)}")
     if c.trajectory == "waypoints" and c.waypoints is None:
         bad("waypoints", "must name a CSV file for the waypoints trajectory")
-    for name in ("altitude_m", "speed_mps", "frame_rate_hz", "contrast"):
+    if c.yaw_mode not in YAW_MODES:
+        bad("yaw_mode", f"must be one of {', '.join(YAW_MODES)}")
+    for name in ("altitude_m", "speed_mps", "frame_rate_hz", "contrast", "return_height_factor", "gain", "gamma"):
         if not getattr(c, name) > 0:
             bad(name, "must be > 0")
     for name in ("attitude_jitter_deg", "blur_sigma_px", "noise_std", "brightness_std", "contrast_std", "hue_std_deg"):
@@ -398,6 +408,8 @@ def simulate(ortho: Path, out: Path, config: SimConfig, progress: bool = True) -
     gps = rng.normal(0.0, 1.0, (n, 3)) * np.asarray(config.gps_noise_m, float)
     light = rng.normal(0.0, 1.0, (n, 3)) * [config.brightness_std, config.contrast_std, config.hue_std_deg]
     pixel_seeds = rng.integers(0, 2**63 - 1, n)
+    if config.yaw_mode == "uniform":  # drawn after the other draws: the "heading" mode's flights stay byte-identical
+        attitude[:, 2] = rng.uniform(0.0, 360.0, n)
     en = np.array([f[1] for f in frames])
     hs = np.array([f[2] for f in frames])
     zero = np.zeros(n)
@@ -422,7 +434,8 @@ def simulate(ortho: Path, out: Path, config: SimConfig, progress: bool = True) -
         image[~valid] = 0
         image = photometric(image, config.brightness + light[i, 0], config.contrast * math.exp(light[i, 1]),
                             config.hue_shift_deg + light[i, 2], config.blur_sigma_px, config.noise_std,
-                            np.random.default_rng(pixel_seeds[i]))
+                            np.random.default_rng(pixel_seeds[i]), config.gain, config.gamma)
+        image = _palette(image, config.grey, config.invert)
         name = f"images/{len(rows):06d}.jpg"
         _, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), encode)
         (out / name).write_bytes(jpeg.tobytes())
@@ -455,6 +468,13 @@ def simulate(ortho: Path, out: Path, config: SimConfig, progress: bool = True) -
     _write_atomic(out / "flight.csv", _csv_text(rows, columns))
     return SimReport(out, out / "flight.csv", leg_csvs, len(rows), n_dropped, path_length, gsd,
                      time.perf_counter() - started)
+
+
+def _palette(image: np.ndarray, grey: bool, invert: bool) -> np.ndarray:
+    """Grey (three equal channels) and/or inverted: a thermal-like look."""
+    if grey:
+        image = np.repeat(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)[:, :, None], 3, axis=2)
+    return 255 - image if invert else image
 
 
 def _jsonable(value):
