@@ -3,7 +3,9 @@
     .venv/bin/python benchmarks/bench_robustness.py [--scenarios a,b] [--config default --config FILE …]
         [--json FILE] [--export DIR] [--out DIR]          (data: $SKYLOC_DATA or ../shared/data)
 
-One table: per scenario and configuration the median, p90 and max error (m), the registered share, the share
+One table: per scenario and configuration the median, p90 and max horizontal error (m; `skyloc evaluate`'s
+error is 3-D, and the height stays the estimator's, so a flight home at another height differs there), the
+registered share, the share
 of frames whose truth lies within 1 and 2 `sigma_m`, the precision and recall of `outside_map` against the
 footprint truth (`skyloc.evaluate.map_overlap`) and the share flagged, and ms per frame; each figure that
 misses its target (printed beside it) is marked `!`. `--config` (repeatable) takes a TOML file, `default`, or
@@ -37,6 +39,7 @@ from skyloc.flight import Flight, Frame
 from skyloc.io.sources import parse_time, read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.search.outside import OVERLAP
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
 
@@ -224,10 +227,21 @@ def parse_config(value: str) -> tuple[str, Config]:
     return value, config.validate()
 
 
+def horizontal_errors(r: dict, scenario: Scenario) -> np.ndarray:
+    """East/north error (m) of the placed frames; over mapped ground only where the scenario mixes in frames
+    that are not (no-common: its accuracy is the near leg's, its outside_map figures are over both)."""
+    rows = [f for f in r["frames"] if np.isfinite(f["estimate"]).all()]
+    if not scenario.mapped and any(f["map_overlap"] is not None for f in rows):
+        rows = [f for f in rows if f["map_overlap"] is not None and f["map_overlap"] >= OVERLAP] or rows
+    return np.array([np.hypot(f["estimate"][0] - f["truth"][0], f["estimate"][1] - f["truth"][1]) for f in rows])
+
+
 def summarise(r: dict, scenario: Scenario) -> dict:
-    e, cov, out = r["error_m"], r["sigma_coverage"], r["outside_map_truth"] or {}
+    cov, out = r["sigma_coverage"], r["outside_map_truth"] or {}
     ms = r["ms_per_frame"]["total"]
-    return {"n": r["n"], "median": e["median"], "p90": e["p90"], "max": e["max"],
+    error = horizontal_errors(r, scenario)
+    return {"n": r["n"], "median": float(np.median(error)), "p90": float(np.percentile(error, 90)),
+            "max": float(error.max()),
             "registered": r["refined_share"] if r["refined_share"] is not None else float("nan"),
             "cov1": cov["1"], "cov2": cov["2"], "out_p": out.get("precision", float("nan")),
             "out_r": out.get("recall", float("nan")), "flagged": r["outside_map_share"], "ms": ms,

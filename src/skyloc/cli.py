@@ -63,7 +63,8 @@ def cmd_localise(args: argparse.Namespace) -> None:
     from skyloc.localiser import Localiser
 
     localiser = Localiser(args.map, search=args.search)
-    fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms", "heading_deg", "refined", "inliers"]
+    fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms", "heading_deg", "refined", "inliers",
+              "sigma_m", "outside_map"]
     rows, failed = [], []
     for path in tqdm(args.images, desc="localise", unit="image", disable=args.quiet or len(args.images) < 2):
         try:
@@ -75,7 +76,8 @@ def cmd_localise(args: argparse.Namespace) -> None:
                      "lat": f"{e.lat:.8f}", "lon": f"{e.lon:.8f}", "alt": f"{e.alt:.2f}",
                      "submap": "" if e.submap is None else e.submap, "score": f"{e.score:.4g}", "ms": f"{e.ms['total']:.1f}",
                      "heading_deg": "" if e.heading_deg != e.heading_deg else f"{e.heading_deg:.1f}",
-                     "refined": int(e.refined), "inliers": e.inliers})
+                     "refined": int(e.refined), "inliers": e.inliers,
+                     "sigma_m": "" if e.sigma_m != e.sigma_m else f"{e.sigma_m:.2f}", "outside_map": int(e.outside_map)})
     if not rows:
         more = f" (and {len(failed) - 1} more images)" if len(failed) > 1 else ""
         raise SkylocError(failed[0][1] + more)
@@ -105,7 +107,11 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         results["filtered"] = filtered
     print(format_table(table))
     print(f"outside the map: {results['outside_map_share']:.0%} of frames "
-          f"(calibration: worst own match {localiser.calibration.worst:.3f})")
+          f"(calibration: worst own match {localiser.calibration.worst:.3f})" + _outside_truth(results))
+    coverage = results["sigma_coverage"]
+    if coverage["n"]:
+        print(f"sigma_m: truth within 1σ on {coverage['1']:.0%}, within 2σ on {coverage['2']:.0%} of {coverage['n']} "
+              f"frames (calibrated: about 68 % / 95 %)")
     ms = results["ms_per_frame"]
     refined = "" if results["refined_share"] is None else f", {results['refined_share']:.0%} of frames refined"
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + f"  ({results['n_submaps']} sub-maps, "
@@ -116,6 +122,15 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     if args.plot:
         print(f"plot: {plot(localiser, results, args.plot)}")
     report_skips([(s["file"], s["reason"]) for s in results["skipped"]])
+
+
+def _outside_truth(results: dict) -> str:
+    """', truly outside (footprint): n; precision p, recall r' when the map has camera poses."""
+    truth = results.get("outside_map_truth")
+    if not truth:
+        return ""
+    return (f"; truly outside by footprint: {truth['truly_outside']}, flag precision {truth['precision']:.2f}, "
+            f"recall {truth['recall']:.2f}")
 
 
 def cmd_benchmark(args: argparse.Namespace) -> None:

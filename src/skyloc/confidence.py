@@ -4,21 +4,25 @@
 Gaussian about the estimate about 63 % of frames fall within 1 σ and 98 % within 2 σ (the targets: 60–80 % and
 ≥ 90 %). Its terms, each measured on the frame itself:
 
-registered (the verified registration placed it, `skyloc.search.verify`):
-- a floor in ground pixels of the best registration's frame (`registered_px` for a camera-pose placement,
-  `similarity_px` for the similarity placement, which assumes the GPS under the image centre): what a
-  registration's few pixels of error and the ground's relief cost, scaled to the ground resolution, so the
-  same number holds at 40 m and at 1,300 m;
+registered (the verified registration placed it, `skyloc.search.verify`), in quadrature:
+- a floor of `floor_px` ground pixels of the best registration's frame: a registration's few pixels of error,
+  scaled to the ground resolution, so the same number holds at 40 m and at 1,300 m;
 - the PnP centre's formal east/north 1-σ (`camera.QueryPose.cov_en`, from the fit's Jacobian and residuals:
   fewer or bunched inliers and a larger reprojection error give more) × `formal_k`; for the similarity
-  placement the stand-in m_per_px / √inliers;
-- the spread of the agreeing candidates' placements about the estimate;
+  placement the stand-in metres-per-pixel / √inliers;
+- the spread of the agreeing candidates' placements about the estimate × `spread_k`;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
-  that look alike: the choice between them is that uncertain).
+  that look alike: the choice between them is that uncertain);
+- the map's own disagreement × `map_k`: the sub-map's height above its ground × tan(its frames' fitted RMS
+  tilt). The pose fit turns a training frame's GPS error into a tilt (a frame 3 m off at 60 m looks tilted
+  3°), so a gimbal's exact GPS gives a small figure and noisy GPS or a banking airframe a large one: an
+  estimate placed on those frames' GPS is that uncertain.
 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
 `unregistered_footprints` × their footprint width: the search says no more than "somewhere near these frames".
+Flagged `outside_map` as well, at least the RMS distance of all the map's frames (with a footprint): it is
+anywhere around the map.
 
 The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on one benchmark flight and confirmed on the
 others: `docs/confidence.md` says how and what each flight gives.
@@ -34,43 +38,61 @@ from skyloc.config import ConfidenceConfig
 from skyloc.search.verify import Verified, Verifier
 
 
-def registered_terms(verified: Verified) -> dict[str, float]:
-    """The measured terms of a registered estimate (metres, except `inliers`)."""
+def typical_gsd(verifier: Verifier) -> float:
+    """The median ground metres per keypoint pixel over the verifier's frames (NaN when none is known)."""
+    values = np.concatenate([np.abs(f.factors) for f in verifier.frames.values()] or [np.zeros(0)])
+    values = values[np.isfinite(values) & (values > 0)]
+    return float(np.median(values)) if len(values) else float("nan")
+
+
+def registered_terms(verified: Verified, verifier: Verifier, typical_gsd: float = float("nan")) -> dict[str, float]:
+    """The measured terms of a registered estimate (metres, except `inliers` and `pose`); `typical_gsd` (the map's
+    median metres per pixel) stands in where the registered frame's own is unknown."""
     pose = verified.pose
-    gsd = float(verified.m_per_px) if np.isfinite(verified.m_per_px) else float("nan")
+    gsd = float(verified.m_per_px)
+    gsd = gsd if np.isfinite(gsd) and gsd > 0 else float(typical_gsd)
     formal = pose.sigma_en_m if pose is not None else gsd / math.sqrt(max(verified.inliers, 1))
+    frames = verifier.frames.get(verified.submap)
+    poses = frames.poses if frames is not None else None
+    map_m = float("nan")
+    if poses is not None and np.isfinite(poses.tilt_rms):
+        map_m = float(max(poses.centres[verified.frame, 2] - poses.ground_z, 0.0) * math.tan(poses.tilt_rms))
     return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
-            "rival_m": float(verified.rival_m * verified.rival_share), "pose": float(pose is not None),
+            "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
             "inliers": float(verified.inliers)}
 
 
 def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.ndarray,
-                       track: np.ndarray) -> dict[str, float]:
+                       track: np.ndarray, everywhere: np.ndarray) -> dict[str, float]:
     """The terms of an estimate the search placed: its distance from the CNN's candidate frames and their
-    footprint; without a verifier (maps learnt without keypoints) the chosen sub-map's track stands in."""
+    footprint (without a verifier, for maps learnt without keypoints, the chosen sub-map's track stands in for
+    the candidates), and from all the map's frames (`everywhere`, (m, 2+)), the σ of a frame outside the map."""
+    en = np.asarray(en)[:2]
     if verifier is not None and verifier.frames:
         candidates = verifier.candidates(feature)
-        points = np.array([verifier.frames[c.submap].track[c.frame, :2] for c in candidates])
+        points = np.array([verifier.frames[c.submap].track[c.frame, :2] for c in candidates]).reshape(-1, 2)
         widths = [abs(verifier.frames[c.submap].factors[c.frame]) * verifier.frames[c.submap].keypoints[c.frame].size[0]
                   for c in candidates]
-        widths = [w for w in widths if np.isfinite(w)]
+        widths = [w for w in widths if np.isfinite(w) and w > 0]
         footprint = float(np.median(widths)) if widths else float("nan")
     else:
         points, footprint = np.asarray(track)[:, :2], float("nan")
-    if len(points) == 0:
-        return {"candidates_m": float("nan"), "footprint_m": footprint}
-    rms = float(np.sqrt(np.mean(np.sum((points - np.asarray(en)[:2]) ** 2, axis=1))))
-    return {"candidates_m": rms, "footprint_m": footprint}
+
+    def rms(p: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((p - en) ** 2, axis=1)))) if len(p) else float("nan")
+
+    return {"candidates_m": rms(points), "footprint_m": footprint, "map_spread_m": rms(np.asarray(everywhere)[:, :2])}
 
 
-def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool) -> float:
+def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
     if registered:
-        floor = (config.registered_px if terms["pose"] else config.similarity_px) * terms["gsd_m"]
-        parts = [floor, config.formal_k * terms["formal_m"], terms["spread_m"], terms["rival_m"]]
+        parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+                 config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
-    spread = config.unregistered_k * terms["candidates_m"]
-    floor = config.unregistered_footprints * terms["footprint_m"]
-    values = [v for v in (spread, floor) if np.isfinite(v)]
+    values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]
+    if outside_map:  # off the map, the search says nothing: anywhere around it
+        values.append(math.hypot(terms["map_spread_m"], terms["footprint_m"] if np.isfinite(terms["footprint_m"]) else 0.0))
+    values = [v for v in values if np.isfinite(v)]
     return float(max(values)) if values else float("nan")

@@ -125,11 +125,14 @@ class EstimatorConfig:
 
 @dataclass
 class ConfidenceConfig:
-    """The calibration of `sigma_m` (`skyloc.confidence`; fitted and confirmed as `docs/confidence.md` says)."""
+    """The calibration of `sigma_m` (`skyloc.confidence`). Fitted on one benchmark flight, Seneca's lines flown
+    the other way (`benchmarks/bench_robustness.py --scenarios seneca-lines --json …`: the values giving 1σ / 2σ
+    coverage nearest 68 % / 95 % there, the smallest σ among equals), confirmed on the others (docs/confidence.md)."""
 
-    registered_px: float = 3.0  # floor of a camera-pose placement, in ground pixels of the registered frame
-    similarity_px: float = 10.0  # floor of a similarity placement (GPS under the image centre)
-    formal_k: float = 3.0  # the PnP centre's formal 1-σ is this many times too small (matches are not independent)
+    floor_px: float = 4.0  # a registered estimate's floor, in ground pixels of the registered training frame
+    formal_k: float = 4.0  # × the PnP centre's formal 1-σ (matches are neither independent nor free of bias)
+    spread_k: float = 0.75  # × the agreeing candidates' RMS spread about the estimate
+    map_k: float = 1.75  # × the sub-map's height × tan(its frames' fitted RMS tilt): how far its GPS and images disagree
     unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate
     unregistered_footprints: float = 0.5  # an unregistered estimate's σ is at least this many footprint widths
 

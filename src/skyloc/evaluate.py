@@ -16,7 +16,7 @@ Definitions (the papers leave them open, these are ours):
   training frame: the truth of "over ground the map holds". Footprints are discs of the frame's ground area
   (height over the map's fitted ground plane × the training camera's field of view and aspect), centred under
   the camera; the test frame's height is its GPS height over the ground of the training frame nearest to it.
-  A frame with `map_overlap` < `OUTSIDE_OVERLAP` is truly outside; `outside_map_truth` gives the precision and
+  A frame with `map_overlap` < `outside.OVERLAP` is truly outside; `outside_map_truth` gives the precision and
   recall of the `outside_map` flag against it (NaN where undefined). None for maps without camera poses.
 """
 
@@ -32,9 +32,9 @@ from skyloc.errors import SkylocError
 from skyloc.flight import Flight, flight_enu
 from skyloc.heading import heading_error, true_headings
 from skyloc.localiser import Localiser
+from skyloc.search import outside
 
 HIT_M = 20.0  # a chosen sub-map "hits" when it holds a training frame this close to the truth
-OUTSIDE_OVERLAP = 0.5  # a test frame less than half of whose footprint the training frames saw is outside the map
 
 
 def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence: bool = False,
@@ -71,7 +71,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                          np.linalg.norm(submap_positions[estimate.submap] - truth, axis=1).min() <= hit_m),
                      "heading_deg": estimate.heading_deg, "inliers": estimate.inliers,
                      "sigma_m": float(getattr(estimate, "sigma_m", float("nan"))),
-                     "sigma_terms": dict(getattr(estimate, "sigma_terms", {})),
+                     "evidence": dict(getattr(estimate, "evidence", {})),
                      "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
@@ -117,45 +117,23 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
     }
 
 
-def map_overlap(localiser: Localiser, truth: np.ndarray, samples: int = 7) -> list[float] | None:
+def map_overlap(localiser: Localiser, truth: np.ndarray) -> list[float] | None:
     """Per test position (n, 3 ENU), the share of its footprint within some training frame's footprint (see the
     module docstring); None when the map's sub-maps have no camera poses (no fitted ground or focal length)."""
-    from skyloc import camera, register
-
-    centres, radius, ground = [], [], []
-    for s in localiser.submaps:
-        poses = camera.unpack(s.refine) if s.refine else None
-        if poses is None:
-            return None
-        keypoints, _ = register.unpack(s.refine)
-        aspect = np.array([k.size[1] / k.size[0] for k in keypoints])
-        height = np.maximum(s.track[:, 2] - poses.ground_z, 1e-3)
-        width = height / poses.focal
-        centres.append(s.track[:, :2])
-        radius.append(np.sqrt(width * width * aspect / np.pi))
-        ground.append(np.full(len(s.track), poses.ground_z))
-    centres, radius, ground = np.concatenate(centres), np.concatenate(radius), np.concatenate(ground)
-    height_of = radius / np.maximum(np.concatenate([s.track[:, 2] for s in localiser.submaps]) - ground, 1e-3)
-    nearest = np.argmin(np.linalg.norm(centres[None] - truth[:, None, :2], axis=2), axis=1)
-    r_test = np.maximum(truth[:, 2] - ground[nearest], 1e-3) * height_of[nearest]  # its camera's, at its height
-    u = (np.arange(samples) + 0.5) / samples * 2 - 1
-    grid = np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])  # even points in the unit disc
-    shares = []
-    for c, r in zip(truth[:, :2], r_test):
-        points = c + r * grid
-        inside = (np.linalg.norm(points[:, None] - centres[None], axis=2) <= radius[None]).any(axis=1)
-        shares.append(float(inside.mean()))
-    return shares
+    footprints = localiser.footprints
+    if footprints is None:
+        return None
+    return [footprints.overlap(t[:2], t[2]) for t in truth]
 
 
 def _outside_scores(rows: list[dict[str, Any]]) -> dict[str, float]:
     """Precision and recall of `outside_map` against the footprint truth (NaN where a denominator is 0)."""
-    truth = np.array([r["map_overlap"] < OUTSIDE_OVERLAP for r in rows])
+    truth = np.array([r["map_overlap"] < outside.OVERLAP for r in rows])
     flag = np.array([bool(r["outside_map"]) for r in rows])
     hits = float((truth & flag).sum())
     return {"precision": hits / flag.sum() if flag.any() else float("nan"),
             "recall": hits / truth.sum() if truth.any() else float("nan"),
-            "truly_outside": int(truth.sum()), "flagged": int(flag.sum()), "threshold": OUTSIDE_OVERLAP}
+            "truly_outside": int(truth.sum()), "flagged": int(flag.sum()), "threshold": outside.OVERLAP}
 
 
 def _coverage(rows: list[dict[str, Any]]) -> dict[str, float]:

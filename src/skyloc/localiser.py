@@ -29,13 +29,13 @@ class Estimate:
     ms: dict[str, float] = field(default_factory=dict)  # load, describe, search, estimate, refine, total
     refined: bool = False  # east/north come from registering the image to a training frame
     confidence: float = 1.0  # 0–1: the match against the map's own training matches (skyloc.search.outside)
-    outside_map: bool = False  # the best match is worse than any of the map's own training frames' ever was
+    outside_map: bool = False  # not over ground the map holds (skyloc.search.outside: footprint or CNN match)
     heading_deg: float = float("nan")  # compass azimuth of the image's "up" from registration; nan when unknown
     inliers: int = 0  # of the registration that verified the sub-map (0: nothing verified)
     # 1-σ horizontal uncertainty, metres (radial: √(σ_east² + σ_north²)), from the registration or the search
-    # (`skyloc.confidence`); NaN when unknown. sigma_terms: what it was computed from (for calibration)
+    # (`skyloc.confidence`); NaN when unknown. evidence: what it and outside_map were computed from (calibration)
     sigma_m: float = float("nan")
-    sigma_terms: dict[str, float] = field(default_factory=dict)
+    evidence: dict[str, float] = field(default_factory=dict)
 
 
 class Localiser:
@@ -82,6 +82,9 @@ class Localiser:
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
         self.calibration = self.own_matches.calibration()
+        self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
+        self.typical_gsd = confidence.typical_gsd(self.verifier)  # metres per keypoint pixel, for sigma_m
+        self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
         self.revision = 0  # counts sub-maps taken in since opening: what caches of `submaps` compare
 
     def add_submap(self, record: mapstore.SubmapRecord) -> None:
@@ -106,6 +109,9 @@ class Localiser:
         self._frame_submap = np.concatenate([[t.id] * len(t.positions) for t in self.submaps])
         self.own_matches.add(s.features, len(s.track), s.id)
         self.calibration = self.own_matches.calibration()
+        self.footprints = outside.Footprints.of(self.submaps)
+        self.typical_gsd = confidence.typical_gsd(self.verifier)
+        self._everywhere = np.concatenate([t.track for t in self.submaps])
         self.revision += 1
 
     def _verify_with(self, s: mapstore.Submap) -> None:
@@ -160,13 +166,21 @@ class Localiser:
               "refine": (t3 - t2) * 1e3}
         ms["total"] = sum(ms.values())
         nearest = self.own_matches.nearest(description.feature)
-        match, outside_map = outside.confidence(nearest, self.calibration), nearest > self.calibration.worst
+        match = outside.confidence(nearest, self.calibration)
+        overlap = None
+        if self.footprints is not None:
+            up = verified.pose.centre[2] if verified is not None and verified.pose is not None else enu[2]
+            overlap = self.footprints.overlap(enu[:2], float(up))
+        outside_map = outside.is_outside(overlap, verified is not None, nearest, self.calibration)
         if verified is None:
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
-            terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track)
+            terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)
+            terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
+            sigma = confidence.sigma_m(terms, self.config.confidence, False, outside_map)
             return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
-                            sigma_m=confidence.sigma_m(terms, self.config.confidence, False), sigma_terms=terms)
-        terms = confidence.registered_terms(verified)
+                            sigma_m=sigma, evidence=terms)
+        terms = confidence.registered_terms(verified, self.verifier, self.typical_gsd)
+        terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, confidence.sigma_m(terms, self.config.confidence, True),
                         terms)

@@ -1,4 +1,11 @@
-"""Is a query on the mapped ground at all? Its best match in the map, against the map's own frames' best matches.
+"""Is a query on the mapped ground at all? Where its registration puts its footprint, else its best CNN match.
+
+`outside_map` means "this frame is not over ground the map holds": less than a quarter of its ground footprint lies
+within the footprints of the training frames (`Footprints`: discs of each frame's ground area, from the fitted
+camera poses; `skyloc.evaluate` measures the truth the same way at the true position). A registered query's
+footprint is drawn at its estimated position and height, so where the registration is right the flag is the
+truth. A query that registers nowhere is outside when its best CNN match is worse than the map's typical own
+match (below); maps learnt without camera poses keep the CNN rule alone, at the map's worst own match.
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
 rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every
@@ -151,6 +158,67 @@ def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
         return a
     except (SkylocError, KeyError, ValueError, TypeError):
         return None
+
+
+OVERLAP = 0.25  # a footprint less than a quarter of which training frames saw is outside the map (registration
+# needs about that much ground in common)
+
+
+@dataclass
+class Footprints:
+    """The training frames' ground footprints as discs of equal area: centres (m, 2) ENU, radii (m,) metres,
+    the ground height under each (m,) and each disc's radius per metre of height (its camera's field of view)."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    ground: np.ndarray
+    per_height: np.ndarray
+
+    @classmethod
+    def of(cls, submaps: list[mapstore.Submap]) -> Footprints | None:
+        """From the sub-maps' camera poses and keypoint image sizes; None when a sub-map has no poses."""
+        from skyloc import camera, register
+
+        parts = []
+        for s in submaps:
+            poses = camera.unpack(s.refine) if s.refine else None
+            if poses is None or not np.isfinite(poses.ground_z):
+                return None
+            keypoints, _ = register.unpack(s.refine)
+            aspect = np.array([k.size[1] / k.size[0] for k in keypoints])
+            per_height = np.sqrt(aspect / np.pi) / poses.focal  # disc of the footprint's area, per metre of height
+            height = np.maximum(s.track[:, 2] - poses.ground_z, 1e-3)
+            parts.append((s.track[:, :2], height * per_height, np.full(len(s.track), poses.ground_z), per_height))
+        if not parts:
+            return None
+        return cls(*(np.concatenate([p[k] for p in parts]) for k in range(4)))
+
+    def overlap(self, en: np.ndarray, up: float, samples: int = 7) -> float:
+        """Share of the footprint of a camera at east/north `en`, height `up` (ENU) within some training
+        footprint; the camera is taken to be the nearest training frame's, over that frame's ground."""
+        en = np.asarray(en, float)[:2]
+        if not np.isfinite(en).all() or not np.isfinite(up):
+            return float("nan")
+        nearest = int(np.argmin(np.linalg.norm(self.centres - en, axis=1)))
+        radius = max(up - self.ground[nearest], 1e-3) * self.per_height[nearest]
+        points = en + radius * _unit_disc(samples)
+        inside = (np.linalg.norm(points[:, None] - self.centres[None], axis=2) <= self.radii[None]).any(axis=1)
+        return float(inside.mean())
+
+
+def _unit_disc(samples: int) -> np.ndarray:
+    """Evenly spread points in the unit disc (a `samples` × `samples` grid's points inside it)."""
+    u = (np.arange(samples) + 0.5) / samples * 2 - 1
+    return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
+
+
+def is_outside(overlap: float | None, registered: bool, nearest: float, calibration: Calibration) -> bool:
+    """The flag (module docstring): the registered footprint's overlap where known, else the CNN match."""
+    if overlap is None:
+        return nearest > calibration.worst
+    if registered and np.isfinite(overlap):
+        return overlap < OVERLAP
+    return nearest > calibration.typical
 
 
 def confidence(distance: float, calibration: Calibration) -> float:

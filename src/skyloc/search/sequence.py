@@ -2,7 +2,8 @@
 
 Two filters over a sequence of frames, wrapping `Localiser`:
 - a constant-velocity Kalman filter on ENU position (white-acceleration process noise), whose measurement
-  noise grows as the match's confidence falls (a fix placed by registration has its own, smaller noise); a
+  noise is the fix's own `sigma_m` (`skyloc.confidence`: σ per axis = sigma_m / √2), and where a fix has none
+  (NaN) grows as the match's confidence falls (a fix placed by registration has its own, smaller noise); a
   vision fix farther from the prediction than the UAV could have flown (`max_speed_mps` × time since the last
   accepted fix, plus `gate_sigma` standard deviations) is rejected, and after `reset_after` rejections in a row the filter restarts on the vision fix (it was the
   track that was wrong);
@@ -26,11 +27,11 @@ from skyloc.localiser import Estimate, Localiser
 class FilterConfig:
     max_speed_mps: float = 30.0  # the UAV's top speed: the gate
     accel_mps2: float = 2.0  # std of the white acceleration driving the constant-velocity model
-    sigma_m: float = 15.0  # std of a vision fix of confidence 1 (per axis)
+    sigma_m: float = 15.0  # std of a vision fix of confidence 1 (per axis), for fixes without their own sigma_m
     # std of a fix placed by registration (per axis): measured 1.0 m median, frame by frame, on the way home of
     # benchmarks/bench_live.py; with sigma_m instead the filter took tens of seconds to follow the turn home
     # (filtered median 6.5 m against 1.0 m frame by frame)
-    refined_sigma_m: float = 2.0
+    refined_sigma_m: float = 2.0  # (for fixes without their own sigma_m)
     min_confidence: float = 0.1  # a fix's std is sigma_m / max(confidence, this)
     gate_sigma: float = 3.0
     reset_after: int = 5  # rejected fixes in a row before the filter restarts on vision
@@ -45,6 +46,14 @@ class Filtered:
     raw: Estimate  # frame by frame, as the localiser gave it
     sigma_m: float  # horizontal std of the filtered position
     rejected: bool  # the vision fix failed the gate (the position is the prediction)
+
+
+def fix_sigma(estimate: Estimate, c: FilterConfig) -> float:
+    """Per-axis std (metres) of a vision fix: its sigma_m / √2 (sigma_m is radial), else the confidence rule."""
+    sigma_m = getattr(estimate, "sigma_m", float("nan"))
+    if np.isfinite(sigma_m) and sigma_m > 0:
+        return float(sigma_m) / np.sqrt(2.0)
+    return c.refined_sigma_m if estimate.refined else c.sigma_m / max(estimate.confidence, c.min_confidence)
 
 
 class SequenceFilter:
@@ -111,7 +120,7 @@ class SequenceFilter:
         if self.x is not None:
             self.predict(time)
         raw = self.localiser.localise(image, self.weigh)
-        sigma = c.refined_sigma_m if raw.refined else c.sigma_m / max(raw.confidence, c.min_confidence)
+        sigma = fix_sigma(raw, c)
         rejected = False
         if self.x is None:
             self.x = np.concatenate([raw.enu, np.zeros(3)])
@@ -136,6 +145,7 @@ class SequenceFilter:
                 self.P = (np.eye(6) - K @ H) @ self.P
                 self.t_accepted, self.rejections = time, 0
         lat, lon, alt = self.localiser.manifest.anchor.to_geodetic(self.x[:3])
+        sigma_h = float(np.sqrt(self.P[0, 0] + self.P[1, 1]))  # radial, as sigma_m
         estimate = dataclasses.replace(raw, enu=self.x[:3].copy(), lat=float(lat), lon=float(lon), alt=float(alt),
-                                       confidence=raw.confidence * (0.5 if rejected else 1.0))
-        return Filtered(estimate, raw, float(np.sqrt(self.P[0, 0] + self.P[1, 1])), rejected)
+                                       confidence=raw.confidence * (0.5 if rejected else 1.0), sigma_m=sigma_h)
+        return Filtered(estimate, raw, sigma_h, rejected)

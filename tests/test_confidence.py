@@ -1,0 +1,106 @@
+"""sigma_m and outside_map: the PnP covariance, footprints, the filter's weighting, and on real thermal frames."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skyloc import camera, confidence, register
+from skyloc.config import Config
+from skyloc.describe import make_describer
+from skyloc.evaluate import evaluate
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.localiser import Estimate, Localiser
+from skyloc.search.outside import Footprints, is_outside, Calibration
+from skyloc.search.sequence import FilterConfig, fix_sigma
+
+from conftest import DATA
+
+M3T = DATA / "thermal" / "m3t"
+
+
+def _ground_view(n: int, noise_px: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n ground points (flat, ENU) seen by a level camera 60 m up: pixels with noise, K."""
+    K = camera.matrix(camera.focal_from_fov(60.0), (640, 480))
+    ground = np.column_stack([rng.uniform(-30, 30, n), rng.uniform(-22, 22, n), np.zeros(n)])
+    R, centre = camera.rotation(0.0, 0.0, 0.0), np.array([0.0, 0.0, 60.0])
+    p = (ground - centre) @ R @ K.T
+    return p[:, :2] / p[:, 2:3] + rng.normal(0, noise_px, (n, 2)), ground, K
+
+
+def test_pose_covariance_shrinks_with_more_and_cleaner_matches():
+    rng = np.random.default_rng(0)
+    sigmas = {}
+    for n, noise in ((20, 1.0), (200, 1.0), (200, 0.2)):
+        pose = camera.locate(*_ground_view(n, noise, rng), tilt_rms=math.radians(1.0))
+        assert pose is not None and np.linalg.norm(pose.centre[:2]) < 1.0
+        sigmas[n, noise] = pose.sigma_en_m
+    assert sigmas[20, 1.0] > 1.5 * sigmas[200, 1.0] > 1.5 * sigmas[200, 0.2] > 0
+
+
+def test_footprints_overlap_and_the_flag():
+    prints = Footprints(np.array([[0.0, 0.0], [20.0, 0.0]]), np.array([30.0, 30.0]), np.zeros(2), np.full(2, 0.5))
+    assert prints.overlap([10.0, 0.0], 60.0) == 1.0  # radius 30 m at 60 m, between the two
+    assert prints.overlap([200.0, 0.0], 60.0) == 0.0
+    assert 0.2 < prints.overlap([50.0, 0.0], 60.0) < 0.8
+    calibration = Calibration(typical=0.1, worst=0.3, n=10)
+    assert is_outside(0.1, True, 0.0, calibration) and not is_outside(0.9, True, 0.9, calibration)
+    assert is_outside(0.9, False, 0.2, calibration) and not is_outside(0.9, False, 0.05, calibration)
+    assert is_outside(None, True, 0.35, calibration) and not is_outside(None, True, 0.2, calibration)
+
+
+def test_sequence_filter_weighs_a_fix_by_its_sigma():
+    c = FilterConfig()
+    fix = Estimate(np.zeros(3), 0.0, 0.0, 0.0, None, 0.0, refined=True, sigma_m=8.0)
+    assert fix_sigma(fix, c) == pytest.approx(8.0 / math.sqrt(2))
+    fix.sigma_m = float("nan")  # none known: the confidence rule
+    assert fix_sigma(fix, c) == c.refined_sigma_m
+
+
+@pytest.fixture(scope="module")
+def m3t(tmp_path_factory) -> Localiser:
+    if not (M3T / "train.csv").is_file():
+        pytest.skip(f"no shared data at {M3T}")
+    folder = tmp_path_factory.mktemp("m3t") / "map"
+    describer = make_describer(Config().descriptor)
+    learn(read_manifest(M3T / "train.csv"), folder, Config(), describer, progress=False)
+    return Localiser(folder, describer)
+
+
+@pytest.mark.slow
+def test_sigma_is_larger_on_few_inliers_than_on_many(m3t):
+    frame = read_manifest(M3T / "test.csv").frames[3]
+    image = m3t.describer.load(frame.path, m3t.config.estimator.refine_image_px)
+    feature = m3t.describer.describe(image).feature
+    query = m3t.registrar.detect(image)
+    few = register.Keypoints(query.xy[::6], query.descriptors[::6], query.size)  # a sixth of the keypoints
+    many_v, few_v = m3t.verifier.verify(query, feature), m3t.verifier.verify(few, feature)
+    assert many_v is not None and few_v is not None and few_v.inliers < many_v.inliers / 2
+    sigma = [confidence.sigma_m(confidence.registered_terms(v, m3t.verifier, m3t.typical_gsd), m3t.config.confidence,
+                                True) for v in (many_v, few_v)]
+    assert sigma[1] > 1.2 * sigma[0] > 0
+
+
+@pytest.mark.slow
+def test_a_frame_of_another_flight_is_outside_the_map(m3t):
+    other = read_manifest(DATA / "thermal" / "m2ea" / "test.csv").frames[0]  # thermal too, half a world away
+    own = read_manifest(M3T / "test.csv").frames[5]
+    away, home = m3t.localise_file(other.path), m3t.localise_file(own.path)
+    assert away.outside_map and not home.outside_map
+    assert away.sigma_m > 10 * home.sigma_m
+
+
+@pytest.mark.slow
+def test_sigma_coverage_on_a_real_flight_is_within_a_band(m3t):
+    result = evaluate(m3t, read_manifest(M3T / "test.csv"), progress=False)
+    coverage = result["sigma_coverage"]
+    assert coverage["n"] == result["n"] and 0.6 <= coverage["1"] <= 0.97 and coverage["2"] >= 0.9
+    error = np.array([np.hypot(*np.subtract(f["estimate"][:2], f["truth"][:2])) for f in result["frames"]])
+    sigma = np.array([f["sigma_m"] for f in result["frames"]])
+    assert np.median(sigma) < 3 * np.median(error)  # informative: not covering by being huge
+    truth = result["outside_map_truth"]
+    assert truth["truly_outside"] == 0 and truth["flagged"] == 0  # out and back over the same ground
