@@ -48,9 +48,10 @@ def test_footprints_overlap_and_the_flag():
     assert prints.overlap([200.0, 0.0], 60.0) == 0.0
     assert 0.2 < prints.overlap([50.0, 0.0], 60.0) < 0.8
     calibration = Calibration(typical=0.1, worst=0.3, n=10)
-    assert is_outside(0.1, True, 0.0, calibration) and not is_outside(0.9, True, 0.9, calibration)
-    assert is_outside(0.9, False, 0.2, calibration) and not is_outside(0.9, False, 0.05, calibration)
-    assert is_outside(None, True, 0.35, calibration) and not is_outside(None, True, 0.2, calibration)
+    assert is_outside(0.1, 100, 0.0, calibration) and not is_outside(0.9, 100, 0.9, calibration)  # footprint decides
+    assert is_outside(0.9, 0, 0.35, calibration) and not is_outside(0.9, 0, 0.2, calibration)  # unregistered: CNN
+    assert is_outside(None, 100, 0.35, calibration) and not is_outside(None, 100, 0.2, calibration)  # no poses: CNN
+    assert is_outside(0.9, 20, 0.35, calibration) and not is_outside(0.9, 20, 0.2, calibration)  # weak: CNN
 
 
 def test_sequence_filter_weighs_a_fix_by_its_sigma():

@@ -4,8 +4,12 @@
 within the footprints of the training frames (`Footprints`: discs of each frame's ground area, from the fitted
 camera poses; `skyloc.evaluate` measures the truth the same way at the true position). A registered query's
 footprint is drawn at its estimated position and height, so where the registration is right the flag is the
-truth. A query that registers nowhere is outside when its best CNN match is worse than the map's typical own
-match (below); maps learnt without camera poses keep the CNN rule alone, at the map's worst own match.
+truth. A query that registers nowhere (or a map learnt without camera poses, or a registration near RANSAC's
+minimum whose CNN match disagrees: a false one, as a textured field of another place gives) is outside when
+its best CNN match is worse than any of the map's own frames' ever was (below). Measured on the robustness benchmark: the CNN rule
+alone flagged registered frames over mapped ground (72 % of the thermal m2ea flight, all of a dusk return);
+at the map's typical own match instead of its worst, it flagged the unregistered frames of Seneca's and
+Brighton's mapped lines too (`docs/confidence.md`).
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
 rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every
@@ -28,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from skyloc import mapstore
+from skyloc.register import MIN_INLIERS
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 
@@ -162,6 +167,7 @@ def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
 
 OVERLAP = 0.25  # a footprint less than a quarter of which training frames saw is outside the map (registration
 # needs about that much ground in common)
+WEAK_INLIERS = 2 * MIN_INLIERS  # a registration this close to RANSAC's minimum is the likeliest to be false
 
 
 @dataclass
@@ -212,13 +218,14 @@ def _unit_disc(samples: int) -> np.ndarray:
     return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
 
 
-def is_outside(overlap: float | None, registered: bool, nearest: float, calibration: Calibration) -> bool:
-    """The flag (module docstring): the registered footprint's overlap where known, else the CNN match."""
-    if overlap is None:
-        return nearest > calibration.worst
-    if registered and np.isfinite(overlap):
+def is_outside(overlap: float | None, inliers: int, nearest: float, calibration: Calibration) -> bool:
+    """The flag (module docstring): the footprint's overlap where a registration (`inliers` > 0) placed it, else
+    the CNN match; a registration of fewer than `WEAK_INLIERS` inliers whose CNN match is worse than the map's
+    worst is taken for a false one (the CNN rule decides)."""
+    cnn = nearest > calibration.worst
+    if inliers > 0 and overlap is not None and np.isfinite(overlap) and not (inliers < WEAK_INLIERS and cnn):
         return overlap < OVERLAP
-    return nearest > calibration.typical
+    return cnn
 
 
 def confidence(distance: float, calibration: Calibration) -> float:
