@@ -38,25 +38,39 @@ from skyloc.config import ConfidenceConfig
 from skyloc.search.verify import Verified, Verifier
 
 
-def typical_gsd(verifier: Verifier) -> float:
-    """The median ground metres per keypoint pixel over the verifier's frames (NaN when none is known)."""
-    values = np.concatenate([np.abs(f.factors) for f in verifier.frames.values()] or [np.zeros(0)])
-    values = values[np.isfinite(values) & (values > 0)]
-    return float(np.median(values)) if len(values) else float("nan")
+def typical_scale(verifier: Verifier) -> tuple[float, float]:
+    """The map's median ground metres per keypoint pixel and median camera height over its ground (NaN where
+    none is known): what stands in for a registered frame's own where its sub-map's fit is implausible."""
+    gsd = np.concatenate([np.abs(f.factors) for f in verifier.frames.values()] or [np.zeros(0)])
+    gsd = gsd[np.isfinite(gsd) & (gsd > 0)]
+    heights = np.concatenate([f.poses.centres[:, 2] - f.poses.ground_z for f in verifier.frames.values()
+                              if f.poses is not None] or [np.zeros(0)])
+    heights = heights[np.isfinite(heights) & (heights > 0)]
+    return (float(np.median(gsd)) if len(gsd) else float("nan"),
+            float(np.median(heights)) if len(heights) else float("nan"))
 
 
-def registered_terms(verified: Verified, verifier: Verifier, typical_gsd: float = float("nan")) -> dict[str, float]:
-    """The measured terms of a registered estimate (metres, except `inliers` and `pose`); `typical_gsd` (the map's
-    median metres per pixel) stands in where the registered frame's own is unknown."""
+def _sane(value: float, typical: float) -> float:
+    """`value` where it is within a factor of 3 of `typical` (or nothing is typical), else `typical`."""
+    if not np.isfinite(typical):
+        return value
+    return value if np.isfinite(value) and typical / 3 <= value <= 3 * typical else typical
+
+
+def registered_terms(verified: Verified, verifier: Verifier,
+                     typical: tuple[float, float] = (float("nan"), float("nan"))) -> dict[str, float]:
+    """The measured terms of a registered estimate (metres, except `inliers` and `pose`); `typical` (the map's
+    metres per pixel and height, `typical_scale`) stands in where the registered frame's own are implausible (a
+    sub-map whose fitted ground came out at its cameras' height)."""
     pose = verified.pose
-    gsd = float(verified.m_per_px)
-    gsd = gsd if np.isfinite(gsd) and gsd > 0 else float(typical_gsd)
+    gsd = _sane(float(verified.m_per_px), typical[0])
     formal = pose.sigma_en_m if pose is not None else gsd / math.sqrt(max(verified.inliers, 1))
     frames = verifier.frames.get(verified.submap)
     poses = frames.poses if frames is not None else None
     map_m = float("nan")
     if poses is not None and np.isfinite(poses.tilt_rms):
-        map_m = float(max(poses.centres[verified.frame, 2] - poses.ground_z, 0.0) * math.tan(poses.tilt_rms))
+        height = _sane(float(poses.centres[verified.frame, 2] - poses.ground_z), typical[1])
+        map_m = float(height * math.tan(poses.tilt_rms))
     return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
             "inliers": float(verified.inliers)}

@@ -83,7 +83,7 @@ class Localiser:
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
         self.calibration = self.own_matches.calibration()
         self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
-        self.typical_gsd = confidence.typical_gsd(self.verifier)  # metres per keypoint pixel, for sigma_m
+        self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
         self.revision = 0  # counts sub-maps taken in since opening: what caches of `submaps` compare
 
@@ -110,7 +110,7 @@ class Localiser:
         self.own_matches.add(s.features, len(s.track), s.id)
         self.calibration = self.own_matches.calibration()
         self.footprints = outside.Footprints.of(self.submaps)
-        self.typical_gsd = confidence.typical_gsd(self.verifier)
+        self.typical = confidence.typical_scale(self.verifier)
         self._everywhere = np.concatenate([t.track for t in self.submaps])
         self.revision += 1
 
@@ -179,7 +179,7 @@ class Localiser:
             sigma = confidence.sigma_m(terms, self.config.confidence, False, outside_map)
             return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
                             sigma_m=sigma, evidence=terms)
-        terms = confidence.registered_terms(verified, self.verifier, self.typical_gsd)
+        terms = confidence.registered_terms(verified, self.verifier, self.typical)
         terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, confidence.sigma_m(terms, self.config.confidence, True),
