@@ -356,8 +356,8 @@ def test_return_height_uniform_yaw_and_thermal_look(tmp_path):
     base = simulate(tif, tmp_path / "base", _small(waypoints=wp, attitude_jitter_deg=0.0), progress=False)
     varied = simulate(tif, tmp_path / "varied", _small(waypoints=wp, attitude_jitter_deg=0.0, return_height_factor=1.5,
                                                        yaw_mode="uniform"), progress=False)
-    dusk = simulate(tif, tmp_path / "dusk", _small(waypoints=wp, attitude_jitter_deg=0.0, gain=0.5, gamma=1.4, grey=True,
-                                                   invert=True), progress=False)
+    dusk = simulate(tif, tmp_path / "dusk", _small(waypoints=wp, attitude_jitter_deg=0.0, gain=0.5, gamma=1.4,
+                                                   grey=True, invert=True), progress=False)
     rows = _rows(varied.csv)
     height = {leg: {float(r["true_alt"]) for r in rows if r["leg"] == leg} for leg in ("out", "back")}
     assert height["back"] == {1.5 * h for h in height["out"]}

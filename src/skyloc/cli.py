@@ -77,7 +77,8 @@ def cmd_localise(args: argparse.Namespace) -> None:
                      "submap": "" if e.submap is None else e.submap, "score": f"{e.score:.4g}", "ms": f"{e.ms['total']:.1f}",
                      "heading_deg": "" if e.heading_deg != e.heading_deg else f"{e.heading_deg:.1f}",
                      "refined": int(e.refined), "inliers": e.inliers,
-                     "sigma_m": "" if e.sigma_m != e.sigma_m else f"{e.sigma_m:.2f}", "outside_map": int(e.outside_map)})
+                     "sigma_m": "" if e.sigma_m != e.sigma_m else f"{e.sigma_m:.2f}",
+                     "outside_map": int(e.outside_map)})
     if not rows:
         more = f" (and {len(failed) - 1} more images)" if len(failed) > 1 else ""
         raise SkylocError(failed[0][1] + more)

@@ -107,6 +107,7 @@ def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool,
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]
     if outside_map:  # off the map, the search says nothing: anywhere around it
-        values.append(math.hypot(terms["map_spread_m"], terms["footprint_m"] if np.isfinite(terms["footprint_m"]) else 0.0))
+        footprint = terms["footprint_m"] if np.isfinite(terms["footprint_m"]) else 0.0
+        values.append(math.hypot(terms["map_spread_m"], footprint))
     values = [v for v in values if np.isfinite(v)]
     return float(max(values)) if values else float("nan")

@@ -132,7 +132,7 @@ class ConfidenceConfig:
     floor_px: float = 4.0  # a registered estimate's floor, in ground pixels of the registered training frame
     formal_k: float = 4.0  # × the PnP centre's formal 1-σ (matches are neither independent nor free of bias)
     spread_k: float = 0.75  # × the agreeing candidates' RMS spread about the estimate
-    map_k: float = 1.75  # × the sub-map's height × tan(its frames' fitted RMS tilt): how far its GPS and images disagree
+    map_k: float = 1.75  # × the sub-map's height × tan(its frames' fitted RMS tilt): its GPS and images' disagreement
     unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate
     unregistered_footprints: float = 0.5  # an unregistered estimate's σ is at least this many footprint widths
 

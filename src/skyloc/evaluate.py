@@ -131,8 +131,8 @@ def _outside_scores(rows: list[dict[str, Any]]) -> dict[str, float]:
     truth = np.array([r["map_overlap"] < outside.OVERLAP for r in rows])
     flag = np.array([bool(r["outside_map"]) for r in rows])
     hits = float((truth & flag).sum())
-    return {"precision": hits / flag.sum() if flag.any() else float("nan"),
-            "recall": hits / truth.sum() if truth.any() else float("nan"),
+    return {"precision": float(hits / flag.sum()) if flag.any() else float("nan"),
+            "recall": float(hits / truth.sum()) if truth.any() else float("nan"),
             "truly_outside": int(truth.sum()), "flagged": int(flag.sum()), "threshold": outside.OVERLAP}
 
 

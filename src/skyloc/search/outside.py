@@ -1,15 +1,15 @@
 """Is a query on the mapped ground at all? Where its registration puts its footprint, else its best CNN match.
 
-`outside_map` means "this frame is not over ground the map holds": less than a quarter of its ground footprint lies
-within the footprints of the training frames (`Footprints`: discs of each frame's ground area, from the fitted
-camera poses; `skyloc.evaluate` measures the truth the same way at the true position). A registered query's
-footprint is drawn at its estimated position and height, so where the registration is right the flag is the
-truth. A query that registers nowhere (or a map learnt without camera poses, or a registration near RANSAC's
-minimum whose CNN match disagrees: a false one, as a textured field of another place gives) is outside when
-its best CNN match is worse than any of the map's own frames' ever was (below). Measured on the robustness benchmark: the CNN rule
-alone flagged registered frames over mapped ground (72 % of the thermal m2ea flight, all of a dusk return);
-at the map's typical own match instead of its worst, it flagged the unregistered frames of Seneca's and
-Brighton's mapped lines too (`docs/confidence.md`).
+`outside_map` means "this frame is not over ground the map holds": less than a quarter of its ground footprint
+lies within the footprints of the training frames (`Footprints`: discs of each frame's ground area, from the
+fitted camera poses; `skyloc.evaluate` measures the truth the same way at the true position). A registered
+query's footprint is drawn at its estimated position and height, so where the registration is right the flag is
+the truth. A query that registers nowhere (or a map learnt without camera poses, or a registration near
+RANSAC's minimum whose CNN match disagrees: a false one, as a textured field of another place gives) is outside
+when its best CNN match is worse than any of the map's own frames' ever was (below). Measured on the robustness
+benchmark: the CNN rule alone flagged registered frames over mapped ground (72 % of the thermal m2ea flight,
+all of a dusk return); at the map's typical own match instead of its worst, it flagged the unregistered frames
+of Seneca's and Brighton's mapped lines too (`docs/confidence.md`).
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
 rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every
