@@ -127,11 +127,26 @@ class EstimatorConfig:
 
 
 @dataclass
+class ConfidenceConfig:
+    """The calibration of `sigma_m` (`skyloc.confidence`). Fitted on one benchmark flight, Seneca's lines flown
+    the other way (`benchmarks/bench_robustness.py --scenarios seneca-lines --json …`: the values giving 1σ / 2σ
+    coverage nearest 68 % / 95 % there, the smallest σ among equals), confirmed on the others (docs/confidence.md)."""
+
+    floor_px: float = 4.0  # a registered estimate's floor, in ground pixels of the registered training frame
+    formal_k: float = 4.0  # × the PnP centre's formal 1-σ (matches are neither independent nor free of bias)
+    spread_k: float = 0.75  # × the agreeing candidates' RMS spread about the estimate
+    map_k: float = 1.75  # × the sub-map's height × tan(its frames' fitted RMS tilt): its GPS and images' disagreement
+    unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate
+    unregistered_footprints: float = 0.5  # an unregistered estimate's σ is at least this many footprint widths
+
+
+@dataclass
 class Config:
     submap: SubmapConfig = field(default_factory=SubmapConfig)
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
 
     @classmethod
     def papers(cls) -> Config:
@@ -184,6 +199,8 @@ class Config:
                 or e.replay_classes < 1 or e.replay_batch < 1 or e.ewc_lambda < 0:
             raise SkylocError("config: estimator needs epochs >= 1, lr > 0, net_input_size >= 16, replay_memory >= 0, "
                               "replay_classes >= 1, replay_epochs >= 1, replay_batch >= 1 and ewc_lambda >= 0")
+        if min(dataclasses.astuple(self.confidence)) < 0:
+            raise SkylocError(f"config: every confidence value must be >= 0 (got {self.confidence})")
         return self
 
     @classmethod

@@ -10,6 +10,14 @@ Definitions (the papers leave them open, these are ours):
   truth; unlike `submap_accuracy` it is not fooled by overlapping sub-maps (a survey's neighbouring lines).
 - `heading_error_deg`: |estimated − true heading| (median, p90, n) per truth source (the simulator's `yaw_deg`,
   DJI's `GimbalYawDegree` / `FlightYawDegree`), over the frames that have a heading.
+- `sigma_coverage`: share of frames whose horizontal error is within 1 and 2 × `sigma_m` (a calibrated 1-σ
+  should give about 0.68 / 0.95; `docs/confidence.md`).
+- `map_overlap` (per frame): share of the test frame's ground footprint that lies within the footprint of some
+  training frame: the truth of "over ground the map holds". Footprints are discs of the frame's ground area
+  (height over the map's fitted ground plane × the training camera's field of view and aspect), centred under
+  the camera; the test frame's height is its GPS height over the ground of the training frame nearest to it.
+  A frame with `map_overlap` < `outside.OVERLAP` is truly outside; `outside_map_truth` gives the precision and
+  recall of the `outside_map` flag against it (NaN where undefined). None for maps without camera poses.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from skyloc.flight import Flight, flight_enu
 from skyloc.heading import heading_error, true_headings
 from skyloc.hint import Hint
 from skyloc.localiser import Localiser
+from skyloc.search import outside
 
 HIT_M = 20.0  # a chosen sub-map "hits" when it holds a training frame this close to the truth
 
@@ -68,11 +77,16 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                          np.linalg.norm(submap_positions[estimate.submap] - truth, axis=1).min() <= hit_m),
                      "heading_deg": estimate.heading_deg, "inliers": estimate.inliers,
                      "class": getattr(estimate, "klass", None),
+                     "sigma_m": float(getattr(estimate, "sigma_m", float("nan"))),
+                     "evidence": dict(getattr(estimate, "evidence", {})),
                      "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
         raise SkylocError(f"{test.source}: no test frame could be read")
     truth = np.array([r["truth"] for r in rows])
     estimate = np.array([r["estimate"] for r in rows])
+    overlap = map_overlap(localiser, truth)
+    for r, share in zip(rows, overlap if overlap is not None else [None] * len(rows)):
+        r["map_overlap"] = share
     found = np.isfinite(estimate).all(1)  # estimators that can fail to place a frame (ORB) give NaN: a "break"
     truth, estimate = truth[found], estimate[found]
     error = np.linalg.norm(estimate - truth, axis=1) if found.any() else np.full(1, np.nan)
@@ -102,11 +116,43 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "sequence": sequence,
         "hints": hints,
         "outside_map_share": float(np.mean([r["outside_map"] for r in rows])),
+        "outside_map_truth": _outside_scores(rows) if overlap is not None else None,
+        "sigma_coverage": _coverage(rows),
         "map": str(localiser.map_dir),
         "test_flight": str(test.source),
         "config": localiser.config.to_dict(),
         "frames": rows,
     }
+
+
+def map_overlap(localiser: Localiser, truth: np.ndarray) -> list[float] | None:
+    """Per test position (n, 3 ENU), the share of its footprint within some training frame's footprint (see the
+    module docstring); None when the map's sub-maps have no camera poses (no fitted ground or focal length)."""
+    footprints = localiser.footprints
+    if footprints is None:
+        return None
+    return [footprints.overlap(t[:2], t[2]) for t in truth]
+
+
+def _outside_scores(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Precision and recall of `outside_map` against the footprint truth (NaN where a denominator is 0)."""
+    truth = np.array([r["map_overlap"] < outside.OVERLAP for r in rows])
+    flag = np.array([bool(r["outside_map"]) for r in rows])
+    hits = float((truth & flag).sum())
+    return {"precision": float(hits / flag.sum()) if flag.any() else float("nan"),
+            "recall": float(hits / truth.sum()) if truth.any() else float("nan"),
+            "truly_outside": int(truth.sum()), "flagged": int(flag.sum()), "threshold": outside.OVERLAP}
+
+
+def _coverage(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Share of placed frames whose horizontal error is within 1 σ and 2 σ (`sigma_m`), over frames with a σ."""
+    error = np.array([np.linalg.norm(np.subtract(r["estimate"][:2], r["truth"][:2])) for r in rows])
+    sigma = np.array([r["sigma_m"] for r in rows])
+    ok = np.isfinite(error) & np.isfinite(sigma)
+    if not ok.any():
+        return {"1": float("nan"), "2": float("nan"), "n": 0}
+    return {"1": float(np.mean(error[ok] <= sigma[ok])), "2": float(np.mean(error[ok] <= 2 * sigma[ok])),
+            "n": int(ok.sum())}
 
 
 def _filtered(localiser: Localiser, track, frame, index: int):

@@ -1,4 +1,15 @@
-"""Is a query on the mapped ground at all? Its best match in the map, against the map's own frames' best matches.
+"""Is a query on the mapped ground at all? Where its registration puts its footprint, else its best CNN match.
+
+`outside_map` means "this frame is not over ground the map holds": less than a quarter of its ground footprint
+lies within the footprints of the training frames (`Footprints`: discs of each frame's ground area, from the
+fitted camera poses; `skyloc.evaluate` measures the truth the same way at the true position). A registered
+query's footprint is drawn at its estimated position and height, so where the registration is right the flag is
+the truth. A query that registers nowhere (or a map learnt without camera poses, or a registration near
+RANSAC's minimum whose CNN match disagrees: a false one, as a textured field of another place gives) is outside
+when its best CNN match is worse than any of the map's own frames' ever was (below). Measured on the robustness
+benchmark: the CNN rule alone flagged registered frames over mapped ground (72 % of the thermal m2ea flight,
+all of a dusk return); at the map's typical own match instead of its worst, it flagged the unregistered frames
+of Seneca's and Brighton's mapped lines too (`docs/confidence.md`).
 
 A query's match is its cosine distance to the nearest training sample of the map (any frame, any learnt
 rotation). Calibration (per map, from the stored training features, kept up to date as sub-maps join): every
@@ -21,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from skyloc import mapstore
+from skyloc.register import MIN_INLIERS
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 
@@ -151,6 +163,69 @@ def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
         return a
     except (SkylocError, KeyError, ValueError, TypeError):
         return None
+
+
+OVERLAP = 0.25  # a footprint less than a quarter of which training frames saw is outside the map (registration
+# needs about that much ground in common)
+WEAK_INLIERS = 2 * MIN_INLIERS  # a registration this close to RANSAC's minimum is the likeliest to be false
+
+
+@dataclass
+class Footprints:
+    """The training frames' ground footprints as discs of equal area: centres (m, 2) ENU, radii (m,) metres,
+    the ground height under each (m,) and each disc's radius per metre of height (its camera's field of view)."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    ground: np.ndarray
+    per_height: np.ndarray
+
+    @classmethod
+    def of(cls, submaps: list[mapstore.Submap]) -> Footprints | None:
+        """From the sub-maps' camera poses and keypoint image sizes; None when a sub-map has no poses."""
+        from skyloc import camera, register
+
+        parts = []
+        for s in submaps:
+            poses = camera.unpack(s.refine) if s.refine else None
+            if poses is None or not np.isfinite(poses.ground_z):
+                return None
+            keypoints, _ = register.unpack(s.refine)
+            aspect = np.array([k.size[1] / k.size[0] for k in keypoints])
+            per_height = np.sqrt(aspect / np.pi) / poses.focal  # disc of the footprint's area, per metre of height
+            height = np.maximum(s.track[:, 2] - poses.ground_z, 1e-3)
+            parts.append((s.track[:, :2], height * per_height, np.full(len(s.track), poses.ground_z), per_height))
+        if not parts:
+            return None
+        return cls(*(np.concatenate([p[k] for p in parts]) for k in range(4)))
+
+    def overlap(self, en: np.ndarray, up: float, samples: int = 7) -> float:
+        """Share of the footprint of a camera at east/north `en`, height `up` (ENU) within some training
+        footprint; the camera is taken to be the nearest training frame's, over that frame's ground."""
+        en = np.asarray(en, float)[:2]
+        if not np.isfinite(en).all() or not np.isfinite(up):
+            return float("nan")
+        nearest = int(np.argmin(np.linalg.norm(self.centres - en, axis=1)))
+        radius = max(up - self.ground[nearest], 1e-3) * self.per_height[nearest]
+        points = en + radius * _unit_disc(samples)
+        inside = (np.linalg.norm(points[:, None] - self.centres[None], axis=2) <= self.radii[None]).any(axis=1)
+        return float(inside.mean())
+
+
+def _unit_disc(samples: int) -> np.ndarray:
+    """Evenly spread points in the unit disc (a `samples` × `samples` grid's points inside it)."""
+    u = (np.arange(samples) + 0.5) / samples * 2 - 1
+    return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
+
+
+def is_outside(overlap: float | None, inliers: int, nearest: float, calibration: Calibration) -> bool:
+    """The flag (module docstring): the footprint's overlap where a registration (`inliers` > 0) placed it, else
+    the CNN match; a registration of fewer than `WEAK_INLIERS` inliers whose CNN match is worse than the map's
+    worst is taken for a false one (the CNN rule decides)."""
+    cnn = nearest > calibration.worst
+    if inliers > 0 and overlap is not None and np.isfinite(overlap) and not (inliers < WEAK_INLIERS and cnn):
+        return overlap < OVERLAP
+    return cnn
 
 
 def confidence(distance: float, calibration: Calibration) -> float:

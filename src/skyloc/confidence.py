@@ -1,0 +1,113 @@
+"""`sigma_m`: a 1-σ horizontal uncertainty (metres) for every estimate, from the registration that placed it.
+
+`sigma_m` is the radial (DRMS) figure: the root of the east and north variances' sum, so for an error that is
+Gaussian about the estimate about 63 % of frames fall within 1 σ and 98 % within 2 σ (the targets: 60–80 % and
+≥ 90 %). Its terms, each measured on the frame itself:
+
+registered (the verified registration placed it, `skyloc.search.verify`), in quadrature:
+- a floor of `floor_px` ground pixels of the best registration's frame: a registration's few pixels of error,
+  scaled to the ground resolution, so the same number holds at 40 m and at 1,300 m;
+- the PnP centre's formal east/north 1-σ (`camera.QueryPose.cov_en`, from the fit's Jacobian and residuals:
+  fewer or bunched inliers and a larger reprojection error give more) × `formal_k`; for the similarity
+  placement the stand-in metres-per-pixel / √inliers;
+- the spread of the agreeing candidates' placements about the estimate × `spread_k`;
+- a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
+  that look alike: the choice between them is that uncertain);
+- the map's own disagreement × `map_k`: the sub-map's height above its ground × tan(its frames' fitted RMS
+  tilt). The pose fit turns a training frame's GPS error into a tilt (a frame 3 m off at 60 m looks tilted
+  3°), so a gimbal's exact GPS gives a small figure and noisy GPS or a banking airframe a large one: an
+  estimate placed on those frames' GPS is that uncertain.
+
+not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
+like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
+`unregistered_footprints` × their footprint width: the search says no more than "somewhere near these frames".
+Flagged `outside_map` as well, at least the RMS distance of all the map's frames (with a footprint): it is
+anywhere around the map.
+
+The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on one benchmark flight and confirmed on the
+others: `docs/confidence.md` says how and what each flight gives.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skyloc.config import ConfidenceConfig
+from skyloc.search.verify import Verified, Verifier
+
+
+def typical_scale(verifier: Verifier) -> tuple[float, float]:
+    """The map's median ground metres per keypoint pixel and median camera height over its ground (NaN where
+    none is known): what stands in for a registered frame's own where its sub-map's fit is implausible."""
+    gsd = np.concatenate([np.abs(f.factors) for f in verifier.frames.values()] or [np.zeros(0)])
+    gsd = gsd[np.isfinite(gsd) & (gsd > 0)]
+    heights = np.concatenate([f.poses.centres[:, 2] - f.poses.ground_z for f in verifier.frames.values()
+                              if f.poses is not None] or [np.zeros(0)])
+    heights = heights[np.isfinite(heights) & (heights > 0)]
+    return (float(np.median(gsd)) if len(gsd) else float("nan"),
+            float(np.median(heights)) if len(heights) else float("nan"))
+
+
+def _sane(value: float, typical: float) -> float:
+    """`value` where it is within a factor of 3 of `typical` (or nothing is typical), else `typical`."""
+    if not np.isfinite(typical):
+        return value
+    return value if np.isfinite(value) and typical / 3 <= value <= 3 * typical else typical
+
+
+def registered_terms(verified: Verified, verifier: Verifier,
+                     typical: tuple[float, float] = (float("nan"), float("nan"))) -> dict[str, float]:
+    """The measured terms of a registered estimate (metres, except `inliers` and `pose`); `typical` (the map's
+    metres per pixel and height, `typical_scale`) stands in where the registered frame's own are implausible (a
+    sub-map whose fitted ground came out at its cameras' height)."""
+    pose = verified.pose
+    gsd = _sane(float(verified.m_per_px), typical[0])
+    formal = pose.sigma_en_m if pose is not None else gsd / math.sqrt(max(verified.inliers, 1))
+    frames = verifier.frames.get(verified.submap)
+    poses = frames.poses if frames is not None else None
+    map_m = float("nan")
+    if poses is not None and np.isfinite(poses.tilt_rms):
+        height = _sane(float(poses.centres[verified.frame, 2] - poses.ground_z), typical[1])
+        map_m = float(height * math.tan(poses.tilt_rms))
+    return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
+            "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
+            "inliers": float(verified.inliers)}
+
+
+def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.ndarray,
+                       track: np.ndarray, everywhere: np.ndarray) -> dict[str, float]:
+    """The terms of an estimate the search placed: its distance from the CNN's candidate frames and their
+    footprint (without a verifier, for maps learnt without keypoints, the chosen sub-map's track stands in for
+    the candidates), and from all the map's frames (`everywhere`, (m, 2+)), the σ of a frame outside the map."""
+    en = np.asarray(en)[:2]
+    if verifier is not None and verifier.frames:
+        candidates = verifier.candidates(feature)
+        points = np.array([verifier.frames[c.submap].track[c.frame, :2] for c in candidates]).reshape(-1, 2)
+        widths = [abs(verifier.frames[c.submap].factors[c.frame]) * verifier.frames[c.submap].keypoints[c.frame].size[0]
+                  for c in candidates]
+        widths = [w for w in widths if np.isfinite(w) and w > 0]
+        footprint = float(np.median(widths)) if widths else float("nan")
+    else:
+        points, footprint = np.asarray(track)[:, :2], float("nan")
+
+    def rms(p: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((p - en) ** 2, axis=1)))) if len(p) else float("nan")
+
+    return {"candidates_m": rms(points), "footprint_m": footprint, "map_spread_m": rms(np.asarray(everywhere)[:, :2])}
+
+
+def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
+    """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
+    if registered:
+        parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+                 config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
+        parts = [p for p in parts if np.isfinite(p)]
+        return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
+    values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]
+    if outside_map:  # off the map, the search says nothing: anywhere around it
+        footprint = terms["footprint_m"] if np.isfinite(terms["footprint_m"]) else 0.0
+        values.append(math.hypot(terms["map_spread_m"], footprint))
+    values = [v for v in values if np.isfinite(v)]
+    return float(max(values)) if values else float("nan")
