@@ -339,8 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--satellites", type=int, default=10, help="satellites_visible of a vision fix (default 10)")
     p.add_argument("--max-coast", type=float, default=10.0, metavar="S",
                    help="no fix claimed once the last vision fix is older than this (default 10)")
-    p.add_argument("--max-sigma", type=float, default=15.0, metavar="M",
-                   help="no fix claimed above this 1-sigma horizontal uncertainty (default 15)")
+    p.add_argument("--max-sigma", type=float, default=20.0, metavar="M",
+                   help="no fix claimed above this 1-sigma horizontal uncertainty (default 20, docs/confidence.md)")
     p.add_argument("--home-alt-msl", type=float, metavar="M", help="take-off altitude above MSL (relative sources)")
     p.add_argument("--geoid-separation", type=float, metavar="M", help="ellipsoid minus MSL height (ellipsoid sources)")
     p.add_argument("--nmea", metavar="TARGET",

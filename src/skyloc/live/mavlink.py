@@ -43,7 +43,7 @@ class MavlinkConfig:
     extnav: str = "none"  # "none", "vision" (VISION_POSITION_ESTIMATE), "odometry" (ArduPilot) or "px4" (ODOMETRY)
     switch_source: bool = False  # MAV_CMD_SET_EKF_SOURCE_SET: source set 2 when GPS is lost, 1 when regained
     max_coast_s: float = 10.0  # no fix claimed once the last vision fix is older than this
-    max_sigma_m: float = 15.0  # no fix claimed above this 1-σ horizontal uncertainty
+    max_sigma_m: float = 20.0  # no fix claimed above this 1-σ horizontal uncertainty (docs/confidence.md)
     home_alt_msl: float | None = None  # for maps whose altitudes are above the take-off point
     geoid_separation: float | None = None  # N (ellipsoid − MSL) for sources in ellipsoid heights
     set_origin: bool = True  # send SET_GPS_GLOBAL_ORIGIN when the autopilot has no EKF origin (external navigation)
