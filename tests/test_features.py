@@ -8,7 +8,7 @@ import pytest
 
 from skyloc import features, register
 from skyloc.errors import SkylocError
-from tests.conftest import ground_texture
+from conftest import ground_texture
 
 TEXTURE = ground_texture(seed=3)
 try:

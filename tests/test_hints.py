@@ -18,7 +18,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.search.keyframe import Recogniser
-from tests.conftest import DATA
+from conftest import DATA
 
 pytestmark = pytest.mark.slow
 SENECA = DATA / "seneca"
