@@ -34,7 +34,8 @@ from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
 
 LIVE = f"fly:svr-multiple/{Config().search.method}+sequence"  # the table's row of the live flight (filtered)
-PRIOR = "prior:from-take-off"  # the way home on a prior map of the world's raster, GPS never seen
+PRIOR = "prior:from-take-off"  # the way home on a prior map of the world's raster, GPS never seen (table only:
+# its positions are in the prior map's own ENU frame, not the learnt map's the plot draws)
 DEFAULT = f"svr-multiple/{Config().search.method}+refine"  # the default pipeline, frame by frame
 PAPERS_SVR = f"svr-multiple/{Config().search.method}"  # the papers' estimator (SVRs, no registration)
 
@@ -53,8 +54,6 @@ DRAWN = [  # drawn in this order (later on top); rows the run did not produce ar
           {"ls": "none", "marker": "o", "ms": 4, "color": "tab:red", "alpha": 0.25, "mec": "none"}),
     Drawn(DEFAULT, "skyloc default (registration + camera model), frame by frame",
           {"ls": "none", "marker": "x", "ms": 5, "mew": 1.2, "color": "tab:red"}),
-    Drawn(PRIOR, "prior map from the world's raster, GPS lost from take-off, frame by frame",
-          {"ls": "none", "marker": "+", "ms": 5, "color": "tab:green", "alpha": 0.6}),
     Drawn(LIVE, "live flight through skyloc fly, filtered track", {"ls": "-", "lw": 1.8, "color": "tab:blue"}),
 ]
 
