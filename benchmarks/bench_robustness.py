@@ -31,7 +31,8 @@ import numpy as np
 import rasterio
 from rasterio.warp import transform as warp_transform
 
-from skyloc.config import Config, load_config
+from skyloc.config import Config
+from skyloc.configure import load_config
 from skyloc.describe import make_describer
 from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate
