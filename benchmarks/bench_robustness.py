@@ -296,8 +296,8 @@ def export(name: str, scenario: Scenario, folder: Path) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.replace("%", "%%"), formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenarios", help=f"comma-separated subset of: {', '.join(scenarios())} "
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenarios", help=f"comma-separated subset of: {', '.join(scenarios()).replace('%', '%%')} "
                                             "(world:* or callas:* take a world's every variant)")
     parser.add_argument("--config", action="append", help="TOML file, 'default' or a refine method (repeatable)")
     parser.add_argument("--json", type=Path, help="write every result, frames included, here")
