@@ -49,14 +49,6 @@ CALLAS = DATA / "ortho" / "callas.tif"
 NAIP = DATA / "naip"
 
 
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def errors(result: dict) -> dict[str, float]:
     truth = np.array([r["truth"] for r in result["frames"]])
     estimate = np.array([r["estimate"] for r in result["frames"]])
@@ -211,7 +203,7 @@ def open_cost(map_dir: Path) -> tuple[float, float]:
     """Seconds to open the map in a fresh process (backbone loaded first) and the resident memory it adds, MB."""
     code = ("import time, sys; sys.path[:0] = {path!r}; from skyloc.localiser import Localiser; "
             "from skyloc.describe import make_describer; from skyloc.config import Config; "
-            "from bench_prior import rss_mb; d = make_describer(Config().descriptor); r = rss_mb(); "
+            "from bench_live import rss_mb; d = make_describer(Config().descriptor); r = rss_mb(); "
             "t = time.perf_counter(); l = Localiser({map!r}, d); print(time.perf_counter() - t, rss_mb() - r)")
     out = subprocess.run([sys.executable, "-c", code.format(path=[str(Path(__file__).parent)], map=str(map_dir))],
                          capture_output=True, text=True, check=True).stdout.split()

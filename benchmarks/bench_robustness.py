@@ -28,8 +28,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import rasterio
-from rasterio.warp import transform as warp_transform
 
 from skyloc.config import Config
 from skyloc.configure import load_config
@@ -43,6 +41,8 @@ from skyloc.localiser import Localiser
 from skyloc.search.outside import OVERLAP
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
+
+from bench_scenarios import waypoints_csv
 
 DATA = Path(os.environ.get("SKYLOC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 TARGETS = {"median": 5.0, "p90": 15.0, "naip_median": 15.0, "cov1": (0.6, 0.8), "cov2": 0.9, "outside": 0.9}
@@ -122,16 +122,6 @@ def brighton() -> Scenario:
 
 # ---- simulated flights
 
-def _waypoints(ortho: Path, fractions: list[tuple[float, float]], out: Path) -> Path:
-    with rasterio.open(ortho) as ds:
-        xs, ys = zip(*[ds.transform * (fx * ds.width, fy * ds.height) for fx, fy in fractions])
-        lons, lats = warp_transform(ds.crs, "EPSG:4326", list(xs), list(ys))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as f:
-        csv.writer(f).writerows([("lat", "lon"), *zip(lats, lons)])
-    return out
-
-
 # world: ortho, straight line as raster fractions, base flight (the way out is learnt; `offset_m` is the near return)
 WORLDS = {
     "callas": dict(path=[(0.14, 0.42), (0.46, 0.24)], altitude_m=60.0, speed_mps=8.0, far_m=160.0),
@@ -162,7 +152,7 @@ def _sim(world: str, changes: dict, work: Path, seed: int = 11) -> dict[str, Fli
     folder = work / "sim" / world / key.replace("/", "_").replace(" ", "")
     ortho = _ortho(world)
     if not (folder / "flight.csv").is_file():
-        config = SimConfig(trajectory="out-and-back", waypoints=_waypoints(ortho, w["path"], work / f"{world}-wp.csv"),
+        config = SimConfig(trajectory="out-and-back", waypoints=waypoints_csv(ortho, w["path"], work / f"{world}-wp.csv"),
                            altitude_m=w["altitude_m"], speed_mps=w["speed_mps"], lateral_offset_m=10.0,
                            image_size=(384, 288), brightness_std=3.0, seed=seed)
         simulate(ortho, folder, replace(config, **changes), progress=False)
@@ -185,7 +175,7 @@ def naip(work: Path) -> Scenario:
     """Learn over NAIP 2012, fly home over NAIP 2018 at 1,350 m: a 320 × 240 frame of 60° spans 1,560 m on the
     ground (312 NAIP pixels of 5 m; frame pixels 4.9 m), the way home 150 m aside."""
     years = {y: DATA / "naip" / f"m_4709963_se_14_1_{d}.tif" for y, d in (("2012", "20120731"), ("2018", "20180716"))}
-    wp = _waypoints(years["2012"], [(0.3, 0.5), (0.7, 0.5)], work / "naip-wp.csv")
+    wp = waypoints_csv(years["2012"], [(0.3, 0.5), (0.7, 0.5)], work / "naip-wp.csv")
     config = SimConfig(trajectory="out-and-back", waypoints=wp, altitude_m=1350.0, lateral_offset_m=150.0,
                        speed_mps=40.0, image_size=(320, 240), attitude_jitter_deg=0.5, seed=5)
     legs = {}
