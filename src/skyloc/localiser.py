@@ -80,13 +80,9 @@ class Localiser:
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
-        self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
-        self.calibration = self.own_matches.calibration()
-        self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
-        self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
-        self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
+        self._derive()
         self.revision = 0  # counts sub-maps taken in since opening: what caches of `submaps` compare
 
     def add_submap(self, record: mapstore.SubmapRecord) -> None:
@@ -108,13 +104,17 @@ class Localiser:
         if self.scope == "submap":
             self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
         self._verify_with(s)
-        self._frame_submap = np.concatenate([[t.id] * len(t.positions) for t in self.submaps])
         self.own_matches.add(s.features, len(s.track), s.id)
-        self.calibration = self.own_matches.calibration()
-        self.footprints = outside.Footprints.of(self.submaps)
-        self.typical = confidence.typical_scale(self.verifier)
-        self._everywhere = np.concatenate([t.track for t in self.submaps])
+        self._derive()
         self.revision += 1
+
+    def _derive(self) -> None:
+        """What is computed from the sub-maps held, on opening and after each one taken in."""
+        self._frame_submap = np.concatenate([[s.id] * len(s.positions) for s in self.submaps])
+        self.calibration = self.own_matches.calibration()
+        self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
+        self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
+        self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
     def _verify_with(self, s: mapstore.Submap) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining)."""
