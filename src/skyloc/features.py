@@ -37,6 +37,13 @@ XFEAT_THRESHOLD = 0.05  # XFeat keypoint heat-map threshold (the package's)
 # fields its registrations with 15–50 inliers placed frames a median 24 m off (one 2.1 km), those with more
 # 8 m; its true NAIP registrations across years have 62–194.
 MIN_INLIERS = {"orb": 15, "sift": 15, "xfeat": 50}
+# ... and where the query was turned and scaled to the candidate from the aircraft's heading and height
+# (`Keypoints.turn_deg`), so that the registration's rotation and scale are predicted and checked
+# (`skyloc.register`): a chance registration then rarely also has the predicted similarity. Measured on NAIP
+# 2012 against 2018 (XFeat, 3 px RANSAC, every CNN candidate of 47 + 48 frames; `docs/registration.md`): those
+# that agree with the prediction and place the frame > 300 m off have at most 9 inliers (68 of them), the right
+# ones a median 39 (robustness scenario) and 10 (prior map); those that disagree and are wrong reach 15.
+MIN_INLIERS_PREDICTED = {"orb": 15, "sift": 15, "xfeat": 12}
 # ORB's scale pyramid (factor 1.2): a registration must keep the scale within register.SCALE_RANGE, so levels
 # past 1.2³ only cost time. Measured against OpenCV's 8: detection ~15 % cheaper, as many frames registered and as
 # accurate (Seneca median 17.1 → 14.7 m, demo 2.2 → 2.1 m, Brighton 1.1 → 1.2 m).
@@ -49,13 +56,16 @@ class Keypoints:
     """Keypoints of one frame: positions (k, 2) in pixels of an image of `size` (w, h), descriptors (k, d) (uint8
     for ORB and SIFT, float16 for XFeat). `scale`: how much the image was enlarged before detection (a query
     prepared to a candidate's ground resolution; positions are always in the frame's own pixels). `second`: the
-    same frame's keypoints by the cascade's second method (`register.Registrar`), when detected."""
+    same frame's keypoints by the cascade's second method (`register.Registrar`), when detected. `turn_deg`: the
+    clockwise turn the image was given before detection where the aircraft's heading and height predicted the
+    registration (turned and scaled to the candidate; NaN otherwise): see `MIN_INLIERS_PREDICTED`."""
 
     xy: np.ndarray
     descriptors: np.ndarray
     size: tuple[int, int]
     scale: float = 1.0
     second: Keypoints | None = None
+    turn_deg: float = float("nan")
 
 
 class Features(Protocol):
@@ -65,6 +75,7 @@ class Features(Protocol):
     width: int  # descriptor length
     dtype: type
     min_inliers: int  # RANSAC inliers a registration by these features needs
+    min_predicted: int  # ... where it has the rotation and scale the hints predicted (MIN_INLIERS_PREDICTED)
 
     def detect(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The strongest ≤ n keypoints of a grey uint8 image: positions (k, 2) float32, descriptors (k, width)."""
@@ -84,6 +95,7 @@ class OpenCVFeatures:
         self.dtype = np.uint8
         self.binary = name == "orb"
         self.min_inliers = MIN_INLIERS[name]
+        self.min_predicted = MIN_INLIERS_PREDICTED[name]
 
     def detect(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         detector = cv2.ORB_create(n, nlevels=ORB_LEVELS) if self.binary else cv2.SIFT_create(n)
@@ -116,6 +128,7 @@ class XFeatFeatures:
     width = 64
     dtype = np.float16
     min_inliers = MIN_INLIERS["xfeat"]
+    min_predicted = MIN_INLIERS_PREDICTED["xfeat"]
 
     def __init__(self, runtime: str = "auto", threads: int = 2) -> None:
         self.runtime = runtime

@@ -39,6 +39,11 @@ __all__ = ["Keypoints", "Registrar", "Registration"]
 
 MIN_INLIERS = features.MIN_INLIERS["orb"]  # ORB's and SIFT's; XFeat needs more (`skyloc.features.MIN_INLIERS`)
 SCALE_RANGE = (0.7, 1.4)  # query vs training frame, after the query's preparation: the same ground resolution
+# A registration "as predicted" by a query prepared from the aircraft's heading and height (`Keypoints.turn_deg`):
+# turned within this of the turn given (the preparation rounds turns to 15°, the candidate's fitted heading is
+# off by a few degrees), scaled within this factor of 1 (scale rounded to 1.1, the fitted heights off by ~10 %)
+PREDICTED_TURN_DEG = 15.0
+PREDICTED_SCALE = 1.25
 # "a+b" is a cascade: a (cheap) first, b (learned) where a registers nowhere (`skyloc.search.verify`) or, between
 # training frames, where a pair does not register with a
 METHODS = ("orb", "sift", "xfeat", "orb+xfeat", "sift+xfeat")  # AKAZE is not in opencv-python-headless 5.x
@@ -131,10 +136,13 @@ class Registrar:
         return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe)
 
     def _register(self, a: Keypoints, b: Keypoints, method: str) -> Registration | None:
-        need = features.get(method).min_inliers
+        """a to b by one method. Where a's preparation predicted the registration (`Keypoints.turn_deg`), fewer
+        inliers do if its rotation and scale are the predicted ones (`features.MIN_INLIERS_PREDICTED`)."""
+        f = features.get(method)
+        need = f.min_predicted if np.isfinite(a.turn_deg) else f.min_inliers
         if len(a.xy) < need or len(b.xy) < need:
             return None
-        if a.descriptors.shape[1] != features.get(method).width or b.descriptors.shape[1] != a.descriptors.shape[1]:
+        if a.descriptors.shape[1] != f.width or b.descriptors.shape[1] != a.descriptors.shape[1]:
             return None  # keypoints of another method (a map learnt with other features)
         pa, pb = self._matches(a, b, method)
         if len(pa) < need:
@@ -149,8 +157,18 @@ class Registrar:
         scale = float(np.sqrt(abs(np.linalg.det(linear)))) * b.scale / a.scale  # at the prepared resolution
         if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1] or np.linalg.det(linear) <= 0:
             return None
+        if int(inliers.sum()) < f.min_inliers and not _as_predicted(linear, scale, a.turn_deg):
+            return None
         keep = inliers.ravel().astype(bool)
         return Registration(M, int(keep.sum()), pa[keep], pb[keep])
+
+
+def _as_predicted(linear: np.ndarray, scale: float, turn_deg: float) -> bool:
+    """Whether a registration's scale (at the prepared resolution) and rotation are those its query's preparation
+    predicted: scale 1 and the turn the query was given, within PREDICTED_SCALE and PREDICTED_TURN_DEG."""
+    turn = np.degrees(np.arctan2(linear[1, 0], linear[0, 0]))  # clockwise in image pixels (y down)
+    off = abs((turn - turn_deg + 180.0) % 360.0 - 180.0)
+    return off <= PREDICTED_TURN_DEG and 1 / PREDICTED_SCALE <= scale <= PREDICTED_SCALE
 
 
 def _unwarp(xy: np.ndarray, descriptors: np.ndarray, warp: np.ndarray,

@@ -15,7 +15,7 @@ inliers (cheaper; the fusion of several registrations is what it gives up).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import cv2
@@ -256,14 +256,16 @@ class _Prepared:
     def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints:
         """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's)."""
         frames = self.verifier.frames[c.submap]
-        turn = 0.0
+        turn, scaled, turned = 0.0, False, False
         size = frames.keypoints[c.frame].size
         if np.isfinite(self.up) and frames.poses is not None:
             height, above = frames.height(c.frame), self.up - frames.poses.ground_z
             if height > 0 and above > 0:  # ground per pixel ∝ height / image width (one camera, one focal length)
                 scale *= above / height * size[0] / self.image.shape[1]
+                scaled = True
         if self.turns and np.isfinite(self.heading_deg) and np.isfinite(frames.heading_deg(c.frame)):
             turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
+            turned = True
         elif self.turns:
             turn += c.turn_deg  # the quarter turn the CNN matched best
         steps = 0 if abs(np.log(scale)) < np.log(self.tolerance) else int(round(np.log(scale) / np.log(SCALE_STEP)))
@@ -273,6 +275,8 @@ class _Prepared:
             h, w = self.image.shape[:2]
             warp = None if key == (0, 0) else cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -angle, s)
             self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
+        if scaled and turned:  # the hints predict the registration's turn and scale (`register._as_predicted`)
+            return replace(self.cache[key], turn_deg=key[1] * TURN_STEP_DEG)
         return self.cache[key]
 
 
