@@ -42,6 +42,9 @@ HEIGHT_PRIOR_M = 3.0  # each frame's height may differ from its GPS altitude by 
 LOSS_SCALE_PX = 5.0  # pair residuals beyond this (pixels) are down-weighted (soft L1); a prior's σ weighs as much
 MIN_PNP_INLIERS = 12
 QUERY_TILT_RANGE_RAD = (math.radians(1.0), math.radians(10.0))  # the query's tilt prior: see `locate`
+# ... and where the aircraft says its attitude (`skyloc.hint.Hint`): roll and pitch pulled to it with this standard
+# deviation (an autopilot's attitude estimate and a camera mount's alignment: a few tenths of a degree)
+ATTITUDE_HINT_RAD = math.radians(0.25)
 RANSAC_PX = 3.0  # the ground → image homography's inlier threshold, at the registration's image size
 MAX_RMS_PX = 2.0  # a pose whose inliers reproject worse than this is not trusted (Seneca: 0.8–1.9 px)
 MAX_TILT_DEG = 20.0  # a query pose tilted more is not trusted (Seneca's fitted training frames: |tilt| p90 ~10°)
@@ -260,13 +263,15 @@ class QueryPose:
         return float(np.sqrt(max(np.trace(self.cov_en), 0.0)))
 
 
-def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: float = float("nan")) -> QueryPose | None:
+def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: float = float("nan"),
+           attitude: tuple[float, float] = (float("nan"), float("nan"))) -> QueryPose | None:
     """The camera that sees ground points (m, 3, ENU, near one plane) at pixels (m, 2): a RANSAC homography
     ground → image decomposed with K, refined by iterative PnP on its inliers, then with roll and pitch pulled
     towards level with the standard deviation `tilt_rms` (the training frames' fitted tilts, clipped to
     `QUERY_TILT_RANGE_RAD`): matches from a part of the image hardly tell a tilt from a shift, and the map says
-    how much this camera tilts (a gimbal: about 1°; a fixed-wing without one: about 5°). None with too few
-    inliers."""
+    how much this camera tilts (a gimbal: about 1°; a fixed-wing without one: about 5°). Where the aircraft says
+    its `attitude` (roll, pitch radians), they are pulled to it instead, within `ATTITUDE_HINT_RAD`. None with too
+    few inliers."""
     ok = np.isfinite(ground).all(axis=1)
     image_xy, ground = np.asarray(image_xy, np.float64)[ok], ground[ok]
     if len(ground) < MIN_PNP_INLIERS:
@@ -294,7 +299,10 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
         return None
     world_to_camera = cv2.Rodrigues(rvec)[0]
     sigma = float(np.clip(tilt_rms, *QUERY_TILT_RANGE_RAD)) if np.isfinite(tilt_rms) else QUERY_TILT_RANGE_RAD[1]
-    R, centre, cov = _level_prior(obj, img, K, world_to_camera.T, (-world_to_camera.T @ tvec).ravel(), sigma)
+    level = np.zeros(2)
+    if np.isfinite(attitude).all():
+        level, sigma = np.asarray(attitude, float), ATTITUDE_HINT_RAD
+    R, centre, cov = _level_prior(obj, img, K, world_to_camera.T, (-world_to_camera.T @ tvec).ravel(), sigma, level)
     projected = _project(obj, K, R, centre)
     rms = float(np.sqrt(np.mean(np.sum((projected - img) ** 2, axis=1))))
     centre = origin + centre
@@ -311,15 +319,19 @@ def _project(points: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarra
 
 
 def _level_prior(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray,
-                 sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 sigma: float, level: np.ndarray = np.zeros(2)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pose (camera → ENU rotation, centre) minimising the inliers' reprojection errors (pixels) plus roll
-    and pitch over `sigma` (radians): a prior of a level camera, one pixel per standard deviation (soft L1).
+    and pitch off `level` over `sigma` (radians): a prior of a level (or the known) attitude, one pixel per
+    standard deviation (soft L1).
     Also the centre's east/north covariance: (JᵀJ)⁻¹ of the fit scaled by its residual variance per pixel."""
     def residuals(x: np.ndarray) -> np.ndarray:
         r = _project(points, K, rotation(*x[:3]), x[3:]) - pixels
-        return np.concatenate([r.ravel(), x[:2] / sigma])
+        return np.concatenate([r.ravel(), (x[:2] - level) / sigma])
 
-    fit = least_squares(residuals, np.concatenate([angles(R), centre]), loss="soft_l1", f_scale=1.0, max_nfev=100)
+    start = angles(R)
+    if level.any():  # start from the known attitude: the homography's tilt is what is poorly determined
+        start[:2] = level
+    fit = least_squares(residuals, np.concatenate([start, centre]), loss="soft_l1", f_scale=1.0, max_nfev=100)
     m = 2 * len(points)
     variance = float(np.sum(fit.fun[:m] ** 2)) / max(m - 6, 1)
     try:

@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from skyloc.errors import SkylocError
 from skyloc.flight import Flight, flight_enu
-from skyloc.heading import heading_error, true_headings
+from skyloc.heading import heading_error, manifest_column, true_headings
 from skyloc.hint import Hint
 from skyloc.localiser import Localiser
 from skyloc.search import outside
@@ -43,7 +43,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
     """Localise every frame of a test flight and compare with its GPS; with `sequence`, through the sequence
     filter (`skyloc.search.sequence`: frames in order, a second apart where they have no time). With `hints`,
     each frame goes with what the aircraft would know (`skyloc.hint.Hint`): the manifest's altitude, and its
-    heading where the manifest has a `yaw_deg` column (frame by frame; the sequence filter takes none)."""
+    heading and attitude where the manifest has `yaw_deg`, `roll_deg` and `pitch_deg` columns (frame by frame; the
+    sequence filter takes none)."""
     if not test.frames:
         raise SkylocError(f"{test.source}: test flight has no frames")
     truth_all = flight_enu(test, localiser.manifest.anchor)
@@ -51,6 +52,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
     train_owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
     rows, skipped = [], list(test.skipped)
     headings = true_headings(test)
+    attitude = [manifest_column(test, c) for c in ("roll_deg", "pitch_deg")]
+    attitude = [np.full(len(test.frames), np.nan) if a is None else a for a in attitude]
     submap_positions = {s.id: s.track for s in localiser.submaps}
     track = None
     if sequence:
@@ -59,8 +62,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         track = SequenceFilter(localiser)
     frames = tqdm(list(zip(test.frames, truth_all)), desc="localise", unit="frame", disable=not progress)
     for i, (frame, truth) in enumerate(frames):
-        hint = Hint(frame.alt, float(headings["yaw_deg"][i]) if "yaw_deg" in headings else float("nan")) \
-            if hints else None
+        hint = Hint(frame.alt, float(headings["yaw_deg"][i]) if "yaw_deg" in headings else float("nan"),
+                    float(attitude[0][i]), float(attitude[1][i])) if hints else None
         try:
             estimate = localiser.localise_file(frame.path, hint) if track is None \
                 else _filtered(localiser, track, frame, i)

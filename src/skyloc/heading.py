@@ -20,18 +20,27 @@ DJI_SOURCES = ("GimbalYawDegree", "FlightYawDegree")
 def true_headings(flight: Flight) -> dict[str, np.ndarray]:
     """Per truth source present in the flight, degrees clockwise from north per frame (NaN where missing)."""
     found: dict[str, np.ndarray] = {}
-    source = flight.source
-    if source.is_file() and source.suffix.lower() == ".csv":
-        with open(source, newline="") as f:
-            rows = {r["file"].split("/")[-1]: r for r in csv.DictReader(f)}
-        if rows and "yaw_deg" in next(iter(rows.values())):
-            found["yaw_deg"] = np.array([_float(rows.get(fr.path.name, {}).get("yaw_deg")) for fr in flight.frames])
+    yaw = manifest_column(flight, "yaw_deg")
+    if yaw is not None:
+        found["yaw_deg"] = yaw
     dji = [_dji_yaws(fr.path) for fr in flight.frames]
     for name in DJI_SOURCES:
         values = np.array([d.get(name.lower(), np.nan) for d in dji])
         if np.isfinite(values).any():
             found[name] = values
     return found
+
+
+def manifest_column(flight: Flight, name: str) -> np.ndarray | None:
+    """A numeric column of the flight's manifest CSV per frame (NaN where missing), None without that column."""
+    source = flight.source
+    if not (source.is_file() and source.suffix.lower() == ".csv"):
+        return None
+    with open(source, newline="") as f:
+        rows = {r["file"].split("/")[-1]: r for r in csv.DictReader(f)}
+    if not rows or name not in next(iter(rows.values())):
+        return None
+    return np.array([_float(rows.get(fr.path.name, {}).get(name)) for fr in flight.frames])
 
 
 def heading_error(estimate_deg: np.ndarray, truth_deg: np.ndarray) -> np.ndarray:

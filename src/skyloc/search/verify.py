@@ -146,14 +146,16 @@ class Verifier:
         return found[:self.k]
 
     def verify(self, query: register.Keypoints, feature: np.ndarray, image: np.ndarray | None = None,
-               up: float = float("nan"), heading_deg: float = float("nan")) -> Verified | None:
+               up: float = float("nan"), heading_deg: float = float("nan"),
+               attitude: tuple[float, float] = (float("nan"), float("nan"))) -> Verified | None:
         """Register the query to each candidate frame; None when none registers with a known pixel → ground map.
 
         With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
         first registers nowhere; where nothing registers and no height is known, a small pyramid of scales is
-        tried (`search`); see `_stages`."""
+        tried (`search`); see `_stages`. `attitude`: the query camera's roll and pitch (radians) where known,
+        for its pose (`skyloc.camera.locate`)."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
@@ -169,7 +171,7 @@ class Verifier:
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
-        pose = self._pose(query.size, agree) if self.placement == "camera" else None
+        pose = self._pose(query.size, agree, attitude) if self.placement == "camera" else None
         en = fused.en if pose is None else pose.centre[:2].copy()
         heading = fused.heading_deg if pose is None else pose.heading_deg
         return Verified(best_c.submap, best_c.frame, en, heading, best.inliers, len(agree), pose,
@@ -212,8 +214,8 @@ class Verifier:
                 if self.enough and placement.inliers >= self.enough:
                     return
 
-    def _pose(self, query_size: tuple[int, int],
-              agree: list[tuple[Candidate, register.Placement, register.Registration]]) -> camera.QueryPose | None:
+    def _pose(self, query_size: tuple[int, int], agree: list[tuple[Candidate, register.Placement, register.Registration]],
+              attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
         """One PnP over every agreeing candidate's inlier matches (query pixels ↔ ground points through the
         candidate frame's pose); None where no candidate has a pose or the pose is not plausible."""
         pixels, ground, heights, ground_z, focal, tilts = [], [], [], [], [], []
@@ -232,7 +234,7 @@ class Verifier:
             return None
         pose = camera.locate(np.concatenate(pixels), np.concatenate(ground),
                              camera.matrix(float(np.median(focal)), query_size),
-                             float(np.median(tilts)) if tilts else float("nan"))
+                             float(np.median(tilts)) if tilts else float("nan"), attitude)
         if pose is None or not camera.plausible(pose, np.array(heights), float(np.median(ground_z))):
             return None
         return pose
