@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 
 from skyloc import features, register
 from skyloc.errors import SkylocError
-from conftest import ground_texture
+from conftest import DATA, ground_texture
 
 TEXTURE = ground_texture(seed=3)
 try:
@@ -85,3 +87,29 @@ def test_a_warped_detection_keeps_the_frames_pixels():
 def test_an_unknown_method_is_one_clear_error():
     with pytest.raises(SkylocError, match="method must be one of"):
         register.Registrar("superpoint")
+
+
+NAIP = sorted((DATA / "naip").glob("m_*.tif"))
+NAIP_WEAK = [(142, 485, -29, -11), (400, 300, 20, 30), (500, 600, -20, 10)]  # 2012 crop (y, x), 2018 shift (dy, dx)
+
+
+@needs_xfeat
+@pytest.mark.skipif(not NAIP, reason="no NAIP data")
+def test_a_registration_as_the_hints_predicted_needs_fewer_inliers():
+    """NAIP 2012 against 2018, 160 px crops (200 keypoints): XFeat's true registrations have 18–25 inliers, fewer
+    than the 50 it needs blind; with the query's turn predicted (0°, as it is) they register within a few pixels,
+    with a wrong prediction (90°) not, and ORB registers none of them."""
+    old, new = (np.ascontiguousarray(cv2.imread(str(next(p for p in NAIP if f"_{y}" in p.name)),
+                                                cv2.IMREAD_UNCHANGED)[:, :, [2, 1, 0]]) for y in ("2012", "2018"))
+    r, orb, size = register.Registrar("xfeat", n_features=200), register.Registrar("orb"), 160
+    centre = np.array([size - 1, size - 1]) / 2.0
+    for y, x, dy, dx in NAIP_WEAK:
+        a, b = old[y:y + size, x:x + size], new[y + dy:y + dy + size, x + dx:x + dx + size]
+        train, query = r.detect(a), r.detect(b)
+        assert r.register(query, train) is None  # blind: < 50 inliers
+        assert r.register(replace(query, turn_deg=90.0), train) is None
+        assert orb.register(orb.detect(b), orb.detect(a)) is None
+        reg = r.register(replace(query, turn_deg=0.0), train)
+        assert reg is not None and features.MIN_INLIERS_PREDICTED["xfeat"] <= reg.inliers < features.MIN_INLIERS["xfeat"]
+        error = np.linalg.norm(reg.M[:, :2] @ centre + reg.M[:, 2] - (centre + [dx, dy]))
+        assert error < 5.0 and error < 0.2 * np.hypot(dx, dy)  # measured 2.5, 2.0, 4.4 px; no shift: 22–36 px

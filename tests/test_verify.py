@@ -167,3 +167,21 @@ def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path
     centre = np.median(np.linalg.norm(truth[:, :2] - track[:, :2].mean(0), axis=1))
     assert medians["default"] < 3.0
     assert medians["default"] < 0.3 * min(nearest_gps, centre, medians["papers"])
+
+
+def test_a_contrast_inverted_query_registers_by_its_inverted_retry():
+    """A thermal palette can invert the contrast against the learnt imagery: no plain registration survives it
+    (nor the scale pyramid); the one retry with the query's intensities inverted places it, and only where the
+    scale/polarity search is on."""
+    texture = ground_texture(seed=3)
+    kp, f, track = _submap(texture, [300, 340, 380, 420])
+    image = 255 - np.ascontiguousarray(texture[80:208, 296:424])  # around column 360, 6 px north, inverted
+    for search in (False, True):
+        verifier = Verifier(R, k=4, submaps=1, search=search)
+        verifier.add(0, np.eye(4, 8)[[0, 3]], np.eye(4, 8), kp, f, track)
+        verified = verifier.verify(R.detect(image), np.eye(4, 8)[1], image)
+        if not search:
+            assert verified is None
+            continue
+        assert verified is not None and verified.inliers >= register.MIN_INLIERS
+        np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)  # the candidates' own track: ≥ 20 m off

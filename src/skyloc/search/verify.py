@@ -153,16 +153,20 @@ class Verifier:
         With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
-        first registers nowhere; where nothing registers and no height is known, a small pyramid of scales is
-        tried (`search`); see `_stages`. `attitude`: the query camera's roll and pitch (radians) where known,
-        for its pose (`skyloc.camera.locate`)."""
+        first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
+        then, where no height is known, a small pyramid of scales; see `_stages`. `attitude`: the query camera's
+        roll and pitch (radians) where known, for its pose (`skyloc.camera.locate`)."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            for registrar, second, scales in self._stages(up):
-                prepared = _Prepared(self, registrar, image, query, second, up, heading_deg)
+            for registrar, second, scales, inverted in self._stages(up):
+                if placed:
+                    break
+                source = 255 - image if inverted else image
+                plain = registrar.detect(source, first_only=True) if inverted else query
+                prepared = _Prepared(self, registrar, source, plain, second, up, heading_deg)
                 for scale in scales:
                     if not placed:
                         self._register(candidates, lambda c: prepared.keypoints(c, scale), registrar, second, placed)
@@ -178,21 +182,25 @@ class Verifier:
                         *_agreement(placed, agree, en, best.inliers),
                         abs(self.frames[best_c.submap].factors[best_c.frame]))
 
-    def _stages(self, up: float) -> list[tuple[register.Registrar, bool, list[float]]]:
-        """(registrar, use the second keypoints, scales) in the order tried: the first method as hinted;
-        a cascade's second method as hinted; without a height, a small pyramid of scales. (Without a heading, a
-        method that is not rotation-invariant turns the query by the quarter turn the CNN search matched best:
-        every training frame is learnt at every quarter turn, so that search costs the query nothing.)"""
+    def _stages(self, up: float) -> list[tuple[register.Registrar, bool, list[float], bool]]:
+        """(registrar, use the second keypoints, scales, query inverted) in the order tried, each only where the
+        ones before registered nowhere: the first method as hinted; a cascade's second method as hinted; with
+        `search`, the first method on the query with its intensities inverted (a thermal palette can show bright
+        what the learnt imagery shows dark, and neither ORB's nor XFeat's descriptors survive that: one
+        detection), then, without a height, a small pyramid of scales. (Without a heading, a method that is not
+        rotation-invariant turns the query by the quarter turn the CNN search matched best: every training frame
+        is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
-        stages = [(self.registrar, False, [1.0])]
+        stages = [(self.registrar, False, [1.0], False)]
         if self.registrar.cascade:
-            stages.append((self.registrar.second_stage(), True, [1.0]))
+            stages.append((self.registrar.second_stage(), True, [1.0], False))
         if not self.search:
             return stages
         last, second = stages[-1][0], stages[-1][1]
+        stages.append((self.registrar, False, [1.0], True))
         if not np.isfinite(up):
             stages.append((self.registrar if first in ROTATION_INVARIANT else last,
-                           False if first in ROTATION_INVARIANT else second, list(PYRAMID)))
+                           False if first in ROTATION_INVARIANT else second, list(PYRAMID), False))
         return stages
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
