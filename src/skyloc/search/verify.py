@@ -37,6 +37,10 @@ SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
 # one detection serves every candidate; XFeat has no pyramid)
 SCALE_TOLERANCE = {"orb": 1.25, "sift": 1.25, "xfeat": 1.1}
 TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
+# Where nothing registers (and `search`): the hinted stages once more on the candidates of this many times k from
+# this many times the sub-maps (NAIP 2012 → 2018 at 1,350 m: 81 % of the frames register on the CNN's best 8
+# candidates, 100 % on the best 24 of 16 sub-maps; `docs/registration.md`)
+WIDEN = 3
 
 
 @dataclass
@@ -127,11 +131,12 @@ class Verifier:
         self.recogniser.remove(submap)
         self.frames.pop(submap, None)
 
-    def candidates(self, feature: np.ndarray) -> list[Candidate]:
-        """The k training frames most like the query, from the best sub-maps by keyframe, best first."""
+    def candidates(self, feature: np.ndarray, widen: int = 1) -> list[Candidate]:
+        """The k training frames most like the query, from the best sub-maps by keyframe, best first (`widen`:
+        k and the sub-maps that many times over)."""
         q = normalise(feature)
         found: list[Candidate] = []
-        for match in self.recogniser.top_submaps(None, feature, self.n_submaps):
+        for match in self.recogniser.top_submaps(None, feature, widen * self.n_submaps):
             frames = self.frames.get(match.submap)
             if frames is None:
                 continue
@@ -143,7 +148,7 @@ class Verifier:
             found.extend(Candidate(match.submap, int(i), float(similarity[i]), float(-turns[best[i]] % 360))
                          for i in range(n))
         found.sort(key=lambda c: -c.similarity)
-        return found[:self.k]
+        return found[:widen * self.k]
 
     def verify(self, query: register.Keypoints, feature: np.ndarray, image: np.ndarray | None = None,
                up: float = float("nan"), heading_deg: float = float("nan"),
@@ -161,15 +166,25 @@ class Verifier:
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            for registrar, second, scales, inverted in self._stages(up):
-                if placed:
-                    break
-                source = 255 - image if inverted else image
-                plain = registrar.detect(source, first_only=True) if inverted else query
-                prepared = _Prepared(self, registrar, source, plain, second, up, heading_deg)
-                for scale in scales:
-                    if not placed:
-                        self._register(candidates, lambda c: prepared.keypoints(c, scale), registrar, second, placed)
+            stages = self._stages(up)
+            rounds = [(candidates, stages)]
+            if self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
+                wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
+                rounds.append((wider, [s for s in stages if s[2] == [1.0] and not s[3]]))
+            prepared: dict[int, _Prepared] = {}
+            for chosen, tried in rounds:
+                for registrar, second, scales, inverted in tried:
+                    if placed:
+                        break
+                    key = stages.index((registrar, second, scales, inverted))
+                    if key not in prepared:
+                        source = 255 - image if inverted else image
+                        plain = registrar.detect(source, first_only=True) if inverted else query
+                        prepared[key] = _Prepared(self, registrar, source, plain, second, up, heading_deg)
+                    for scale in scales:
+                        if not placed:
+                            self._register(chosen, lambda c: prepared[key].keypoints(c, scale), registrar, second,
+                                           placed)
         if not placed:
             return None
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
