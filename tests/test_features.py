@@ -110,6 +110,7 @@ def test_a_registration_as_the_hints_predicted_needs_fewer_inliers():
         assert r.register(replace(query, turn_deg=90.0), train) is None
         assert orb.register(orb.detect(b), orb.detect(a)) is None
         reg = r.register(replace(query, turn_deg=0.0), train)
-        assert reg is not None and features.MIN_INLIERS_PREDICTED["xfeat"] <= reg.inliers < features.MIN_INLIERS["xfeat"]
+        assert reg is not None
+        assert features.MIN_INLIERS_PREDICTED["xfeat"] <= reg.inliers < features.MIN_INLIERS["xfeat"]
         error = np.linalg.norm(reg.M[:, :2] @ centre + reg.M[:, 2] - (centre + [dx, dy]))
         assert error < 5.0 and error < 0.2 * np.hypot(dx, dy)  # measured 2.5, 2.0, 4.4 px; no shift: 22–36 px

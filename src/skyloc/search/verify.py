@@ -159,32 +159,33 @@ class Verifier:
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
         first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
-        then, where no height is known, a small pyramid of scales; see `_stages`. `attitude`: the query camera's
-        roll and pitch (radians) where known, for its pose (`skyloc.camera.locate`)."""
+        then, where no height is known, a small pyramid of scales (`_stages`); still nowhere, the hinted stages
+        on WIDEN times the candidates. `attitude`: the query camera's roll and pitch (radians) where known, for its
+        pose (`skyloc.camera.locate`)."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
             stages = self._stages(up)
-            rounds = [(candidates, stages)]
-            if self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
-                wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
-                rounds.append((wider, [s for s in stages if s[2] == [1.0] and not s[3]]))
-            prepared: dict[int, _Prepared] = {}
-            for chosen, tried in rounds:
-                for registrar, second, scales, inverted in tried:
-                    if placed:
-                        break
-                    key = stages.index((registrar, second, scales, inverted))
-                    if key not in prepared:
+            prepared: list[_Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
+
+            def run(chosen: list[Candidate], which) -> None:
+                for k in which:
+                    registrar, second, scales, inverted = stages[k]
+                    if prepared[k] is None:
                         source = 255 - image if inverted else image
                         plain = registrar.detect(source, first_only=True) if inverted else query
-                        prepared[key] = _Prepared(self, registrar, source, plain, second, up, heading_deg)
+                        prepared[k] = _Prepared(self, registrar, source, plain, second, up, heading_deg)
                     for scale in scales:
-                        if not placed:
-                            self._register(chosen, lambda c: prepared[key].keypoints(c, scale), registrar, second,
-                                           placed)
+                        if placed:
+                            return
+                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed)
+
+            run(candidates, range(len(stages)))
+            if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
+                wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
+                run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
         if not placed:
             return None
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
@@ -237,7 +238,8 @@ class Verifier:
                 if self.enough and placement.inliers >= self.enough:
                     return
 
-    def _pose(self, query_size: tuple[int, int], agree: list[tuple[Candidate, register.Placement, register.Registration]],
+    def _pose(self, query_size: tuple[int, int],
+              agree: list[tuple[Candidate, register.Placement, register.Registration]],
               attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
         """One PnP over every agreeing candidate's inlier matches (query pixels ↔ ground points through the
         candidate frame's pose); None where no candidate has a pose or the pose is not plausible."""
