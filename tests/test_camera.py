@@ -198,3 +198,26 @@ def test_seneca_camera_placement_beats_the_similarity_one(tmp_path):
     truth, _ = results_arrays(results["camera"])
     trivial = trivial_errors(truth, np.concatenate([s.track for s in localiser.submaps]))
     assert medians["camera"] < 0.1 * min(np.median(trivial["centre"]), np.median(trivial["first"]))
+
+
+def test_the_attitude_hint_places_a_high_tilted_query_where_the_images_cannot():
+    """1,300 m up, tilted 1.4°: 40 matches from one quarter of the frame (1 px noise) hardly tell the tilt from a
+    shift, and PnP pulled towards level lands near where a level camera would (h·tan tilt = 33 m off); pulled to
+    the aircraft's roll and pitch it lands within a few metres."""
+    rng = np.random.default_rng(4)
+    height, size = 1300.0, (512, 384)
+    K = camera.matrix(camera.focal_from_fov(60.0), size)
+    roll, pitch = math.radians(1.2), math.radians(-0.8)
+    R = camera.rotation(roll, pitch, math.radians(30.0))
+    centre = np.array([0.0, 0.0, height])
+    pixels = np.column_stack([rng.uniform(0, 256, 40), rng.uniform(0, 192, 40)])
+    ground = camera._cast(centre, R, K, pixels, 0.0)
+    noisy = pixels + rng.normal(0.0, 1.0, pixels.shape)
+    level = height * math.tan(math.hypot(roll, pitch))
+    blind = camera.locate(noisy, ground, K, 0.0)
+    hinted = camera.locate(noisy, ground, K, 0.0, (roll, pitch))
+    blind_m = np.linalg.norm(blind.centre[:2] - centre[:2])
+    hinted_m = np.linalg.norm(hinted.centre[:2] - centre[:2])
+    assert blind_m > 0.5 * level  # measured 25.7 m
+    assert hinted_m < 0.15 * min(blind_m, level) and hinted_m < 4.0  # measured 1.3 m
+    np.testing.assert_allclose(np.degrees(hinted.angles[:2]), np.degrees([roll, pitch]), atol=0.3)
