@@ -93,6 +93,12 @@ BREAKS = {
     "camera-similarity": Break("the camera model never used: always the similarity placement",
                                ["tests/test_camera.py"]),
     "plausible-always": Break("camera.plausible accepts every pose", ["tests/test_camera.py"]),
+    "attitude-ignored": Break("camera.locate ignores the attitude hint",
+                              ["tests/test_camera.py::test_the_attitude_hint_places_a_high_tilted_query_where_the_images_cannot"]),
+    "no-inverted-retry": Break("the verifier never tries the query with its intensities inverted",
+                               ["tests/test_verify.py::test_a_contrast_inverted_query_registers_by_its_inverted_retry"]),
+    "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
+                               ["tests/test_features.py::test_a_registration_as_the_hints_predicted_needs_fewer_inliers"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -236,6 +242,28 @@ def _plausible_always() -> None:
     camera.plausible = lambda *args, **kwargs: True
 
 
+def _attitude_ignored() -> None:
+    from skyloc import camera
+
+    real = camera.locate
+    camera.locate = lambda xy, ground, K, tilt_rms=float("nan"), attitude=None: real(xy, ground, K, tilt_rms)
+
+
+def _no_inverted_retry() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier._stages
+    Verifier._stages = lambda self, *args, **kwargs: [s for s in real(self, *args, **kwargs) if not s[3]]
+
+
+def _predicted_ignored() -> None:
+    from skyloc import features
+
+    for name, n in features.MIN_INLIERS.items():
+        features.MIN_INLIERS_PREDICTED[name] = n
+    features.XFeatFeatures.min_predicted = features.MIN_INLIERS["xfeat"]
+
+
 def _sequence_raw() -> None:
     from skyloc.search.sequence import SequenceFilter
 
@@ -295,7 +323,9 @@ def apply(name: str) -> None:
     elif name in BREAKS:
         {"random-submap": _random_submap, "svr-nearest": _svr_nearest, "verify-offset": _verify_offset,
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
-         "plausible-always": _plausible_always, "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
+         "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
+         "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
+         "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
