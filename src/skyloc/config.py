@@ -154,6 +154,7 @@ class Config:
         (the same as `configs/papers.toml`)."""
         config = cls()
         config.search.method = "histogram"
+        config.search.histogram_rotations = 1
         config.descriptor.learn_rotations = (0,)
         config.estimator.refine = False
         config.submap.min_spacing_m = 0.0
