@@ -154,6 +154,7 @@ def cmd_fly(args: argparse.Namespace) -> None:
     from skyloc.io.source import open_source
     from skyloc.live.fly import FlyOptions, fly, parse_gps_loss
     from skyloc.live.gps import GpsConfig
+    from skyloc.live.hints import HintConfig
     from skyloc.live.mavlink import MavlinkConfig
     from skyloc.search.sequence import FilterConfig
 
@@ -171,7 +172,8 @@ def cmd_fly(args: argparse.Namespace) -> None:
                          gps=GpsConfig(timeout_s=args.gps_timeout, max_speed_mps=args.max_speed,
                                        regain_fixes=args.regain_fixes),
                          filter=FilterConfig(max_speed_mps=args.max_speed), status=not args.quiet,
-                         mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea)
+                         mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea,
+                         hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading))
     out = args.out or Path(f"{args.map}.fly")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
@@ -359,6 +361,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--regain-fixes", type=int, default=3, metavar="N", help="good fixes in a row to regain GPS")
     p.add_argument("--config", type=Path, help="TOML config for a new map")
     p.add_argument("--altitude", choices=["gps", "relative"], default="gps", help="image folders' altitude")
+    p.add_argument("--no-hints", action="store_true",
+                   help="localise from the images alone: no altitude or heading hint (docs/live.md)")
+    p.add_argument("--no-held-altitude", action="store_true",
+                   help="without an altitude from MAVLink, do not assume the last GPS fix's altitude is held")
+    p.add_argument("--no-track-heading", action="store_true",
+                   help="without a yaw from MAVLink or the source, do not take the direction of travel as heading")
     common(p)
     p.set_defaults(func=cmd_fly, search=None, estimator=None, submap_length=None, min_frames=None, keyframes=None,
                    submaps=None, cell=None, backbone=None, weights=None, runtime=None, refine=None)

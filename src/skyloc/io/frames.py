@@ -1,7 +1,8 @@
 """What every reader of `skyloc fly` yields, and what a stream of it can be put through.
 
 A `Source` yields `LiveFrame`s in time order: the time (seconds, POSIX where the recording says so), the image
-(decoded, or a file to decode), the GPS `Fix` the UAV had then (None: no fix) and, for recordings, the truth.
+(decoded, or a file to decode), the GPS `Fix` the UAV had then (None: no fix), the source's own heading where it
+records one and, for recordings, the truth.
 The readers (`skyloc.io.source`, `skyloc.io.rosbag`, `skyloc.io.video`, `skyloc.io.mavlink_gps`) import this
 module; `skyloc.io.source.open_source`, above them, picks one for a path.
 """
@@ -9,6 +10,7 @@ module; `skyloc.io.source.open_source`, above them, picks one for a path.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time as clock
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +39,8 @@ class LiveFrame:
     image: np.ndarray | None = None  # RGB uint8, or None with `path` set (decoded by the consumer)
     path: Path | None = None
     truth: Fix | None = None  # where the frame really was, when a recording knows (replays keep it under --gps-loss)
+    heading_deg: float = math.nan  # the source's own heading of the image's "up" at this frame (compass degrees:
+    # a manifest's yaw_deg, DJI's GimbalYawDegree), for the query's hint; NaN: the source has none
 
 
 class Source(Protocol):

@@ -5,7 +5,9 @@
   skyloc itself feeds (`own_gps`: the autopilot echoes skyloc's fixes back there, which would read as a GPS
   regained); GLOBAL_POSITION_INT is never taken for a fix (it is the EKF's output and outlives a dead GPS).
   GPS_GLOBAL_ORIGIN (the EKF origin, for external navigation), ATTITUDE (its yaw), HEARTBEAT (the autopilot's
-  ids), TIMESYNC (answered, so PX4 can map skyloc's timestamps to its clock) and STATUSTEXT are read too.
+  ids), TIMESYNC (answered, so PX4 can map skyloc's timestamps to its clock) and STATUSTEXT are read too, and the
+  altitude above mean sea level from GLOBAL_POSITION_INT, ALTITUDE or VFR_HUD, whichever the autopilot sends (its
+  EKF's, barometer-based while GPS is lost): the altitude and yaw go into the queries' hints (`skyloc.live.hints`).
 - out: HEARTBEAT at 1 Hz from the moment the link opens (MAV_TYPE_ONBOARD_CONTROLLER), the requests for the messages
   above (SET_MESSAGE_INTERVAL, and REQUEST_DATA_STREAM for older firmware), and whatever the output routes `send`.
 One link per URL in a process (`MavlinkLink.open`): `--gps mavlink:URL` and `--mavlink URL` naming the same URL share
@@ -15,6 +17,7 @@ latest fix, so a fix that stopped coming goes stale (`skyloc.live.gps`). Altitud
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time as clock
@@ -27,7 +30,9 @@ from skyloc.errors import SkylocError
 from skyloc.io.frames import Fix, LiveFrame
 
 GPS_MESSAGES = {"GPS_RAW_INT": 0, "GPS2_RAW": 1}  # message → the autopilot's GPS instance it reports
-REQUESTED = {24: 5.0, 124: 5.0, 49: 1.0, 30: 5.0}  # GPS_RAW_INT, GPS2_RAW, GPS_GLOBAL_ORIGIN, ATTITUDE: id → Hz
+# GPS_RAW_INT, GPS2_RAW, GPS_GLOBAL_ORIGIN, ATTITUDE, GLOBAL_POSITION_INT, ALTITUDE: id → Hz
+REQUESTED = {24: 5.0, 124: 5.0, 49: 1.0, 30: 5.0, 33: 5.0, 141: 5.0}
+ALTITUDE_MESSAGES = ("GLOBAL_POSITION_INT", "ALTITUDE", "VFR_HUD")  # altitude MSL: the first fresh one is taken
 
 
 @dataclass
@@ -80,6 +85,8 @@ class MavlinkLink:
         self.origin: tuple[float, float, float] | None = None  # EKF origin: lat, lon, alt MSL
         self.target: tuple[int, int] | None = None  # the autopilot's system and component ids
         self.yaw: float | None = None  # the autopilot's own yaw (ATTITUDE), radians
+        self.yaw_at = -math.inf  # monotonic seconds it arrived
+        self.altitudes: dict[str, tuple[float, float]] = {}  # message → (metres above MSL, monotonic seconds)
         self.statustext: list[str] = []
         self.messages = 0  # GPS messages taken
         self.sent = 0
@@ -151,13 +158,41 @@ class MavlinkLink:
             if msg.autopilot != 8 and self.target is None:  # 8: MAV_AUTOPILOT_INVALID (a GCS, a companion)
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
         elif kind == "ATTITUDE":
-            self.yaw = float(msg.yaw)
+            self.yaw, self.yaw_at = float(msg.yaw), clock.monotonic()
+        elif kind in ALTITUDE_MESSAGES:
+            self._take_altitude(kind, msg)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif kind == "TIMESYNC" and msg.tc1 == 0:  # a request: answer with our clock (PX4 maps our timestamps)
             self.send("timesync", clock.monotonic_ns(), msg.ts1)
         elif kind == "STATUSTEXT":
             self.statustext = (self.statustext + [msg.text])[-50:]
+
+    def _take_altitude(self, kind: str, msg) -> None:
+        if kind == "GLOBAL_POSITION_INT":
+            if msg.lat == 0 and msg.lon == 0:  # no position yet: its altitude means nothing either
+                return
+            alt = msg.alt / 1000.0
+        else:
+            alt = float(msg.altitude_amsl if kind == "ALTITUDE" else msg.alt)
+        if math.isfinite(alt):
+            self.altitudes[kind] = (alt, clock.monotonic())
+
+    def altitude_msl(self, max_age_s: float = 1.0) -> tuple[float, str] | None:
+        """The autopilot's altitude above MSL and the message it came in, from the first of ALTITUDE_MESSAGES heard
+        in the last `max_age_s`; None when none is fresh."""
+        now = clock.monotonic()
+        for kind in ALTITUDE_MESSAGES:
+            alt, at = self.altitudes.get(kind, (math.nan, -math.inf))
+            if now - at <= max_age_s:
+                return alt, kind
+        return None
+
+    def heading_deg(self, max_age_s: float = 1.0) -> float:
+        """The autopilot's yaw (ATTITUDE) as a compass heading in degrees; NaN when none came in `max_age_s`."""
+        if self.yaw is None or clock.monotonic() - self.yaw_at > max_age_s or not math.isfinite(self.yaw):
+            return math.nan
+        return math.degrees(self.yaw) % 360.0
 
     def _take_gps(self, msg) -> None:
         def known(value: int, unknown: int, scale: float) -> float | None:

@@ -13,7 +13,7 @@ from typing import Iterator
 
 from skyloc.errors import SkylocError
 from skyloc.io.frames import Fix, LiveFrame, Source, paced, with_gps_loss
-from skyloc.io.sources import manifest_rows, read_image_folder
+from skyloc.io.sources import dji_heading, manifest_rows, read_image_folder
 
 __all__ = ["Fix", "FolderSource", "LiveFrame", "ManifestSource", "Source", "VIDEO_SUFFIXES", "open_source", "paced",
            "with_gps_loss"]
@@ -25,7 +25,7 @@ VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".ts"}
 class ManifestSource:
     """A manifest CSV replayed: rows with empty/NaN lat/lon are frames without a fix; missing images are skipped.
 
-    Frames without a `time` column are `period_s` apart."""
+    Frames without a `time` column are `period_s` apart; a `yaw_deg` column is the frames' own heading."""
 
     path: Path
     period_s: float = 1.0
@@ -44,12 +44,13 @@ class ManifestSource:
                 continue
             t = row.time if row.time is not None else i * self.period_s
             fix = None if row.lat is None else Fix(row.lat, row.lon, row.alt, t)
-            yield LiveFrame(t, row.name, fix, path=row.path, truth=fix)
+            yield LiveFrame(t, row.name, fix, path=row.path, truth=fix, heading_deg=row.yaw_deg)
 
 
 @dataclass
 class FolderSource:
-    """A folder of geotagged images replayed in capture order (frames without GPS are skipped by the reader)."""
+    """A folder of geotagged images replayed in capture order (frames without GPS are skipped by the reader);
+    a DJI frame's XMP gimbal yaw is its own heading."""
 
     folder: Path
     altitude: str = "gps"
@@ -67,7 +68,7 @@ class FolderSource:
         for i, f in enumerate(flight.frames):
             t = f.time if f.time is not None else i * self.period_s
             fix = Fix(f.lat, f.lon, f.alt, t)
-            yield LiveFrame(t, f.path.name, fix, path=f.path, truth=fix)
+            yield LiveFrame(t, f.path.name, fix, path=f.path, truth=fix, heading_deg=dji_heading(f.path))
 
 
 def open_source(path: Path | None, *, camera: str | None = None, gps: str | None = None,

@@ -95,6 +95,7 @@ class ManifestRow:
     time: float | None
     skip: str = ""  # why `learn` cannot use the row ("" when it can)
     fov_deg: float | None = None  # optional column: the camera's horizontal field of view (the simulator writes it)
+    yaw_deg: float = math.nan  # optional column: compass heading of the image's "up" (the simulator writes it)
 
 
 def manifest_rows(csv_path: Path) -> Iterator[ManifestRow]:
@@ -141,8 +142,14 @@ def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, 
         time = parse_time(text)
         if time is None:
             raise SkylocError(f"{where}: time {text!r} is neither seconds, 'YYYY:MM:DD HH:MM:SS' nor ISO 8601")
+    yaw = math.nan
+    if cell("yaw_deg") and cell("yaw_deg").lower() not in _NO_FIX:
+        yaw = _float(cell("yaw_deg"))
+        if yaw is None:
+            raise SkylocError(f"{where}: yaw_deg is not a heading in degrees ({cell('yaw_deg')!r})")
     if cell("lat").lower() in _NO_FIX or cell("lon").lower() in _NO_FIX:
-        return ManifestRow(name, path, None, None, None, time, f"line {line}: no GPS fix (empty or NaN lat/lon)")
+        return ManifestRow(name, path, None, None, None, time, f"line {line}: no GPS fix (empty or NaN lat/lon)",
+                           yaw_deg=yaw)
     values = []
     for key in ("lat", "lon", "alt"):
         text = cell(key)
@@ -160,7 +167,7 @@ def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, 
         if not 0 < fov < 180:
             raise SkylocError(f"{where}: fov_deg is not a field of view in degrees ({cell('fov_deg')!r})")
     skip = "" if path is not None else f"line {line}: image not found (looked for {candidates[0]} and {candidates[1]})"
-    return ManifestRow(name, path, values[0], values[1], values[2], time, skip, fov)
+    return ManifestRow(name, path, values[0], values[1], values[2], time, skip, fov, yaw)
 
 
 def parse_time(text: str) -> float | None:
@@ -262,6 +269,23 @@ def _image_frame(path: Path, altitude: str) -> tuple[Frame | None, str]:
     except SkylocError as exc:
         return None, str(exc).removeprefix(f"{path.name}: ")
     return Frame(path=path, lat=lat, lon=lon, alt=alt, time=_exif_time(tags)), ""
+
+
+def dji_heading(path: Path) -> float:
+    """A DJI frame's heading of the image's "up" from its XMP (GimbalYawDegree: where the camera's top points,
+    for a nadir camera the image's up; else FlightYawDegree, the nose); NaN where the file has neither."""
+    if Path(path).suffix.lower() not in (".jpg", ".jpeg"):
+        return math.nan
+    try:
+        with open(path, "rb") as fh:
+            fields = _dji_fields(_jpeg_xmp(fh))
+    except OSError:
+        return math.nan
+    for key in ("gimbalyawdegree", "flightyawdegree"):
+        value = _float(fields.get(key))
+        if value is not None:
+            return value % 360.0
+    return math.nan
 
 
 def _is_complete(fh, kind: str, head: bytes) -> bool:

@@ -49,6 +49,7 @@ from skyloc.estimators import make_estimator
 from skyloc.flight import Anchor
 from skyloc.io.source import Source, paced, with_gps_loss
 from skyloc.live.gps import GpsConfig, GpsState
+from skyloc.live.hints import HintConfig, Hints
 from skyloc.live.learning import CLOSE, LearningWorker
 from skyloc.live.localise import localise
 from skyloc.live.mavlink import MavlinkConfig
@@ -70,6 +71,7 @@ class FlyOptions:
     learn_queue: int = 64
     mavlink: MavlinkConfig | None = None  # the autopilot link (url "" for none) and its routes, the stream's rules
     nmea: str | None = None  # NMEA out: tcp:HOST:PORT, udp:HOST:PORT or a serial DEVICE[,BAUD]
+    hints: HintConfig = field(default_factory=HintConfig)  # each localised frame's altitude and heading
     status: bool = True  # the one-line live status on stderr
     geojson_every_s: float = 2.0  # rewrite track.geojson at most this often,
     geojson_share: float = 0.02  # and no more often than keeps its rebuilding to this share of the time
@@ -114,6 +116,7 @@ class _Flight:
         self.gps = GpsState(options.gps)
         self.stream: Stream | None = None
         self.link = None
+        self.hints = Hints(options.hints)
 
     @staticmethod
     def _single_threaded(config: Config) -> Describer:
@@ -162,15 +165,17 @@ class _Flight:
             self._stage("gc", self._gc_started)
 
     def _open_outputs(self) -> None:
-        """The autopilot routes on one link, and the stream that feeds them (none without --mavlink / --nmea)."""
+        """The autopilot routes on one link, and the stream that feeds them (none without --mavlink / --nmea); the
+        hints read the link (or the source's MAVLink GPS) and the stream's altitude datum."""
         o = self.options
+        config = o.mavlink or MavlinkConfig("")
         if o.mavlink is None and o.nmea is None:
+            self._start_hints(config)
             return
         from skyloc.live.extnav import ExtNav
         from skyloc.live.gps_input import GpsInput
         from skyloc.live.nmea import NmeaOut
 
-        config = o.mavlink or MavlinkConfig("")
         routes = []
         try:
             if config.url:  # empty: NMEA only
@@ -190,7 +195,12 @@ class _Flight:
             if self.link is not None:
                 self.link.close()
             raise
-        self.stream = Stream(config, routes, Altitude(self.source.altitude_datum, config, self.link))
+        self._start_hints(config)
+        self.stream = Stream(config, routes, self.hints.altitude)
+
+    def _start_hints(self, config: MavlinkConfig) -> None:
+        link = self.link or getattr(self.source, "gps", None)
+        self.hints.link, self.hints.altitude = link, Altitude(self.source.altitude_datum, config, link)
 
     def _close_outputs(self) -> None:
         if self.stream is not None:
@@ -218,6 +228,8 @@ class _Flight:
                         and float(row["time"]) > self.learnt_until:
                     self.learnt_until = float(row["time"])
                     self.worker.last_learnt = (float(row["lat"]), float(row["lon"]), float(row["alt"]))
+                if row["state"] == "learn":
+                    self.hints.learn(float(row["alt"]))
             reader = threading.Thread(target=self._read, name="skyloc-reader", daemon=True)
             worker = threading.Thread(target=self.worker.run, name="skyloc-learner", daemon=True)
             start = clock.monotonic()
@@ -260,6 +272,7 @@ class _Flight:
         r.wall_s = clock.monotonic() - start
         r.drops = {k: self.input.drops[k] + self.learning.drops[k] for k in ("learn", "localise")}
         r.transitions = self.gps.transitions
+        r.hints = dict(self.hints.used)
         r.submaps = len(self.localiser.submaps) if self.localiser else 0
         if self.options.status:
             print(file=sys.stderr)
@@ -336,8 +349,8 @@ class _Flight:
         row.update(state="learn", lat=fix.lat, lon=fix.lon, alt=fix.alt, east=enu[0], north=enu[1], up=enu[2],
                    confidence=1.0, outside_map=False)
         self.filter.reset(enu, frame.time)
-        if self.stream is not None:
-            self.stream.altitude.learn(fix.alt)
+        self.hints.learn(fix.alt)
+        self.hints.altitude.learn(fix.alt)
         self._publish("gps", q.read_at if not self.block else clock.monotonic())
         if not learnt:
             self.learning.put((q, frame.image), learning=True)
@@ -358,8 +371,9 @@ class _Flight:
             self._publish("none", started, reason="GPS lost before any sub-map was learnt")
             return
         wait_ms = (clock.monotonic() - started) * 1e3
+        hint = self.hints.hint(frame, self.filter.x[3:5] if self.filter.x is not None else None)
         try:
-            done = localise(self.filter, self.describer, frame, self.longer_side)
+            done = localise(self.filter, self.describer, frame, self.longer_side, hint)
         except SkylocError as exc:
             r.unreadable.append((frame.name, str(exc)))
             self._publish("vision", started)  # coasting on what the filter had

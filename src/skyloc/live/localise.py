@@ -16,6 +16,7 @@ import numpy as np
 
 from skyloc.describe import Describer
 from skyloc.errors import SkylocError
+from skyloc.hint import Hint
 from skyloc.io.source import LiveFrame
 from skyloc.search.sequence import Filtered, SequenceFilter
 
@@ -28,14 +29,15 @@ class Localised:
     restarted: bool = False  # the filter restarted on this vision fix
 
 
-def localise(filter: SequenceFilter, describer: Describer, frame: LiveFrame, longer_side: int) -> Localised:
-    """Localise `frame`; SkylocError when its image cannot be read."""
+def localise(filter: SequenceFilter, describer: Describer, frame: LiveFrame, longer_side: int,
+             hint: Hint | None = None) -> Localised:
+    """Localise `frame` with what the aircraft knows of it (`hint`); SkylocError when its image cannot be read."""
     t0 = clock.perf_counter()
     image = frame.image if frame.image is not None else describer.load(frame.path, longer_side)
     load_ms = (clock.perf_counter() - t0) * 1e3
     before = (filter.x, filter.P, filter.t, filter.t_accepted, filter.rejections)
     t1 = clock.perf_counter()
-    result = filter.localise(image, frame.time)
+    result = filter.localise(image, frame.time, hint)
     raw = result.raw
     filter_ms = (clock.perf_counter() - t1) * 1e3 - raw.ms["total"]
     if not np.all(np.isfinite(filter.x)):  # a broken estimate must not poison the track: keep the state

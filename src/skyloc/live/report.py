@@ -38,6 +38,8 @@ class FlyReport:
     claimed: int = 0  # of which claimed a fix
     restarts: int = 0  # sequence-filter restarts (the track jumped)
     message_latency_ms: list[float] = field(default_factory=list)  # per localised frame: read → first message out
+    hints: dict[str, int] = field(default_factory=dict)  # localised frames by where their hint's altitude and
+    # heading came from ("altitude GLOBAL_POSITION_INT", "altitude held", "heading track", "heading none", ...)
     wall_s: float = 0.0
 
     def summary(self) -> str:
@@ -53,6 +55,8 @@ class FlyReport:
             lines.append(f"frame to message latency p50 {np.percentile(self.message_latency_ms, 50):.1f} ms, "
                          f"p99 {np.percentile(self.message_latency_ms, 99):.1f} ms; {self.streamed} fixes streamed, "
                          f"{self.claimed} claimed")
+        if self.hints:
+            lines.append("hints: " + ", ".join(f"{k} {v}" for k, v in sorted(self.hints.items())))
         for t in self.transitions:
             lines.append(f"GPS {'regained' if t.good else 'lost'} at {t.time:.2f} s: {t.reason}")
         if self.errors_m:

@@ -104,6 +104,10 @@ class Altitude:
     def msl(self, alt: float) -> float:
         return alt + self.offset if self.offset is not None else math.nan
 
+    def source(self, alt_msl: float) -> float:
+        """The inverse: metres above MSL → the source's datum (NaN while the offset is unknown)."""
+        return alt_msl - self.offset if self.offset is not None else math.nan
+
 
 class Stream:
     def __init__(self, config: MavlinkConfig, routes: list[Route], altitude: Altitude) -> None:

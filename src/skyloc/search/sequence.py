@@ -42,7 +42,7 @@ class Localises(Protocol):
     manifest: Any  # with `anchor.to_geodetic(enu)`
 
     def localise(self, image: np.ndarray, weigh: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 ) -> Placed: ...
+                 *, hint: Any = None) -> Placed: ...
 
 
 @dataclass
@@ -139,12 +139,13 @@ class SequenceFilter:
             self._tracks_revision = self.localiser.revision
         return self._tracks
 
-    def localise(self, image: np.ndarray, time: float) -> Filtered:
-        """Localise one frame taken at `time` (seconds) and fold it into the track."""
+    def localise(self, image: np.ndarray, time: float, hint: Any = None) -> Filtered:
+        """Localise one frame taken at `time` (seconds) and fold it into the track; `hint`: what the aircraft
+        knows of the frame (`skyloc.hint.Hint`: altitude, heading), handed to the localiser."""
         c = self.config
         if self.x is not None:
             self.predict(time)
-        raw = self.localiser.localise(image, self.weigh)
+        raw = self.localiser.localise(image, self.weigh, hint=hint)
         sigma = fix_sigma(raw, c)
         rejected = False
         if self.x is None:

@@ -1,0 +1,77 @@
+"""What the aircraft knows about each frame it localises: its altitude and heading, as the query's `Hint`.
+
+The registration scales the query to each candidate's ground resolution by the altitude and turns it to the
+candidate's heading (`skyloc.search.verify`); a UAV coming home 50 % higher than it learnt sees the ground at two
+thirds of the resolution. Sources, the first one known is taken:
+- altitude: the autopilot's over the MAVLink link (GLOBAL_POSITION_INT, ALTITUDE or VFR_HUD: above mean sea level,
+  its EKF's, which is barometer-based while GPS is lost), brought to the map's datum by the offset the stream
+  learns while GPS is good (`skyloc.live.stream.Altitude`, the one GPS_INPUT uses); else, with `hold_altitude`,
+  the last good GPS fix's altitude — the assumption that the UAV holds its altitude while GPS is lost, wrong for
+  one that climbs or descends (an RTH climb after the loss): turn it off with `--no-held-altitude`;
+- heading: the autopilot's ATTITUDE yaw; else the source's own per-frame heading (a manifest's `yaw_deg`, DJI's
+  GimbalYawDegree); else, with `track_heading`, the filter's direction of travel when it moves faster than
+  `min_track_speed_mps` (the nose of a UAV flying forward; `--no-track-heading` for one that flies sideways).
+  ORB and SIFT are rotation-invariant: only learned features (XFeat) are turned by it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from skyloc.hint import Hint
+from skyloc.io.frames import LiveFrame
+from skyloc.live.stream import Altitude
+
+
+@dataclass
+class HintConfig:
+    enabled: bool = True  # --no-hints: localise from the images alone
+    hold_altitude: bool = True  # without a link's altitude, assume the last good GPS fix's is held
+    track_heading: bool = True  # without yaw from the link or the source, the filter's direction of travel
+    min_track_speed_mps: float = 2.0  # slower than this the track says nothing of the heading
+    max_age_s: float = 1.0  # a link's altitude or yaw older than this is not used
+
+
+@dataclass
+class Hints:
+    """Builds each localised frame's `Hint` and counts where its parts came from (`used`)."""
+
+    config: HintConfig = field(default_factory=HintConfig)
+    altitude: Altitude | None = None  # source datum ↔ MSL (the map's datum is its source's)
+    link: Any = None  # a `skyloc.io.mavlink_gps.MavlinkLink`, or None
+    held_alt: float = math.nan  # the last good GPS fix's altitude (source datum)
+    used: Counter = field(default_factory=Counter)
+
+    def learn(self, alt: float) -> None:
+        """A frame with good GPS at altitude `alt` (the source's datum)."""
+        self.held_alt = float(alt)
+
+    def hint(self, frame: LiveFrame, velocity_en: np.ndarray | None = None) -> Hint | None:
+        """The hint for `frame`; `velocity_en`: the filter's east/north velocity (m/s), when it has one."""
+        c = self.config
+        if not c.enabled:
+            return None
+        alt, alt_from = math.nan, "none"
+        found = self.link.altitude_msl(c.max_age_s) if self.link is not None and self.altitude else None
+        if found is not None:
+            alt = self.altitude.source(found[0])
+            alt_from = found[1] if math.isfinite(alt) else "none"
+        if not math.isfinite(alt) and c.hold_altitude and math.isfinite(self.held_alt):
+            alt, alt_from = self.held_alt, "held"
+        heading, heading_from = math.nan, "none"
+        if self.link is not None:
+            heading = self.link.heading_deg(c.max_age_s)
+            heading_from = "ATTITUDE" if math.isfinite(heading) else "none"
+        if not math.isfinite(heading) and math.isfinite(frame.heading_deg):
+            heading, heading_from = frame.heading_deg % 360.0, "source"
+        if not math.isfinite(heading) and c.track_heading and velocity_en is not None \
+                and np.hypot(*velocity_en) >= c.min_track_speed_mps:
+            heading, heading_from = math.degrees(math.atan2(velocity_en[0], velocity_en[1])) % 360.0, "track"
+        self.used[f"altitude {alt_from}"] += 1
+        self.used[f"heading {heading_from}"] += 1
+        return Hint(alt, heading)
