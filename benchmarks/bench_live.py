@@ -1,7 +1,7 @@
 """`skyloc fly` on a long simulated flight at 10 frames/s: learning on the way out, localising on the way home.
 
     nice .venv/bin/python benchmarks/bench_live.py [--speed-mps 6] [--fps 10] [--size 256x192] [--out DIR]
-                                                   [--min-spacing M] [--no-autopilot]
+                                                   [--min-spacing M] [--no-autopilot] [--accel A] [--no-hints]
 
 Simulates (`skyloc.sim.simulate`) an out-and-back flight over the demo world (`skyloc.sim.world`) at `--fps`,
 slow enough to last at least 10 minutes, then replays it through `fly` at the recorded pace with GPS cut at
@@ -35,6 +35,7 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.io.source import ManifestSource
 from skyloc.live.fly import FlyOptions, fly
+from skyloc.live.hints import HintConfig
 from skyloc.live.mavlink import MavlinkConfig
 from skyloc.localiser import Localiser
 from skyloc.sim.simulate import SimConfig, simulate
@@ -58,6 +59,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="keep the flight, map and outputs here (default: a temp folder)")
     parser.add_argument("--min-spacing", type=float, help="submap.min_spacing_m (default: the config's)")
     parser.add_argument("--no-autopilot", action="store_true", help="no MAVLink / NMEA streaming")
+    parser.add_argument("--accel", type=float, help="the sequence filter's accel_mps2 (default: FilterConfig's)")
+    parser.add_argument("--no-hints", action="store_true", help="localise without altitude / heading hints")
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
 
@@ -93,9 +96,13 @@ def main() -> None:
         sinks = [] if args.no_autopilot else [UdpSink(), UdpSink()]
         mavlink = (MavlinkConfig(f"udpout:127.0.0.1:{sinks[0].port}", extnav="vision", max_coast_s=1e9)
                    if sinks else None)
-        report = fly(ManifestSource(sim.csv), map_dir, out, config,
-                     FlyOptions(speed=args.replay, gps_loss=(turn, None), status=False, mavlink=mavlink,
-                                nmea=f"udp:127.0.0.1:{sinks[1].port}" if sinks else None))
+        options = FlyOptions(speed=args.replay, gps_loss=(turn, None), status=False, mavlink=mavlink,
+                             nmea=f"udp:127.0.0.1:{sinks[1].port}" if sinks else None,
+                             hints=HintConfig(enabled=not args.no_hints))
+        if args.accel is not None:
+            options.filter.accel_mps2 = args.accel
+        print(f"sequence filter accel_mps2 {options.filter.accel_mps2:g}, hints {'off' if args.no_hints else 'on'}")
+        report = fly(ManifestSource(sim.csv), map_dir, out, config, options)
         stop.set()
         sampler.join()
         for sink in sinks:
@@ -119,8 +126,10 @@ def main() -> None:
         print(f"learning lag (sub-map's last frame → searchable), {len(lag)} sub-maps: "
               f"p50 {np.percentile(lag, 50) * 1e3:.0f} ms, max {lag.max() * 1e3:.0f} ms")
         print(f"error on the way home: filtered mean {np.mean(report.errors_m):.1f} m / median "
-              f"{np.median(report.errors_m):.1f} m; frame by frame mean {np.mean(report.raw_errors_m):.1f} m / "
-              f"median {np.median(report.raw_errors_m):.1f} m")
+              f"{np.median(report.errors_m):.1f} m / p90 {np.percentile(report.errors_m, 90):.1f} m; frame by frame "
+              f"mean {np.mean(report.raw_errors_m):.1f} m / median {np.median(report.raw_errors_m):.1f} m / p90 "
+              f"{np.percentile(report.raw_errors_m, 90):.1f} m")
+        print("hints: " + (", ".join(f"{k} {v}" for k, v in sorted(report.hints.items())) or "none"))
         quarters = [samples[int(q * (len(samples) - 1))] for q in (0.0, 0.25, 0.5, 0.75, 1.0)] if samples else []
         map_mb = mapstore.map_bytes(map_dir) / 1e6
         print("resident memory (s: MB): " + ", ".join(f"{t:.0f}: {m:.0f}" for t, m in quarters)

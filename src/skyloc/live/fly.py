@@ -139,7 +139,7 @@ class _Flight:
                 before = len(self.gps.transitions)
                 good = self.gps.update(frame.time, frame.fix)
                 transition = self.gps.transitions[-1] if len(self.gps.transitions) > before else None
-                self.input.put(Queued(frame, good, transition, clock.monotonic()), learning=good)
+                self.input.put(Queued(frame, good, transition, clock.monotonic(), self.hints.read()), learning=good)
         except BaseException as exc:  # handed to the main thread
             self.failure = exc
         finally:
@@ -371,7 +371,7 @@ class _Flight:
             self._publish("none", started, reason="GPS lost before any sub-map was learnt")
             return
         wait_ms = (clock.monotonic() - started) * 1e3
-        hint = self.hints.hint(frame, self.filter.x[3:5] if self.filter.x is not None else None)
+        hint = self.hints.hint(frame, q.aircraft, self.filter.x[3:5] if self.filter.x is not None else None)
         try:
             done = localise(self.filter, self.describer, frame, self.longer_side, hint)
         except SkylocError as exc:
@@ -388,6 +388,7 @@ class _Flight:
             r.errors_m.append(float(row["error_m"]))
             r.raw_errors_m.append(float(np.linalg.norm(raw.enu - true_enu)))
         r.localised += 1
+        r.registered += bool(raw.refined)
         r.outside_map += e.outside_map
         self._publish("vision", started, outside_map=bool(e.outside_map),
                       fix_sigma=float(getattr(raw, "sigma_m", math.nan)),

@@ -37,9 +37,20 @@ class HintConfig:
     max_age_s: float = 1.0  # a link's altitude or yaw older than this is not used
 
 
+@dataclass(frozen=True)
+class Reading:
+    """What the autopilot said as a frame was read (the link's latest, when fresh): its altitude above MSL and the
+    message it came in, its yaw as a compass heading."""
+
+    alt_msl: float = math.nan
+    alt_from: str = "none"
+    heading_deg: float = math.nan
+
+
 @dataclass
 class Hints:
-    """Builds each localised frame's `Hint` and counts where its parts came from (`used`)."""
+    """Builds each localised frame's `Hint` and counts where its parts came from (`used`). The link is read as each
+    frame is read (`read`, on the reader thread: the frame's moment, not the later one it is localised at)."""
 
     config: HintConfig = field(default_factory=HintConfig)
     altitude: Altitude | None = None  # source datum ↔ MSL (the map's datum is its source's)
@@ -51,22 +62,28 @@ class Hints:
         """A frame with good GPS at altitude `alt` (the source's datum)."""
         self.held_alt = float(alt)
 
-    def hint(self, frame: LiveFrame, velocity_en: np.ndarray | None = None) -> Hint | None:
-        """The hint for `frame`; `velocity_en`: the filter's east/north velocity (m/s), when it has one."""
+    def read(self) -> Reading:
+        """The link's fresh altitude and yaw now (nothing without a link or with hints off)."""
+        if self.link is None or not self.config.enabled:
+            return Reading()
+        found = self.link.altitude_msl(self.config.max_age_s)
+        alt, alt_from = found if found is not None else (math.nan, "none")
+        return Reading(alt, alt_from, self.link.heading_deg(self.config.max_age_s))
+
+    def hint(self, frame: LiveFrame, reading: Reading | None = None,
+             velocity_en: np.ndarray | None = None) -> Hint | None:
+        """The hint for `frame` from the link's `reading` at the frame, what the source says and the filter's
+        east/north velocity (m/s, when it has one)."""
         c = self.config
         if not c.enabled:
             return None
-        alt, alt_from = math.nan, "none"
-        found = self.link.altitude_msl(c.max_age_s) if self.link is not None and self.altitude else None
-        if found is not None:
-            alt = self.altitude.source(found[0])
-            alt_from = found[1] if math.isfinite(alt) else "none"
+        reading = reading or Reading()
+        alt = self.altitude.source(reading.alt_msl) if self.altitude is not None else math.nan
+        alt_from = reading.alt_from if math.isfinite(alt) else "none"
         if not math.isfinite(alt) and c.hold_altitude and math.isfinite(self.held_alt):
             alt, alt_from = self.held_alt, "held"
-        heading, heading_from = math.nan, "none"
-        if self.link is not None:
-            heading = self.link.heading_deg(c.max_age_s)
-            heading_from = "ATTITUDE" if math.isfinite(heading) else "none"
+        heading = reading.heading_deg
+        heading_from = "ATTITUDE" if math.isfinite(heading) else "none"
         if not math.isfinite(heading) and math.isfinite(frame.heading_deg):
             heading, heading_from = frame.heading_deg % 360.0, "source"
         if not math.isfinite(heading) and c.track_heading and velocity_en is not None \

@@ -22,6 +22,7 @@ class Queued:
     good: bool  # GPS state at this frame
     transition: Transition | None
     read_at: float  # monotonic seconds when the reader got it
+    aircraft: Any = None  # what the autopilot said then (`skyloc.live.hints.Reading`), for the frame's hint
 
 
 class FrameQueue:

@@ -19,6 +19,7 @@ class FlyReport:
     too_close: int = 0  # learning frames not learnt: nearer the last learnt one than submap.min_spacing_m
     learn_cpu_s: float = 0.0  # CPU time of the learning thread
     localised: int = 0
+    registered: int = 0  # of which placed by registration (the rest by the plain search and its estimator)
     no_map: int = 0  # frames without GPS before any sub-map existed
     resumed: int = 0  # frames already done by an earlier run
     unreadable: list[tuple[str, str]] = field(default_factory=list)
@@ -44,7 +45,8 @@ class FlyReport:
 
     def summary(self) -> str:
         lines = [f"{self.frames} frames in {self.wall_s:.1f} s ({self.frames / max(self.wall_s, 1e-9):.1f} frames/s): "
-                 f"{self.learnt} learnt ({self.too_close} too close to learn), {self.localised} localised, "
+                 f"{self.learnt} learnt ({self.too_close} too close to learn), {self.localised} localised "
+                 f"({self.registered} registered), "
                  f"{self.no_map} without GPS before any sub-map, {self.resumed} done by an earlier run; "
                  f"{self.new_submaps} new sub-maps, {self.refits} refitted ({self.submaps} in the map); "
                  f"drops: {self.drops['learn']} learning, {self.drops['localise']} localisation"]
