@@ -16,10 +16,13 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Hint:
     """`alt`: metres, in the same datum as the map's GPS altitudes (the map's manifest altitudes); `heading_deg`:
-    compass azimuth (degrees clockwise from north) of the image's "up" (for a camera fixed nadir, the nose)."""
+    compass azimuth (degrees clockwise from north) of the image's "up" (for a camera fixed nadir, the nose);
+    `alt_assumed`: the altitude is an assumption (the last GPS fix's, held), not a measurement: where the query
+    registers nowhere at its scale, the scale search still runs."""
 
     alt: float = math.nan
     heading_deg: float = math.nan
+    alt_assumed: bool = False
 
     @property
     def has_alt(self) -> bool:

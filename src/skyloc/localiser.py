@@ -160,7 +160,7 @@ class Localiser:
             hint = hint or Hint()
             up = hint.alt - self.manifest.anchor.alt if hint.has_alt else float("nan")  # ENU up, near the anchor
             verified = self.verifier.verify(self.registrar.detect(image, first_only=True), description.feature, image,
-                                            up, hint.heading_deg)
+                                            up, hint.heading_deg, hint.alt_assumed)
             if verified is not None and self.scope == "submap":
                 submap, model = verified.submap, self.models[verified.submap]
         t3 = time.perf_counter()

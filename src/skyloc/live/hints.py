@@ -7,7 +7,8 @@ thirds of the resolution. Sources, the first one known is taken:
   its EKF's, which is barometer-based while GPS is lost), brought to the map's datum by the offset the stream
   learns while GPS is good (`skyloc.live.stream.Altitude`, the one GPS_INPUT uses); else, with `hold_altitude`,
   the last good GPS fix's altitude — the assumption that the UAV holds its altitude while GPS is lost, wrong for
-  one that climbs or descends (an RTH climb after the loss): turn it off with `--no-held-altitude`;
+  one that climbs or descends (an RTH climb after the loss): such a hint is marked assumed, so a query that
+  registers nowhere at its scale still gets the scale search; turn it off with `--no-held-altitude`;
 - heading: the autopilot's ATTITUDE yaw; else the source's own per-frame heading (a manifest's `yaw_deg`, DJI's
   GimbalYawDegree); else, with `track_heading`, the filter's direction of travel when it moves faster than
   `min_track_speed_mps` (the nose of a UAV flying forward; `--no-track-heading` for one that flies sideways).
@@ -91,4 +92,4 @@ class Hints:
             heading, heading_from = math.degrees(math.atan2(velocity_en[0], velocity_en[1])) % 360.0, "track"
         self.used[f"altitude {alt_from}"] += 1
         self.used[f"heading {heading_from}"] += 1
-        return Hint(alt, heading)
+        return Hint(alt, heading, alt_from == "held")

@@ -31,7 +31,8 @@ if TYPE_CHECKING:
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
 ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
-PYRAMID = (1.5, 0.7)  # where nothing registers: the query enlarged by these (it flew higher, lower than hinted)
+PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the query enlarged by these (it flew
+# higher, lower than learnt or than the height held from the last GPS fix)
 SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
 # ... and a query needing less than this change of scale is not rescaled (ORB's and SIFT's pyramids cover it:
 # one detection serves every candidate; XFeat has no pyramid)
@@ -96,7 +97,7 @@ class Verifier:
         self.k, self.n_submaps = k, submaps
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
-        self.search = search  # where nothing registers: try a small pyramid of scales
+        self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.frames: dict[int, FrameSet] = {}
 
     @classmethod
@@ -146,20 +147,20 @@ class Verifier:
         return found[:self.k]
 
     def verify(self, query: register.Keypoints, feature: np.ndarray, image: np.ndarray | None = None,
-               up: float = float("nan"), heading_deg: float = float("nan")) -> Verified | None:
+               up: float = float("nan"), heading_deg: float = float("nan"), up_assumed: bool = False) -> Verified | None:
         """Register the query to each candidate frame; None when none registers with a known pixel → ground map.
 
         With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
-        first registers nowhere; where nothing registers, a small pyramid of scales about the hinted one is
-        tried (`search`); see `_stages`."""
+        first registers nowhere; where nothing registers and no height is known (or `up_assumed`: a height held
+        from the last GPS fix, not measured), a small pyramid of scales is tried (`search`); see `_stages`."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            for registrar, second, scales in self._stages():
+            for registrar, second, scales in self._stages(not np.isfinite(up) or up_assumed):
                 prepared = _Prepared(self, registrar, image, query, second, up, heading_deg)
                 for scale in scales:
                     if not placed:
@@ -176,17 +177,17 @@ class Verifier:
                         *_agreement(placed, agree, en, best.inliers),
                         abs(self.frames[best_c.submap].factors[best_c.frame]))
 
-    def _stages(self) -> list[tuple[register.Registrar, bool, list[float]]]:
+    def _stages(self, scales: bool) -> list[tuple[register.Registrar, bool, list[float]]]:
         """(registrar, use the second keypoints, scales) in the order tried: the first method as hinted;
-        a cascade's second method as hinted; a small pyramid of scales about the hinted one (with a height too: a
-        height held from the last GPS fix is wrong once the UAV climbs; only frames that registered nowhere pay for
-        it). (Without a heading, a method that is not rotation-invariant turns the query by the quarter turn the CNN search matched best:
+        a cascade's second method as hinted; with `scales` (no height measured), a small pyramid of scales about
+        the hinted one (a height held from the last GPS fix is wrong once the UAV climbs). (Without a heading, a
+        method that is not rotation-invariant turns the query by the quarter turn the CNN search matched best:
         every training frame is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
         stages = [(self.registrar, False, [1.0])]
         if self.registrar.cascade:
             stages.append((self.registrar.second_stage(), True, [1.0]))
-        if not self.search:
+        if not self.search or not scales:
             return stages
         last, second = stages[-1][0], stages[-1][1]
         stages.append((self.registrar if first in ROTATION_INVARIANT else last,
