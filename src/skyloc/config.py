@@ -117,13 +117,15 @@ class EstimatorConfig:
     # "similarity" (today's: GPS under the image centre, a scale and rotation per frame) where the pose is poor.
     placement: str = "camera"
     camera_fov_deg: float = 0.0  # horizontal field of view; 0: a manifest's fov_deg, EXIF, else 60°
-    # Candidates: 8 from the 8 best sub-maps, none after the first registration with 100 inliers. Measured with the
-    # camera placement (Seneca median / p90, demo median, registration cost against describe): k = 4 of 4 sub-maps
-    # 11.8 / 93.9 m, 0.35 m, 2.3x; k = 8 of 8: 7.2 / 61.6 m, 0.37 m, 3.5x; k = 8 of 8 stopping at 100 inliers:
-    # 7.2 / 61.6 m, 0.49 m, 2.6x (demo 1.2x, where one registration is strong).
+    # Candidates: 8 from the 8 best sub-maps, none after the first registration with 60 inliers (4x a registration's
+    # minimum: conclusive; the candidates after it only confirm it). Measured with the camera placement (Seneca
+    # median / p90, demo median, registration cost against describe): k = 4 of 4 sub-maps 11.8 / 93.9 m, 0.35 m, 2.3x;
+    # k = 8 of 8: 7.2 / 61.6 m, 0.37 m, 3.5x; k = 8 of 8 stopping at 100 inliers: 7.2 / 61.6 m, 0.49 m, 2.6x. Stopping
+    # at 60 instead of 100 (docs/robustness.md, "Cost"): 0.8x the registrations on Seneca, the same accuracy on Seneca,
+    # Brighton, the demo and m3t (m2ea p90 14.4 -> 16.0 m).
     verify_k: int = 8  # candidate frames registered per query
     verify_submaps: int = 8  # sub-maps (by keyframe) the candidates are drawn from
-    verify_enough: int = 100  # stop registering candidates once one has this many inliers (0: register all k)
+    verify_enough: int = 60  # stop registering candidates once one has this many inliers (0: register all k)
 
 
 @dataclass

@@ -50,7 +50,9 @@ class FilterConfig:
     max_speed_mps: float = 30.0  # the UAV's top speed: the gate
     # std of the white acceleration driving the constant-velocity model: a multirotor's turn (10 m/s reversed in
     # ~5 s). At 2 m/s² the filter, carrying the GPS velocity into the loss, lagged the turn home for 5 frames once
-    # fixes were weighed by their own sigma_m (tests/test_live.py: filtered mean 1.9 m against 1.2 m raw)
+    # fixes were weighed by their own sigma_m (tests/test_live.py: filtered mean 1.9 m against 1.2 m raw); on
+    # benchmarks/bench_live.py --replay max --speed-mps 24 the way home's filtered mean / median / p90: 1.2 / 1.0 /
+    # 1.6 m at 4, 1.6 / 1.3 / 2.2 m at 2 (frame by frame 1.1 / 1.0 / 1.7 m)
     accel_mps2: float = 4.0
     sigma_m: float = 15.0  # std of a vision fix of confidence 1 (per axis), for fixes without their own sigma_m
     # std of a fix placed by registration (per axis): measured 1.0 m median, frame by frame, on the way home of
