@@ -7,7 +7,8 @@ localises every test.csv frame `--repeat` times with each sub-map search, timing
 stages interleaved so that both searches and the bare forward pass see the same machine load. Prints ms/frame
 per stage, the backbone's bare forward time, the ratio of everything else to it (target ≤ 0.20), the sub-map
 training times (target ≤ 100 ms) and the map's bytes per sub-map; then verification + refinement at the
-default settings and a faster preset against the backbone forward timed on the same frames (target ≤ 1.0×), and
+default settings (also hinted by each frame's altitude, as `evaluate` and `fly` hint it), a faster preset and ORB
+alone against the backbone forward timed on the same frames (target ≤ 1.0×), a whole frame's cost (target ≤ 3×), and
 the CNN candidate search on a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are
 noisy: read the ratios.
 """
@@ -36,6 +37,7 @@ from skyloc.submap import keyframe_indices
 FAST = Path(__file__).resolve().parents[1] / "configs/fast.toml"  # the faster preset, timed beside the default
 ORB = Path(__file__).resolve().parents[1] / "configs/orb.toml"  # ORB alone (no learned fallback, no scale search)
 SCALE = (1000, 5)  # the synthetic map: sub-maps × frames each (3 keyframes each, at every learnt rotation)
+HINTED = "default, hinted by the frame's altitude"
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 
 
@@ -87,7 +89,8 @@ def main() -> None:
             verifiers[name] = Verifier.from_config(config.estimator)
             for s in refiner.submaps:
                 verifiers[name].add_submap(s)
-        refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}}
+        refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}, HINTED: []}
+        anchor = refiner.manifest.anchor
         for _ in range(args.repeat):
             for frame in frames:
                 image = describer.load(frame.path, refining["default"].estimator.refine_image_px)
@@ -99,6 +102,10 @@ def main() -> None:
                     t0 = time.perf_counter()
                     verifier.verify(verifier.registrar.detect(image, first_only=True), feature, image)  # as Localiser
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
+                t0 = time.perf_counter()  # the default with the frame's altitude (evaluate's hint; fly's from MAVLink)
+                v = verifiers["default"]
+                v.verify(v.registrar.detect(image, first_only=True), feature, image, frame.alt - anchor.alt)
+                refine_ms[HINTED].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
         scale = candidate_search_at_scale(backbone.dim)
 
@@ -127,6 +134,12 @@ def main() -> None:
               f" / training {e.refine_features} keypoints, k = {e.verify_k}, stop at {e.verify_enough or '-'} inliers):"
               f" {r[name]:.2f} ms = {r[name] / r['forward']:.2f} × forward "
               f"[{np.mean(refine_ms[name]) / np.mean(refine_ms['forward']):.2f} ×] (target ≤ 1.0)")
+    print(f"  {HINTED}: {r[HINTED]:.2f} ms = {r[HINTED] / r['forward']:.2f} × forward "
+          f"[{np.mean(refine_ms[HINTED]) / np.mean(refine_ms['forward']):.2f} ×]")
+    cnn = {k: float(np.median(v)) for k, v in stages["cnn"].items()}  # the default search's stages but the forward
+    whole = 1 + sum(v for k, v in cnn.items() if k not in ("forward", "load")) / cnn["forward"]
+    for name in ("default", HINTED, "orb"):
+        print(f"  a whole frame, {name}: {whole + r[name] / r['forward']:.2f} × forward (medians; target ≤ 3)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
           f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "

@@ -289,3 +289,22 @@ def test_shared_manifests_agree_with_folder(name):
         assert frame.path == folder[frame.path.name].path and frame.time == folder[frame.path.name].time
         same = folder[frame.path.name]
         assert geodetic_distance(frame.lat, frame.lon, frame.alt, same.lat, same.lon, same.alt) < 0.01  # metres
+
+
+def test_sources_give_their_own_heading_for_the_live_hints(tmp_path):
+    from skyloc.io.source import FolderSource, ManifestSource
+
+    write_jpeg(tmp_path / "a.jpg", gps=(46.0, 7.0, 500.0), xmp=dji_xmp({"GimbalYawDegree": "-90.5"}))
+    write_jpeg(tmp_path / "b.jpg", gps=(46.0001, 7.0, 500.0), xmp=dji_xmp({"FlightYawDegree": "12"}))
+    write_jpeg(tmp_path / "c.jpg", gps=(46.0002, 7.0, 500.0))
+    folder = [f.heading_deg for f in FolderSource(tmp_path).frames()]
+    assert folder[:2] == [269.5, 12.0] and math.isnan(folder[2])
+    manifest = write_csv(tmp_path / "m.csv", [["a.jpg", 46.0, 7.0, 500.0, 0, 45.0], ["b.jpg", "", "", "", 1, 90.0],
+                                              ["c.jpg", 46.0, 7.0, 500.0, 2, ""]],
+                         header=("file", "lat", "lon", "alt", "time", "yaw_deg"))
+    headings = [f.heading_deg for f in ManifestSource(manifest).frames()]
+    assert headings[:2] == [45.0, 90.0] and math.isnan(headings[2])  # a frame without a fix keeps its heading
+    bad = write_csv(tmp_path / "bad.csv", [["a.jpg", 46.0, 7.0, 500.0, 0, "north"]],
+                    header=("file", "lat", "lon", "alt", "time", "yaw_deg"))
+    with pytest.raises(SkylocError, match="yaw_deg"):
+        list(ManifestSource(bad).frames())
