@@ -1,6 +1,6 @@
 """Per-stage cost of localising one frame, against the backbone's bare forward pass measured in the same run.
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3]
+    .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3] [--profile]
 
 Learns the flight's train.csv into a temporary map (timing each sub-map from close to models on disk), then
 localises every test.csv frame `--repeat` times with each sub-map search, timing each stage separately, the
@@ -16,6 +16,8 @@ noisy: read the ratios.
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import tempfile
 import time
 from pathlib import Path
@@ -45,7 +47,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/seneca")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--profile", action="store_true", help="also print where the default's verification spends "
+                        "its time (cProfile, the functions of most own time)")
     args = parser.parse_args()
+    profile = cProfile.Profile() if args.profile else None
 
     with tempfile.TemporaryDirectory() as tmp:
         map_dir = Path(tmp) / "map"
@@ -99,9 +104,13 @@ def main() -> None:
                                                                                  interpolation=cv2.INTER_AREA)]))[0]
                 refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
                 for name, verifier in verifiers.items():
+                    if profile and name == "default":
+                        profile.enable()
                     t0 = time.perf_counter()
                     verifier.verify(verifier.registrar.detect(image, first_only=True), feature, image)  # as Localiser
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
+                    if profile and name == "default":
+                        profile.disable()
                 t0 = time.perf_counter()  # the default with the frame's altitude (evaluate's hint; fly's from MAVLink)
                 v = verifiers["default"]
                 v.verify(v.registrar.detect(image, first_only=True), feature, image, frame.alt - anchor.alt)
@@ -141,6 +150,9 @@ def main() -> None:
     for name in ("default", HINTED, "orb"):
         print(f"  a whole frame, {name}: {whole + r[name] / r['forward']:.2f} × forward (medians; target ≤ 3)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
+    if profile:
+        print("\nthe default's verification, by own time (cProfile):")
+        pstats.Stats(profile).sort_stats("tottime").print_stats(8)
     print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
           f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "
           f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms); the exact scan "
