@@ -1,6 +1,6 @@
 """Per-stage cost of localising one frame, against the backbone's bare forward pass measured in the same run.
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3] [--profile]
+    .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3] [--profile] [--enough N]
 
 Learns the flight's train.csv into a temporary map (timing each sub-map from close to models on disk), then
 localises every test.csv frame `--repeat` times with each sub-map search, timing each stage separately, the
@@ -49,6 +49,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--profile", action="store_true", help="also print where the default's verification spends "
                         "its time (cProfile, the functions of most own time)")
+    parser.add_argument("--enough", type=int, help="also time the default with this verify_enough (a before/after)")
     args = parser.parse_args()
     profile = cProfile.Profile() if args.profile else None
 
@@ -86,6 +87,9 @@ def main() -> None:
                                for r in localisers["cnn"].manifest.submaps])
 
         refining = {"default": Config(), "fast": load_config(FAST), "orb": load_config(ORB)}  # one map (default)
+        if args.enough is not None:
+            refining[f"default, verify_enough {args.enough}"] = Config()
+            refining[f"default, verify_enough {args.enough}"].estimator.verify_enough = args.enough
         refiner, size = localisers["cnn"], backbone.input_size
         verifiers = {}
         for name, config in refining.items():  # built as Localiser builds its own
@@ -147,7 +151,7 @@ def main() -> None:
           f"[{np.mean(refine_ms[HINTED]) / np.mean(refine_ms['forward']):.2f} ×]")
     cnn = {k: float(np.median(v)) for k, v in stages["cnn"].items()}  # the default search's stages but the forward
     whole = 1 + sum(v for k, v in cnn.items() if k not in ("forward", "load")) / cnn["forward"]
-    for name in ("default", HINTED, "orb"):
+    for name in ("default", HINTED, "orb", *(n for n in refining if n.startswith("default, verify_enough"))):
         print(f"  a whole frame, {name}: {whole + r[name] / r['forward']:.2f} × forward (medians; target ≤ 3)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     if profile:
