@@ -98,6 +98,8 @@ BREAKS = {
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
     "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
     "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
+    "fly-no-hints": Break("the live loop's hints never reach the localiser",
+                          ["tests/test_live_hints.py::test_fly_hinted_by_the_autopilots_altitude_registers_a_higher_return"]),
     "mavlink-swap": Break("every autopilot route (GPS_INPUT, ExtNav, NMEA) has latitude and longitude swapped",
                           ["tests/test_mavlink.py", "tests/test_autopilot.py"]),
 }
@@ -278,6 +280,17 @@ def _mavlink_swap() -> None:
         route.send = send
 
 
+def _fly_no_hints() -> None:
+    from skyloc.search.sequence import SequenceFilter
+
+    real = SequenceFilter.localise
+
+    def localise(self, image, time, hint=None):
+        return real(self, image, time)
+
+    SequenceFilter.localise = localise
+
+
 def apply(name: str) -> None:
     """Break the method in this process (see BREAKS)."""
     if name == "centre":
@@ -296,7 +309,7 @@ def apply(name: str) -> None:
         {"random-submap": _random_submap, "svr-nearest": _svr_nearest, "verify-offset": _verify_offset,
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
          "plausible-always": _plausible_always, "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
-         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap}[name]()
+         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 
