@@ -19,6 +19,7 @@ class FlyReport:
     too_close: int = 0  # learning frames not learnt: nearer the last learnt one than submap.min_spacing_m
     learn_cpu_s: float = 0.0  # CPU time of the learning thread
     localised: int = 0
+    registered: int = 0  # of which placed by registration (the rest by the plain search and its estimator)
     no_map: int = 0  # frames without GPS before any sub-map existed
     resumed: int = 0  # frames already done by an earlier run
     unreadable: list[tuple[str, str]] = field(default_factory=list)
@@ -38,11 +39,14 @@ class FlyReport:
     claimed: int = 0  # of which claimed a fix
     restarts: int = 0  # sequence-filter restarts (the track jumped)
     message_latency_ms: list[float] = field(default_factory=list)  # per localised frame: read → first message out
+    hints: dict[str, int] = field(default_factory=dict)  # localised frames by where their hint's altitude and
+    # heading came from ("altitude GLOBAL_POSITION_INT", "altitude held", "heading track", "heading none", ...)
     wall_s: float = 0.0
 
     def summary(self) -> str:
         lines = [f"{self.frames} frames in {self.wall_s:.1f} s ({self.frames / max(self.wall_s, 1e-9):.1f} frames/s): "
-                 f"{self.learnt} learnt ({self.too_close} too close to learn), {self.localised} localised, "
+                 f"{self.learnt} learnt ({self.too_close} too close to learn), {self.localised} localised "
+                 f"({self.registered} registered), "
                  f"{self.no_map} without GPS before any sub-map, {self.resumed} done by an earlier run; "
                  f"{self.new_submaps} new sub-maps, {self.refits} refitted ({self.submaps} in the map); "
                  f"drops: {self.drops['learn']} learning, {self.drops['localise']} localisation"]
@@ -53,6 +57,8 @@ class FlyReport:
             lines.append(f"frame to message latency p50 {np.percentile(self.message_latency_ms, 50):.1f} ms, "
                          f"p99 {np.percentile(self.message_latency_ms, 99):.1f} ms; {self.streamed} fixes streamed, "
                          f"{self.claimed} claimed")
+        if self.hints:
+            lines.append("hints: " + ", ".join(f"{k} {v}" for k, v in sorted(self.hints.items())))
         for t in self.transitions:
             lines.append(f"GPS {'regained' if t.good else 'lost'} at {t.time:.2f} s: {t.reason}")
         if self.errors_m:
