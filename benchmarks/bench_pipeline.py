@@ -107,7 +107,10 @@ def main() -> None:
                 feature = backbone.forward_batch(backbone.preprocess([cv2.resize(image, (size, size),
                                                                                  interpolation=cv2.INTER_AREA)]))[0]
                 refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
-                for name, verifier in verifiers.items():
+                names = list(verifiers)
+                shift = (frames.index(frame) + _) % len(names)  # the order rotates: the first timed after the
+                for name in names[shift:] + names[:shift]:  # forward pass pays for its cold caches (up to 1.3x)
+                    verifier = verifiers[name]
                     if profile and name == "default":
                         profile.enable()
                     t0 = time.perf_counter()
