@@ -167,7 +167,7 @@ def _svr_nearest() -> None:
     def init(self, *args, **kwargs):
         real(self, *args, **kwargs)
         for s in self.submaps:
-            if isinstance(self.models.get(s.id), SvrModel):
+            if self.scope == "submap" and isinstance(self.models[s.id], SvrModel):
                 self.models[s.id] = _NearestFrame(s.features, s.positions)
         if isinstance(self.global_model, SvrModel):
             self.global_model = _NearestFrame(np.concatenate([s.features for s in self.submaps]),

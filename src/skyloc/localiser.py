@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import confidence, configure, mapstore, register
+from collections import OrderedDict
+
+from skyloc import camera, confidence, configure, mapstore, register
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
@@ -16,6 +18,9 @@ from skyloc.hint import Hint
 from skyloc.search import make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier
+
+
+HELD = 256  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m)
 
 
 @dataclass
@@ -40,9 +45,15 @@ class Estimate:
 
 
 class Localiser:
-    """Holds a map in memory (models are small) and localises images one at a time."""
+    """Holds what the search needs of a map in memory and localises images one at a time.
 
-    def __init__(self, map_dir: Path, describer: Describer | None = None, search: str | None = None) -> None:
+    `lazy` (the default): opening reads the map's index (`mapstore.open_index`); a sub-map's model and keypoints
+    are read from its file when it is first a candidate, and kept for the `held` sub-maps used last. `lazy=False`
+    reads every sub-map's file on opening and keeps all (nothing is read while localising). Both give the same
+    positions."""
+
+    def __init__(self, map_dir: Path, describer: Describer | None = None, search: str | None = None, *,
+                 lazy: bool = True, held: int = HELD) -> None:
         self.map_dir = Path(map_dir)
         self.manifest = mapstore.read_manifest(self.map_dir)
         if not self.manifest.submaps:
@@ -61,22 +72,29 @@ class Localiser:
         if self.describer.backbone.name != self.manifest.backbone["name"]:
             raise SkylocError(f"{map_dir}: map was learnt with backbone {self.manifest.backbone['name']}, "
                               f"not {self.describer.backbone.name}")
-        self.submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+        # what the search needs of every sub-map, in memory (`mapstore.open_index`); models and keypoints are read
+        # from a sub-map's file when it is first a candidate and kept for the `held` sub-maps used last
+        self._held = _Held(self.map_dir, estimator, self.scope == "submap", None if not lazy else held)
+        if lazy:
+            self.submaps = mapstore.open_index(self.map_dir, self.manifest.submaps)
+        else:  # every file read now, as a map opened before the index: nothing is read while localising
+            full = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+            for r, s in zip(self.manifest.submaps, full):
+                self._held.keep(r, s)
+            self.submaps = [mapstore.light(s) for s in full]
         self.recogniser = make_search(self.config.search.method)
         if isinstance(self.recogniser, Recogniser):
             self.recogniser.histogram_rotations = self.config.search.histogram_rotations
-        self.models: dict[int, Model] = {}
+        self.models = _Models(self._model)  # sub-map id → its estimator's model, loaded on demand
         for s in self.submaps:
             self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
-            if self.scope == "submap":
-                self.models[s.id] = estimator.load(s.model)
         e = self.config.estimator
         self.refine = e.refine
         self.verifier = Verifier.from_config(e, clahe=self.inputs != "keypoints")
         self.registrar = self.verifier.registrar
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
-        for s in self.submaps:
-            self._verify_with(s)
+        for r, s in zip(self.manifest.submaps, self.submaps):
+            self._verify_with(r, s)
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
@@ -89,7 +107,9 @@ class Localiser:
         """Take in a sub-map closed since the map was opened (live learning); per-sub-map estimators only.
         A record of a sub-map already held (a cell's, refitted on a revisit) replaces it everywhere: in the search,
         its model, its frames for verification and among the map's own matches."""
-        s = mapstore.load_submap(self.map_dir, record)
+        full = mapstore.load_submap(self.map_dir, record)
+        self._held.keep(record, full)
+        s = mapstore.light(full)
         held = next((i for i, old in enumerate(self.submaps) if old.id == s.id), None)
         if held is None:
             self.submaps.append(s)
@@ -100,10 +120,9 @@ class Localiser:
             self.recogniser.remove(s.id)
             self.verifier.remove(s.id)
             self.own_matches.remove(s.id)
+            self.models.pop(s.id, None)
         self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
-        if self.scope == "submap":
-            self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
-        self._verify_with(s)
+        self._verify_with(record, s)
         self.own_matches.add(s.features, len(s.track), s.id)
         self._derive()
         self.revision += 1
@@ -116,12 +135,30 @@ class Localiser:
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
-    def _verify_with(self, s: mapstore.Submap) -> None:
-        """A sub-map's frames join the verifier (maps learnt with keypoints, when refining)."""
+    def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap) -> None:
+        """A sub-map's frames join the verifier (maps learnt with keypoints, when refining), its keypoints read
+        when first registered to."""
         if "pose_fixed" in s.refine:
             self._fixed[s.id] = s.refine["pose_fixed"]
-        if self.refine:
-            self.verifier.add_submap(s)
+        if self.refine and "factors" in s.refine:
+            factors = s.refine["factors"][:, 0] + 1j * s.refine["factors"][:, 1]
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, _Keypoints(self, record, s.refine["size"]),
+                              factors, s.track, camera.unpack(s.refine), s.rotations)
+
+    def _record(self, submap: int) -> mapstore.SubmapRecord:
+        return next(r for r in self.manifest.submaps if r.id == submap)
+
+    def _model(self, submap: int) -> Model:
+        """The sub-map's model; where its file was replaced since (a cell refitted by a learner writing while this
+        map is open, whose record has not been taken in yet), the model of the sub-map as the manifest now names it."""
+        try:
+            return self._held.get(self._record(submap))[1]
+        except SkylocError:
+            current = mapstore.read_manifest(self.map_dir)
+            newer = next((r for r in current.submaps if r.id == submap), None)
+            if newer is None or (self.map_dir / self._record(submap).file).exists():
+                raise
+            return self._held.get(newer)[1]
 
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""
@@ -225,3 +262,58 @@ class Localiser:
         estimate.ms["load"] = load_ms
         estimate.ms["total"] += load_ms
         return estimate
+
+
+class _Held:
+    """The models and keypoints of sub-maps read from their files, for the `capacity` used last (None: all)."""
+
+    def __init__(self, map_dir: Path, estimator, models: bool, capacity: int | None) -> None:
+        self.map_dir, self.estimator, self.models, self.capacity = map_dir, estimator, models, capacity
+        self._by_file: OrderedDict[str, tuple[list[register.Keypoints] | None, Model | None]] = OrderedDict()
+
+    def keep(self, record: mapstore.SubmapRecord, s: mapstore.Submap) -> None:
+        keypoints = register.unpack(s.refine)[0] if "offsets" in s.refine else None
+        self._by_file[record.file] = (keypoints, self.estimator.load(s.model) if self.models else None)
+        while self.capacity is not None and len(self._by_file) > self.capacity:
+            self._by_file.popitem(last=False)
+
+    def get(self, record: mapstore.SubmapRecord) -> tuple[list[register.Keypoints] | None, Model | None]:
+        if record.file not in self._by_file:
+            self.keep(record, mapstore.load_submap(self.map_dir, record))
+        self._by_file.move_to_end(record.file)
+        return self._by_file[record.file]
+
+
+class _Models(dict):
+    """Sub-map id → model: what was set here, else the sub-map's model as `load(id)` gives it (not stored here)."""
+
+    def __init__(self, load) -> None:
+        super().__init__()
+        self._load = load
+
+    def __missing__(self, submap: int) -> Model:
+        return self._load(submap)
+
+
+class _Keypoints:
+    """A sub-map's keypoints for the verifier, frame by frame, read from its file on first use. Where the file was
+    replaced since (the cell refitted by a learner writing while the map is open), its frames have no keypoints
+    (nothing registers to them) until the new record is taken in (`Localiser.add_submap`)."""
+
+    def __init__(self, localiser: Localiser, record: mapstore.SubmapRecord, sizes: np.ndarray) -> None:
+        self.localiser, self.record, self.sizes = localiser, record, sizes
+
+    def __len__(self) -> int:
+        return len(self.sizes)
+
+    def __getitem__(self, i: int) -> register.Keypoints:
+        try:
+            keypoints = self.localiser._held.get(self.record)[0]
+        except SkylocError:
+            if (self.localiser.map_dir / self.record.file).exists():
+                raise
+            keypoints = None
+        if keypoints is None:
+            return register.Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8),
+                                      (int(self.sizes[i][0]), int(self.sizes[i][1])))
+        return keypoints[i]

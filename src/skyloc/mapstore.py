@@ -5,12 +5,20 @@
                              model arrays ("model.*"), keypoints when refining ("refine.*")
     MAP/submaps/000003-2.npz a cell's sub-map as refitted for the 2nd time (`[submap] kind = "cells"`)
     MAP/global.npz           the whole-flight model of the `single` baseline, when there is one
+    MAP/index.npz            what opening the map needs of every sub-map, in one file (a cache, see below)
 
 Every file is written to a temporary name, fsynced and renamed, and the manifest is rewritten only after the
 files it names are complete: killing the process at any moment leaves a map that opens with every sub-map
 that was closed before the kill. A refitted sub-map (a cell revisited) is written under a new name, then the
 manifest names it, then the old file goes: a kill leaves the old sub-map or the new one, whole (at worst an
 unnamed new file that the next refit overwrites). Nothing is pickled; arrays load with allow_pickle=False.
+
+Opening a map reads MAP/index.npz (`open_index`): every sub-map's features, positions, rotations, keyframes,
+keyframe histograms and camera poses, concatenated into a few arrays, each sub-map's under its id and the sha256
+the manifest gives its file. Models and keypoints stay in the sub-map files, read when a sub-map is a candidate
+(`skyloc.localiser`). The index is derived data, never named by the manifest: a sub-map it lacks (or holds
+under another hash: refitted since) is read from its file and the index rewritten (atomically, best effort),
+so an old map opens as before and a kill at any moment leaves an index that is whole or ignored (zip CRCs).
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import io
 import json
 import os
 import tempfile
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -35,6 +44,12 @@ FORMAT = "skyloc-map"
 VERSION = 2  # 2: sub-map records say their cell and revision (spatial sub-maps); version 1 maps read as track
 READS = (1, 2)
 MANIFEST = "manifest.json"
+INDEX = "index.npz"
+INDEX_VERSION = 1
+INDEXED = ("features", "positions", "rotations", "keyframes", "keyframe_histograms")  # Submap fields
+# ... and refine arrays: image sizes, pixel → ground factors, camera poses (not keypoints or pairs)
+INDEXED_REFINE = ("size", "factors", "pose_angles", "pose_centres", "pose_focal", "pose_ground_z", "pose_tilt_rms",
+                  "pose_fixed")
 
 
 @dataclass
@@ -226,6 +241,81 @@ def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
                       a["keyframe_histograms"], model, refine, a.get("thumbnails"), a.get("histograms"))
     except KeyError as exc:
         raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
+
+
+def light(submap: Submap) -> Submap:
+    """What opening a map needs of a sub-map (the index's part): no model, keypoints, thumbnails or histograms."""
+    return Submap(submap.id, submap.features, submap.positions, submap.rotations, submap.keyframes,
+                  submap.keyframe_histograms, {}, {k: submap.refine[k] for k in INDEXED_REFINE if k in submap.refine})
+
+
+def open_index(map_dir: Path, records: list[SubmapRecord]) -> list[Submap]:
+    """The records' sub-maps as `light` gives them: from MAP/index.npz where it holds them (same id and hash),
+    else from their files, and then the index rewritten for these records (best effort: a read-only map is read
+    from its files again at the next opening)."""
+    stored = _read_index(Path(map_dir) / INDEX)
+    submaps = [stored.get((r.id, r.sha256)) for r in records]
+    missing = [i for i, s in enumerate(submaps) if s is None]
+    for i in missing:
+        submaps[i] = light(load_submap(map_dir, records[i]))
+    if missing:
+        with contextlib.suppress(OSError):
+            write_index(map_dir, records, submaps)
+    return submaps
+
+
+def write_index(map_dir: Path, records: list[SubmapRecord], submaps: list[Submap]) -> None:
+    """MAP/index.npz for these records' `light` sub-maps: per array, the sub-maps' rows concatenated and each
+    sub-map's row count (-1: it has none). Not written where an array's type or shape differs between sub-maps
+    (such a map is read from its files)."""
+    arrays = {"version": np.array(INDEX_VERSION), "ids": np.array([r.id for r in records], np.int64),
+              "sha256": np.array([r.sha256 for r in records])}
+    for key in INDEXED + tuple(f"refine.{k}" for k in INDEXED_REFINE):
+        parts = [_indexed(s, key) for s in submaps]
+        present = [a for a in parts if a is not None]
+        if not present:
+            continue
+        if any(a.ndim == 0 or a.dtype != present[0].dtype or a.shape[1:] != present[0].shape[1:] for a in present):
+            return
+        arrays[key] = np.concatenate(present)
+        arrays[f"{key}#rows"] = np.array([-1 if a is None else len(a) for a in parts], np.int64)
+    atomic_write(Path(map_dir) / INDEX, npz_bytes(arrays))
+
+
+def _indexed(s: Submap, key: str) -> np.ndarray | None:
+    return s.refine.get(key[len("refine."):]) if key.startswith("refine.") else getattr(s, key)
+
+
+def _read_index(path: Path) -> dict[tuple[int, str], Submap]:
+    """(id, sha256) → light sub-map, from MAP/index.npz; empty when it is missing, corrupt or of another version."""
+    if not path.exists():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            a = {k: npz[k] for k in npz.files}
+        if int(a["version"]) != INDEX_VERSION:
+            return {}
+        n = len(a["ids"])
+        fields: dict[str, list[np.ndarray | None]] = {}
+        for key in INDEXED + tuple(f"refine.{k}" for k in INDEXED_REFINE):
+            if key not in a:
+                fields[key] = [None] * n
+                continue
+            rows = a[f"{key}#rows"]
+            ends = np.cumsum(np.maximum(rows, 0))
+            if len(rows) != n or (n and ends[-1] != len(a[key])):
+                return {}
+            fields[key] = [None if r < 0 else a[key][e - r:e] for r, e in zip(rows.tolist(), ends.tolist())]
+        index = {}
+        for i, (submap, sha) in enumerate(zip(a["ids"].tolist(), a["sha256"].tolist())):
+            main = [fields[k][i] for k in INDEXED]
+            if any(m is None for m in main):
+                return {}
+            refine = {k: fields[f"refine.{k}"][i] for k in INDEXED_REFINE if fields[f"refine.{k}"][i] is not None}
+            index[submap, sha] = Submap(submap, *main, {}, refine)
+        return index
+    except (OSError, ValueError, KeyError, TypeError, IndexError, zipfile.BadZipFile, EOFError):
+        return {}
 
 
 def save_global_model(map_dir: Path, manifest: Manifest, kind: str, arrays: dict[str, np.ndarray]) -> None:

@@ -63,18 +63,24 @@ class OwnMatches:
     def features(self) -> np.ndarray:
         return self._features[:self.n]
 
-    def _append(self, f: np.ndarray, n_frames: int, best: np.ndarray, submap: int, best_owner: np.ndarray) -> None:
-        if self.n + len(f) > len(self._features):
-            grown = np.zeros((max(2 * len(self._features), self.n + len(f), 64), f.shape[1]), np.float32)
+    def _append(self, parts: list[tuple[np.ndarray, int, int]], best: np.ndarray, best_owner: np.ndarray) -> None:
+        """Sub-maps' samples, each part (normalised features rotation-major, its frames, its sub-map), with the
+        best matches of all their samples in that order."""
+        rows = sum(len(f) for f, _, _ in parts)
+        if self.n + rows > len(self._features):
+            grown = np.zeros((max(2 * len(self._features), self.n + rows, 64), self._features.shape[1]), np.float32)
             grown[:self.n] = self.features
             self._features = grown
-        self._features[self.n:self.n + len(f)] = f
-        self.n += len(f)
-        self.frame = np.concatenate([self.frame, self._frames + np.arange(len(f)) % max(n_frames, 1)])
-        self.owner = np.concatenate([self.owner, np.full(len(f), submap, np.int64)])
+        frames, owners = [self.frame], [self.owner]
+        for f, n_frames, submap in parts:
+            self._features[self.n:self.n + len(f)] = f
+            self.n += len(f)
+            frames.append(self._frames + np.arange(len(f)) % max(n_frames, 1))
+            owners.append(np.full(len(f), submap, np.int64))
+            self._frames += n_frames
+        self.frame, self.owner = np.concatenate(frames), np.concatenate(owners)
         self.best = np.concatenate([self.best, best]).astype(np.float32)
         self.best_owner = np.concatenate([self.best_owner, best_owner]).astype(np.int64)
-        self._frames += n_frames
 
     def add(self, features: np.ndarray, n_frames: int, submap: int = -1) -> None:
         """One sub-map's samples (rotation-major, `n_frames` frames): O(samples × map samples) to update."""
@@ -92,12 +98,12 @@ class OwnMatches:
             taken = cross.min(0) < self.best
             self.best_owner[taken] = submap
             self.best = np.minimum(self.best, cross.min(0))
-        self._append(f, n_frames, best, submap, best_owner)
+        self._append([(f, n_frames, submap)], best, best_owner)
 
-    def restore(self, features: np.ndarray, n_frames: int, submap: int, best: np.ndarray,
-                best_owner: np.ndarray) -> None:
-        """One sub-map's samples with their best matches known (`open_own_matches`): no comparison made."""
-        self._append(normalise(features), n_frames, best, submap, best_owner)
+    def restore(self, parts: list[tuple[np.ndarray, int, int]], best: np.ndarray, best_owner: np.ndarray) -> None:
+        """Sub-maps' samples with their best matches known (`open_own_matches`), each part (features, frames,
+        sub-map): no comparison made."""
+        self._append([(normalise(f), n, submap) for f, n, submap in parts], best, best_owner)
 
     def remove(self, submap: int) -> None:
         """Drop a sub-map's samples (a cell's sub-map refitted: it is added again); the samples whose best
@@ -137,9 +143,9 @@ def open_own_matches(map_dir: Path, records: list[mapstore.SubmapRecord],
             if (record.id, record.sha256, len(s.features)) != (stored["ids"][covered], stored["sha256"][covered],
                                                               count):
                 break
-            own.restore(s.features, len(s.track), s.id, stored["best"][start:start + count],
-                        stored["best_owner"][start:start + count])
             covered, start = covered + 1, start + count
+        own.restore([(s.features, len(s.track), s.id) for s in submaps[:covered]], stored["best"][:start],
+                    stored["best_owner"][:start])
     for s in submaps[covered:]:
         own.add(s.features, len(s.track), s.id)
     if covered < len(submaps):
@@ -182,16 +188,16 @@ class Footprints:
 
     @classmethod
     def of(cls, submaps: list[mapstore.Submap]) -> Footprints | None:
-        """From the sub-maps' camera poses and keypoint image sizes; None when a sub-map has no poses."""
-        from skyloc import camera, register
+        """From the sub-maps' camera poses and keypoint image sizes (`refine.size`); None when a sub-map has no poses."""
+        from skyloc import camera
 
         parts = []
         for s in submaps:
             poses = camera.unpack(s.refine) if s.refine else None
             if poses is None or not np.isfinite(poses.ground_z):
                 return None
-            keypoints, _ = register.unpack(s.refine)
-            aspect = np.array([k.size[1] / k.size[0] for k in keypoints])
+            size = s.refine["size"]  # (w, h) of each frame's keypoint image
+            aspect = size[:, 1] / size[:, 0]
             per_height = np.sqrt(aspect / np.pi) / poses.focal  # disc of the footprint's area, per metre of height
             height = np.maximum(s.track[:, 2] - poses.ground_z, 1e-3)
             parts.append((s.track[:, :2], height * per_height, np.full(len(s.track), poses.ground_z), per_height))
