@@ -113,6 +113,36 @@ def test_prior_localises_frames_beating_trivial_answers(tmp_path: Path, raster: 
     assert entry["gsd_m"] == pytest.approx(GSD, rel=0.01) and entry["complete"]
 
 
+def _estimates(localiser: Localiser, images: list[np.ndarray]) -> list[tuple]:
+    return [(e.enu, e.submap, e.refined, e.inliers, e.heading_deg, e.sigma_m, e.confidence, e.outside_map)
+            for e in map(localiser.localise, images)]
+
+
+def test_lazy_opening_gives_the_same_positions_as_reading_every_file(tmp_path: Path, raster: Path,
+                                                                   describer) -> None:
+    map_dir = tmp_path / "p.map"
+    build_prior(raster, map_dir, PRIOR, _config(), describer, progress=False)
+    index = map_dir / mapstore.INDEX
+    assert index.exists()  # written by the build
+    images, _, _ = _queries(raster, n=6, seed=1)
+    want = _estimates(Localiser(map_dir, describer, lazy=False), images)
+    assert sum(e[2] for e in want) >= 4  # registered: keypoints and models were read on demand below
+    lazy = Localiser(map_dir, describer)
+    assert not lazy._held._by_file  # nothing but the index read on opening
+    np.testing.assert_equal(_estimates(lazy, images), want)
+    assert 0 < len(lazy._held._by_file) < len(lazy.submaps)
+    np.testing.assert_equal(_estimates(Localiser(map_dir, describer, held=1), images), want)  # read again each time
+    data = bytearray(index.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    index.write_bytes(bytes(data))  # a corrupt index is read past (zip CRC) and written again
+    np.testing.assert_equal(_estimates(Localiser(map_dir, describer), images), want)
+    with np.load(index) as rewritten:
+        assert all(rewritten[k] is not None for k in rewritten.files)  # whole again (else a CRC error here)
+    index.unlink()  # a map from before the index opens as it did, and gains one
+    np.testing.assert_equal(_estimates(Localiser(map_dir, describer), images), want)
+    assert index.exists()
+
+
 def test_second_raster_joins_the_same_cells(tmp_path: Path, raster: Path, world: np.ndarray, describer) -> None:
     map_dir = tmp_path / "p.map"
     first = build_prior(raster, map_dir, PRIOR, _config(), describer, progress=False)

@@ -328,6 +328,7 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
                                               for f in r.frames))
         entry["submaps"] = learner.submap_ids()
         mapstore.write_manifest(map_dir, learner.manifest)
+        mapstore.open_index(map_dir, learner.manifest.submaps)  # written now: the first opening reads one file
     if not views and not done:
         raise SkylocError(f"{raster}: no view at {prior.altitude_m:g} m fits inside the raster's valid area"
                           + (" and the area" if area is not None else ""))
