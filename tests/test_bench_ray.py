@@ -1,4 +1,5 @@
-"""`--ray ADDRESS`: the same runs on a Ray cluster (here a local one the test starts) give the same results."""
+"""`--ray ADDRESS`: the same runs (`benchmark`) and the same prior map (`prior`) on a Ray cluster (here a local one
+the test starts) as in one process."""
 
 import os
 import secrets
@@ -8,16 +9,21 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+from skyloc import cli
 from skyloc.bench import metrics
 from skyloc.bench.benchmark import flight_pairs, run_benchmark
 from skyloc.config import Config
 from skyloc.errors import SkylocError
+from skyloc.sim.prior import build_prior
+from skyloc.sim.world import world_image
 
 from conftest import write_line_flight
+from test_prior import GSD, PRIOR, SIZE, _config, _write, sub_map_hashes
 
 ray = pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,10 +35,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def local_ray(monkeypatch):
-    """A Ray head on this machine (2 CPUs), in its own process group, stopped by killing that group. Ray wants an
-    authentication token: a fresh one, in a file of the test's own (not ~/.ray), for the head and this process."""
+@pytest.fixture(scope="module")
+def local_ray():
+    """A Ray head on this machine (2 CPUs), in its own process group, stopped by killing that group; one for the
+    module's tests. Ray wants an authentication token: a fresh one, in a file of the test's own (not ~/.ray), for
+    the head and this process."""
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        yield from _local_ray(monkeypatch)
+
+
+def _local_ray(monkeypatch):
     port = free_port()
     temp = tempfile.mkdtemp(prefix="ray-")
     token = Path(temp) / "auth_token"
@@ -77,6 +89,23 @@ def test_ray_gives_the_same_results_as_one_process(tmp_path, describer, local_ra
     assert all(r["status"] == "ok" for r in there.rows)
     assert [metrics.without_timings(r) for r in here.rows] == [metrics.without_timings(r) for r in there.rows]
     assert sorted(p.name for p in there.plots) == sorted(p.name for p in here.plots)
+
+
+@pytest.mark.slow  # shares the Ray head above
+def test_prior_on_ray_gives_the_same_map(tmp_path, describer, local_ray):
+    raster = _write(tmp_path / "area.tif", world_image(SIZE, GSD, seed=3))
+    build_prior(raster, tmp_path / "here.map", PRIOR, _config(), describer, progress=False)
+    build_prior(raster, tmp_path / "ray.map", replace(PRIOR, ray=local_ray), _config(), describer, progress=False)
+    assert len(sub_map_hashes(tmp_path / "here.map")) >= 4
+    assert sub_map_hashes(tmp_path / "ray.map") == sub_map_hashes(tmp_path / "here.map")
+
+
+def test_prior_on_an_unreachable_cluster_is_one_line_and_exit_2(tmp_path, capsys):
+    raster = _write(tmp_path / "area.tif", world_image(SIZE, GSD, seed=3))
+    assert cli.main(["prior", str(raster), "--map", str(tmp_path / "p.map"), "--altitude", "40", "--size", "192x144",
+                     "--ray", f"127.0.0.1:{free_port()}", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot connect" in err[0]
 
 
 def test_unreachable_cluster_is_a_clear_error(tmp_path, describer):

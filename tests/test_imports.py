@@ -14,7 +14,8 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # Earlier layers never import later ones; a module may import its own layer as long as no circle forms.
 # A module is placed by its longest matching prefix (a package places everything in it).
 LAYERS: list[tuple[str, ...]] = [
-    ("skyloc", "skyloc.errors", "skyloc.config", "skyloc.flight", "skyloc.hint", "skyloc.strict_json"),  # plain values
+    ("skyloc", "skyloc.errors", "skyloc.config", "skyloc.flight", "skyloc.hint", "skyloc.strict_json",
+     "skyloc.cluster"),  # plain values; the optional Ray cluster
     ("skyloc.io", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulated flights
     ("skyloc.descriptor", "skyloc.backbone", "skyloc.describe", "skyloc.heading"),  # a frame → its description
     ("skyloc.submap", "skyloc.register", "skyloc.features", "skyloc.camera"),  # frames → sub-maps, registration

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -141,6 +142,18 @@ def test_lazy_opening_gives_the_same_positions_as_reading_every_file(tmp_path: P
     index.unlink()  # a map from before the index opens as it did, and gains one
     np.testing.assert_equal(_estimates(Localiser(map_dir, describer), images), want)
     assert index.exists()
+
+
+def sub_map_hashes(map_dir: Path) -> list[tuple]:
+    """Each sub-map's cell, frames and file hash: equal for two builds of the same raster, byte for byte."""
+    return [(r.id, r.cell, r.frames, r.sha256) for r in mapstore.read_manifest(map_dir).submaps]
+
+
+def test_workers_give_the_same_map(tmp_path: Path, raster: Path, describer) -> None:
+    build_prior(raster, tmp_path / "one.map", PRIOR, _config(), describer, progress=False)
+    build_prior(raster, tmp_path / "two.map", replace(PRIOR, workers=2), _config(), describer, progress=False)
+    assert len(sub_map_hashes(tmp_path / "one.map")) >= 4
+    assert sub_map_hashes(tmp_path / "two.map") == sub_map_hashes(tmp_path / "one.map")
 
 
 def test_second_raster_joins_the_same_cells(tmp_path: Path, raster: Path, world: np.ndarray, describer) -> None:

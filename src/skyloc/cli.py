@@ -229,7 +229,7 @@ def cmd_prior(args: argparse.Namespace) -> None:
     for raster in args.rasters:
         prior = PriorConfig(altitude_m=args.altitude, fov_deg=args.fov, image_size=args.size, spacing_m=args.spacing,
                             headings_deg=args.headings, ground_alt=args.ground_alt, area=args.area, dem=args.dem,
-                            workers=args.workers)
+                            workers=args.workers, ray=args.ray)
         r = build_prior(raster, args.map, prior, config, progress=not args.quiet)
         resumed = f" ({r.skipped_cells} cells already built)" if r.skipped_cells else ""
         print(f"{raster}: {r.views} views at {prior.altitude_m:g} m every {r.spacing_m:.1f} m into {r.cells} cells "
@@ -405,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ground-alt", type=float, default=0.0, help="altitude of the flat ground, m (default 0)")
     p.add_argument("--dem", type=Path, help="DEM/DSM raster for the ground height (else flat at --ground-alt)")
     p.add_argument("--workers", type=int, default=1, help="processes rendering cells at once (default 1)")
+    p.add_argument("--ray", metavar="ADDRESS", help="render cells on the Ray cluster at ADDRESS (pip install "
+                   "'skyloc[ray]'; the rasters' paths must be readable there)")
     p.add_argument("--config", type=Path, help="TOML config for a new map (sub-maps are cells)")
     common(p)
     p.set_defaults(func=cmd_prior)

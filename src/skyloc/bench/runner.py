@@ -11,7 +11,6 @@ that fails on a flight gives a row saying why; the other runs go on.
 from __future__ import annotations
 
 import multiprocessing
-import socket
 import sys
 import tempfile
 import time
@@ -23,9 +22,9 @@ from typing import Any, Callable
 from skyloc.bench import metrics
 from skyloc.bench.methods import PAPERS, group_by_estimator, papers_config
 from skyloc.bench.methods import name as method_name
+from skyloc.cluster import connected, why
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
-from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate, plot
 from skyloc.io.sources import read_flight
 from skyloc.learner import learn
@@ -69,10 +68,6 @@ def say(text: str, quiet: bool = False) -> None:
         print(f"benchmark: {text}", file=sys.stderr, flush=True)
 
 
-def _why(exc: BaseException) -> str:
-    return str(exc) if isinstance(exc, SkylocError) else f"{type(exc).__name__}: {exc}"
-
-
 def run_task(task: Task) -> TaskResult:
     """Learn one estimator on one flight pair and evaluate it with each of its searches."""
     pair, names, quiet = task.pair, task.names, task.quiet
@@ -92,8 +87,8 @@ def run_task(task: Task) -> TaskResult:
             learnt = learn(train, map_dir, config, describer, progress=False)
             learn_s = time.perf_counter() - t0
         except Exception as exc:  # the run goes on: this estimator's rows say why
-            say(f"{pair.name} {names[0].partition('/')[0]}: failed to learn: {_why(exc)}", quiet)
-            return TaskResult([metrics.failed(pair.name, n, f"learn: {_why(exc)}") for n in names])
+            say(f"{pair.name} {names[0].partition('/')[0]}: failed to learn: {why(exc)}", quiet)
+            return TaskResult([metrics.failed(pair.name, n, f"learn: {why(exc)}") for n in names])
         result = TaskResult([])
         for search, name in zip(task.searches, names):
             try:
@@ -108,8 +103,8 @@ def run_task(task: Task) -> TaskResult:
                     result.plots[f"{pair.name}/{file_name(name)}.png"] = png.read_bytes()
                 say(f"{pair.name} {name}: mean {row['error_m']['mean']:.1f} m, {row['total_ms']:.1f} ms/frame", quiet)
             except Exception as exc:
-                row = metrics.failed(pair.name, name, _why(exc), task.pipeline)
-                say(f"{pair.name} {name}: failed: {_why(exc)}", quiet)
+                row = metrics.failed(pair.name, name, why(exc), task.pipeline)
+                say(f"{pair.name} {name}: failed: {why(exc)}", quiet)
             result.rows.append(row)
         return result
 
@@ -155,34 +150,12 @@ def _collect(get, task: Task) -> TaskResult:
     try:
         return get()
     except Exception as exc:
-        return TaskResult([metrics.failed(task.pair.name, n, f"worker: {_why(exc)}", task.pipeline)
+        return TaskResult([metrics.failed(task.pair.name, n, f"worker: {why(exc)}", task.pipeline)
                            for n in task.names])
 
 
-def _listening(address: str) -> bool:
-    """False when `address` is host:port and nothing accepts a connection there within 5 s."""
-    host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        return True  # "auto" and the like: Ray resolves those itself
-    try:
-        socket.create_connection((host, int(port)), timeout=5).close()
-    except OSError:
-        return False
-    return True
-
-
 def _on_ray(tasks: list[Task], address: str, done: Done) -> list[TaskResult]:
-    try:
-        import ray
-    except ModuleNotFoundError:
-        raise SkylocError("--ray needs Ray: pip install 'skyloc[ray]'") from None
-    if not _listening(address):  # ray.init retries an address where nothing listens for minutes
-        raise SkylocError(f"--ray {address}: cannot connect (nothing listens there)")
-    try:
-        ray.init(address=address, log_to_driver=True)
-    except Exception as exc:
-        raise SkylocError(f"--ray {address}: cannot connect ({_why(exc)})") from None
-    try:
+    with connected(address) as ray:
         remote = ray.remote(run_task)
         refs = {remote.remote(t): i for i, t in enumerate(tasks)}
         results: dict[int, TaskResult] = {}
@@ -193,5 +166,3 @@ def _on_ray(tasks: list[Task], address: str, done: Done) -> list[TaskResult]:
             results[i] = _collect(lambda r=ready[0]: ray.get(r), tasks[i])
             done(tasks[i], results[i])
         return [results[i] for i in range(len(tasks))]
-    finally:
-        ray.shutdown()

@@ -16,8 +16,8 @@ of flights learnt later join the same cells, and a query registers to whichever 
 
 Safety: cells are written one at a time by `skyloc.mapstore` (atomic files, the manifest last), so a kill at
 any moment leaves a map that opens; running the same raster again resumes (cells holding its views are skipped).
-Cells are independent: `workers` processes render and describe them in parallel, and the main process writes
-them in cell order, so the map is the same whatever the number of workers.
+Cells are independent: `workers` processes (or the tasks of a Ray cluster at `ray`) render and describe them in
+parallel, and the main process writes them in cell order, so the map is the same however they were computed.
 
 Ground: flat at `ground_alt` (the datum of the flights' altitudes), or a DEM's height under each view's nadir;
 a cell's ground plane is the median under its views (the camera model has one plane per sub-map).
@@ -31,9 +31,11 @@ import multiprocessing
 import re
 import time
 import warnings
+from collections import deque
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import rasterio
@@ -42,6 +44,7 @@ from rasterio.warp import transform as warp_transform
 from tqdm import tqdm
 
 from skyloc import camera, mapstore, register
+from skyloc.cluster import connected, why
 from skyloc.config import Config
 from skyloc.describe import Describer
 from skyloc.errors import SkylocError
@@ -68,6 +71,7 @@ class PriorConfig:
     area: Path | None = None  # GeoJSON polygon(s) or CSV lat,lon of a polygon's vertices; None: the whole raster
     dem: Path | None = None  # a DEM/DSM raster (metres, same datum as ground_alt) for the ground under each view
     workers: int = 1
+    ray: str | None = None  # a Ray cluster's address: cells rendered in its tasks (the raster's path must be readable there)
 
 
 @dataclass
@@ -300,7 +304,8 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
     tag = raster.stem
     with mapstore.locked(map_dir):
         first = Frame(raster, ortho.centre[0], ortho.centre[1], prior.ground_alt)
-        describer = describer or _single_threaded(config)  # as in the workers: the same map whatever their number
+        given = describer  # sent to the workers; else each builds this one: the same map whatever their number
+        describer = describer or _single_threaded(config)
         learner = Learner(map_dir, config, describer, first, "unknown")
         cells, spacing = plan(ortho, learner.anchor, prior, config.submap.cell_m, area)
         done = {tuple(r.cell) for r in learner.manifest.submaps
@@ -317,7 +322,7 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
         else:
             learner.manifest.flights.append(entry)  # written with the first cell: a killed build says so
         views, covered = 0, set()
-        with _pool(raster, config, prior, learner.anchor, describer, len(todo)) as results:
+        with _pool(raster, config, prior, learner.anchor, describer, given, len(todo)) as results:
             for cell, frames, ground_z in tqdm(results(todo), total=len(todo), desc="prior", unit="cell",
                                                disable=not progress):
                 if frames:
@@ -337,26 +342,56 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
 
 
 class _pool:
-    """The cells' views, in cell order: computed here, or by `workers` processes (each loads the raster once)."""
+    """The cells' views, in cell order: computed here, by `workers` processes (each loads the raster once) or in
+    the tasks of the Ray cluster at `prior.ray`."""
 
-    def __init__(self, raster: Path, config: Config, prior: PriorConfig, anchor: Anchor,
-                 describer: Describer | None, tasks: int) -> None:
+    def __init__(self, raster: Path, config: Config, prior: PriorConfig, anchor: Anchor, describer: Describer,
+                 given: Describer | None, tasks: int) -> None:
         self.args = (str(raster), config.to_dict(), prior, anchor)
         self.workers = min(prior.workers, max(tasks, 1))
-        self.describer = describer
+        self.describer, self.given = describer, given  # here; for the workers (None: each builds its own)
         self.pool = None
+        self.cluster = None
 
     def __enter__(self):
+        if self.args[2].ray is not None:
+            self.cluster = connected(self.args[2].ray)
+            remote = self.cluster.__enter__().remote(_views_on_ray)
+            return lambda tasks: _in_order([remote.remote((*self.args, self.given), task) for task in tasks])
         if self.workers <= 1:
             _start(*self.args, self.describer)
             return lambda tasks: map(_views, tasks)
-        self.pool = multiprocessing.get_context("spawn").Pool(self.workers, _start, (*self.args, None))
+        self.pool = multiprocessing.get_context("spawn").Pool(self.workers, _start, (*self.args, self.given))
         return lambda tasks: self.pool.imap(_views, tasks)
 
     def __exit__(self, *exc) -> None:
         if self.pool is not None:
             self.pool.terminate()
+        if self.cluster is not None:
+            self.cluster.__exit__(*exc)
         _STATE.clear()
+
+
+def _views_on_ray(args: tuple, task: tuple[Cell, list[np.ndarray], str]) -> tuple[Cell, list[LearntFrame], float]:
+    """One cell's views in a Ray task: its worker process loads the raster and the backbone for the first task of a
+    build and keeps them for the next ones."""
+    if _STATE.get("args") != args:  # (raster, config, prior, anchor, describer or None)
+        _start(*args)
+        _STATE["args"] = args
+    return _views(task)
+
+
+def _in_order(refs: list) -> Iterator[tuple[Cell, list[LearntFrame], float]]:
+    """The Ray tasks' results in cell order (all were submitted: the cluster runs them as it can), each let go of
+    once taken."""
+    import ray
+
+    queue = deque(refs)
+    while queue:
+        try:
+            yield ray.get(queue.popleft())
+        except ray.exceptions.RayError as exc:
+            raise SkylocError(f"--ray: a cell's task failed ({why(exc)})") from None
 
 
 def _jsonable(value):
