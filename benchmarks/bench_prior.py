@@ -1,7 +1,8 @@
 """A prior map from orthophotos (`skyloc prior`): flights localised with GPS lost from take-off, and its cost.
 
-    nice .venv/bin/python benchmarks/bench_prior.py [--parts callas,naip,learn,scale] [--out DIR]
-                                                    [--method orb|xfeat]
+    nice .venv/bin/python benchmarks/bench_prior.py [--parts callas,naip,learn,scale,area] [--out DIR]
+                                                    [--method orb|xfeat] [--area KM2] [--height M]
+                                                    [--raster FILE] [--workers N] [--ray ADDRESS]
 
 - callas: a prior of ../shared/data/ortho/callas.tif at 80 m; simulated flights over the same mosaic with GPS
   never seen (`evaluate`, frame by frame; the nominal flight also through `fly --gps-loss 0`, filtered), each
@@ -13,12 +14,20 @@
 - scale: build time, views, MB per km² at 80 m (Callas) and 200 m (the demo world, 3 km²); opening time and
   memory; sub-map search cost with thousands of sub-maps (the real keyframes, replicated). Targets: opening a
   10 km² prior < 2 s (extrapolated from the sub-maps per km² measured), search < 2 ms.
+- area: a prior of `--area` km² (default 10: a square about the raster's centre) of `--raster` (default NAIP
+  2012) at `--height` m (default 200) built for real (`--workers`, `--ray`): frames, build time, MB per km²;
+  opening it in a fresh process, lazily (the map's index; what a map from before the index costs at its first
+  opening) and reading every sub-map file (`Localiser(lazy=False)`, as every map opened before), the memory it
+  holds after opening and after localising; search and verification ms per frame with that many sub-maps, over
+  frames rendered from the raster (10 % higher, any heading, darker, blurred), and that both openings give the
+  same estimates. Targets: opening a 10 km² prior < 2 s, search < 2 ms.
 Errors are 3-D (what `evaluate` reports) and horizontal ("h"). Timing figures on shared cores are noisy.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import shutil
@@ -32,6 +41,7 @@ import numpy as np
 
 from skyloc import mapstore
 from skyloc.config import Config
+from skyloc.flight import Anchor
 from skyloc.evaluate import evaluate
 from skyloc.io.source import ManifestSource
 from skyloc.io.sources import read_manifest
@@ -40,7 +50,7 @@ from skyloc.live.fly import FlyOptions, fly
 from skyloc.localiser import Localiser
 from skyloc.search.keyframe import Recogniser
 from skyloc.sim.prior import PriorConfig, build_prior
-from skyloc.sim.render import load_ortho
+from skyloc.sim.render import Camera, Pose, load_ortho, photometric, render_frame
 from skyloc.sim.simulate import SimConfig, simulate
 from skyloc.sim.world import ensure_world
 
@@ -210,13 +220,130 @@ def open_cost(map_dir: Path) -> tuple[float, float]:
     return float(out[-2]), float(out[-1])
 
 
+def area_part(root: Path, method: str, args: argparse.Namespace) -> list[str]:
+    """A prior of `args.area` km² built for real; its opening, memory, search and verification (module docstring)."""
+    raster, height = args.raster, args.height
+    root.mkdir(parents=True, exist_ok=True)
+    map_dir = root / f"area-{args.area:g}km2-{height:g}m.map"
+    if map_dir.exists():
+        shutil.rmtree(map_dir)
+    ortho = load_ortho(raster)
+    anchor = Anchor(ortho.centre[0], ortho.centre[1], 0.0)
+    half = 500.0 * math.sqrt(args.area)
+    square = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]])
+    area_csv = root / "area.csv"
+    area_csv.write_text("lat,lon\n" + "".join(f"{la:.8f},{lo:.8f}\n" for la, lo, _ in anchor.to_geodetic(square)))
+    prior = PriorConfig(altitude_m=height, area=area_csv, workers=args.workers, ray=args.ray)
+    r = build_prior(raster, map_dir, prior, base_config_cells(method, height), progress=False)
+    manifest = mapstore.read_manifest(map_dir)
+    mb = mapstore.map_bytes(map_dir) / 1e6
+    index_mb = (map_dir / mapstore.INDEX).stat().st_size / 1e6
+    keypoints = list(_keypoint_counts(map_dir, manifest))
+    queries = root / "queries.npz"
+    truth = _area_queries(ortho, anchor, half - 150.0, height * 1.1, args.queries, queries)
+    lines = [f"prior of {raster.name}, {args.area:g} km² at {height:g} m ({method}, {args.workers} worker(s)"
+             + (f", Ray {args.ray}" if args.ray else "") + ")", "",
+             "| views | cells (sub-maps) | build s | ms/view | ground km² | MB | MB/km² | index MB | "
+             "ORB keypoints/view (median) |", "|---|---|---|---|---|---|---|---|---|",
+             f"| {r.views} | {len(manifest.submaps)} | {r.seconds:.0f} | {1e3 * r.seconds / r.views:.0f} | "
+             f"{r.covered_km2:.1f} | {mb:.0f} | {mb / r.covered_km2:.1f} | {index_mb:.0f} | "
+             f"{np.median(keypoints):.0f} |", "",
+             "Per frame, ms median: the first pass over the frames / the second (lazy: the first reads the sub-maps "
+             "it needs from their files). Estimate: the sub-map's model (read on first use when lazy).", "",
+             "| opening (fresh process) | open s | RSS MB after opening | after localising | sub-maps read | "
+             "search ms | verification ms | estimate ms | registered | h median m |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    runs = {}
+    for name, mode in (("every sub-map file read (lazy=False)", "eager"),
+                       ("lazy, no index yet (a map from before it)", "first"), ("lazy, index", "lazy"),
+                       ("lazy, index (again)", "lazy"), ("every sub-map file read (again)", "eager")):
+        if mode == "first":
+            (map_dir / mapstore.INDEX).unlink()
+        runs.setdefault(mode, []).append(p := probe_in_process(map_dir, "eager" if mode == "eager" else "lazy",
+                                                               queries))
+        h = np.hypot(*(np.array(p["en"]) - truth).T)
+        twice = {k: f"{np.median(p[k + '_ms']):.2f} / {np.median(p[k + '_ms_again']):.2f}"
+                 for k in ("search", "refine", "estimate")}
+        lines.append(f"| {name} | {p['open_s']:.2f} | {p['rss_open_mb']:.0f} | {p['rss_after_mb']:.0f} | "
+                     f"{p['held']} | {twice['search']} | {twice['refine']} | {twice['estimate']} | "
+                     f"{100 * np.mean(p['refined']):.0f} % | {np.median(h):.1f} |")
+    same = all(q["en"] == runs["eager"][0]["en"] and q["submap"] == runs["eager"][0]["submap"]
+               for q in runs["lazy"] + runs["first"] + runs["eager"])
+    ratio = np.median([q["open_s"] for q in runs["eager"]]) / np.median([q["open_s"] for q in runs["lazy"]])
+    lines += ["", f"Same estimates lazy and with every file read: {'yes' if same else 'NO'} ({args.queries} frames). "
+              f"Lazy opening {ratio:.1f}× faster than reading every file (medians of 2). "
+              "Targets (a 10 km² prior): open < 2 s, search < 2 ms."]
+    return lines
+
+
+def _keypoint_counts(map_dir: Path, manifest: mapstore.Manifest):
+    """Keypoints per view, over 20 of the sub-maps."""
+    for record in manifest.submaps[::max(1, len(manifest.submaps) // 20)]:
+        refine = mapstore.load_submap(map_dir, record).refine
+        yield from (np.diff(refine["offsets"]).tolist() if "offsets" in refine else [])
+
+
+def _area_queries(ortho, anchor: Anchor, half: float, height: float, n: int, out: Path) -> np.ndarray:
+    """Frames rendered inside the square (any heading, 10 % higher, darker, blurred), saved for the probes; their
+    true east/north."""
+    rng = np.random.default_rng(16)
+    images, truth = [], []
+    while len(images) < n:
+        en = rng.uniform(-half, half, 2)
+        lat, lon, _ = anchor.to_geodetic(np.array([en[0], en[1], 0.0]))
+        image, valid = render_frame(ortho, Pose(float(lat), float(lon), height, rng.normal(0, 1), rng.normal(0, 1),
+                                                rng.uniform(0, 360)), Camera())
+        if valid.all():
+            images.append(photometric(image[..., :3], brightness=-20, contrast=0.85, blur_sigma_px=0.8))
+            truth.append(anchor.to_enu(np.array([lat]), np.array([lon]), 0.0)[0, :2])
+    np.savez(out, images=np.stack(images))
+    return np.array(truth)
+
+
+def probe(map_dir: str, mode: str, queries: str) -> None:
+    """In a fresh process: open the map (`mode` "lazy" or "eager"), localise the saved frames; print JSON."""
+    from bench_live import rss_mb
+    from skyloc.describe import make_describer
+
+    describer = make_describer(Config().descriptor)
+    images = np.load(queries)["images"]
+    base = rss_mb()
+    t0 = time.perf_counter()
+    localiser = Localiser(Path(map_dir), describer, lazy=mode == "lazy")
+    out = {"open_s": time.perf_counter() - t0, "rss_open_mb": rss_mb() - base}
+    estimates = [localiser.localise(image) for image in images]  # sub-maps read on first use when lazy
+    again = [localiser.localise(image) for image in images]  # what they already read
+    anchor = localiser.manifest.anchor
+    out.update(rss_after_mb=rss_mb() - base, refined=[e.refined for e in estimates],
+               submap=[e.submap for e in estimates], held=len(localiser._held._by_file),
+               **{f"{k}_ms": [e.ms[k] for e in estimates] for k in ("search", "refine", "estimate")},
+               **{f"{k}_ms_again": [e.ms[k] for e in again] for k in ("search", "refine", "estimate")},
+               en=[anchor.to_enu(np.array([e.lat]), np.array([e.lon]), 0.0)[0, :2].tolist() for e in estimates])
+    print(json.dumps(out))
+
+
+def probe_in_process(map_dir: Path, mode: str, queries: Path) -> dict:
+    code = (f"import sys; sys.path[:0] = {[str(Path(__file__).parent)]!r}; import bench_prior; "
+            f"bench_prior.probe({str(map_dir)!r}, {mode!r}, {str(queries)!r})")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--parts", default="callas,naip,learn,scale")
     parser.add_argument("--out", type=Path, help="keep maps and flights here (default: a temp folder)")
     parser.add_argument("--method", default="orb", help="estimator.refine_method of the prior maps (default orb)")
+    parser.add_argument("--area", type=float, default=10.0, help="area part: km² of the prior (default 10)")
+    parser.add_argument("--height", type=float, default=200.0, help="area part: the prior's height, m (default 200)")
+    parser.add_argument("--raster", type=Path, default=NAIP / "m_4709963_se_14_1_20120731.tif",
+                        help="area part: the raster (default NAIP 2012)")
+    parser.add_argument("--workers", type=int, default=1, help="area part: processes building cells (default 1)")
+    parser.add_argument("--ray", metavar="ADDRESS", help="area part: build cells on this Ray cluster")
+    parser.add_argument("--queries", type=int, default=30, help="area part: frames localised (default 30)")
     args = parser.parse_args()
-    parts = {"callas": callas, "naip": naip, "learn": learn_part, "scale": scale}
+    parts = {"callas": callas, "naip": naip, "learn": learn_part, "scale": scale,
+             "area": lambda root, method: area_part(root, method, args)}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)

@@ -188,9 +188,6 @@ class Localiser:
         if searching:
             match = self.recogniser.search(description.histogram, description.feature, weigh)
             submap, score = match.submap, match.distance
-            model = self.models[submap]
-        else:
-            model = self.global_model
         t2 = time.perf_counter()
         verified = None
         if self.refine and self.verifier.frames:  # the sub-map the image geometrically agrees with
@@ -199,8 +196,9 @@ class Localiser:
             verified = self.verifier.verify(self.registrar.detect(image, first_only=True), description.feature, image,
                                             up, hint.heading_deg)
             if verified is not None and self.scope == "submap":
-                submap, model = verified.submap, self.models[verified.submap]
+                submap = verified.submap
         t3 = time.perf_counter()
+        model = self.models[submap] if searching else self.global_model  # (read from its file on first use: estimate)
         klass = None
         if isinstance(model, NearestModel):
             index = int(model.nearest(description.feature)[0])
