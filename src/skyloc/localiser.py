@@ -20,7 +20,8 @@ from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier
 
 
-HELD = 256  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m)
+HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
+# is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
 
 
 @dataclass
@@ -142,7 +143,7 @@ class Localiser:
             self._fixed[s.id] = s.refine["pose_fixed"]
         if self.refine and "factors" in s.refine:
             factors = s.refine["factors"][:, 0] + 1j * s.refine["factors"][:, 1]
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, _Keypoints(self, record, s.refine["size"]),
+            self.verifier.add(s.id, s.features[s.keyframes], s.features, _Keypoints(self._held, record, s.refine["size"]),
                               factors, s.track, camera.unpack(s.refine), s.rotations)
 
     def _record(self, submap: int) -> mapstore.SubmapRecord:
@@ -298,17 +299,17 @@ class _Keypoints:
     replaced since (the cell refitted by a learner writing while the map is open), its frames have no keypoints
     (nothing registers to them) until the new record is taken in (`Localiser.add_submap`)."""
 
-    def __init__(self, localiser: Localiser, record: mapstore.SubmapRecord, sizes: np.ndarray) -> None:
-        self.localiser, self.record, self.sizes = localiser, record, sizes
+    def __init__(self, held: _Held, record: mapstore.SubmapRecord, sizes: np.ndarray) -> None:
+        self.held, self.record, self.sizes = held, record, sizes
 
     def __len__(self) -> int:
         return len(self.sizes)
 
     def __getitem__(self, i: int) -> register.Keypoints:
         try:
-            keypoints = self.localiser._held.get(self.record)[0]
+            keypoints = self.held.get(self.record)[0]
         except SkylocError:
-            if (self.localiser.map_dir / self.record.file).exists():
+            if (self.held.map_dir / self.record.file).exists():
                 raise
             keypoints = None
         if keypoints is None:

@@ -29,7 +29,8 @@ def _nbytes(arrays: dict[str, np.ndarray]) -> int:
 def model_bytes(localiser: Localiser) -> float:
     """Per sub-map: the mean size of its model's arrays; whole-map estimators: the one model's."""
     if localiser.scope == "submap":
-        return float(np.mean([_nbytes(s.model) for s in localiser.submaps]))
+        return float(np.mean([_nbytes(mapstore.load_submap(localiser.map_dir, r).model)
+                              for r in localiser.manifest.submaps]))
     return float(_nbytes(mapstore.load_global_model(localiser.map_dir, localiser.manifest)))
 
 
