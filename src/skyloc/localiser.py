@@ -94,13 +94,13 @@ class Localiser:
         self.verifier = Verifier.from_config(e, clahe=self.inputs != "keypoints")
         self.registrar = self.verifier.registrar
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
+        # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
+        self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
         for r, s in zip(self.manifest.submaps, self.submaps):
             self._verify_with(r, s)
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
-        # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
-        self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
         self._derive()
         self.revision = 0  # counts sub-maps taken in since opening: what caches of `submaps` compare
 
@@ -123,8 +123,8 @@ class Localiser:
             self.own_matches.remove(s.id)
             self.models.pop(s.id, None)
         self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
-        self._verify_with(record, s)
         self.own_matches.add(s.features, len(s.track), s.id)
+        self._verify_with(record, s)
         self._derive()
         self.revision += 1
 
@@ -138,13 +138,14 @@ class Localiser:
 
     def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining), its keypoints read
-        when first registered to."""
+        when first registered to; their normalised features are the map's own matches' (one copy in memory)."""
         if "pose_fixed" in s.refine:
             self._fixed[s.id] = s.refine["pose_fixed"]
         if self.refine and "factors" in s.refine:
             factors = s.refine["factors"][:, 0] + 1j * s.refine["factors"][:, 1]
-            self.verifier.add(s.id, s.features[s.keyframes], s.features, _Keypoints(self._held, record, s.refine["size"]),
-                              factors, s.track, camera.unpack(s.refine), s.rotations)
+            self.verifier.add(s.id, s.features[s.keyframes], self.own_matches.rows(s.id),
+                              _Keypoints(self._held, record, s.refine["size"]), factors, s.track,
+                              camera.unpack(s.refine), s.rotations, normalised=True)
 
     def _record(self, submap: int) -> mapstore.SubmapRecord:
         return next(r for r in self.manifest.submaps if r.id == submap)

@@ -119,6 +119,11 @@ class OwnMatches:
             self.best[lost] = d.min(1)
             self.best_owner[lost] = self.owner[d.argmin(1)]
 
+    def rows(self, submap: int) -> np.ndarray:
+        """A sub-map's normalised features, as held here (a view: its samples are contiguous)."""
+        at = np.flatnonzero(self.owner == submap)
+        return self._features[at[0]:at[-1] + 1] if len(at) else self._features[:0]
+
     def nearest(self, feature: np.ndarray) -> float:
         """A query's match: 1 − cosine to the nearest training sample."""
         return float(np.clip(1.0 - (self.features @ normalise(feature)).max(), 0.0, 2.0)) if self.n else 2.0

@@ -116,11 +116,13 @@ class Verifier:
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
             keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray,
-            poses: camera.Poses | None = None, rotations: np.ndarray | None = None) -> None:
-        """A sub-map's frames; `rotations`: the degrees each feature row was learnt turned by (rotation-major)."""
+            poses: camera.Poses | None = None, rotations: np.ndarray | None = None, normalised: bool = False) -> None:
+        """A sub-map's frames; `rotations`: the degrees each feature row was learnt turned by (rotation-major);
+        `normalised`: `features` are normalised already (kept as given, not copied)."""
         self.recogniser.add(submap, keyframe_features, keyframe_features)
         turns = None if rotations is None else np.asarray(rotations, float)[::len(track)]
-        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track, poses, turns)
+        self.frames[submap] = FrameSet(features if normalised else normalise(features), keypoints, factors, track,
+                                       poses, turns)
 
     def remove(self, submap: int) -> None:
         """Drop a sub-map's frames (a cell's sub-map refitted: it is added again)."""
