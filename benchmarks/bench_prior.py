@@ -2,7 +2,7 @@
 
     nice .venv/bin/python benchmarks/bench_prior.py [--parts callas,naip,learn,scale,area] [--out DIR]
                                                     [--method orb|xfeat] [--area KM2] [--height M]
-                                                    [--raster FILE] [--workers N] [--ray ADDRESS]
+                                                    [--raster FILE] [--workers N] [--ray ADDRESS] [--reuse]
 
 - callas: a prior of ../shared/data/ortho/callas.tif at 80 m; simulated flights over the same mosaic with GPS
   never seen (`evaluate`, frame by frame; the nominal flight also through `fly --gps-loss 0`, filtered), each
@@ -225,7 +225,8 @@ def area_part(root: Path, method: str, args: argparse.Namespace) -> list[str]:
     raster, height = args.raster, args.height
     root.mkdir(parents=True, exist_ok=True)
     map_dir = root / f"area-{args.area:g}km2-{height:g}m.map"
-    if map_dir.exists():
+    reuse = args.reuse and (map_dir / mapstore.MANIFEST).exists()
+    if map_dir.exists() and not reuse:
         shutil.rmtree(map_dir)
     ortho = load_ortho(raster)
     anchor = Anchor(ortho.centre[0], ortho.centre[1], 0.0)
@@ -234,8 +235,14 @@ def area_part(root: Path, method: str, args: argparse.Namespace) -> list[str]:
     area_csv = root / "area.csv"
     area_csv.write_text("lat,lon\n" + "".join(f"{la:.8f},{lo:.8f}\n" for la, lo, _ in anchor.to_geodetic(square)))
     prior = PriorConfig(altitude_m=height, area=area_csv, workers=args.workers, ray=args.ray)
-    r = build_prior(raster, map_dir, prior, base_config_cells(method, height), progress=False)
+    if reuse:  # the map of an earlier run: its build's figures are not measured again
+        entry = mapstore.read_manifest(map_dir).flights[-1]
+        views, seconds, km2 = entry["views"], float("nan"), entry["views"] * entry["spacing_m"] ** 2 / 1e6
+    else:
+        r = build_prior(raster, map_dir, prior, base_config_cells(method, height), progress=False)
+        views, seconds, km2 = r.views, r.seconds, r.covered_km2
     manifest = mapstore.read_manifest(map_dir)
+    mapstore.open_index(map_dir, manifest.submaps)
     mb = mapstore.map_bytes(map_dir) / 1e6
     index_mb = (map_dir / mapstore.INDEX).stat().st_size / 1e6
     keypoints = list(_keypoint_counts(map_dir, manifest))
@@ -245,8 +252,8 @@ def area_part(root: Path, method: str, args: argparse.Namespace) -> list[str]:
              + (f", Ray {args.ray}" if args.ray else "") + ")", "",
              "| views | cells (sub-maps) | build s | ms/view | ground km² | MB | MB/km² | index MB | "
              "ORB keypoints/view (median) |", "|---|---|---|---|---|---|---|---|---|",
-             f"| {r.views} | {len(manifest.submaps)} | {r.seconds:.0f} | {1e3 * r.seconds / r.views:.0f} | "
-             f"{r.covered_km2:.1f} | {mb:.0f} | {mb / r.covered_km2:.1f} | {index_mb:.0f} | "
+             f"| {views} | {len(manifest.submaps)} | {seconds:.0f} | {1e3 * seconds / views:.0f} | "
+             f"{km2:.1f} | {mb:.0f} | {mb / km2:.1f} | {index_mb:.0f} | "
              f"{np.median(keypoints):.0f} |", "",
              "Per frame, ms median: the first pass over the frames / the second (lazy: the first reads the sub-maps "
              "it needs from their files). Estimate: the sub-map's model (read on first use when lazy).", "",
@@ -341,6 +348,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="area part: processes building cells (default 1)")
     parser.add_argument("--ray", metavar="ADDRESS", help="area part: build cells on this Ray cluster")
     parser.add_argument("--queries", type=int, default=30, help="area part: frames localised (default 30)")
+    parser.add_argument("--reuse", action="store_true", help="area part: open the map an earlier run left in --out "
+                        "instead of building it again")
     args = parser.parse_args()
     parts = {"callas": callas, "naip": naip, "learn": learn_part, "scale": scale,
              "area": lambda root, method: area_part(root, method, args)}
