@@ -195,6 +195,9 @@ def test_add_submap_replaces_a_refitted_sub_map(one_line_map, describer):
     assert sorted(live.verifier.frames) == sorted(fresh.verifier.frames)
     assert [len(live.verifier.frames[i].track) for i in old_ids] == [len(fresh.verifier.frames[i].track)
                                                                      for i in old_ids]
+    for i in old_ids:  # one normalised copy of the features: the verifier's are views of the map's own matches'
+        np.testing.assert_array_equal(live.verifier.frames[i].features, fresh.verifier.frames[i].features)
+        assert np.shares_memory(live.verifier.frames[i].features, live.own_matches.features)
     assert len(live.own_matches.features) == len(fresh.own_matches.features)
     assert live.calibration == pytest.approx(fresh.calibration)
     np.testing.assert_allclose(np.sort(live.own_matches.best), np.sort(fresh.own_matches.best), atol=1e-6)

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from collections import OrderedDict
 
 from skyloc import camera, confidence, configure, mapstore, register
 from skyloc.describe import Describer, make_describer
@@ -96,8 +95,9 @@ class Localiser:
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
+        rows = self.own_matches.rows()
         for r, s in zip(self.manifest.submaps, self.submaps):
-            self._verify_with(r, s)
+            self._verify_with(r, s, rows)
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
@@ -124,7 +124,10 @@ class Localiser:
             self.models.pop(s.id, None)
         self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
         self.own_matches.add(s.features, len(s.track), s.id)
-        self._verify_with(record, s)
+        rows = self.own_matches.rows()  # their buffer may have moved: every sub-map's frames share the new one
+        for submap, frames in self.verifier.frames.items():
+            frames.features = rows[submap]
+        self._verify_with(record, s, rows)
         self._derive()
         self.revision += 1
 
@@ -136,14 +139,14 @@ class Localiser:
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
-    def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap) -> None:
+    def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap, rows: dict[int, np.ndarray]) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining), its keypoints read
         when first registered to; their normalised features are the map's own matches' (one copy in memory)."""
         if "pose_fixed" in s.refine:
             self._fixed[s.id] = s.refine["pose_fixed"]
         if self.refine and "factors" in s.refine:
             factors = s.refine["factors"][:, 0] + 1j * s.refine["factors"][:, 1]
-            self.verifier.add(s.id, s.features[s.keyframes], self.own_matches.rows(s.id),
+            self.verifier.add(s.id, s.features[s.keyframes], rows[s.id],
                               _Keypoints(self._held, record, s.refine["size"]), factors, s.track,
                               camera.unpack(s.refine), s.rotations, normalised=True)
 

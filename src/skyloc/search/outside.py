@@ -119,10 +119,11 @@ class OwnMatches:
             self.best[lost] = d.min(1)
             self.best_owner[lost] = self.owner[d.argmin(1)]
 
-    def rows(self, submap: int) -> np.ndarray:
-        """A sub-map's normalised features, as held here (a view: its samples are contiguous)."""
-        at = np.flatnonzero(self.owner == submap)
-        return self._features[at[0]:at[-1] + 1] if len(at) else self._features[:0]
+    def rows(self) -> dict[int, np.ndarray]:
+        """Each sub-map's normalised features as held here (views: a sub-map's samples are contiguous), to share
+        rather than copy; taken again after adding or removing a sub-map (either may reallocate)."""
+        owners, starts, counts = np.unique(self.owner, return_index=True, return_counts=True)
+        return {int(o): self._features[a:a + n] for o, a, n in zip(owners.tolist(), starts.tolist(), counts.tolist())}
 
     def nearest(self, feature: np.ndarray) -> float:
         """A query's match: 1 − cosine to the nearest training sample."""
