@@ -194,7 +194,7 @@ class Footprints:
 
     @classmethod
     def of(cls, submaps: list[mapstore.Submap]) -> Footprints | None:
-        """From the sub-maps' camera poses and keypoint image sizes (`refine.size`); None when a sub-map has no poses."""
+        """From the sub-maps' camera poses and keypoint image sizes (`refine.size`); None when one has no poses."""
         from skyloc import camera
 
         parts = []

@@ -71,7 +71,7 @@ class PriorConfig:
     area: Path | None = None  # GeoJSON polygon(s) or CSV lat,lon of a polygon's vertices; None: the whole raster
     dem: Path | None = None  # a DEM/DSM raster (metres, same datum as ground_alt) for the ground under each view
     workers: int = 1
-    ray: str | None = None  # a Ray cluster's address: cells rendered in its tasks (the raster's path must be readable there)
+    ray: str | None = None  # a Ray cluster's address: cells rendered in its tasks (the raster readable there)
 
 
 @dataclass
