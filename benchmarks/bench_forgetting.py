@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from skyloc import mapstore
+from skyloc.estimators import learnt_rows
 from skyloc.estimators.replay import ReplayEstimator
 
 
@@ -29,10 +30,12 @@ def run(submaps: list[mapstore.Submap], memory: int, first: int) -> dict[str, fl
     estimator = ReplayEstimator(snapshots=False, memory=memory)
     state, labelled, learnt = None, [], None
     for i, s in enumerate(submaps):
-        state = estimator.update(state, s.features, s.positions)
+        rows = learnt_rows(estimator, s.rotations)  # the samples the learner updated with
+        features, positions = s.features[rows], s.positions[rows]
+        state = estimator.update(state, features, positions)
         # the class of each pattern as the update assigned it: the class whose frames hold its position
-        frame = np.argmin(np.linalg.norm(s.positions[:, None] - state["frame_positions"][None], axis=2), axis=1)
-        labelled.append((s.features, state["frame_class"][frame]))
+        frame = np.argmin(np.linalg.norm(positions[:, None] - state["frame_positions"][None], axis=2), axis=1)
+        labelled.append((features, state["frame_class"][frame]))
         if i == first - 1:
             learnt = accuracy(estimator, state, labelled[:first])
     return {"first, just learnt": learnt, "first, after the last": accuracy(estimator, state, labelled[:first]),
@@ -47,7 +50,7 @@ def main() -> None:
     args = p.parse_args()
     manifest = mapstore.read_manifest(args.map)
     submaps = [mapstore.load_submap(args.map, r) for r in manifest.submaps]
-    print(f"{args.map}: {len(submaps)} mini-batches of 2 classes, {sum(len(s.positions) for s in submaps)} patterns")
+    print(f"{args.map}: {len(submaps)} mini-batches of 2 classes, {sum(int(s.unturned.sum()) for s in submaps)} patterns")
     for memory in (args.memory, 0):
         scores = run(submaps, memory, args.first)
         print(f"memory {memory:5d}: " + ", ".join(f"{k} {v:.2f}" for k, v in scores.items()))

@@ -22,7 +22,7 @@ import numpy as np
 
 from skyloc import mapstore
 from skyloc.config import Config
-from skyloc.estimators import make_estimator
+from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.estimators.replay import topological_accuracy
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_flight
@@ -58,9 +58,11 @@ def run(flight: Path, method: str, out: Path, overrides: dict[str, str]) -> dict
            "percent": results["percent_of_path"], "ms_frame": results["ms_per_frame"]["total"],
            "submaps": len(submaps), "flight_s_median": float(np.median(flight_ms)) / 1e3}
     if estimator.scope == "map":  # the refit at the end of learn: time it again on the learnt map
-        inputs = np.concatenate([s.thumbnails if estimator.inputs == "thumbnails" else s.features for s in submaps])
+        rows = [learnt_rows(estimator, s.rotations) for s in submaps]  # the samples the learner fitted
+        inputs = np.concatenate([(s.thumbnails if estimator.inputs == "thumbnails" else s.features)[r]
+                                 for s, r in zip(submaps, rows)])
         t0, c0 = time.perf_counter(), time.process_time()
-        estimator.fit(inputs, np.concatenate([s.positions for s in submaps]))
+        estimator.fit(inputs, np.concatenate([s.positions[r] for s, r in zip(submaps, rows)]))
         row.update(train_ms_median=(time.perf_counter() - t0) * 1e3, in_flight=None,
                    cpu_ms=(time.process_time() - c0) * 1e3)
         row["train_ms_max"] = row["train_ms_median"]
@@ -87,17 +89,18 @@ def cpu_ms(estimator, map_dir: Path, manifest: mapstore.Manifest, submaps: list[
     cost does not depend on what the pixels show); continual ones update the map's final state. Timed on the
     second of two runs: the first pays torch's one-off start-up (the learner pays it on its first sub-map)."""
     sub = sorted(submaps, key=lambda s: len(s.positions))[len(submaps) // 2]
-    inputs = sub.features
+    rows = learnt_rows(estimator, sub.rotations)
+    inputs, positions = sub.features[rows], sub.positions[rows]
     if estimator.inputs == "thumbnails":
         size = Config.from_dict(manifest.config).descriptor.input_size
-        inputs = np.random.default_rng(0).integers(0, 256, (len(sub.positions), size, size, 3), dtype=np.uint8)
+        inputs = np.random.default_rng(0).integers(0, 256, (len(positions), size, size, 3), dtype=np.uint8)
     state = mapstore.load_global_model(map_dir, manifest) if estimator.scope == "continual" else None
     for _ in range(2):  # the first call pays torch's one-off start-up; time the second
         c0 = time.process_time()
         if estimator.scope == "continual":
-            estimator.update(state, inputs, sub.positions)
+            estimator.update(state, inputs, positions)
         else:
-            estimator.fit(inputs, sub.positions)
+            estimator.fit(inputs, positions)
     return (time.process_time() - c0) * 1e3
 
 

@@ -96,7 +96,7 @@ def test_every_method_in_one_table_and_a_failure_shows_in_its_row(pair, tmp_path
     assert svr["error_m"]["mean"] < 0.15 * min(centre, first) and rows["nearest"]["error_m"]["mean"] < 0.15 * centre
     first_submap = 1 / svr["n_submaps"]  # sub-map accuracy of always answering one sub-map, about
     assert svr["submap_accuracy"] > first_submap + 0.5
-    assert svr["total_pct"] == pytest.approx(100 * svr["error_m"]["mean"] / svr["path_length_m"])
+    assert svr["total_pct"] == pytest.approx(100 * svr["error_3d_m"]["mean"] / svr["path_length_m"])
     assert svr["axis_pct"][0] == pytest.approx(100 * svr["axis_mae_m"][0] / svr["path_length_m"])
     assert svr["trains_in_flight"] is True and svr["model_bytes"] > 0 and svr["fps"] > 0
     assert rows["papers:single"]["scope"] == "map" and rows["papers:single"]["submap_accuracy"] is None

@@ -103,13 +103,14 @@ def test_brighton_end_to_end(tmp_path):
     r = json.loads(metrics.read_text())
     row = next(line for line in evaluated.stdout.splitlines() if line.startswith("svr-multiple/cnn"))
     assert f"{r['error_m']['mean']:.1f}" in row.split() and f"{r['error_m']['median']:.1f}" in row.split()
-    assert r["n"] == 4 and r["error_m"]["mean"] == pytest.approx(metres[14:].mean(), abs=0.01)
+    assert r["n"] == 4 and r["error_3d_m"]["mean"] == pytest.approx(metres[14:].mean(), abs=0.01)
     # measured: mean 20.7 m; always the track's centre 26.6 m, always the first frame 46.4 m
     assert r["error_m"]["mean"] < 0.9 * trivial["centre"].mean()
     assert r["error_m"]["mean"] < 0.6 * trivial["first"].mean()
     assert r["error_m"]["median"] <= r["error_m"]["p90"] <= r["error_m"]["max"]
     assert 200 < r["path_length_m"] < 300
-    assert r["percent_of_path"] == pytest.approx(r["error_m"]["mean"] / r["path_length_m"] * 100)
+    assert r["percent_of_path"] == pytest.approx(r["error_3d_m"]["mean"] / r["path_length_m"] * 100)
+    assert r["error_m"]["mean"] <= r["error_3d_m"]["mean"] and r["vertical_error_m"]["max"] <= r["error_3d_m"]["max"]
     assert {"describe", "search", "estimate", "total"} <= set(r["ms_per_frame"])
     assert r["config"]["estimator"]["C"] == 100.0
     # the plot draws the estimates (red x: measured 76 px) and each sub-map's track in its tab10 colour at alpha 0.8

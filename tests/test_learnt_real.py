@@ -18,7 +18,6 @@ def learn_and_evaluate(tmp_path, flight: str, kind: str) -> tuple[dict, float]:
     """Results on test.csv, and the trivial answer's mean error: every test frame at the training track's centre."""
     config = Config()
     config.estimator.kind, config.estimator.refine = kind, False  # the estimator alone, not the registration
-    config.descriptor.learn_rotations = (0, 180)  # as measured; 90° copies under one label cost the networks accuracy
     learn(read_flight(need_data(DATA / flight / "train.csv")), tmp_path / kind, config, progress=False)
     localiser = Localiser(tmp_path / kind)
     results = evaluate(localiser, read_flight(DATA / flight / "test.csv"), progress=False)

@@ -49,9 +49,6 @@ def test_learnt_from_a_flight_and_localises(tmp_path, describer, kind):
     c = Config()
     c.estimator.kind, c.estimator.epochs = kind, 60
     c.estimator.refine = False  # the estimator alone, not the registration
-    # each frame once and turned 180° (the default before every quarter turn): this flight has no turned
-    # returns, and 90° copies under the same label cost a whole-map network accuracy (mean 90 m vs < 87 m)
-    c.descriptor.learn_rotations = (0, 180)
     learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
     manifest = mapstore.read_manifest(tmp_path / "map")
     assert manifest.global_model is not None

@@ -80,7 +80,6 @@ def config(kind: str) -> Config:
     c.estimator.kind, c.search.method = kind, "histogram"
     c.estimator.refine = False  # the estimator alone, not the registration
     c.estimator.lr, c.estimator.replay_epochs = 0.1, 20
-    c.descriptor.learn_rotations = (0, 180)  # the earlier default: 90° copies under one label cost 47 m vs < 38 m
     return c
 
 

@@ -47,8 +47,8 @@ def test_ranges_find_the_sub_map_far_better_than_chance(tmp_path, line_flight, d
     c.search.method = "ranges"
     c.submap.keyframes = 5
     c.estimator.refine = False  # registration would choose the sub-map itself: this tests the search
-    # as published, on unturned frames: turned copies widen every sub-map's box (0.27 with all four quarter turns)
-    c.descriptor.learn_rotations = (0,)
+    # with the default quarter turns learnt: the search takes the unturned keyframes only (turned copies would widen
+    # every sub-map's box: 0.27 when it took all four)
     learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
     localiser = Localiser(tmp_path / "map", describer)
     results = evaluate(localiser, read_manifest(test), progress=False)

@@ -253,6 +253,7 @@ class QueryPose:
     inliers: int
     rms_px: float
     cov_en: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
+    sigma_up_m: float = float("nan")  # the centre's formal vertical 1-σ (m), from the same fit
 
     @property
     def sigma_en_m(self) -> float:
@@ -301,7 +302,7 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     up = R @ [0.0, -1.0, 0.0]
     tilt = math.degrees(math.acos(float(np.clip(-R[2, 2], -1.0, 1.0))))
     return QueryPose(centre, angles(R), float(np.mod(math.degrees(math.atan2(up[0], up[1])), 360.0)), tilt,
-                     int(inliers.sum()), rms, cov)
+                     int(inliers.sum()), rms, cov[:2, :2], float(np.sqrt(max(cov[2, 2], 0.0))))
 
 
 def _project(points: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -314,7 +315,7 @@ def _level_prior(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.nd
                  sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pose (camera → ENU rotation, centre) minimising the inliers' reprojection errors (pixels) plus roll
     and pitch over `sigma` (radians): a prior of a level camera, one pixel per standard deviation (soft L1).
-    Also the centre's east/north covariance: (JᵀJ)⁻¹ of the fit scaled by its residual variance per pixel."""
+    Also the centre's (east, north, up) covariance: (JᵀJ)⁻¹ of the fit scaled by its residual variance per pixel."""
     def residuals(x: np.ndarray) -> np.ndarray:
         r = _project(points, K, rotation(*x[:3]), x[3:]) - pixels
         return np.concatenate([r.ravel(), x[:2] / sigma])
@@ -323,9 +324,9 @@ def _level_prior(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.nd
     m = 2 * len(points)
     variance = float(np.sum(fit.fun[:m] ** 2)) / max(m - 6, 1)
     try:
-        cov = np.linalg.inv(fit.jac.T @ fit.jac)[3:5, 3:5] * max(variance, 1e-6)
+        cov = np.linalg.inv(fit.jac.T @ fit.jac)[3:, 3:] * max(variance, 1e-6)
     except np.linalg.LinAlgError:
-        cov = np.full((2, 2), np.nan)
+        cov = np.full((3, 3), np.nan)
     return rotation(*fit.x[:3]), fit.x[3:], cov
 
 
@@ -335,6 +336,17 @@ def plausible(pose: QueryPose, heights: np.ndarray, ground_z: float) -> bool:
     typical = float(np.median(heights))
     return (pose.inliers >= MIN_PNP_INLIERS and pose.rms_px <= MAX_RMS_PX and pose.tilt_deg <= MAX_TILT_DEG
             and HEIGHT_RANGE[0] * typical <= height <= HEIGHT_RANGE[1] * typical)
+
+
+def learnt_heights(poses: Poses, track: np.ndarray) -> tuple[float, float]:
+    """The heights (ENU up, lowest and highest) a sub-map's frames were learnt at: their GPS heights, widened by
+    the camera model's height error on those frames (the RMS of each posed frame's fitted height less its GPS
+    one). A query whose pose lies outside flies a height the sub-map never learnt; inside, the pose cannot tell
+    it from one that does."""
+    known = np.isfinite(poses.angles).all(axis=1)
+    z = np.asarray(track, float)[:, 2]
+    error = float(np.sqrt(np.mean((poses.centres[known, 2] - z[known]) ** 2))) if known.any() else 0.0
+    return float(z.min()) - error, float(z.max()) + error
 
 
 def pack(poses: Poses) -> dict[str, np.ndarray]:

@@ -117,6 +117,12 @@ class EstimatorConfig:
     # "similarity" (today's: GPS under the image centre, a scale and rotation per frame) where the pose is poor.
     placement: str = "camera"
     camera_fov_deg: float = 0.0  # horizontal field of view; 0: a manifest's fov_deg, EXIF, else 60°
+    # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
+    # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
+    # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by
+    # more than the pose's own 2-σ (`skyloc.localiser.Localiser._height`), else the learnt one.
+    # Measured by benchmarks/bench_height.py (docs/robustness.md).
+    height: str = "auto"
     # Candidates: 8 from the 8 best sub-maps, none after the first registration with 100 inliers. Measured with the
     # camera placement (Seneca median / p90, demo median, registration cost against describe): k = 4 of 4 sub-maps
     # 11.8 / 93.9 m, 0.35 m, 2.3x; k = 8 of 8: 7.2 / 61.6 m, 0.37 m, 3.5x; k = 8 of 8 stopping at 100 inliers:
@@ -190,6 +196,8 @@ class Config:
         if e.placement not in ("camera", "similarity") or not 0 <= e.camera_fov_deg < 180:
             raise SkylocError(f"config: estimator.placement must be 'camera' or 'similarity' (got {e.placement!r}) "
                               f"and camera_fov_deg in [0, 180) (got {e.camera_fov_deg!r})")
+        if e.height not in ("auto", "learnt", "pose"):
+            raise SkylocError(f"config: estimator.height must be 'auto', 'learnt' or 'pose', not {e.height!r}")
         if e.verify_k < 1 or e.verify_submaps < 1 or e.verify_enough < 0 or e.refine_query_features < 0:
             raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1, verify_enough and "
                               "refine_query_features >= 0")

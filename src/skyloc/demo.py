@@ -23,7 +23,7 @@ import numpy as np
 
 from skyloc.config import Config
 from skyloc.describe import Describer, make_describer
-from skyloc.evaluate import evaluate, format_table, method_name
+from skyloc.evaluate import errors, evaluate, format_table, method_name
 from skyloc.flight import Flight, flight_enu
 from skyloc.io.source import ManifestSource
 from skyloc.io.sources import read_manifest
@@ -121,17 +121,14 @@ def fly_flight(flight_csv: Path, back: Flight, out: Path, describer: Describer,
     train = np.concatenate([s.positions for s in localiser.submaps])
     owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
     true_submap = owner[np.argmin(np.linalg.norm(train[None] - truth[:, None], axis=2), axis=1)]
-    error = np.linalg.norm(estimate - truth, axis=1)
+    figures = errors(estimate, truth)
     path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
     result = {"n": len(rows), "estimator": "svr", "search": localiser.config.search.method, "refined_share": None,
               "sequence": True,
               "submap_accuracy": float(np.mean([int(r["submap"]) == t for r, t in zip(rows, true_submap)])),
-              "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
-                          "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
-                          "max": float(error.max())},
-              "axis_mae_m": np.abs(estimate - truth).mean(0).tolist(), "path_length_m": path_m,
-              "percent_of_path": float(error.mean() / path_m * 100), "ms_per_frame": {"total": float(np.mean(
-                  [float(r["ms"]) for r in rows]))},
+              **figures, "axis_mae_m": np.abs(estimate - truth).mean(0).tolist(), "path_length_m": path_m,
+              "percent_of_path": float(figures["error_3d_m"]["mean"] / path_m * 100),
+              "ms_per_frame": {"total": float(np.mean([float(r["ms"]) for r in rows]))},
               "frames": [{"truth": t.tolist(), "estimate": e.tolist()} for t, e in zip(truth, estimate)]}
     return report, result, localiser
 

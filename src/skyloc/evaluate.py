@@ -3,8 +3,12 @@
 Definitions (the papers leave them open, these are ours):
 - true sub-map of a test frame: the sub-map of the training frame nearest to it by GPS (3-D ENU distance);
   `submap_accuracy` = share of test frames whose searched sub-map is that one.
-- error: Euclidean distance in metres between estimate and GPS in the map's ENU frame.
-- `percent_of_path` = mean error / length of the training path (sum of the map's flights) × 100.
+- error (`error_m`, the headline): horizontal distance in metres between estimate and GPS in the map's ENU frame
+  (east, north): what a position fix is judged on, and what registration measures. The height is the
+  estimator's or the camera pose's (`skyloc.localiser`), not registered: its error is `vertical_error_m`
+  (|Δ up|), and the 3-D Euclidean one `error_3d_m`, each with the same statistics (mean, median, RMSE, p90, max).
+- `percent_of_path` = mean 3-D error / length of the training path (sum of the map's flights) × 100: the
+  papers' "total %", over x, y and z as theirs.
 - `breaks`: test frames the estimator could not place (ORB not relocalised); errors are over the others.
 - `submap_hit_m`: share of test frames whose chosen sub-map holds a training frame within `hit_m` (20 m) of the
   truth; unlike `submap_accuracy` it is not fooled by overlapping sub-maps (a survey's neighbouring lines).
@@ -89,7 +93,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         r["map_overlap"] = share
     found = np.isfinite(estimate).all(1)  # estimators that can fail to place a frame (ORB) give NaN: a "break"
     truth, estimate = truth[found], estimate[found]
-    error = np.linalg.norm(estimate - truth, axis=1) if found.any() else np.full(1, np.nan)
+    figures = errors(estimate, truth)
     path_m = sum(f["path_length_m"] for f in localiser.manifest.flights)
     searched = [r["submap"] is not None for r in rows]
     ms = {k: float(np.mean([r["ms"][k] for r in rows]))
@@ -103,14 +107,12 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "submap_hit_m": float(np.mean([r["hit"] for r in rows])) if all(searched) else None,
         "hit_m": hit_m,
         "heading_error_deg": _heading_errors(rows),
-        "error_m": {"mean": float(error.mean()), "median": float(np.median(error)),
-                    "rmse": float(np.sqrt(np.mean(error ** 2))), "p90": float(np.percentile(error, 90)),
-                    "max": float(error.max())},
+        **figures,
         "axis_mae_m": np.abs(estimate - truth).mean(0).tolist() if found.any() else [float("nan")] * 3,
         "breaks": int((~found).sum()),
         "refined_share": float(np.mean([r["refined"] for r in rows])) if localiser.refine else None,
         "path_length_m": path_m,
-        "percent_of_path": float(error.mean() / path_m * 100) if path_m > 0 else None,
+        "percent_of_path": float(figures["error_3d_m"]["mean"] / path_m * 100) if path_m > 0 else None,
         "ms_per_frame": ms,
         "n_submaps": len(localiser.submaps),
         "sequence": sequence,
@@ -123,6 +125,21 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "config": localiser.config.to_dict(),
         "frames": rows,
     }
+
+
+def errors(estimate: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
+    """`error_m` (horizontal), `vertical_error_m` and `error_3d_m` of placed frames (n, 3 ENU each; NaN when none)."""
+    offset = np.asarray(estimate, float) - np.asarray(truth, float)
+    if not len(offset):
+        offset = np.full((1, 3), np.nan)
+    return {key: _stats(value) for key, value in (("error_m", np.linalg.norm(offset[:, :2], axis=1)),
+                                                   ("vertical_error_m", np.abs(offset[:, 2])),
+                                                   ("error_3d_m", np.linalg.norm(offset, axis=1)))}
+
+
+def _stats(error: np.ndarray) -> dict[str, float]:
+    return {"mean": float(error.mean()), "median": float(np.median(error)), "rmse": float(np.sqrt(np.mean(error ** 2))),
+            "p90": float(np.percentile(error, 90)), "max": float(error.max())}
 
 
 def map_overlap(localiser: Localiser, truth: np.ndarray) -> list[float] | None:
@@ -189,9 +206,11 @@ def method_name(results: dict[str, Any]) -> str:
 
 
 def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
-    """One row per evaluated method: the figures a user compares first."""
+    """One row per evaluated method: the figures a user compares first (errors horizontal, then the median
+    vertical error `vert m`)."""
     header = (f"{'method':<26}{'n':>5}{'submap acc':>11}{'mean m':>9}{'median m':>9}{'rmse m':>9}{'p90 m':>8}"
-              f"{'x/y/z mae m':>20}{'% path':>8}{'ms/frame':>10}{'hit 20m':>8}{'max m':>8}{'refined':>8}{'head °':>7}")
+              f"{'x/y/z mae m':>20}{'% path':>8}{'ms/frame':>10}{'hit 20m':>8}{'max m':>8}{'refined':>8}{'head °':>7}"
+              f"{'vert m':>8}")
     lines = [header, "-" * len(header)]
     for name, r in results:
         acc = "-" if r["submap_accuracy"] is None else f"{r['submap_accuracy']:.2f}"
@@ -203,12 +222,15 @@ def format_table(results: list[tuple[str, dict[str, Any]]]) -> str:
 
 
 def _extra(r: dict[str, Any]) -> str:
-    """The table's verification columns: sub-map hit share, max error, refined share, median heading error."""
+    """The table's verification columns: sub-map hit share, max error, refined share, median heading error,
+    median vertical error."""
     hit = "-" if r.get("submap_hit_m") is None else f"{r['submap_hit_m']:.2f}"
     refined = "-" if r["refined_share"] is None else f"{r['refined_share']:.2f}"
     heading = next(iter(r.get("heading_error_deg", {}).values()), None)
     heading = "-" if heading is None else f"{heading['median']:.1f}"
-    return f"{hit:>8}{r['error_m']['max']:>8.1f}{refined:>8}{heading:>7}"
+    vertical = r.get("vertical_error_m")
+    vertical = "-" if vertical is None else f"{vertical['median']:.1f}"
+    return f"{hit:>8}{r['error_m']['max']:>8.1f}{refined:>8}{heading:>7}{vertical:>8}"
 
 
 def plot(localiser: Localiser, results: dict[str, Any], out: Path, title: str = "",

@@ -27,7 +27,7 @@ from skyloc import camera, mapstore, register
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
-from skyloc.estimators import make_estimator
+from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
 
@@ -53,13 +53,15 @@ class LearnReport:
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
     """A map's sub-maps must all share one descriptor and estimator: refuse to append with others.
 
-    The runtime that runs the backbone does not change its features, so it may differ.
+    The runtime that runs the backbone does not change its features, and the rule for a registered frame's
+    height (`estimator.height`) is applied when localising, so they may differ.
     """
     old = Config.from_dict(manifest.config, where=str(map_dir / mapstore.MANIFEST))
     for part in ("descriptor", "estimator"):
         was, now = dataclasses.asdict(getattr(old, part)), dataclasses.asdict(getattr(config, part))
         for settings in (was, now):
             settings.pop("runtime", None)
+            settings.pop("height", None)
         if was != now:
             raise SkylocError(f"{map_dir}: map was learnt with {part} {was}, not {now}; learn into a new map instead")
 
@@ -253,17 +255,19 @@ class Learner:
         samples = [f.descriptions[r] for r in range(turns) for f in group.frames]  # rotation-major
         features = np.array([d.feature for d in samples], np.float32)
         positions = np.tile(track, (turns, 1))
+        rotations = np.repeat(np.array(self._rotations), n)
+        rows = learnt_rows(self.estimator, rotations)  # what the estimator learns; the search keeps every turn
         picks = self._keyframes(group, track) if self.cells else keyframe_indices(n, self.config.submap.keyframes)
         keyframes = np.array([r * n + k for r in range(turns) for k in picks])
         keep_thumbnails = self.estimator.scope == "map" or self.cells
         thumbnails = np.array([d.thumbnail for d in samples]) if self.estimator.inputs == "thumbnails" else None
         inputs = features if thumbnails is None else thumbnails
-        model = self.estimator.fit(inputs, positions).to_arrays() if self.per_submap else {}
+        model = self.estimator.fit(inputs[rows], positions[rows]).to_arrays() if self.per_submap else {}
         submap_id = group.record.id if group.record else self.next_id
         revision = f"-{group.record.revision + 1}" if group.record else ""
         replaced = None
         if self.estimator.scope == "continual":  # state file first, under a new name; the manifest names it below
-            fresh = np.tile(np.arange(n) >= group.old, turns)  # the model learns each frame once
+            fresh = np.tile(np.arange(n) >= group.old, turns) & rows  # the model learns each new frame once
             self._state = self.estimator.update(self._state, inputs[fresh], positions[fresh])
             model = self.estimator.snapshot(self._state)
             replaced = mapstore.stage_global_model(self.map_dir, self.manifest, self.estimator.kind, self._state,
@@ -278,7 +282,7 @@ class Learner:
                 refine["pose_fixed"] = fixed
             if self.cells:
                 refine.update(register.pack_pairs(group.offsets, group.relations))
-        submap = mapstore.Submap(submap_id, features, positions, np.repeat(np.array(self._rotations), n), keyframes,
+        submap = mapstore.Submap(submap_id, features, positions, rotations, keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model, refine,
                                  thumbnails if keep_thumbnails else None,
                                  np.array([d.histogram for d in samples], np.float32) if self.cells else None)
@@ -343,11 +347,12 @@ class Learner:
         if self.estimator.scope == "map":
             submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
             t0 = time.perf_counter()
+            rows = [learnt_rows(self.estimator, s.rotations) for s in submaps]
             if self.estimator.inputs == "thumbnails":
-                features = np.concatenate([self._thumbnails(s) for s in submaps])
+                features = np.concatenate([self._thumbnails(s)[r] for s, r in zip(submaps, rows)])
             else:
-                features = np.concatenate([s.features for s in submaps])
-            positions = np.concatenate([s.positions for s in submaps])
+                features = np.concatenate([s.features[r] for s, r in zip(submaps, rows)])
+            positions = np.concatenate([s.positions[r] for s, r in zip(submaps, rows)])
             if self.estimator.inputs == "keypoints":  # one entry per frame, kept in the sub-maps' refine arrays
                 features = [k for s in submaps for k in register.unpack(s.refine)[0]]
                 positions = np.concatenate([s.track for s in submaps])

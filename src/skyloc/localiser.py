@@ -8,14 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import confidence, configure, mapstore, register
+from skyloc import camera, confidence, configure, mapstore, register
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
 from skyloc.hint import Hint
-from skyloc.search import make_search, needs_histogram, outside
+from skyloc.search import add_submap, make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier
+
+HEIGHT_SIGMAS = 2.0  # estimator.height "auto": the pose's height is another when outside the learnt ones by 2 σ (95 %)
 
 
 @dataclass
@@ -67,7 +69,7 @@ class Localiser:
             self.recogniser.histogram_rotations = self.config.search.histogram_rotations
         self.models: dict[int, Model] = {}
         for s in self.submaps:
-            self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
+            add_submap(self.recogniser, self.config.search.method, s)
             if self.scope == "submap":
                 self.models[s.id] = estimator.load(s.model)
         e = self.config.estimator
@@ -100,7 +102,7 @@ class Localiser:
             self.recogniser.remove(s.id)
             self.verifier.remove(s.id)
             self.own_matches.remove(s.id)
-        self.recogniser.add(s.id, s.keyframe_histograms, s.features[s.keyframes])
+        add_submap(self.recogniser, self.config.search.method, s)
         if self.scope == "submap":
             self.models[s.id] = make_estimator(self.config.estimator).load(s.model)
         self._verify_with(s)
@@ -131,6 +133,25 @@ class Localiser:
         """Whether the verified candidate is a view rendered from a raster (exact pose, no flight's height)."""
         fixed = self._fixed.get(verified.submap)
         return fixed is not None and bool(fixed[verified.frame])
+
+    def _height(self, verified, learnt: float) -> float:
+        """A registered frame's height (ENU up): the estimator's (`learnt`, from the flight's GPS heights) or the
+        PnP pose's, as `estimator.height` says. "auto": the pose's where it is outside the heights the sub-map
+        learnt (`skyloc.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical
+        σ × `confidence.formal_k`, the factor `sigma_m` puts on the same fit's horizontal σ): the query flies a
+        height the estimator never learnt and cannot place; else the learnt one (Brighton's PnP heights are ~1 m
+        off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's
+        height: there the pose's is taken whatever the setting."""
+        pose, rule = verified.pose, self.config.estimator.height
+        if pose is None or (rule == "learnt" and not self._rendered(verified)):
+            return learnt
+        frames = self.verifier.frames[verified.submap]
+        if rule == "auto" and not self._rendered(verified) and frames.poses is not None:
+            low, high = camera.learnt_heights(frames.poses, frames.track)
+            margin = HEIGHT_SIGMAS * self.config.confidence.formal_k * pose.sigma_up_m
+            if not np.isfinite(margin) or low - margin <= pose.centre[2] <= high + margin:
+                return learnt
+        return float(pose.centre[2])
 
     def localise(self, image: np.ndarray, weigh=None, *, hint: Hint | None = None) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8.
@@ -172,12 +193,8 @@ class Localiser:
             enu = model.predict(inputs)[0]
             if hasattr(model, "classify"):  # what topological accuracy is judged on, whatever placed x and y
                 klass = int(model.classify(inputs)[0])
-        if verified is not None:  # east/north from registration; the height stays the estimator's, which learnt the
-            # flight's GPS heights: the camera pose's height (`verified.pose.centre[2]`) was 0.6-0.8 m off on Brighton and 0.12 m on
-            # the demo, where the SVRs' was 0.05 and 0.00 m (only Seneca's banking fixed-wing favoured it, 2.6 vs 3.1 m).
-            # A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's height: there the pose's height is taken
-            z = verified.pose.centre[2] if verified.pose is not None and self._rendered(verified) else enu[2]
-            enu = np.array([verified.en[0], verified.en[1], z])
+        if verified is not None:  # east/north from registration, the height as `estimator.height` says
+            enu = np.array([verified.en[0], verified.en[1], self._height(verified, float(enu[2]))])
         t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
         ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t4 - t3) * 1e3,

@@ -75,7 +75,9 @@ class Submap:
     """One sub-map's arrays, as loaded from its file.
 
     A sample is a frame as learnt at one rotation: samples are rotation-major (every frame at 0°, then every
-    frame at the next angle …), so `positions[rotations == 0]` is the track in flight order.
+    frame at the next angle …), so `positions[unturned]` is the track in flight order. The nearest-keyframe
+    searches and the verifier use every sample; the estimators and the ranges search the unturned ones only
+    (`skyloc.estimators.learnt_rows`, `skyloc.search.add_submap`).
     """
 
     id: int
@@ -90,9 +92,14 @@ class Submap:
     histograms: np.ndarray | None = None  # (m, H) per sample, kept in cells to pick keyframes again on a refit
 
     @property
+    def unturned(self) -> np.ndarray:
+        """(m,) bool: the samples of the frames as they were seen (turned by 0°), in flight order."""
+        return self.rotations == 0
+
+    @property
     def track(self) -> np.ndarray:
         """Positions of the frames in flight order, (n, 3)."""
-        return self.positions[self.rotations == 0]
+        return self.positions[self.unturned]
 
 
 def _fsync_dir(folder: Path) -> None:

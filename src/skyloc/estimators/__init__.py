@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable
 
+import numpy as np
+
 from skyloc.errors import SkylocError
 from skyloc.estimators.base import ContinualEstimator, Estimator, Model
 from skyloc.estimators.bitnet import NetEstimator
@@ -21,7 +23,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ESTIMATORS", "ContinualEstimator", "Estimator", "Model", "NearestEstimator", "NearestModel",
            "OrbEstimator", "OrbModel",
-           "SvrEstimator", "SvrModel", "make_estimator"]
+           "SvrEstimator", "SvrModel", "learnt_rows", "make_estimator"]
 
 
 def _svr(config: EstimatorConfig) -> Estimator:
@@ -86,3 +88,20 @@ def make_estimator(config: EstimatorConfig) -> Estimator:
     if config.kind not in ESTIMATORS:
         raise SkylocError(f"config: estimator.kind must be one of {', '.join(ESTIMATORS)}, not {config.kind!r}")
     return ESTIMATORS[config.kind][0](config)
+
+
+# The turns an estimator that fits a model learns a frame at: as seen, and turned 180° (a flight home over the
+# outbound track sees the ground so: on the demo's way back it cut SVR-multiple's mean error from 47 to 36 m, and
+# without it a turned return is 26 m off, not < 10 m: tests/test_learner.py). Not the quarter turns, which are for
+# the sub-map search: four copies of a frame under one label cost the whole-map networks accuracy
+# (docs/robustness.md, "Which rows each part learns").
+ESTIMATOR_TURNS = (0, 180)
+
+
+def learnt_rows(estimator: Estimator | ContinualEstimator, rotations: np.ndarray) -> np.ndarray:
+    """Which samples of a sub-map an estimator learns, from the rotation each was learnt turned by
+    (`skyloc.mapstore.Submap.rotations`): every one for the nearest frame (retrieval: a turned query finds the
+    turned copy, and nothing is fitted across copies), those at `ESTIMATOR_TURNS` for every other."""
+    rotations = np.asarray(rotations)
+    return np.ones(len(rotations), bool) if isinstance(estimator, NearestEstimator) \
+        else np.isin(rotations, ESTIMATOR_TURNS)

@@ -7,7 +7,7 @@ distances first (the sequence filter's prior, `skyloc.search.sequence`).
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
@@ -16,7 +16,10 @@ from skyloc.search.hierarchical import HierarchicalSearch
 from skyloc.search.keyframe import Match, Recogniser
 from skyloc.search.ranges import RangeSearch
 
-__all__ = ["SEARCHES", "Search", "Match", "make_search", "needs_histogram"]
+if TYPE_CHECKING:
+    from skyloc.mapstore import Submap
+
+__all__ = ["SEARCHES", "Search", "Match", "add_submap", "make_search", "needs_histogram"]
 
 
 class Search(Protocol):
@@ -45,3 +48,15 @@ def make_search(name: str) -> Search:
 
 def needs_histogram(name: str) -> bool:
     return SEARCHES[name][1]
+
+
+# Searches that pool a sub-map's keyframes into one summary (the ranges' per-dimension box): turned copies of the
+# keyframes widen it until every box holds every query, so they learn the unturned keyframes only. The nearest-
+# keyframe searches keep every learnt turn: a query under any heading finds its sub-map (docs/robustness.md).
+POOLING = ("ranges",)
+
+
+def add_submap(search: Search, name: str, submap: Submap) -> None:
+    """A sub-map's keyframes join the search `name` (at every learnt rotation, or unturned where it pools them)."""
+    keep = np.ones(len(submap.keyframes), bool) if name not in POOLING else submap.unturned[submap.keyframes]
+    search.add(submap.id, submap.keyframe_histograms[keep], submap.features[submap.keyframes[keep]])
