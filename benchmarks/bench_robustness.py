@@ -3,9 +3,8 @@
     .venv/bin/python benchmarks/bench_robustness.py [--scenarios a,b] [--config default --config FILE …]
         [--json FILE] [--export DIR] [--out DIR]          (data: $SKYLOC_DATA or ../shared/data)
 
-One table: per scenario and configuration the median, p90 and max horizontal error (m; `skyloc evaluate`'s
-error is 3-D, and the height stays the estimator's, so a flight home at another height differs there), the
-registered share, the share
+One table: per scenario and configuration the median, p90 and max horizontal error (m; as `skyloc evaluate`'s
+`error_m`), the registered share, the share
 of frames whose truth lies within 1 and 2 `sigma_m`, the precision and recall of `outside_map` against the
 footprint truth (`skyloc.evaluate.map_overlap`) and the share flagged, and ms per frame; each figure that
 misses its target (printed beside it) is marked `!`. `--config` (repeatable) takes a TOML file, `default`, or

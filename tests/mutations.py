@@ -93,6 +93,12 @@ BREAKS = {
     "camera-similarity": Break("the camera model never used: always the similarity placement",
                                ["tests/test_camera.py"]),
     "plausible-always": Break("camera.plausible accepts every pose", ["tests/test_camera.py"]),
+    "estimators-every-turn": Break("the estimators learn every learnt turn of a frame, quarter turns too",
+                                   ["tests/test_posenet.py"]),
+    "ranges-every-turn": Break("the ranges search pools every learnt turn of the keyframes",
+                               ["tests/test_search_ranges.py"]),
+    "height-learnt": Break("a registered frame's height is always the estimator's",
+                           ["tests/test_camera.py::test_a_query_flown_higher_than_learnt_takes_the_pose_height"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -236,6 +242,24 @@ def _plausible_always() -> None:
     camera.plausible = lambda *args, **kwargs: True
 
 
+def _estimators_every_turn() -> None:
+    from skyloc import learner
+
+    learner.learnt_rows = lambda estimator, rotations: np.ones(len(rotations), bool)
+
+
+def _ranges_every_turn() -> None:
+    from skyloc import localiser, search
+
+    localiser.add_submap = lambda s, name, submap: search.add_submap(s, "cnn", submap)
+
+
+def _height_learnt() -> None:
+    from skyloc.localiser import Localiser
+
+    Localiser._height = lambda self, verified, learnt: learnt
+
+
 def _sequence_raw() -> None:
     from skyloc.search.sequence import SequenceFilter
 
@@ -296,7 +320,9 @@ def apply(name: str) -> None:
         {"random-submap": _random_submap, "svr-nearest": _svr_nearest, "verify-offset": _verify_offset,
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
          "plausible-always": _plausible_always, "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
-         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap}[name]()
+         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap,
+         "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
+         "height-learnt": _height_learnt}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

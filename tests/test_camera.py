@@ -48,9 +48,26 @@ def _attitudes() -> np.ndarray:
     return np.random.default_rng(1).normal(0.0, 5.0, (len(EASTS), 2))
 
 
-def _render(ortho: Ortho, east: float, north: float, roll: float, pitch: float, yaw: float) -> np.ndarray:
+def _render(ortho: Ortho, east: float, north: float, roll: float, pitch: float, yaw: float,
+            height: float = HEIGHT) -> np.ndarray:
     lat, lon, _ = ANCHOR.to_geodetic(np.array([east, north, 0.0]))
-    return render_frame(ortho, Pose(float(lat), float(lon), HEIGHT, roll, pitch, yaw), CAMERA)[0]
+    return render_frame(ortho, Pose(float(lat), float(lon), height, roll, pitch, yaw), CAMERA)[0]
+
+
+def _learn_tilted_line(folder, ortho, describer, config: Config) -> Localiser:
+    """The tilted training frames along the line, learnt into one sub-map; the map opened."""
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for k, (e, (r, p)) in enumerate(zip(EASTS, _attitudes())):
+        name = f"{k:03d}.png"
+        cv2.imwrite(str(folder / "images" / name), cv2.cvtColor(_render(ortho, e, 0.0, r, p, 90.0), cv2.COLOR_RGB2BGR))
+        lat, lon, alt = ANCHOR.to_geodetic(np.array([e, 0.0, HEIGHT]))
+        rows.append([name, f"{lat:.9f}", f"{lon:.9f}", f"{alt:.3f}", f"{k}", "60"])
+    with open(folder / "train.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["file", "lat", "lon", "alt", "time", "fov_deg"], *rows])
+    config.submap.min_frames = 20  # one sub-map
+    learn(read_manifest(folder / "train.csv"), folder / "map", config, describer, progress=False)
+    return Localiser(folder / "map", describer)
 
 
 def test_rotation_is_the_simulators_and_angles_invert_it():
@@ -148,35 +165,43 @@ def test_pose_fit_recovers_tilts_and_pnp_places_a_tilted_query(ortho):
 
 def test_learnt_map_places_a_tilted_query_by_its_camera(tmp_path, ortho, describer):
     """End to end: the manifest's fov_deg column, the poses stored with the sub-map, the localiser's PnP."""
-    (tmp_path / "images").mkdir()
-    rows = []
-    for k, (e, (r, p)) in enumerate(zip(EASTS, _attitudes())):
-        name = f"{k:03d}.png"
-        image = _render(ortho, e, 0.0, r, p, 90.0)
-        cv2.imwrite(str(tmp_path / "images" / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-        lat, lon, alt = ANCHOR.to_geodetic(np.array([e, 0.0, HEIGHT]))
-        rows.append([name, f"{lat:.9f}", f"{lon:.9f}", f"{alt:.3f}", f"{k}", "60"])
-    with open(tmp_path / "train.csv", "w", newline="") as f:
-        csv.writer(f).writerows([["file", "lat", "lon", "alt", "time", "fov_deg"], *rows])
     east, north, roll, pitch, yaw = QUERY
     query = _render(ortho, east, north, roll, pitch, yaw)
     errors = {}
     for placement in ("similarity", "camera"):
         config = Config()
-        config.submap.min_frames = 20  # one sub-map
         config.estimator.placement = placement
-        learn(read_manifest(tmp_path / "train.csv"), tmp_path / placement, config, describer, progress=False)
-        localiser = Localiser(tmp_path / placement, describer)
+        localiser = _learn_tilted_line(tmp_path / placement, ortho, describer, config)
         estimate = localiser.localise(query)
         assert estimate.refined
         truth = localiser.manifest.anchor.to_enu(*ANCHOR.to_geodetic(np.array([east, north, HEIGHT])))
         errors[placement] = float(np.linalg.norm(estimate.enu[:2] - truth[:2]))
-    refine = mapstore.load_submap(tmp_path / "camera", localiser.manifest.submaps[0]).refine
+    refine = mapstore.load_submap(localiser.map_dir, localiser.manifest.submaps[0]).refine
     assert camera.unpack(refine).focal[0] == pytest.approx(CAMERA.focal_px / CAMERA.width)
     assert errors["camera"] < 2.0 < 5.0 < errors["similarity"]
     assert estimate.enu[2] == pytest.approx(truth[2], abs=1.5)  # the height from vision
     assert estimate.heading_deg == pytest.approx(yaw, abs=1.5)
     assert math.isfinite(estimate.heading_deg)
+
+
+def test_a_query_flown_higher_than_learnt_takes_the_pose_height(tmp_path, ortho, describer):
+    """estimator.height "auto": a query flown 50 % above the learnt height gets its PnP pose's height, where the
+    estimator's is the learnt one (25 m off); one at the learnt height keeps the estimator's."""
+    localiser = _learn_tilted_line(tmp_path, ortho, describer, Config())
+    east, north, roll, pitch, yaw = QUERY
+    truth = localiser.manifest.anchor.to_enu(*ANCHOR.to_geodetic(np.array([east, north, HEIGHT])))
+    heights = {}
+    for factor in (1.0, 1.5):
+        query = _render(ortho, east, north, roll / 3, pitch / 3, yaw, HEIGHT * factor)
+        for rule in ("learnt", "pose", "auto"):
+            localiser.config.estimator.height = rule
+            estimate = localiser.localise(query)
+            assert estimate.refined
+            heights[factor, rule] = estimate.enu[2]
+    up = truth[2] + HEIGHT * 0.5  # the higher query's height in the map's ENU frame
+    assert abs(heights[1.5, "learnt"] - up) > 20.0  # the learnt heights: all at 50 m
+    assert heights[1.5, "auto"] == heights[1.5, "pose"] == pytest.approx(up, abs=3.0)
+    assert heights[1.0, "auto"] == heights[1.0, "learnt"] == pytest.approx(truth[2], abs=1.0)
 
 
 @pytest.mark.slow
