@@ -50,7 +50,8 @@ def main() -> None:
     args = p.parse_args()
     manifest = mapstore.read_manifest(args.map)
     submaps = [mapstore.load_submap(args.map, r) for r in manifest.submaps]
-    print(f"{args.map}: {len(submaps)} mini-batches of 2 classes, {sum(int(s.unturned.sum()) for s in submaps)} patterns")
+    print(f"{args.map}: {len(submaps)} mini-batches of 2 classes, "
+          f"{sum(int(mapstore.fitted(s.rotations).sum()) for s in submaps)} patterns")
     for memory in (args.memory, 0):
         scores = run(submaps, memory, args.first)
         print(f"memory {memory:5d}: " + ", ".join(f"{k} {v:.2f}" for k, v in scores.items()))

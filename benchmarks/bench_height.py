@@ -1,6 +1,7 @@
 """The height of a registered frame: the estimator's learnt height, the PnP pose's, or `auto` (`estimator.height`).
 
-    .venv/bin/python benchmarks/bench_height.py [--scenarios a,b] [--out DIR]   (data: $SKYLOC_DATA or ../shared/data)
+    .venv/bin/python benchmarks/bench_height.py [--scenarios a,b] [--no-hints] [--out DIR]
+                                                                     (data: $SKYLOC_DATA or ../shared/data)
 
 Per scenario and rule: frames, registered share, median horizontal error, and the vertical error |Δ up| (median,
 p90, mean, max) over the registered frames (the rule changes only theirs), and the share of them whose height
@@ -8,6 +9,8 @@ p90, mean, max) over the registered frames (the rule changes only theirs), and t
 test flight with it. Scenarios: brighton, seneca (their train.csv / test.csv), demo (`skyloc demo`'s flight: 80 m,
 the way back 15 m aside), callas (the robustness benchmark's Callas flight, `bench_robustness.py`: 60 m, the way
 back 10 m aside) at the learnt height (`callas`), 50 % higher (`callas+50%`) and 30 % lower (`callas-30%`).
+Each frame goes with the manifest's altitude as its height hint (`skyloc evaluate`'s default: the query is scaled
+to each candidate's ground resolution before registering), or with none (`--no-hints`: the scale search finds it).
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated subset of "
                         f"{', '.join(SCENARIOS).replace('%', '%%')}")
+    parser.add_argument("--no-hints", action="store_true", help="localise without the manifest's altitude")
     parser.add_argument("--out", type=Path, help="keep flights and maps here (default: a temporary folder)")
     args = parser.parse_args()
     names = [s.strip() for s in args.scenarios.split(",") if s.strip()]
@@ -86,7 +90,7 @@ def main() -> None:
             for rule in RULES:
                 started = time.perf_counter()
                 localiser.config.estimator.height = rule
-                rows[rule] = s = summary(evaluate(localiser, test, progress=False))
+                rows[rule] = s = summary(evaluate(localiser, test, progress=False, hints=not args.no_hints))
                 learnt = rows["learnt"]["z"]
                 posed = "-" if rule != "auto" else f"{np.mean([z != learnt.get(f) for f, z in s['z'].items()]):.2f}"
                 print(f"{name:<12}{rule:<8}{s['n']:>5}{s['registered']:>11.2f}{s['horizontal']:>16.2f}{s['median']:>18.2f}"

@@ -11,7 +11,7 @@ from skyloc.localiser import Localiser
 from skyloc.search import SEARCHES, make_search
 from skyloc.search.ranges import RangeSearch
 
-from conftest import results_arrays, trivial_errors
+from conftest import results_arrays, trivial_errors, write_line_flight
 
 
 def test_query_goes_to_the_box_it_fits():
@@ -47,8 +47,8 @@ def test_ranges_find_the_sub_map_far_better_than_chance(tmp_path, line_flight, d
     c.search.method = "ranges"
     c.submap.keyframes = 5
     c.estimator.refine = False  # registration would choose the sub-map itself: this tests the search
-    # with the default quarter turns learnt: the search takes the unturned keyframes only (turned copies would widen
-    # every sub-map's box: 0.27 when it took all four)
+    # with the default quarter turns learnt, the boxes take the keyframes at 0° and 180° (measured out / home: 0.67 /
+    # 0.64; with all four turns 0.27 / 0.21, every box widened; at 0° alone 0.87 / 0.00)
     learn(read_manifest(train), tmp_path / "map", c, describer, progress=False)
     localiser = Localiser(tmp_path / "map", describer)
     results = evaluate(localiser, read_manifest(test), progress=False)
@@ -59,3 +59,8 @@ def test_ranges_find_the_sub_map_far_better_than_chance(tmp_path, line_flight, d
     track = np.concatenate([s.track for s in localiser.submaps])
     trivial = {k: float(np.median(v)) for k, v in trivial_errors(truth, track).items()}
     assert results["error_m"]["median"] < 0.2 * min(trivial.values())
+    # the way home over the same line sees every frame turned 180°
+    home = write_line_flight(tmp_path, [10.0 * i + 5 for i in range(98, 0, -7)], "home.csv", westward=True)
+    results = evaluate(localiser, read_manifest(home), progress=False)
+    first = np.mean([r["true_submap"] == localiser.submaps[0].id for r in results["frames"]])
+    assert results["submap_accuracy"] >= 0.5 > first + 0.3

@@ -15,9 +15,9 @@ from skyloc.estimators import Model, NearestModel, make_estimator
 from skyloc.hint import Hint
 from skyloc.search import add_submap, make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
-from skyloc.search.verify import Verifier
+from skyloc.search.verify import Verified, Verifier
 
-HEIGHT_SIGMAS = 2.0  # estimator.height "auto": the pose's height is another when outside the learnt ones by 2 σ (95 %)
+HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
 
 
 @dataclass
@@ -134,7 +134,7 @@ class Localiser:
         fixed = self._fixed.get(verified.submap)
         return fixed is not None and bool(fixed[verified.frame])
 
-    def _height(self, verified, learnt: float) -> float:
+    def _height(self, verified: Verified, learnt: float) -> float:
         """A registered frame's height (ENU up): the estimator's (`learnt`, from the flight's GPS heights) or the
         PnP pose's, as `estimator.height` says. "auto": the pose's where it is outside the heights the sub-map
         learnt (`skyloc.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical

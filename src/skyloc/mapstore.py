@@ -70,14 +70,26 @@ class Manifest:
                 "submaps": [asdict(s) for s in self.submaps], "global_model": self.global_model}
 
 
+# The turns of a frame that a model fitted across a sub-map's samples learns (every estimator but the nearest
+# frame; the ranges search's per-dimension boxes): the frame as seen and turned 180°, as a flight home over the
+# outbound track sees it. Not the quarter turns, learnt for the nearest-keyframe searches (a query under any
+# heading finds its sub-map): four copies of a frame under one label cost the whole-map networks accuracy, and
+# widen every box of the ranges search until the boxes hold every query (docs/robustness.md, "Which samples").
+FITTED_TURNS = (0, 180)
+
+
+def fitted(rotations: np.ndarray) -> np.ndarray:
+    """Which samples a fitted model learns, from the rotation each was learnt turned by: those at FITTED_TURNS."""
+    return np.isin(np.asarray(rotations), FITTED_TURNS)
+
+
 @dataclass
 class Submap:
     """One sub-map's arrays, as loaded from its file.
 
     A sample is a frame as learnt at one rotation: samples are rotation-major (every frame at 0°, then every
-    frame at the next angle …), so `positions[unturned]` is the track in flight order. The nearest-keyframe
-    searches and the verifier use every sample; the estimators and the ranges search the unturned ones only
-    (`skyloc.estimators.learnt_rows`, `skyloc.search.add_submap`).
+    frame at the next angle …), so `positions[rotations == 0]` is the track in flight order. The nearest-keyframe
+    searches and the verifier use every sample; what fits a model across them learns those at `FITTED_TURNS`.
     """
 
     id: int
@@ -92,14 +104,9 @@ class Submap:
     histograms: np.ndarray | None = None  # (m, H) per sample, kept in cells to pick keyframes again on a refit
 
     @property
-    def unturned(self) -> np.ndarray:
-        """(m,) bool: the samples of the frames as they were seen (turned by 0°), in flight order."""
-        return self.rotations == 0
-
-    @property
     def track(self) -> np.ndarray:
         """Positions of the frames in flight order, (n, 3)."""
-        return self.positions[self.unturned]
+        return self.positions[self.rotations == 0]
 
 
 def _fsync_dir(folder: Path) -> None:

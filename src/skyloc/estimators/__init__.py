@@ -17,6 +17,7 @@ from skyloc.estimators.orb import OrbEstimator, OrbModel
 from skyloc.estimators.posenet import PoseNetEstimator
 from skyloc.estimators.replay import ReplayEstimator
 from skyloc.estimators.svr import SvrEstimator, SvrModel
+from skyloc.mapstore import fitted
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
@@ -90,18 +91,9 @@ def make_estimator(config: EstimatorConfig) -> Estimator:
     return ESTIMATORS[config.kind][0](config)
 
 
-# The turns an estimator that fits a model learns a frame at: as seen, and turned 180° (a flight home over the
-# outbound track sees the ground so: on the demo's way back it cut SVR-multiple's mean error from 47 to 36 m, and
-# without it a turned return is 26 m off, not < 10 m: tests/test_learner.py). Not the quarter turns, which are for
-# the sub-map search: four copies of a frame under one label cost the whole-map networks accuracy
-# (docs/robustness.md, "Which rows each part learns").
-ESTIMATOR_TURNS = (0, 180)
-
-
 def learnt_rows(estimator: Estimator | ContinualEstimator, rotations: np.ndarray) -> np.ndarray:
     """Which samples of a sub-map an estimator learns, from the rotation each was learnt turned by
     (`skyloc.mapstore.Submap.rotations`): every one for the nearest frame (retrieval: a turned query finds the
-    turned copy, and nothing is fitted across copies), those at `ESTIMATOR_TURNS` for every other."""
-    rotations = np.asarray(rotations)
-    return np.ones(len(rotations), bool) if isinstance(estimator, NearestEstimator) \
-        else np.isin(rotations, ESTIMATOR_TURNS)
+    turned copy, and nothing is fitted across copies), those at `mapstore.FITTED_TURNS` for every other (without
+    the 180° copies a return over the outbound track is 26 m off, not < 10 m: tests/test_learner.py)."""
+    return np.ones(len(rotations), bool) if isinstance(estimator, NearestEstimator) else fitted(rotations)

@@ -7,17 +7,15 @@ distances first (the sequence filter's prior, `skyloc.search.sequence`).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable, Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
 from skyloc.errors import SkylocError
+from skyloc.mapstore import Submap, fitted
 from skyloc.search.hierarchical import HierarchicalSearch
 from skyloc.search.keyframe import Match, Recogniser
 from skyloc.search.ranges import RangeSearch
-
-if TYPE_CHECKING:
-    from skyloc.mapstore import Submap
 
 __all__ = ["SEARCHES", "Search", "Match", "add_submap", "make_search", "needs_histogram"]
 
@@ -50,13 +48,15 @@ def needs_histogram(name: str) -> bool:
     return SEARCHES[name][1]
 
 
-# Searches that pool a sub-map's keyframes into one summary (the ranges' per-dimension box): turned copies of the
-# keyframes widen it until every box holds every query, so they learn the unturned keyframes only. The nearest-
-# keyframe searches keep every learnt turn: a query under any heading finds its sub-map (docs/robustness.md).
+# Searches that pool a sub-map's keyframes into one summary (the ranges' per-dimension box) take the keyframes at
+# `mapstore.FITTED_TURNS` only: the quarter-turned copies widen every box until it holds every query (sub-map
+# accuracy on tests/test_search_ranges.py's line, out / home turned 180°: 0.27 / 0.21 with every quarter turn,
+# 0.67 / 0.64 at 0° and 180°, 0.87 / 0.00 at 0° alone). The nearest-keyframe searches keep every learnt turn: a
+# query under any heading finds its sub-map (docs/robustness.md).
 POOLING = ("ranges",)
 
 
 def add_submap(search: Search, name: str, submap: Submap) -> None:
-    """A sub-map's keyframes join the search `name` (at every learnt rotation, or unturned where it pools them)."""
-    keep = np.ones(len(submap.keyframes), bool) if name not in POOLING else submap.unturned[submap.keyframes]
+    """A sub-map's keyframes join the search `name` (at every learnt rotation, or at FITTED_TURNS where it pools)."""
+    keep = np.ones(len(submap.keyframes), bool) if name not in POOLING else fitted(submap.rotations[submap.keyframes])
     search.add(submap.id, submap.keyframe_histograms[keep], submap.features[submap.keyframes[keep]])
