@@ -93,8 +93,8 @@ def main() -> None:
                 rows[rule] = s = summary(evaluate(localiser, test, progress=False, hints=not args.no_hints))
                 learnt = rows["learnt"]["z"]
                 posed = "-" if rule != "auto" else f"{np.mean([z != learnt.get(f) for f, z in s['z'].items()]):.2f}"
-                print(f"{name:<12}{rule:<8}{s['n']:>5}{s['registered']:>11.2f}{s['horizontal']:>16.2f}{s['median']:>18.2f}"
-                      f"{s['p90']:>8.2f}{s['mean']:>8.2f}{s['max']:>8.2f}{posed:>10}   "
+                print(f"{name:<12}{rule:<8}{s['n']:>5}{s['registered']:>11.2f}{s['horizontal']:>16.2f}"
+                      f"{s['median']:>18.2f}{s['p90']:>8.2f}{s['mean']:>8.2f}{s['max']:>8.2f}{posed:>10}   "
                       f"({time.perf_counter() - started:.0f} s)", flush=True)
 
 

@@ -1,7 +1,8 @@
 """The papers' metrics on a test flight with known GPS, as a table, JSON and a trajectory plot.
 
 Definitions (the papers leave them open, these are ours):
-- true sub-map of a test frame: the sub-map of the training frame nearest to it by GPS (3-D ENU distance);
+- true sub-map of a test frame: the sub-map of the training frame nearest to it by GPS (horizontal distance: a
+  return at another height is over the same ground);
   `submap_accuracy` = share of test frames whose searched sub-map is that one.
 - error (`error_m`, the headline): horizontal distance in metres between estimate and GPS in the map's ENU frame
   (east, north): what a position fix is judged on, and what registration measures. The height is the
@@ -71,14 +72,14 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         except SkylocError as exc:
             skipped.append((frame.path.name, str(exc)))
             continue
-        nearest = int(np.argmin(np.linalg.norm(train_positions - truth, axis=1)))
+        nearest = int(np.argmin(np.linalg.norm(train_positions[:, :2] - truth[:2], axis=1)))
         rows.append({"file": frame.path.name, "truth": truth.tolist(), "estimate": estimate.enu.tolist(),
                      "lat": estimate.lat, "lon": estimate.lon, "alt": estimate.alt,
                      "submap": estimate.submap, "true_submap": int(train_owner[nearest]), "refined": estimate.refined,
                      "score": estimate.score, "ms": estimate.ms, "confidence": estimate.confidence,
                      "outside_map": estimate.outside_map,
                      "hit": estimate.submap is not None and bool(
-                         np.linalg.norm(submap_positions[estimate.submap] - truth, axis=1).min() <= hit_m),
+                         np.linalg.norm(submap_positions[estimate.submap][:, :2] - truth[:2], axis=1).min() <= hit_m),
                      "heading_deg": estimate.heading_deg, "inliers": estimate.inliers,
                      "class": getattr(estimate, "klass", None),
                      "sigma_m": float(getattr(estimate, "sigma_m", float("nan"))),
