@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable
 
+import numpy as np
+
 from skyloc.errors import SkylocError
 from skyloc.estimators.base import ContinualEstimator, Estimator, Model
 from skyloc.estimators.bitnet import NetEstimator
@@ -15,13 +17,14 @@ from skyloc.estimators.orb import OrbEstimator, OrbModel
 from skyloc.estimators.posenet import PoseNetEstimator
 from skyloc.estimators.replay import ReplayEstimator
 from skyloc.estimators.svr import SvrEstimator, SvrModel
+from skyloc.mapstore import fitted
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
 
 __all__ = ["ESTIMATORS", "ContinualEstimator", "Estimator", "Model", "NearestEstimator", "NearestModel",
            "OrbEstimator", "OrbModel",
-           "SvrEstimator", "SvrModel", "make_estimator"]
+           "SvrEstimator", "SvrModel", "learnt_rows", "make_estimator"]
 
 
 def _svr(config: EstimatorConfig) -> Estimator:
@@ -86,3 +89,11 @@ def make_estimator(config: EstimatorConfig) -> Estimator:
     if config.kind not in ESTIMATORS:
         raise SkylocError(f"config: estimator.kind must be one of {', '.join(ESTIMATORS)}, not {config.kind!r}")
     return ESTIMATORS[config.kind][0](config)
+
+
+def learnt_rows(estimator: Estimator | ContinualEstimator, rotations: np.ndarray) -> np.ndarray:
+    """Which samples of a sub-map an estimator learns, from the rotation each was learnt turned by
+    (`skyloc.mapstore.Submap.rotations`): every one for the nearest frame (retrieval: a turned query finds the
+    turned copy, and nothing is fitted across copies), those at `mapstore.FITTED_TURNS` for every other (without
+    the 180° copies a return over the outbound track is 26 m off, not < 10 m: tests/test_learner.py)."""
+    return np.ones(len(rotations), bool) if isinstance(estimator, NearestEstimator) else fitted(rotations)

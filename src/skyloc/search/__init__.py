@@ -12,11 +12,12 @@ from typing import Callable, Protocol
 import numpy as np
 
 from skyloc.errors import SkylocError
+from skyloc.mapstore import Submap, fitted
 from skyloc.search.hierarchical import HierarchicalSearch
 from skyloc.search.keyframe import Match, Recogniser
 from skyloc.search.ranges import RangeSearch
 
-__all__ = ["SEARCHES", "Search", "Match", "make_search", "needs_histogram"]
+__all__ = ["SEARCHES", "Search", "Match", "add_submap", "make_search", "needs_histogram"]
 
 
 class Search(Protocol):
@@ -45,3 +46,17 @@ def make_search(name: str) -> Search:
 
 def needs_histogram(name: str) -> bool:
     return SEARCHES[name][1]
+
+
+# Searches that pool a sub-map's keyframes into one summary (the ranges' per-dimension box) take the keyframes at
+# `mapstore.FITTED_TURNS` only: the quarter-turned copies widen every box until it holds every query (sub-map
+# accuracy on tests/test_search_ranges.py's line, out / home turned 180°: 0.27 / 0.21 with every quarter turn,
+# 0.67 / 0.64 at 0° and 180°, 0.87 / 0.00 at 0° alone). The nearest-keyframe searches keep every learnt turn: a
+# query under any heading finds its sub-map (docs/robustness.md).
+POOLING = ("ranges",)
+
+
+def add_submap(search: Search, name: str, submap: Submap) -> None:
+    """A sub-map's keyframes join the search `name` (at every learnt rotation, or at FITTED_TURNS where it pools)."""
+    keep = np.ones(len(submap.keyframes), bool) if name not in POOLING else fitted(submap.rotations[submap.keyframes])
+    search.add(submap.id, submap.keyframe_histograms[keep], submap.features[submap.keyframes[keep]])
