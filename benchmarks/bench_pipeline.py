@@ -1,13 +1,14 @@
 """Per-stage cost of localising one frame, against the backbone's bare forward pass measured in the same run.
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3]
+    .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3] [--profile] [--enough N]
 
 Learns the flight's train.csv into a temporary map (timing each sub-map from close to models on disk), then
 localises every test.csv frame `--repeat` times with each sub-map search, timing each stage separately, the
 stages interleaved so that both searches and the bare forward pass see the same machine load. Prints ms/frame
 per stage, the backbone's bare forward time, the ratio of everything else to it (target ≤ 0.20), the sub-map
 training times (target ≤ 100 ms) and the map's bytes per sub-map; then verification + refinement at the
-default settings and a faster preset against the backbone forward timed on the same frames (target ≤ 1.0×), and
+default settings (also hinted by each frame's altitude, as `evaluate` and `fly` hint it), a faster preset and ORB
+alone against the backbone forward timed on the same frames (target ≤ 1.0×), a whole frame's cost (target ≤ 3×), and
 the CNN candidate search on a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are
 noisy: read the ratios.
 """
@@ -15,6 +16,8 @@ noisy: read the ratios.
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import tempfile
 import time
 from pathlib import Path
@@ -36,6 +39,7 @@ from skyloc.submap import keyframe_indices
 FAST = Path(__file__).resolve().parents[1] / "configs/fast.toml"  # the faster preset, timed beside the default
 ORB = Path(__file__).resolve().parents[1] / "configs/orb.toml"  # ORB alone (no learned fallback, no scale search)
 SCALE = (1000, 5)  # the synthetic map: sub-maps × frames each (3 keyframes each, at every learnt rotation)
+HINTED = "default, hinted by the frame's altitude"
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 
 
@@ -43,7 +47,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/seneca")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--profile", action="store_true", help="also print where the default's verification spends "
+                        "its time (cProfile, the functions of most own time)")
+    parser.add_argument("--enough", type=int, help="also time the default with this verify_enough (a before/after)")
     args = parser.parse_args()
+    profile = cProfile.Profile() if args.profile else None
 
     with tempfile.TemporaryDirectory() as tmp:
         map_dir = Path(tmp) / "map"
@@ -79,6 +87,9 @@ def main() -> None:
                                for r in localisers["cnn"].manifest.submaps])
 
         refining = {"default": Config(), "fast": load_config(FAST), "orb": load_config(ORB)}  # one map (default)
+        if args.enough is not None:
+            refining[f"default, verify_enough {args.enough}"] = Config()
+            refining[f"default, verify_enough {args.enough}"].estimator.verify_enough = args.enough
         refiner, size = localisers["cnn"], backbone.input_size
         verifiers = {}
         for name, config in refining.items():  # built as Localiser builds its own
@@ -87,7 +98,8 @@ def main() -> None:
             verifiers[name] = Verifier.from_config(config.estimator)
             for s in refiner.submaps:
                 verifiers[name].add_submap(s)
-        refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}}
+        refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}, HINTED: []}
+        anchor = refiner.manifest.anchor
         for _ in range(args.repeat):
             for frame in frames:
                 image = describer.load(frame.path, refining["default"].estimator.refine_image_px)
@@ -95,10 +107,21 @@ def main() -> None:
                 feature = backbone.forward_batch(backbone.preprocess([cv2.resize(image, (size, size),
                                                                                  interpolation=cv2.INTER_AREA)]))[0]
                 refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
-                for name, verifier in verifiers.items():
+                names = list(verifiers)
+                shift = (frames.index(frame) + _) % len(names)  # the order rotates: the first timed after the
+                for name in names[shift:] + names[:shift]:  # forward pass pays for its cold caches (up to 1.3x)
+                    verifier = verifiers[name]
+                    if profile and name == "default":
+                        profile.enable()
                     t0 = time.perf_counter()
                     verifier.verify(verifier.registrar.detect(image, first_only=True), feature, image)  # as Localiser
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
+                    if profile and name == "default":
+                        profile.disable()
+                t0 = time.perf_counter()  # the default with the frame's altitude (evaluate's hint; fly's from MAVLink)
+                v = verifiers["default"]
+                v.verify(v.registrar.detect(image, first_only=True), feature, image, frame.alt - anchor.alt)
+                refine_ms[HINTED].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
         scale = candidate_search_at_scale(backbone.dim)
 
@@ -127,7 +150,16 @@ def main() -> None:
               f" / training {e.refine_features} keypoints, k = {e.verify_k}, stop at {e.verify_enough or '-'} inliers):"
               f" {r[name]:.2f} ms = {r[name] / r['forward']:.2f} × forward "
               f"[{np.mean(refine_ms[name]) / np.mean(refine_ms['forward']):.2f} ×] (target ≤ 1.0)")
+    print(f"  {HINTED}: {r[HINTED]:.2f} ms = {r[HINTED] / r['forward']:.2f} × forward "
+          f"[{np.mean(refine_ms[HINTED]) / np.mean(refine_ms['forward']):.2f} ×]")
+    cnn = {k: float(np.median(v)) for k, v in stages["cnn"].items()}  # the default search's stages but the forward
+    whole = 1 + sum(v for k, v in cnn.items() if k not in ("forward", "load")) / cnn["forward"]
+    for name in ("default", HINTED, "orb", *(n for n in refining if n.startswith("default, verify_enough"))):
+        print(f"  a whole frame, {name}: {whole + r[name] / r['forward']:.2f} × forward (medians; target ≤ 3)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
+    if profile:
+        print("\nthe default's verification, by own time (cProfile):")
+        pstats.Stats(profile).sort_stats("tottime").print_stats(8)
     print(f"\nCNN candidate search on a synthetic map of {SCALE[0]} sub-maps × {SCALE[1]} frames "
           f"({scale['keyframes']} keyframe vectors at every learnt rotation): plain search {scale['search']:.3f} ms, "
           f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms); the exact scan "

@@ -99,11 +99,19 @@ BREAKS = {
                                ["tests/test_verify.py::test_a_contrast_inverted_query_registers_by_its_inverted_retry"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
                                ["tests/test_features.py::test_a_registration_as_the_hints_predicted_needs_fewer_inliers"]),
+    "estimators-every-turn": Break("the estimators learn every learnt turn of a frame, quarter turns too",
+                                   ["tests/test_posenet.py"]),
+    "ranges-every-turn": Break("the ranges search pools every learnt turn of the keyframes",
+                               ["tests/test_search_ranges.py"]),
+    "height-learnt": Break("a registered frame's height is always the estimator's",
+                           ["tests/test_camera.py::test_a_query_flown_higher_than_learnt_takes_the_pose_height"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
     "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
     "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
+    "fly-no-hints": Break("the live loop's hints never reach the localiser",
+                          ["tests/test_live_hints.py::test_fly_hinted_by_the_autopilots_altitude_registers_a_higher_return"]),
     "mavlink-swap": Break("every autopilot route (GPS_INPUT, ExtNav, NMEA) has latitude and longitude swapped",
                           ["tests/test_mavlink.py", "tests/test_autopilot.py"]),
 }
@@ -173,7 +181,7 @@ def _svr_nearest() -> None:
     def init(self, *args, **kwargs):
         real(self, *args, **kwargs)
         for s in self.submaps:
-            if isinstance(self.models.get(s.id), SvrModel):
+            if self.scope == "submap" and isinstance(self.models[s.id], SvrModel):
                 self.models[s.id] = _NearestFrame(s.features, s.positions)
         if isinstance(self.global_model, SvrModel):
             self.global_model = _NearestFrame(np.concatenate([s.features for s in self.submaps]),
@@ -264,6 +272,24 @@ def _predicted_ignored() -> None:
     features.XFeatFeatures.min_predicted = features.MIN_INLIERS["xfeat"]
 
 
+def _estimators_every_turn() -> None:
+    from skyloc import learner
+
+    learner.learnt_rows = lambda estimator, rotations: np.ones(len(rotations), bool)
+
+
+def _ranges_every_turn() -> None:
+    from skyloc import localiser, search
+
+    localiser.add_submap = lambda s, name, submap: search.add_submap(s, "cnn", submap)
+
+
+def _height_learnt() -> None:
+    from skyloc.localiser import Localiser
+
+    Localiser._height = lambda self, verified, learnt: learnt
+
+
 def _sequence_raw() -> None:
     from skyloc.search.sequence import SequenceFilter
 
@@ -306,6 +332,17 @@ def _mavlink_swap() -> None:
         route.send = send
 
 
+def _fly_no_hints() -> None:
+    from skyloc.search.sequence import SequenceFilter
+
+    real = SequenceFilter.localise
+
+    def localise(self, image, time, hint=None):
+        return real(self, image, time)
+
+    SequenceFilter.localise = localise
+
+
 def apply(name: str) -> None:
     """Break the method in this process (see BREAKS)."""
     if name == "centre":
@@ -326,7 +363,9 @@ def apply(name: str) -> None:
          "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
-         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap}[name]()
+         "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,
+         "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
+         "height-learnt": _height_learnt}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,48 @@ def test_prior_localises_frames_beating_trivial_answers(tmp_path: Path, raster: 
     entry = localiser.manifest.flights[0]
     assert entry["prior"] and entry["date"] == "2012-07-31" and entry["crs"] == "EPSG:32631"
     assert entry["gsd_m"] == pytest.approx(GSD, rel=0.01) and entry["complete"]
+
+
+def _estimates(localiser: Localiser, images: list[np.ndarray]) -> list[tuple]:
+    return [(e.enu, e.submap, e.refined, e.inliers, e.heading_deg, e.sigma_m, e.confidence, e.outside_map)
+            for e in map(localiser.localise, images)]
+
+
+def test_lazy_opening_gives_the_same_positions_as_reading_every_file(tmp_path: Path, raster: Path,
+                                                                   describer) -> None:
+    map_dir = tmp_path / "p.map"
+    build_prior(raster, map_dir, PRIOR, _config(), describer, progress=False)
+    index = map_dir / mapstore.INDEX
+    assert index.exists()  # written by the build
+    images, _, _ = _queries(raster, n=6, seed=1)
+    want = _estimates(Localiser(map_dir, describer, lazy=False), images)
+    assert sum(e[2] for e in want) >= 4  # registered: keypoints and models were read on demand below
+    lazy = Localiser(map_dir, describer)
+    assert not lazy._held._by_file  # nothing but the index read on opening
+    np.testing.assert_equal(_estimates(lazy, images), want)
+    assert 0 < len(lazy._held._by_file) < len(lazy.submaps)
+    np.testing.assert_equal(_estimates(Localiser(map_dir, describer, held=1), images), want)  # read again each time
+    data = bytearray(index.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    index.write_bytes(bytes(data))  # a corrupt index is read past (zip CRC) and written again
+    np.testing.assert_equal(_estimates(Localiser(map_dir, describer), images), want)
+    with np.load(index) as rewritten:
+        assert all(rewritten[k] is not None for k in rewritten.files)  # whole again (else a CRC error here)
+    index.unlink()  # a map from before the index opens as it did, and gains one
+    np.testing.assert_equal(_estimates(Localiser(map_dir, describer), images), want)
+    assert index.exists()
+
+
+def sub_map_hashes(map_dir: Path) -> list[tuple]:
+    """Each sub-map's cell, frames and file hash: equal for two builds of the same raster, byte for byte."""
+    return [(r.id, r.cell, r.frames, r.sha256) for r in mapstore.read_manifest(map_dir).submaps]
+
+
+def test_workers_give_the_same_map(tmp_path: Path, raster: Path, describer) -> None:
+    build_prior(raster, tmp_path / "one.map", PRIOR, _config(), describer, progress=False)
+    build_prior(raster, tmp_path / "two.map", replace(PRIOR, workers=2), _config(), describer, progress=False)
+    assert len(sub_map_hashes(tmp_path / "one.map")) >= 4
+    assert sub_map_hashes(tmp_path / "two.map") == sub_map_hashes(tmp_path / "one.map")
 
 
 def test_second_raster_joins_the_same_cells(tmp_path: Path, raster: Path, world: np.ndarray, describer) -> None:

@@ -20,10 +20,13 @@ from dataclasses import dataclass
 class Hint:
     """`alt`: metres, in the same datum as the map's GPS altitudes (the map's manifest altitudes); `heading_deg`:
     compass azimuth (degrees clockwise from north) of the image's "up" (for a camera fixed nadir, the nose);
-    `roll_deg`, `pitch_deg`: the camera's attitude (aerospace roll and pitch, as `skyloc.camera.rotation`)."""
+    `alt_assumed`: the altitude is an assumption (the last GPS fix's, held), not a measurement: where the query
+    registers nowhere at its scale, the scale search still runs; `roll_deg`, `pitch_deg`: the camera's attitude
+    (aerospace roll and pitch, as `skyloc.camera.rotation`)."""
 
     alt: float = math.nan
     heading_deg: float = math.nan
+    alt_assumed: bool = False
     roll_deg: float = math.nan
     pitch_deg: float = math.nan
 

@@ -29,7 +29,8 @@ def _nbytes(arrays: dict[str, np.ndarray]) -> int:
 def model_bytes(localiser: Localiser) -> float:
     """Per sub-map: the mean size of its model's arrays; whole-map estimators: the one model's."""
     if localiser.scope == "submap":
-        return float(np.mean([_nbytes(s.model) for s in localiser.submaps]))
+        return float(np.mean([_nbytes(mapstore.load_submap(localiser.map_dir, r).model)
+                              for r in localiser.manifest.submaps]))
     return float(_nbytes(mapstore.load_global_model(localiser.map_dir, localiser.manifest)))
 
 
@@ -78,7 +79,8 @@ def row(flight: str, method: str, results: dict[str, Any], localiser: Localiser,
         "axis_mae_m": axis,
         "axis_pct": [100.0 * a / path_m for a in axis] if path_m > 0 else [None] * 3,
         "total_pct": results["percent_of_path"],
-        "error_m": {k: results["error_m"][k] for k in ("mean", "median", "p90", "rmse", "max")},
+        **{key: {k: results[key][k] for k in ("mean", "median", "p90", "rmse", "max")}  # horizontal; |Δ up|; 3-D
+           for key in ("error_m", "vertical_error_m", "error_3d_m")},
         "feature_ms": ms["describe"], "search_ms": ms["search"], "estimate_ms": ms["estimate"],
         "total_ms": ms["total"], "fps": 1e3 / ms["total"] if ms["total"] > 0 else None,
         **training_in_flight(localiser, learnt),

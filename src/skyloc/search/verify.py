@@ -31,7 +31,8 @@ if TYPE_CHECKING:
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
 ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
-PYRAMID = (1.5, 0.7)  # without a height, where nothing registers: the query enlarged by these (it flew higher, lower)
+PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the query enlarged by these (it flew
+# higher, lower than learnt or than the height held from the last GPS fix)
 SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
 # ... and a query needing less than this change of scale is not rescaled (ORB's and SIFT's pyramids cover it:
 # one detection serves every candidate; XFeat has no pyramid)
@@ -100,7 +101,7 @@ class Verifier:
         self.k, self.n_submaps = k, submaps
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
-        self.search = search  # where nothing registers and no height is known: try a small pyramid of scales
+        self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.frames: dict[int, FrameSet] = {}
 
     @classmethod
@@ -120,11 +121,13 @@ class Verifier:
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
             keypoints: list[register.Keypoints], factors: np.ndarray, track: np.ndarray,
-            poses: camera.Poses | None = None, rotations: np.ndarray | None = None) -> None:
-        """A sub-map's frames; `rotations`: the degrees each feature row was learnt turned by (rotation-major)."""
+            poses: camera.Poses | None = None, rotations: np.ndarray | None = None, normalised: bool = False) -> None:
+        """A sub-map's frames; `rotations`: the degrees each feature row was learnt turned by (rotation-major);
+        `normalised`: `features` are normalised already (kept as given, not copied)."""
         self.recogniser.add(submap, keyframe_features, keyframe_features)
         turns = None if rotations is None else np.asarray(rotations, float)[::len(track)]
-        self.frames[submap] = FrameSet(normalise(features), keypoints, factors, track, poses, turns)
+        self.frames[submap] = FrameSet(features if normalised else normalise(features), keypoints, factors, track,
+                                       poses, turns)
 
     def remove(self, submap: int) -> None:
         """Drop a sub-map's frames (a cell's sub-map refitted: it is added again)."""
@@ -151,7 +154,7 @@ class Verifier:
         return found[:widen * self.k]
 
     def verify(self, query: register.Keypoints, feature: np.ndarray, image: np.ndarray | None = None,
-               up: float = float("nan"), heading_deg: float = float("nan"),
+               up: float = float("nan"), heading_deg: float = float("nan"), up_assumed: bool = False,
                attitude: tuple[float, float] = (float("nan"), float("nan"))) -> Verified | None:
         """Register the query to each candidate frame; None when none registers with a known pixel → ground map.
 
@@ -159,15 +162,15 @@ class Verifier:
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
         first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
-        then, where no height is known, a small pyramid of scales (`_stages`); still nowhere, the hinted stages
-        on WIDEN times the candidates. `attitude`: the query camera's roll and pitch (radians) where known, for its
-        pose (`skyloc.camera.locate`)."""
+        then, where no height is known (or `up_assumed`: a height held from the last GPS fix, not measured), a
+        small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the candidates.
+        `attitude`: the query camera's roll and pitch (radians) where known, for its pose (`skyloc.camera.locate`)."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            stages = self._stages(up)
+            stages = self._stages(not np.isfinite(up) or up_assumed)
             prepared: list[_Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
 
             def run(chosen: list[Candidate], which) -> None:
@@ -198,12 +201,13 @@ class Verifier:
                         *_agreement(placed, agree, en, best.inliers),
                         abs(self.frames[best_c.submap].factors[best_c.frame]))
 
-    def _stages(self, up: float) -> list[tuple[register.Registrar, bool, list[float], bool]]:
+    def _stages(self, scales: bool) -> list[tuple[register.Registrar, bool, list[float], bool]]:
         """(registrar, use the second keypoints, scales, query inverted) in the order tried, each only where the
         ones before registered nowhere: the first method as hinted; a cascade's second method as hinted; with
         `search`, the first method on the query with its intensities inverted (a thermal palette can show bright
         what the learnt imagery shows dark, and neither ORB's nor XFeat's descriptors survive that: one
-        detection), then, without a height, a small pyramid of scales. (Without a heading, a method that is not
+        detection), then, with `scales` (no height measured), a small pyramid of scales about the hinted one (a
+        height held from the last GPS fix is wrong once the UAV climbs). (Without a heading, a method that is not
         rotation-invariant turns the query by the quarter turn the CNN search matched best: every training frame
         is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
@@ -214,7 +218,7 @@ class Verifier:
             return stages
         last, second = stages[-1][0], stages[-1][1]
         stages.append((self.registrar, False, [1.0], True))
-        if not np.isfinite(up):
+        if scales:
             stages.append((self.registrar if first in ROTATION_INVARIANT else last,
                            False if first in ROTATION_INVARIANT else second, list(PYRAMID), False))
         return stages
