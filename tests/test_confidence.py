@@ -78,7 +78,11 @@ def test_sigma_is_larger_on_few_inliers_than_on_many(m3t):
     feature = m3t.describer.describe(image).feature
     query = m3t.registrar.detect(image)
     few = register.Keypoints(query.xy[::6], query.descriptors[::6], query.size)  # a sixth of the keypoints
-    many_v, few_v = m3t.verifier.verify(query, feature), m3t.verifier.verify(few, feature)
+    enough, m3t.verifier.enough = m3t.verifier.enough, 0  # every candidate registered: "many" is the best of them
+    try:
+        many_v, few_v = m3t.verifier.verify(query, feature), m3t.verifier.verify(few, feature)
+    finally:
+        m3t.verifier.enough = enough
     assert many_v is not None and few_v is not None and few_v.inliers < many_v.inliers / 2
     sigma = [confidence.sigma_m(confidence.registered_terms(v, m3t.verifier, m3t.typical), m3t.config.confidence,
                                 True) for v in (many_v, few_v)]
