@@ -201,8 +201,11 @@ def stage_table(stage_ms: dict[str, Sequence[float]], latency: np.ndarray) -> No
 
 
 def held_mb(localiser: Localiser) -> float:
-    """Megabytes of the map's arrays a localiser holds (sub-maps, the verifier's and the calibration's copies)."""
-    held = sum(s.features.nbytes + sum(a.nbytes for a in s.refine.values()) for s in localiser.submaps)
+    """Megabytes of the map's arrays a localiser holds (what its search needs of every sub-map, the keypoints of the
+    sub-maps it has read since opening, the verifier's and the calibration's copies)."""
+    held = sum(s.features.nbytes for s in localiser.submaps)
+    held += sum(k.xy.nbytes + k.descriptors.nbytes for keypoints, _ in localiser._held._by_file.values()
+                for k in keypoints or [])
     held += sum(f.features.nbytes for f in localiser.verifier.frames.values())
     return (held + localiser.own_matches.features.nbytes) / 1e6
 

@@ -96,8 +96,8 @@ def main() -> None:
             assert config.estimator.refine_features == refining["default"].estimator.refine_features, \
                 "presets share the map"
             verifiers[name] = Verifier.from_config(config.estimator)
-            for s in refiner.submaps:
-                verifiers[name].add_submap(s)
+            for r in refiner.manifest.submaps:  # whole sub-maps: the localiser holds only what its search needs
+                verifiers[name].add_submap(mapstore.load_submap(refiner.map_dir, r))
         refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}, HINTED: []}
         anchor = refiner.manifest.anchor
         for _ in range(args.repeat):
