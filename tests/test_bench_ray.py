@@ -71,10 +71,11 @@ def _local_ray(monkeypatch):
     finally:
         if head.poll() is None:
             os.killpg(head.pid, signal.SIGTERM)
-            try:
-                head.wait(60)
+            try:  # a graceful stop takes Ray ~30 s on 2 cores; nothing of the test's head outlives its group
+                head.wait(5)
             except subprocess.TimeoutExpired:
                 os.killpg(head.pid, signal.SIGKILL)
+                head.wait(10)
 
 
 @pytest.mark.slow  # starting and stopping a Ray head takes ~1.5 min on 2 shared cores
