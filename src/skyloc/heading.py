@@ -12,9 +12,7 @@ import csv
 import numpy as np
 
 from skyloc.flight import Flight
-from skyloc.io.sources import _dji_fields, _jpeg_xmp
-
-DJI_SOURCES = ("GimbalYawDegree", "FlightYawDegree")
+from skyloc.io.sources import DJI_YAWS, dji_yaws
 
 
 def true_headings(flight: Flight) -> dict[str, np.ndarray]:
@@ -23,8 +21,8 @@ def true_headings(flight: Flight) -> dict[str, np.ndarray]:
     yaw = manifest_column(flight, "yaw_deg")
     if yaw is not None:
         found["yaw_deg"] = yaw
-    dji = [_dji_yaws(fr.path) for fr in flight.frames]
-    for name in DJI_SOURCES:
+    dji = [dji_yaws(fr.path) for fr in flight.frames]
+    for name in DJI_YAWS:
         values = np.array([d.get(name.lower(), np.nan) for d in dji])
         if np.isfinite(values).any():
             found[name] = values
@@ -46,17 +44,6 @@ def manifest_column(flight: Flight, name: str) -> np.ndarray | None:
 def heading_error(estimate_deg: np.ndarray, truth_deg: np.ndarray) -> np.ndarray:
     """Absolute angular difference in degrees, 0–180 (NaN where either is unknown)."""
     return np.abs((np.asarray(estimate_deg, float) - np.asarray(truth_deg, float) + 180.0) % 360.0 - 180.0)
-
-
-def _dji_yaws(path) -> dict[str, float]:
-    if path.suffix.lower() not in (".jpg", ".jpeg"):
-        return {}
-    try:
-        with open(path, "rb") as fh:
-            fields = _dji_fields(_jpeg_xmp(fh))
-    except OSError:
-        return {}
-    return {k: _float(fields.get(k)) for k in (n.lower() for n in DJI_SOURCES)}
 
 
 def _float(text: str | None) -> float:

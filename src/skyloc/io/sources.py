@@ -271,21 +271,28 @@ def _image_frame(path: Path, altitude: str) -> tuple[Frame | None, str]:
     return Frame(path=path, lat=lat, lon=lon, alt=alt, time=_exif_time(tags)), ""
 
 
-def dji_heading(path: Path) -> float:
-    """A DJI frame's heading of the image's "up" from its XMP (GimbalYawDegree: where the camera's top points,
-    for a nadir camera the image's up; else FlightYawDegree, the nose); NaN where the file has neither."""
+DJI_YAWS = ("GimbalYawDegree", "FlightYawDegree")  # where the camera's top points; the aircraft's nose
+
+
+def dji_yaws(path: Path) -> dict[str, float]:
+    """A DJI frame's XMP yaws (degrees) under their lower-case `DJI_YAWS` names, NaN where missing or unreadable;
+    empty for a file that is not a JPEG."""
     if Path(path).suffix.lower() not in (".jpg", ".jpeg"):
-        return math.nan
+        return {}
     try:
         with open(path, "rb") as fh:
             fields = _dji_fields(_jpeg_xmp(fh))
     except OSError:
-        return math.nan
-    for key in ("gimbalyawdegree", "flightyawdegree"):
-        value = _float(fields.get(key))
-        if value is not None:
-            return value % 360.0
-    return math.nan
+        return {}
+    yaws = {name.lower(): _float(fields.get(name.lower())) for name in DJI_YAWS}
+    return {name: math.nan if value is None else value for name, value in yaws.items()}
+
+
+def dji_heading(path: Path) -> float:
+    """A DJI frame's heading of the image's "up" from its XMP (GimbalYawDegree: where the camera's top points,
+    for a nadir camera the image's up; else FlightYawDegree, the nose); NaN where the file has neither."""
+    found = [value for value in dji_yaws(path).values() if math.isfinite(value)]
+    return found[0] % 360.0 if found else math.nan
 
 
 def _is_complete(fh, kind: str, head: bytes) -> bool:
