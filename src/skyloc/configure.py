@@ -19,8 +19,8 @@ except ModuleNotFoundError:  # Python 3.10
 from skyloc import register
 from skyloc.config import Config
 from skyloc.errors import SkylocError
-from skyloc.estimators import ESTIMATORS
-from skyloc.search import SEARCHES
+from skyloc.estimators import check_kind
+from skyloc.search import check_method
 
 
 def validate(config: Config, where: str = "config") -> Config:
@@ -30,12 +30,8 @@ def validate(config: Config, where: str = "config") -> Config:
         config.validate()
     except SkylocError as exc:  # Config.validate says "config: …"
         raise SkylocError(str(exc).replace("config:", f"{where}:", 1)) from None
-    if config.search.method not in SEARCHES:
-        raise SkylocError(f"{where}: search.method must be one of {', '.join(SEARCHES)}, "
-                          f"not {config.search.method!r}")
-    if config.estimator.kind not in ESTIMATORS:
-        raise SkylocError(f"{where}: estimator.kind must be one of {', '.join(ESTIMATORS)}, "
-                          f"not {config.estimator.kind!r}")
+    check_method(config.search.method, where)
+    check_kind(config.estimator.kind, where)
     e = config.estimator
     if e.refine_method not in register.METHODS or e.refine_matching not in register.MATCHING \
             or e.refine_model not in register.MODELS:

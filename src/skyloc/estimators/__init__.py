@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ESTIMATORS", "ContinualEstimator", "Estimator", "Model", "NearestEstimator", "NearestModel",
            "OrbEstimator", "OrbModel",
-           "SvrEstimator", "SvrModel", "learnt_rows", "make_estimator"]
+           "SvrEstimator", "SvrModel", "check_kind", "learnt_rows", "make_estimator"]
 
 
 def _svr(config: EstimatorConfig) -> Estimator:
@@ -84,10 +84,15 @@ ESTIMATORS: dict[str, tuple[Callable[[EstimatorConfig], Estimator], str]] = {
 }
 
 
+def check_kind(kind: str, where: str = "config") -> None:
+    """SkylocError starting with `where` (the file the name came from) unless `kind` is an estimator."""
+    if kind not in ESTIMATORS:
+        raise SkylocError(f"{where}: estimator.kind must be one of {', '.join(ESTIMATORS)}, not {kind!r}")
+
+
 def make_estimator(config: EstimatorConfig) -> Estimator:
     """The estimator of the configured kind."""
-    if config.kind not in ESTIMATORS:
-        raise SkylocError(f"config: estimator.kind must be one of {', '.join(ESTIMATORS)}, not {config.kind!r}")
+    check_kind(config.kind)
     return ESTIMATORS[config.kind][0](config)
 
 

@@ -17,7 +17,7 @@ from skyloc.search.hierarchical import HierarchicalSearch
 from skyloc.search.keyframe import Match, Recogniser
 from skyloc.search.ranges import RangeSearch
 
-__all__ = ["SEARCHES", "Search", "Match", "add_submap", "make_search", "needs_histogram"]
+__all__ = ["SEARCHES", "Search", "Match", "add_submap", "check_method", "make_search", "needs_histogram"]
 
 
 class Search(Protocol):
@@ -37,10 +37,15 @@ SEARCHES: dict[str, tuple[Callable[[], Search], bool, str]] = {
 }
 
 
+def check_method(name: str, where: str = "config") -> None:
+    """SkylocError starting with `where` (the file the name came from) unless `name` is a search."""
+    if name not in SEARCHES:
+        raise SkylocError(f"{where}: search.method must be one of {', '.join(SEARCHES)}, not {name!r}")
+
+
 def make_search(name: str) -> Search:
     """An empty search of the named kind."""
-    if name not in SEARCHES:
-        raise SkylocError(f"config: search.method must be one of {', '.join(SEARCHES)}, not {name!r}")
+    check_method(name)
     return SEARCHES[name][0]()
 
 
