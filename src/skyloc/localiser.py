@@ -19,8 +19,6 @@ from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verified, Verifier
 
 HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
-
-
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
 

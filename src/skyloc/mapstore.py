@@ -50,6 +50,7 @@ INDEXED = ("features", "positions", "rotations", "keyframes", "keyframe_histogra
 # ... and refine arrays: image sizes, pixel → ground factors, camera poses (not keypoints or pairs)
 INDEXED_REFINE = ("size", "factors", "pose_angles", "pose_centres", "pose_focal", "pose_ground_z", "pose_tilt_rms",
                   "pose_fixed")
+INDEX_KEYS = INDEXED + tuple(f"refine.{k}" for k in INDEXED_REFINE)  # the index's arrays, by these names
 
 
 @dataclass
@@ -284,7 +285,7 @@ def write_index(map_dir: Path, records: list[SubmapRecord], submaps: list[Submap
     (such a map is read from its files)."""
     arrays = {"version": np.array(INDEX_VERSION), "ids": np.array([r.id for r in records], np.int64),
               "sha256": np.array([r.sha256 for r in records])}
-    for key in INDEXED + tuple(f"refine.{k}" for k in INDEXED_REFINE):
+    for key in INDEX_KEYS:
         parts = [_indexed(s, key) for s in submaps]
         present = [a for a in parts if a is not None]
         if not present:
@@ -311,7 +312,7 @@ def _read_index(path: Path) -> dict[tuple[int, str], Submap]:
             return {}
         n = len(a["ids"])
         fields: dict[str, list[np.ndarray | None]] = {}
-        for key in INDEXED + tuple(f"refine.{k}" for k in INDEXED_REFINE):
+        for key in INDEX_KEYS:
             if key not in a:
                 fields[key] = [None] * n
                 continue
