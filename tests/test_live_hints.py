@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as m  # noqa: E402
 
 from skyloc import mapstore  # noqa: E402
 from skyloc.configure import load_config  # noqa: E402
+from skyloc.errors import SkylocError  # noqa: E402
 from skyloc.io.frames import LiveFrame  # noqa: E402
 from skyloc.io.mavlink_gps import MavlinkLink  # noqa: E402
 from skyloc.io.source import ManifestSource  # noqa: E402
@@ -58,11 +59,13 @@ def test_link_altitude_and_yaw_freshest_first_and_stale_ignored():
         assert link.altitude_msl() == (511.0, "ALTITUDE")
         link.handle(gpi(510.25))
         assert link.altitude_msl() == (510.25, "GLOBAL_POSITION_INT")
-        link.handle(message("attitude", 0, 0, 0, -math.pi / 2, 0, 0, 0))
+        link.handle(message("attitude", 0, math.radians(2.0), math.radians(-3.0), -math.pi / 2, 0, 0, 0))
         assert link.heading_deg() == pytest.approx(270.0)
+        assert link.attitude_deg() == pytest.approx((2.0, -3.0))
         link.altitudes = {k: (v, at - 5.0) for k, (v, at) in link.altitudes.items()}
         link.yaw_at -= 5.0
         assert link.altitude_msl() is None and math.isnan(link.heading_deg())  # older than max_age_s
+        assert all(math.isnan(a) for a in link.attitude_deg())
     finally:
         link.close()
 
@@ -77,6 +80,9 @@ class FakeLink:
 
     def heading_deg(self, max_age_s: float) -> float:
         return self.yaw_deg
+
+    def attitude_deg(self, max_age_s: float) -> tuple[float, float]:
+        return 1.5, -2.0
 
 
 def test_hint_sources_in_order_and_datums_as_gps_input_converts():
@@ -101,6 +107,17 @@ def test_hint_sources_in_order_and_datums_as_gps_input_converts():
     assert math.isnan(unknown.hint(frame, reading).alt)  # MSL, the take-off altitude unknown: no hint, not a wrong one
     assert Hints(HintConfig(enabled=False), link=link).hint(frame, reading) is None
     assert hints.used["altitude GLOBAL_POSITION_INT"] == 1 and hints.used["altitude held"] == 3
+    assert math.isnan(h.roll_deg) and math.isnan(hints.hint(frame, reading).pitch_deg)  # behind a gimbal: no attitude
+
+
+def test_a_camera_fixed_to_the_airframe_takes_the_autopilots_attitude():
+    link = FakeLink(msl=530.0, yaw_deg=10.0)
+    fixed = Hints(HintConfig(camera_mount="fixed"), Altitude("msl", MavlinkConfig("")), link)
+    h = fixed.hint(LiveFrame(0.0, "f", None), fixed.read())
+    assert (h.roll_deg, h.pitch_deg) == (1.5, -2.0) and fixed.used["attitude ATTITUDE"] == 1
+    assert math.isnan(fixed.hint(LiveFrame(0.0, "f", None), Reading()).roll_deg)  # nothing fresh: none
+    with pytest.raises(SkylocError, match="camera mount"):
+        HintConfig(camera_mount="belly")
 
 
 class Autopilot:

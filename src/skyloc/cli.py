@@ -173,7 +173,8 @@ def cmd_fly(args: argparse.Namespace) -> None:
                                        regain_fixes=args.regain_fixes),
                          filter=FilterConfig(max_speed_mps=args.max_speed), status=not args.quiet,
                          mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea,
-                         hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading))
+                         hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading,
+                                          camera_mount=args.camera_mount))
     out = args.out or Path(f"{args.map}.fly")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
@@ -367,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="without an altitude from MAVLink, do not assume the last GPS fix's altitude is held")
     p.add_argument("--no-track-heading", action="store_true",
                    help="without a yaw from MAVLink or the source, do not take the direction of travel as heading")
+    p.add_argument("--camera-mount", choices=["gimbal", "fixed"], default="gimbal",
+                   help="fixed: the camera is fixed to the airframe looking down, so MAVLink ATTITUDE's roll and pitch"
+                        " are its own and the query's pose is pulled to them (default gimbal: they are not)")
     common(p)
     p.set_defaults(func=cmd_fly, search=None, estimator=None, submap_length=None, min_frames=None, keyframes=None,
                    submaps=None, cell=None, backbone=None, weights=None, runtime=None, refine=None)

@@ -85,6 +85,7 @@ class MavlinkLink:
         self.origin: tuple[float, float, float] | None = None  # EKF origin: lat, lon, alt MSL
         self.target: tuple[int, int] | None = None  # the autopilot's system and component ids
         self.yaw: float | None = None  # the autopilot's own yaw (ATTITUDE), radians
+        self.roll_pitch = (math.nan, math.nan)  # and its roll and pitch, radians
         self.yaw_at = -math.inf  # monotonic seconds it arrived
         self.altitudes: dict[str, tuple[float, float]] = {}  # message → (metres above MSL, monotonic seconds)
         self.statustext: list[str] = []
@@ -159,6 +160,7 @@ class MavlinkLink:
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
         elif kind == "ATTITUDE":
             self.yaw, self.yaw_at = float(msg.yaw), clock.monotonic()
+            self.roll_pitch = (float(msg.roll), float(msg.pitch))
         elif kind in ALTITUDE_MESSAGES:
             self._take_altitude(kind, msg)
         elif kind == "GPS_GLOBAL_ORIGIN":
@@ -193,6 +195,12 @@ class MavlinkLink:
         if self.yaw is None or clock.monotonic() - self.yaw_at > max_age_s or not math.isfinite(self.yaw):
             return math.nan
         return math.degrees(self.yaw) % 360.0
+
+    def attitude_deg(self, max_age_s: float = 1.0) -> tuple[float, float]:
+        """The autopilot's roll and pitch (ATTITUDE) in degrees; NaN when none came in `max_age_s`."""
+        if clock.monotonic() - self.yaw_at > max_age_s:
+            return math.nan, math.nan
+        return math.degrees(self.roll_pitch[0]), math.degrees(self.roll_pitch[1])
 
     def _take_gps(self, msg) -> None:
         def known(value: int, unknown: int, scale: float) -> float | None:

@@ -12,7 +12,11 @@ thirds of the resolution. Sources, the first one known is taken:
 - heading: the autopilot's ATTITUDE yaw; else the source's own per-frame heading (a manifest's `yaw_deg`, DJI's
   GimbalYawDegree); else, with `track_heading`, the filter's direction of travel when it moves faster than
   `min_track_speed_mps` (the nose of a UAV flying forward; `--no-track-heading` for one that flies sideways).
-  ORB and SIFT are rotation-invariant: only learned features (XFeat) are turned by it.
+  ORB and SIFT are rotation-invariant: only learned features (XFeat) are turned by it;
+- attitude (roll and pitch, which the query's PnP is pulled to): the autopilot's ATTITUDE, only with
+  `camera_mount = "fixed"` (`--camera-mount fixed`: a camera fixed to the airframe looking down, image "up" to the
+  nose, so the body's attitude is the camera's). Behind a gimbal (the default) the body's attitude is not the
+  camera's, and none is passed.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from skyloc.errors import SkylocError
 from skyloc.hint import Hint
 from skyloc.io.frames import LiveFrame
 from skyloc.live.stream import Altitude
@@ -36,16 +41,23 @@ class HintConfig:
     track_heading: bool = True  # without yaw from the link or the source, the filter's direction of travel
     min_track_speed_mps: float = 2.0  # slower than this the track says nothing of the heading
     max_age_s: float = 1.0  # a link's altitude or yaw older than this is not used
+    camera_mount: str = "gimbal"  # "fixed": the camera is fixed to the airframe, so ATTITUDE's roll/pitch are its own
+
+    def __post_init__(self) -> None:
+        if self.camera_mount not in ("gimbal", "fixed"):
+            raise SkylocError(f"camera mount {self.camera_mount!r}: use 'gimbal' or 'fixed'")
 
 
 @dataclass(frozen=True)
 class Reading:
     """What the autopilot said as a frame was read (the link's latest, when fresh): its altitude above MSL and the
-    message it came in, its yaw as a compass heading."""
+    message it came in, its yaw as a compass heading, its roll and pitch (degrees)."""
 
     alt_msl: float = math.nan
     alt_from: str = "none"
     heading_deg: float = math.nan
+    roll_deg: float = math.nan
+    pitch_deg: float = math.nan
 
 
 @dataclass
@@ -69,7 +81,9 @@ class Hints:
             return Reading()
         found = self.link.altitude_msl(self.config.max_age_s)
         alt, alt_from = found if found is not None else (math.nan, "none")
-        return Reading(alt, alt_from, self.link.heading_deg(self.config.max_age_s))
+        roll, pitch = self.link.attitude_deg(self.config.max_age_s) if self.config.camera_mount == "fixed" \
+            else (math.nan, math.nan)
+        return Reading(alt, alt_from, self.link.heading_deg(self.config.max_age_s), roll, pitch)
 
     def hint(self, frame: LiveFrame, reading: Reading | None = None,
              velocity_en: np.ndarray | None = None) -> Hint | None:
@@ -92,4 +106,6 @@ class Hints:
             heading, heading_from = math.degrees(math.atan2(velocity_en[0], velocity_en[1])) % 360.0, "track"
         self.used[f"altitude {alt_from}"] += 1
         self.used[f"heading {heading_from}"] += 1
-        return Hint(alt, heading, alt_from == "held")
+        if math.isfinite(reading.roll_deg) and math.isfinite(reading.pitch_deg):
+            self.used["attitude ATTITUDE"] += 1
+        return Hint(alt, heading, alt_from == "held", reading.roll_deg, reading.pitch_deg)
