@@ -75,8 +75,10 @@ def learnt_frames(cells: bool) -> int:
     return 45 if cells else 30
 
 
-def check_on_disk(map_dir, out) -> set[int]:
-    """Everything on disk is whole; the ids of the sub-maps the map holds."""
+def check_on_disk(map_dir, out, killed: bool = True) -> set[int]:
+    """Everything on disk is whole; the ids of the sub-maps the map holds. After a kill positions.csv may end in
+    a torn line: Linux copies a write page by page and a SIGKILL between two pages ends it short (a row that
+    crosses a page boundary); the restart cuts it off (`PositionsCsv`). Every line before it is whole."""
     ids = set()
     if (map_dir / mapstore.MANIFEST).exists():
         manifest = mapstore.read_manifest(map_dir)
@@ -86,7 +88,8 @@ def check_on_disk(map_dir, out) -> set[int]:
     path = out / "positions.csv"
     if path.exists():
         data = path.read_bytes()
-        assert data == b"" or data.endswith(b"\n"), "torn last line"
+        assert killed or data == b"" or data.endswith(b"\n"), "torn last line"
+        data = data[:data.rfind(b"\n") + 1]
         lines = list(csv.reader(data.decode().splitlines()))
         assert lines[0] == COLUMNS and all(len(line) == len(COLUMNS) for line in lines)
         names = [line[1] for line in lines[1:]]
@@ -118,7 +121,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, describer, cells):
         closed = now
     assert killed >= KILLS // 2 and grew >= 1  # the kills landed mid-flight, between sub-maps being written
     assert run_child(flight, map_dir, out, describer, None, cells) == 0
-    check_on_disk(map_dir, out)
+    check_on_disk(map_dir, out, killed=False)
     assert not list(map_dir.rglob(".*.tmp")) and not list(out.glob(".*.tmp"))
     with open(out / "positions.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -132,3 +135,19 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, describer, cells):
     assert sorted(learnt) == learning  # each learning frame in one sub-map
     if cells:
         assert any(r.revision for r in mapstore.read_manifest(map_dir).submaps)  # the way home refitted cells
+
+
+def test_a_torn_last_line_is_cut_off_when_positions_csv_is_reopened(tmp_path):
+    from skyloc.live.outputs import PositionsCsv
+
+    path = tmp_path / "positions.csv"
+    first = PositionsCsv(path)
+    first.write({"time": 1.0, "file": "a.jpg", "state": "learn"})
+    first.close()
+    whole = path.read_bytes()
+    path.write_bytes(whole + b"2.0,b.jpg,loc")  # a kill between two pages of the second row's write
+    again = PositionsCsv(path)
+    assert [r["file"] for r in again.take_earlier()] == ["a.jpg"]
+    again.write({"time": 2.0, "file": "b.jpg", "state": "localise"})
+    again.close()
+    assert path.read_bytes() == whole + b"2,b.jpg,localise" + b"," * (len(COLUMNS) - 3) + b"\r\n"
