@@ -31,9 +31,11 @@ others: `docs/confidence.md` says how and what each flight gives.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from skyloc import camera
 from skyloc.config import ConfidenceConfig
 from skyloc.search.verify import Verified, Verifier
 
@@ -50,6 +52,68 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
             float(np.median(heights)) if len(heights) else float("nan"))
 
 
+def _tag_residuals(track: np.ndarray) -> np.ndarray:
+    """One tag's share of each interior frame's cross-track distance from the line through its two neighbours
+    (metres): the noise of three tags (its own and, weighted by where it falls between them, its neighbours'),
+    divided by that weight's root."""
+    en = np.asarray(track, float)[:, :2]
+    if len(en) < 3:
+        return np.zeros(0)
+    a, p, d = en[:-2], en[1:-1], en[2:] - en[:-2]
+    length2 = np.sum(d * d, axis=1)
+    ok = length2 > 1e-6
+    a, p, d, length2 = a[ok], p[ok], d[ok], length2[ok]
+    t = np.clip(np.sum((p - a) * d, axis=1) / length2, 0.0, 1.0)
+    cross = (d[:, 0] * (p - a)[:, 1] - d[:, 1] * (p - a)[:, 0]) / np.sqrt(length2)
+    return cross / np.sqrt(1.0 + (1.0 - t) ** 2 + t ** 2)
+
+
+def tag_noise_m(tracks: list[np.ndarray]) -> float:
+    """The per-axis 1-σ (metres) of the white part of the GPS tags of `tracks` (each in flight order): the median
+    absolute `_tag_residuals` / 0.6745 (robust to the turns, a minority of frames). An exact (simulated) track
+    gives 0, one learnt with 3 m of GPS noise about 3; a receiver's slow errors (a bias, a lag) are smooth and
+    not seen. NaN with fewer than 3 residuals."""
+    r = np.concatenate([_tag_residuals(t) for t in tracks] or [np.zeros(0)])
+    return float(np.median(np.abs(r)) / 0.6745) if len(r) >= 3 else float("nan")
+
+
+def height_residual_m(poses: camera.Poses | None, track: np.ndarray) -> float:
+    """RMS (metres) of a sub-map's posed frames' fitted camera height less their GPS height: how far its images
+    and its GPS tags disagree (NaN without posed frames)."""
+    if poses is None:
+        return float("nan")
+    known = np.isfinite(poses.angles).all(axis=1)
+    if not known.any():
+        return float("nan")
+    return float(np.sqrt(np.mean((poses.centres[known, 2] - np.asarray(track, float)[known, 2]) ** 2)))
+
+
+@dataclass(frozen=True)
+class MapError:
+    """What the map itself says of its georeferencing (metres): the white noise of its GPS tags per axis
+    (`tag_noise_m`), the median over its sub-maps of `height_residual_m`, and of their height × tan(fitted RMS
+    tilt) (how far a camera's tilt moves its image centre; NaN where unknown)."""
+
+    tag_m: float
+    height_m: float
+    tilt_m: float
+
+
+def map_error(verifier: Verifier) -> MapError:
+    """The map's `MapError`, from the sub-maps' stored tracks and fitted poses (maps learnt before it was
+    measured hold both, so they open as they are)."""
+    frames = list(verifier.frames.values())
+    heights = [height_residual_m(f.poses, f.track) for f in frames]
+    tilts = [float(np.nanmedian(f.poses.centres[:, 2] - f.poses.ground_z) * math.tan(f.poses.tilt_rms))
+             for f in frames if f.poses is not None and np.isfinite(f.poses.tilt_rms)]
+
+    def median(values: list[float]) -> float:
+        values = [v for v in values if np.isfinite(v) and v >= 0]
+        return float(np.median(values)) if values else float("nan")
+
+    return MapError(tag_noise_m([f.track for f in frames]), median(heights), median(tilts))
+
+
 def _sane(value: float, typical: float) -> float:
     """`value` where it is within a factor of 3 of `typical` (or nothing is typical), else `typical`."""
     if not np.isfinite(typical):
@@ -58,10 +122,13 @@ def _sane(value: float, typical: float) -> float:
 
 
 def registered_terms(verified: Verified, verifier: Verifier,
-                     typical: tuple[float, float] = (float("nan"), float("nan"))) -> dict[str, float]:
-    """The measured terms of a registered estimate (metres, except `inliers` and `pose`); `typical` (the map's
-    metres per pixel and height, `typical_scale`) stands in where the registered frame's own are implausible (a
-    sub-map whose fitted ground came out at its cameras' height)."""
+                     typical: tuple[float, float] = (float("nan"), float("nan")),
+                     georef: MapError | None = None) -> dict[str, float]:
+    """The measured terms of a registered estimate (metres, except `inliers`, `registered`, `pose` and `rms_px`);
+    `typical` (the map's metres per pixel and height, `typical_scale`) stands in where the registered frame's own
+    are implausible (a sub-map whose fitted ground came out at its cameras' height); `georef`: the map's
+    `map_error` (computed here when not given)."""
+    georef = georef if georef is not None else map_error(verifier)
     pose = verified.pose
     gsd = _sane(float(verified.m_per_px), typical[0])
     formal = pose.sigma_en_m if pose is not None else gsd / math.sqrt(max(verified.inliers, 1))
@@ -73,7 +140,10 @@ def registered_terms(verified: Verified, verifier: Verifier,
         map_m = float(height * math.tan(poses.tilt_rms))
     return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
-            "inliers": float(verified.inliers)}
+            "inliers": float(verified.inliers), "registered": float(verified.registered),
+            "rms_px": float(pose.rms_px) if pose is not None else float("nan"),
+            "tag_m": georef.tag_m, "georef_m": georef.height_m,
+            "untilted_m": math.sqrt(2.0) * georef.tilt_m if pose is None else 0.0}
 
 
 def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.ndarray,
@@ -101,8 +171,14 @@ def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.nd
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
     if registered:
-        parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
-                 config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
+        if config.method == "tilt":
+            parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+                     config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
+        else:  # the map's error, measured two ways (the tags' white noise, radial; the height disagreement): the larger
+            georef = [g for g in (math.sqrt(2.0) * terms["tag_m"], config.georef_k * terms["georef_m"])
+                      if np.isfinite(g)]
+            parts = [config.georef_floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+                     config.formal_k * terms["untilted_m"], terms["rival_m"], max(georef) if georef else float("nan")]
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]

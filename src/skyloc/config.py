@@ -136,14 +136,19 @@ class EstimatorConfig:
 
 @dataclass
 class ConfidenceConfig:
-    """The calibration of `sigma_m` (`skyloc.confidence`). Fitted on one benchmark flight, Seneca's lines flown
-    the other way (`benchmarks/bench_robustness.py --scenarios seneca-lines --json …`: the values giving 1σ / 2σ
-    coverage nearest 68 % / 95 % there, the smallest σ among equals), confirmed on the others (docs/confidence.md)."""
+    """The calibration of `sigma_m` (`skyloc.confidence`). `method = "georef"` (the default): the registration's
+    own σ and the map's georeferencing error (`formal_k`, `georef_k`, `georef_floor_px`: fitted on every benchmark
+    flight and checked leave-one-flight-out, docs/confidence.md); `"tilt"`: the σ before it (`floor_px`,
+    `formal_k`, `spread_k`, `map_k`: fitted on Seneca's lines flown the other way). The unregistered rule is
+    common to both. `formal_k` also sets the height rule's margin (`estimator.height`)."""
 
-    floor_px: float = 4.0  # a registered estimate's floor, in ground pixels of the registered training frame
+    method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
     formal_k: float = 4.0  # × the PnP centre's formal 1-σ (matches are neither independent nor free of bias)
-    spread_k: float = 0.75  # × the agreeing candidates' RMS spread about the estimate
-    map_k: float = 1.75  # × the sub-map's height × tan(its frames' fitted RMS tilt): its GPS and images' disagreement
+    georef_k: float = 8.0  # georef: × the map's RMS fitted-less-GPS camera height (its images' and tags' disagreement)
+    georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
+    floor_px: float = 4.0  # tilt: the floor, in ground pixels of the registered training frame
+    spread_k: float = 0.75  # tilt: × the agreeing candidates' RMS spread about the estimate
+    map_k: float = 1.75  # tilt: × the sub-map's height × tan(its frames' fitted RMS tilt)
     unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate
     unregistered_footprints: float = 0.5  # an unregistered estimate's σ is at least this many footprint widths
 
@@ -210,7 +215,9 @@ class Config:
                 or e.replay_classes < 1 or e.replay_batch < 1 or e.ewc_lambda < 0:
             raise SkylocError("config: estimator needs epochs >= 1, lr > 0, net_input_size >= 16, replay_memory >= 0, "
                               "replay_classes >= 1, replay_epochs >= 1, replay_batch >= 1 and ewc_lambda >= 0")
-        if min(dataclasses.astuple(self.confidence)) < 0:
+        if self.confidence.method not in ("georef", "tilt"):
+            raise SkylocError(f"config: confidence.method must be 'georef' or 'tilt' (got {self.confidence.method!r})")
+        if min(v for v in dataclasses.astuple(self.confidence) if not isinstance(v, str)) < 0:
             raise SkylocError(f"config: every confidence value must be >= 0 (got {self.confidence})")
         return self
 

@@ -137,6 +137,7 @@ class Localiser:
         self.calibration = self.own_matches.calibration()
         self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
+        self.map_error = confidence.map_error(self.verifier)  # the map's own georeferencing error, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
     def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap, rows: dict[int, np.ndarray]) -> None:
@@ -244,8 +245,8 @@ class Localiser:
         if self.footprints is not None:
             up = verified.pose.centre[2] if verified is not None and verified.pose is not None else enu[2]
             overlap = self.footprints.overlap(enu[:2], float(up))
-        inliers = 0 if verified is None else verified.inliers
-        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration)
+        inliers, agreeing = (0, 0) if verified is None else (verified.inliers, verified.registered)
+        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, agreeing)
         if verified is None:
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
             terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)
@@ -253,7 +254,7 @@ class Localiser:
             sigma = confidence.sigma_m(terms, self.config.confidence, False, outside_map)
             return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
                             klass=klass, sigma_m=sigma, evidence=terms)
-        terms = confidence.registered_terms(verified, self.verifier, self.typical)
+        terms = confidence.registered_terms(verified, self.verifier, self.typical, self.map_error)
         terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, klass,
