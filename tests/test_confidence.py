@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from skyloc import camera, confidence, register
-from skyloc.config import Config
+from skyloc.config import Config, ConfidenceConfig
+from skyloc.errors import SkylocError
 from skyloc.describe import make_describer
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
@@ -16,6 +17,7 @@ from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
 from skyloc.search.outside import Footprints, is_outside, Calibration
 from skyloc.search.sequence import FilterConfig, fix_sigma
+from skyloc.search.verify import FrameSet
 
 from conftest import DATA
 
@@ -51,6 +53,61 @@ def test_footprints_overlap_and_the_flag():
     assert is_outside(0.9, 0, 0.35, calibration) and not is_outside(0.9, 0, 0.2, calibration)  # unregistered: CNN
     assert is_outside(None, 100, 0.35, calibration) and not is_outside(None, 100, 0.2, calibration)  # no poses: CNN
     assert is_outside(0.9, 20, 0.35, calibration) and not is_outside(0.9, 20, 0.2, calibration)  # weak: CNN
+    assert not is_outside(0.9, 20, 0.35, calibration, agreeing=2)  # weak, but two frames agree: the footprint
+
+
+def _lines(noise_m: float, rng: np.random.Generator) -> list[np.ndarray]:
+    """Two survey lines of 60 frames 8 m apart, flown in opposite directions, their tags with `noise_m` per axis."""
+    x = np.arange(60) * 8.0
+    out = np.column_stack([x, np.zeros(60), np.full(60, 60.0)])
+    back = np.column_stack([x[::-1], np.full(60, 40.0), np.full(60, 60.0)])
+    return [t + np.column_stack([rng.normal(0, noise_m, (60, 2)), np.zeros(60)]) for t in (out, back)]
+
+
+def test_tag_noise_is_zero_on_exact_tags_and_the_noise_on_noisy_ones():
+    rng = np.random.default_rng(1)
+    assert confidence.tag_noise_m(_lines(0.0, rng)) < 1e-9
+    assert 2.0 < confidence.tag_noise_m(_lines(3.0, rng)) < 4.0
+    turn = [np.concatenate(_lines(0.0, rng))]  # one track with its U-turn: the turn's frames are outliers
+    assert confidence.tag_noise_m(turn) < 1e-9
+    assert np.isnan(confidence.tag_noise_m([np.zeros((2, 3))]))
+
+
+def _frames(noise_m: float, height_error_m: float, rng: np.random.Generator) -> dict[int, FrameSet]:
+    """Sub-maps of `_lines` with fitted cameras whose heights differ from the tags' by `height_error_m` RMS."""
+    frames = {}
+    for k, track in enumerate(_lines(noise_m, rng)):
+        centres = track + np.column_stack([np.zeros((60, 2)), rng.normal(0, height_error_m, 60)])
+        poses = camera.Poses(np.zeros((60, 3)), centres, np.ones(60), 0.0, math.radians(1.0))
+        frames[k] = FrameSet(np.zeros((60, 4)), [], np.ones(60, complex), track, poses)
+    return frames
+
+
+def test_the_maps_georeferencing_error_and_sigma_follow_its_gps():
+    """σ of the same registration is larger on a map learnt with 3 m GPS noise than on an exact one; an exact map
+    gives a small floor; "tilt" is the σ before (its own formula on the same terms)."""
+    rng = np.random.default_rng(2)
+
+    class Map:
+        def __init__(self, frames):
+            self.frames = frames
+
+    exact = confidence.map_error(Map(_frames(0.0, 0.05, rng)))
+    noisy = confidence.map_error(Map(_frames(3.0, 0.7, rng)))
+    assert exact.tag_m < 0.01 and 0.03 < exact.height_m < 0.08 and 2.0 < noisy.tag_m < 4.0
+    assert exact.tilt_m == pytest.approx(60.0 * math.tan(math.radians(1.0)), rel=0.01)  # height × tan(tilt)
+    c = ConfidenceConfig()
+    registration = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0}
+
+    def sigma(georef: confidence.MapError, config: ConfidenceConfig = c) -> float:
+        return confidence.sigma_m(registration | {"tag_m": georef.tag_m, "georef_m": georef.height_m}, config, True)
+
+    assert sigma(exact) < 1.0 and sigma(noisy) > 4.0  # the noise's radial 1-σ: √2 × 3 m
+    assert sigma(noisy) > 4 * sigma(exact)
+    old = ConfidenceConfig(method="tilt")
+    assert sigma(exact, old) == sigma(noisy, old) == pytest.approx(math.hypot(4 * 0.2, 4 * 0.1, 0.75, 1.75))
+    with pytest.raises(SkylocError, match="confidence.method"):
+        Config(confidence=ConfidenceConfig(method="other")).validate()
 
 
 def test_sequence_filter_weighs_a_fix_by_its_sigma():
@@ -108,3 +165,36 @@ def test_sigma_coverage_on_a_real_flight_is_within_a_band(m3t):
     assert np.median(sigma) < 3 * np.median(error)  # informative: not covering by being huge
     truth = result["outside_map_truth"]
     assert truth["truly_outside"] == 0 and truth["flagged"] == 0  # out and back over the same ground
+
+
+@pytest.fixture(scope="module")
+def callas_maps(tmp_path_factory):
+    """The Callas orthophoto flown out and back (20 m/s), the out leg learnt twice: with its exact GPS, and with
+    3 m of GPS noise (east and north); the exact way back to localise."""
+    ortho = DATA / "ortho" / "callas.tif"
+    if not ortho.is_file():
+        pytest.skip(f"no orthophoto at {ortho}")
+    from skyloc.sim.simulate import SimConfig, simulate
+
+    folder = tmp_path_factory.mktemp("callas-gps")
+    describer = make_describer(Config().descriptor)
+    maps = {}
+    for name, noise in (("exact", 0.0), ("noisy", 3.0)):
+        simulate(ortho, folder / name, SimConfig(speed_mps=20.0, gps_noise_m=(noise, noise, 0.0)), progress=False)
+        learn(read_manifest(folder / name / "out.csv"), folder / f"map-{name}", Config(), describer, progress=False)
+        maps[name] = Localiser(folder / f"map-{name}", describer)
+    return maps, read_manifest(folder / "exact" / "back.csv")
+
+
+@pytest.mark.slow
+def test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight(callas_maps):
+    maps, back = callas_maps
+    assert maps["exact"].map_error.tag_m < 0.1 and 2.0 < maps["noisy"].map_error.tag_m < 4.5
+    results = {name: evaluate(m, back, progress=False) for name, m in maps.items()}
+    sigma = {name: np.median([f["sigma_m"] for f in r["frames"] if f["refined"]]) for name, r in results.items()}
+    error = {name: np.median([np.hypot(*np.subtract(f["estimate"][:2], f["truth"][:2])) for f in r["frames"]])
+             for name, r in results.items()}
+    assert sigma["exact"] < 0.5 * sigma["noisy"]
+    exact, noisy = results["exact"]["sigma_coverage"], results["noisy"]["sigma_coverage"]
+    assert exact["2"] >= 0.9 and sigma["exact"] < 4 * error["exact"]  # covering, yet not by being huge
+    assert 0.5 <= noisy["1"] <= 0.9 and noisy["2"] >= 0.85

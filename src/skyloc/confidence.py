@@ -53,19 +53,20 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
 
 
 def _tag_residuals(track: np.ndarray) -> np.ndarray:
-    """One tag's share of each interior frame's cross-track distance from the line through its two neighbours
-    (metres): the noise of three tags (its own and, weighted by where it falls between them, its neighbours'),
-    divided by that weight's root."""
+    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres):
+    the cubic through them, (−p₋₂ + 4p₋₁ + 4p₊₁ − p₊₂) / 6, exact on a smooth curve flown at an even pace;
+    across the track (perpendicular to p₋₁ → p₊₁) it is exact on a straight line at any pace. The residual is the
+    noise of five tags, √(1 + 34/36) times one tag's."""
     en = np.asarray(track, float)[:, :2]
-    if len(en) < 3:
+    if len(en) < 5:
         return np.zeros(0)
-    a, p, d = en[:-2], en[1:-1], en[2:] - en[:-2]
-    length2 = np.sum(d * d, axis=1)
-    ok = length2 > 1e-6
-    a, p, d, length2 = a[ok], p[ok], d[ok], length2[ok]
-    t = np.clip(np.sum((p - a) * d, axis=1) / length2, 0.0, 1.0)
-    cross = (d[:, 0] * (p - a)[:, 1] - d[:, 1] * (p - a)[:, 0]) / np.sqrt(length2)
-    return cross / np.sqrt(1.0 + (1.0 - t) ** 2 + t ** 2)
+    predicted = (-en[:-4] + 4 * en[1:-3] + 4 * en[3:-1] - en[4:]) / 6.0
+    d = en[3:-1] - en[1:-3]
+    length = np.linalg.norm(d, axis=1)
+    ok = length > 1e-3
+    off = (en[2:-2] - predicted)[ok]
+    d = d[ok] / length[ok, None]
+    return (d[:, 0] * off[:, 1] - d[:, 1] * off[:, 0]) / math.sqrt(1.0 + 34.0 / 36.0)
 
 
 def tag_noise_m(tracks: list[np.ndarray]) -> float:
