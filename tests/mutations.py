@@ -109,6 +109,10 @@ BREAKS = {
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
     "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
+    "georef-ignored": Break("sigma_m knows nothing of the map's own georeferencing error (its GPS tags' noise, its "
+                            "images' disagreement with them)",
+                            ["tests/test_confidence.py::test_the_maps_georeferencing_error_and_sigma_follow_its_gps",
+                             "tests/test_confidence.py::test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight"]),
     "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
     "fly-no-hints": Break("the live loop's hints never reach the localiser",
                           ["tests/test_live_hints.py::test_fly_hinted_by_the_autopilots_altitude_registers_a_higher_return"]),
@@ -244,6 +248,12 @@ def _camera_similarity() -> None:
     Verifier.__init__ = init
 
 
+def _georef_ignored() -> None:
+    from skyloc import confidence
+
+    confidence.map_error = lambda *args, **kwargs: confidence.MapError(float("nan"), float("nan"), float("nan"))
+
+
 def _plausible_always() -> None:
     from skyloc import camera
 
@@ -365,7 +375,7 @@ def apply(name: str) -> None:
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
-         "height-learnt": _height_learnt}[name]()
+         "height-learnt": _height_learnt, "georef-ignored": _georef_ignored}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

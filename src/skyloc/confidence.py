@@ -4,19 +4,26 @@
 Gaussian about the estimate about 63 % of frames fall within 1 σ and 98 % within 2 σ (the targets: 60–80 % and
 ≥ 90 %). Its terms, each measured on the frame itself:
 
-registered (the verified registration placed it, `skyloc.search.verify`), in quadrature:
-- a floor of `floor_px` ground pixels of the best registration's frame: a registration's few pixels of error,
-  scaled to the ground resolution, so the same number holds at 40 m and at 1,300 m;
+registered (the verified registration placed it, `skyloc.search.verify`), `method = "georef"` (the default):
+σ² = σ_registration² + σ_map², the registration's own terms in quadrature
+- a floor of `georef_floor_px` ground pixels of the best registration's frame (one pixel: the same number holds
+  at 40 m and at 1,300 m);
 - the PnP centre's formal east/north 1-σ (`camera.QueryPose.cov_en`, from the fit's Jacobian and residuals:
   fewer or bunched inliers and a larger reprojection error give more) × `formal_k`; for the similarity
-  placement the stand-in metres-per-pixel / √inliers;
-- the spread of the agreeing candidates' placements about the estimate × `spread_k`;
+  placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
+  height × tan(tilt) (`MapError.tilt_m`) × `formal_k`: a similarity ignores the query's and the frame's tilt;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
   that look alike: the choice between them is that uncertain);
-- the map's own disagreement × `map_k`: the sub-map's height above its ground × tan(its frames' fitted RMS
-  tilt). The pose fit turns a training frame's GPS error into a tilt (a frame 3 m off at 60 m looks tilted
-  3°), so a gimbal's exact GPS gives a small figure and noisy GPS or a banking airframe a large one: an
-  estimate placed on those frames' GPS is that uncertain.
+and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
+measured two ways, the larger taken:
+- the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
+  through its neighbours; 0 for a simulated exact GPS, ≈ 3 m for 3 m of noise), × √2 (radial);
+- `georef_k` × the median over its sub-maps of the RMS of the fitted camera heights less the GPS heights
+  (`height_residual_m`): how far the images and the tags disagree (0.06–0.12 m on exact simulated maps,
+  0.3–0.8 m on the real DJI and Seneca flights).
+Neither sees a constant camera–GPS lag or mounting tilt: in a pass flown one way they shift the whole map.
+`method = "tilt"` is the σ before: `floor_px` ground pixels, `formal_k` × the formal 1-σ, `spread_k` × the agreeing
+candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
@@ -24,8 +31,9 @@ like the query (the verifier's CNN candidates) from the estimate × `unregistere
 Flagged `outside_map` as well, at least the RMS distance of all the map's frames (with a footprint): it is
 anywhere around the map.
 
-The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on one benchmark flight and confirmed on the
-others: `docs/confidence.md` says how and what each flight gives.
+The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on the robustness benchmark's flights and
+checked leave-one-flight-out (`benchmarks/fit_confidence.py`): `docs/confidence.md` says how and what each flight
+gives.
 """
 
 from __future__ import annotations

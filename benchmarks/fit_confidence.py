@@ -1,0 +1,124 @@
+"""Fit `sigma_m`'s constants on the robustness benchmark's frames, leave one flight out, and re-check `--max-sigma`.
+
+    .venv/bin/python benchmarks/bench_robustness.py --json results.json
+    .venv/bin/python benchmarks/fit_confidence.py results.json [--formal-k 4] [--georef-k 2,3,…] [--floor-px 1]
+
+Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
+`sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method) over a grid of the constants. A flight is the set of
+scenarios localised on one map (Callas's base, height and heading variants are one flight: one map); the loss
+per flight is how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the 60–80 % and 90 % targets
+weighing 4×), summed over flights. Prints each scenario's coverage under the old σ ("tilt") and the default, the
+fit on every flight, then for each flight the constants fitted on
+all the others and its coverage under them (figures on data the constants were not chosen on). Then, for the
+defaults, what `skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with
+`sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from skyloc.config import ConfidenceConfig
+from skyloc.confidence import sigma_m
+
+
+def load(path: Path) -> dict[str, list[tuple[float, dict]]]:
+    """{scenario: [(horizontal error, frame)]} of the default configuration's rows."""
+    results = json.loads(path.read_text())
+    out = {}
+    for key, value in results.items():
+        name, config = key.split("|")
+        if config == "default":
+            out[name] = [(float(np.hypot(f["estimate"][0] - f["truth"][0], f["estimate"][1] - f["truth"][1])), f)
+                         for f in value["result"]["frames"] if np.isfinite(f["estimate"]).all()]
+    return out, {key.split("|")[0]: value["result"]["map"] for key, value in results.items()}
+
+
+def coverage(rows: list[tuple[float, dict]], config: ConfidenceConfig) -> tuple[float, float, float]:
+    """1σ and 2σ coverage and the median σ of a scenario's frames under `config` (unregistered frames keep theirs:
+    both methods share that rule)."""
+    sigma = np.array([sigma_m(f["evidence"], config, True) if f["refined"] else f["sigma_m"] for _, f in rows],
+                     float)
+    error = np.array([e for e, _ in rows])
+    ok = np.isfinite(sigma)
+    return float(np.mean(error[ok] <= sigma[ok])), float(np.mean(error[ok] <= 2 * sigma[ok])), float(np.median(sigma))
+
+
+def loss(c1: float, c2: float) -> float:
+    return ((c1 - 0.68) ** 2 + 4 * max(0.0, 0.60 - c1) ** 2 + 4 * max(0.0, c1 - 0.80) ** 2
+            + 0.5 * (c2 - 0.95) ** 2 + 4 * max(0.0, 0.90 - c2) ** 2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("results", type=Path, help="bench_robustness.py --json output")
+    parser.add_argument("--formal-k", default="4", help="comma-separated grid (default: 4, the value the height "
+                                                        "rule shares)")
+    parser.add_argument("--georef-k", default="2,3,4,5,6,7,8,9,10,11,12,14,16")
+    parser.add_argument("--floor-px", default="1")
+    args = parser.parse_args()
+    rows, maps = load(args.results)
+    flights: dict[str, list[str]] = {}
+    for name in rows:
+        flights.setdefault(maps[name], []).append(name)
+    label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
+    grid = [ConfidenceConfig(formal_k=a, georef_k=b, georef_floor_px=c) for a, b, c in itertools.product(
+        *[[float(v) for v in g.split(",")] for g in (args.formal_k, args.georef_k, args.floor_px)])]
+    cache: dict[tuple[int, str], tuple[float, float, float]] = {}
+
+    def cov(k: int, name: str) -> tuple[float, float, float]:
+        if (k, name) not in cache:
+            cache[k, name] = coverage(rows[name], grid[k])
+        return cache[k, name]
+
+    def flight_loss(k: int, flight: str) -> float:
+        c = [cov(k, n) for n in flights[flight]]
+        return loss(float(np.mean([x[0] for x in c])), float(np.mean([x[1] for x in c])))
+
+    def best(chosen: list[str]) -> int:
+        return min(range(len(grid)), key=lambda k: (sum(flight_loss(k, f) for f in chosen),
+                                                    grid[k].formal_k + grid[k].georef_k))
+
+    def constants(k: int) -> str:
+        return f"formal_k {grid[k].formal_k:g}, georef_k {grid[k].georef_k:g}, georef_floor_px {grid[k].georef_floor_px:g}"
+
+    def figures(k: int, flight: str) -> str:
+        return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
+                         for n in flights[flight])
+
+    print("per scenario, 1σ / 2σ coverage and median σ (m): the old σ (method \"tilt\") | the default (\"georef\")")
+    for name in rows:
+        old, new = (coverage(rows[name], c) for c in (ConfidenceConfig(method="tilt"), ConfidenceConfig()))
+        print(f"  {name:<24}{old[0]:>5.0%} {old[1]:>5.0%} {old[2]:>7.2f} | {new[0]:>5.0%} {new[1]:>5.0%} {new[2]:>7.2f}")
+    every = list(flights)
+    k = best(every)
+    print(f"fitted on every flight: {constants(k)}")
+    for f in every:
+        print(f"  {label[f]:<26}{figures(k, f)}")
+    print("leave one flight out (the constants fitted on the others; the held-out flight's 1σ / 2σ coverage):")
+    for f in every:
+        held = best([g for g in every if g != f])
+        print(f"  {label[f]:<26}{constants(held):<52}{figures(held, f)}")
+    print("skyloc fly --max-sigma T with the defaults: sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
+    default = ConfidenceConfig()
+    for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
+                        ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
+        frames = [(e, sigma_m(f["evidence"], default, True) if f["refined"] else f["sigma_m"], f["outside_map"])
+                  for n in names for e, f in rows[n]]
+        line = []
+        for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, float("inf")):
+            sent = np.array([e for e, s, out in frames if not out and s <= t])
+            p90, top = (np.percentile(sent, 90), sent.max()) if len(sent) else (float("nan"),) * 2
+            line.append(f"T {t:g}: {len(sent) / len(frames):.0%}, {p90:.1f} / {top:.1f}")
+        far = [s for e, s, out in frames if not out and e > 30.0]
+        print(f"  {kind:<18}" + " | ".join(line) + f"; the smallest σ of a fix > 30 m off: "
+              f"{min(far) if far else float('nan'):.1f} m")
+
+
+if __name__ == "__main__":
+    main()
