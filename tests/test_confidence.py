@@ -53,7 +53,6 @@ def test_footprints_overlap_and_the_flag():
     assert is_outside(0.9, 0, 0.35, calibration) and not is_outside(0.9, 0, 0.2, calibration)  # unregistered: CNN
     assert is_outside(None, 100, 0.35, calibration) and not is_outside(None, 100, 0.2, calibration)  # no poses: CNN
     assert is_outside(0.9, 20, 0.35, calibration) and not is_outside(0.9, 20, 0.2, calibration)  # weak: CNN
-    assert not is_outside(0.9, 20, 0.35, calibration, agreeing=2)  # weak, but two frames agree: the footprint
 
 
 def _lines(noise_m: float, rng: np.random.Generator) -> list[np.ndarray]:

@@ -245,8 +245,8 @@ class Localiser:
         if self.footprints is not None:
             up = verified.pose.centre[2] if verified is not None and verified.pose is not None else enu[2]
             overlap = self.footprints.overlap(enu[:2], float(up))
-        inliers, agreeing = (0, 0) if verified is None else (verified.inliers, verified.registered)
-        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, agreeing)
+        inliers = 0 if verified is None else verified.inliers
+        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration)
         if verified is None:
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
             terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)

@@ -230,15 +230,12 @@ def _unit_disc(samples: int) -> np.ndarray:
     return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
 
 
-def is_outside(overlap: float | None, inliers: int, nearest: float, calibration: Calibration,
-               agreeing: int = 1) -> bool:
+def is_outside(overlap: float | None, inliers: int, nearest: float, calibration: Calibration) -> bool:
     """The flag (module docstring): the footprint's overlap where a registration (`inliers` > 0) placed it, else
-    the CNN match; a registration of fewer than `WEAK_INLIERS` inliers, that no second candidate frame agrees
-    with (`agreeing` < 2), whose CNN match is worse than the map's worst is taken for a false one (the CNN rule
-    decides): two frames registered to one place are not a textured field of another place matched by chance."""
+    the CNN match; a registration of fewer than `WEAK_INLIERS` inliers whose CNN match is worse than the map's
+    worst is taken for a false one (the CNN rule decides)."""
     cnn = nearest > calibration.worst
-    weak = inliers < WEAK_INLIERS and agreeing < 2
-    if inliers > 0 and overlap is not None and np.isfinite(overlap) and not (weak and cnn):
+    if inliers > 0 and overlap is not None and np.isfinite(overlap) and not (inliers < WEAK_INLIERS and cnn):
         return overlap < OVERLAP
     return cnn
 
