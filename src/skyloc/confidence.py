@@ -4,19 +4,26 @@
 Gaussian about the estimate about 63 % of frames fall within 1 σ and 98 % within 2 σ (the targets: 60–80 % and
 ≥ 90 %). Its terms, each measured on the frame itself:
 
-registered (the verified registration placed it, `skyloc.search.verify`), in quadrature:
-- a floor of `floor_px` ground pixels of the best registration's frame: a registration's few pixels of error,
-  scaled to the ground resolution, so the same number holds at 40 m and at 1,300 m;
+registered (the verified registration placed it, `skyloc.search.verify`), `method = "georef"` (the default):
+σ² = σ_registration² + σ_map², the registration's own terms in quadrature
+- a floor of `georef_floor_px` ground pixels of the best registration's frame (one pixel: the same number holds
+  at 40 m and at 1,300 m);
 - the PnP centre's formal east/north 1-σ (`camera.QueryPose.cov_en`, from the fit's Jacobian and residuals:
   fewer or bunched inliers and a larger reprojection error give more) × `formal_k`; for the similarity
-  placement the stand-in metres-per-pixel / √inliers;
-- the spread of the agreeing candidates' placements about the estimate × `spread_k`;
+  placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
+  height × tan(tilt) (`MapError.tilt_m`) × `formal_k`: a similarity ignores the query's and the frame's tilt;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
   that look alike: the choice between them is that uncertain);
-- the map's own disagreement × `map_k`: the sub-map's height above its ground × tan(its frames' fitted RMS
-  tilt). The pose fit turns a training frame's GPS error into a tilt (a frame 3 m off at 60 m looks tilted
-  3°), so a gimbal's exact GPS gives a small figure and noisy GPS or a banking airframe a large one: an
-  estimate placed on those frames' GPS is that uncertain.
+and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
+measured two ways, the larger taken:
+- the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
+  through its neighbours; 0 for a simulated exact GPS, ≈ 3 m for 3 m of noise), × √2 (radial);
+- `georef_k` × the median over its sub-maps of the RMS of the fitted camera heights less the GPS heights
+  (`height_residual_m`): how far the images and the tags disagree (0.06–0.12 m on exact simulated maps,
+  0.3–0.8 m on the real DJI and Seneca flights).
+Neither sees a constant camera–GPS lag or mounting tilt: in a pass flown one way they shift the whole map.
+`method = "tilt"` is the σ before: `floor_px` ground pixels, `formal_k` × the formal 1-σ, `spread_k` × the agreeing
+candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
@@ -24,16 +31,19 @@ like the query (the verifier's CNN candidates) from the estimate × `unregistere
 Flagged `outside_map` as well, at least the RMS distance of all the map's frames (with a footprint): it is
 anywhere around the map.
 
-The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on one benchmark flight and confirmed on the
-others: `docs/confidence.md` says how and what each flight gives.
+The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on the robustness benchmark's flights and
+checked leave-one-flight-out (`benchmarks/fit_confidence.py`): `docs/confidence.md` says how and what each flight
+gives.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from skyloc import camera
 from skyloc.config import ConfidenceConfig
 from skyloc.search.verify import Verified, Verifier
 
@@ -50,6 +60,69 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
             float(np.median(heights)) if len(heights) else float("nan"))
 
 
+def _tag_residuals(track: np.ndarray) -> np.ndarray:
+    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres):
+    the cubic through them, (−p₋₂ + 4p₋₁ + 4p₊₁ − p₊₂) / 6, exact on a smooth curve flown at an even pace;
+    across the track (perpendicular to p₋₁ → p₊₁) it is exact on a straight line at any pace. The residual is the
+    noise of five tags, √(1 + 34/36) times one tag's."""
+    en = np.asarray(track, float)[:, :2]
+    if len(en) < 5:
+        return np.zeros(0)
+    predicted = (-en[:-4] + 4 * en[1:-3] + 4 * en[3:-1] - en[4:]) / 6.0
+    d = en[3:-1] - en[1:-3]
+    length = np.linalg.norm(d, axis=1)
+    ok = length > 1e-3
+    off = (en[2:-2] - predicted)[ok]
+    d = d[ok] / length[ok, None]
+    return (d[:, 0] * off[:, 1] - d[:, 1] * off[:, 0]) / math.sqrt(1.0 + 34.0 / 36.0)
+
+
+def tag_noise_m(tracks: list[np.ndarray]) -> float:
+    """The per-axis 1-σ (metres) of the white part of the GPS tags of `tracks` (each in flight order): the median
+    absolute `_tag_residuals` / 0.6745 (robust to the turns, a minority of frames). An exact (simulated) track
+    gives 0, one learnt with 3 m of GPS noise about 3; a receiver's slow errors (a bias, a lag) are smooth and
+    not seen. NaN with fewer than 3 residuals."""
+    r = np.concatenate([_tag_residuals(t) for t in tracks] or [np.zeros(0)])
+    return float(np.median(np.abs(r)) / 0.6745) if len(r) >= 3 else float("nan")
+
+
+def height_residual_m(poses: camera.Poses | None, track: np.ndarray) -> float:
+    """RMS (metres) of a sub-map's posed frames' fitted camera height less their GPS height: how far its images
+    and its GPS tags disagree (NaN without posed frames)."""
+    if poses is None:
+        return float("nan")
+    known = np.isfinite(poses.angles).all(axis=1)
+    if not known.any():
+        return float("nan")
+    return float(np.sqrt(np.mean((poses.centres[known, 2] - np.asarray(track, float)[known, 2]) ** 2)))
+
+
+@dataclass(frozen=True)
+class MapError:
+    """What the map itself says of its georeferencing (metres): the white noise of its GPS tags per axis
+    (`tag_noise_m`), the median over its sub-maps of `height_residual_m`, and of their height × tan(fitted RMS
+    tilt) (how far a camera's tilt moves its image centre; NaN where unknown)."""
+
+    tag_m: float
+    height_m: float
+    tilt_m: float
+
+
+def map_error(verifier: Verifier) -> MapError:
+    """The map's `MapError`, from the sub-maps' stored tracks and fitted poses (maps learnt before it was
+    measured hold both, so they open as they are)."""
+    frames = list(verifier.frames.values())
+    heights = [height_residual_m(f.poses, f.track) for f in frames]
+    tilts = [float(np.nanmedian(f.poses.centres[:, 2] - f.poses.ground_z) * math.tan(f.poses.tilt_rms))
+             for f in frames if f.poses is not None and np.isfinite(f.poses.tilt_rms)]
+
+    def median(values: list[float]) -> float:
+        values = [v for v in values if np.isfinite(v) and v >= 0]
+        return float(np.median(values)) if values else float("nan")
+
+    return MapError(tag_noise_m([f.track for f in frames]), median(heights), median(tilts))
+
+
 def _sane(value: float, typical: float) -> float:
     """`value` where it is within a factor of 3 of `typical` (or nothing is typical), else `typical`."""
     if not np.isfinite(typical):
@@ -58,10 +131,13 @@ def _sane(value: float, typical: float) -> float:
 
 
 def registered_terms(verified: Verified, verifier: Verifier,
-                     typical: tuple[float, float] = (float("nan"), float("nan"))) -> dict[str, float]:
-    """The measured terms of a registered estimate (metres, except `inliers` and `pose`); `typical` (the map's
-    metres per pixel and height, `typical_scale`) stands in where the registered frame's own are implausible (a
-    sub-map whose fitted ground came out at its cameras' height)."""
+                     typical: tuple[float, float] = (float("nan"), float("nan")),
+                     georef: MapError | None = None) -> dict[str, float]:
+    """The measured terms of a registered estimate (metres, except `inliers`, `registered`, `pose` and `rms_px`);
+    `typical` (the map's metres per pixel and height, `typical_scale`) stands in where the registered frame's own
+    are implausible (a sub-map whose fitted ground came out at its cameras' height); `georef`: the map's
+    `map_error` (computed here when not given)."""
+    georef = georef if georef is not None else map_error(verifier)
     pose = verified.pose
     gsd = _sane(float(verified.m_per_px), typical[0])
     formal = pose.sigma_en_m if pose is not None else gsd / math.sqrt(max(verified.inliers, 1))
@@ -73,7 +149,10 @@ def registered_terms(verified: Verified, verifier: Verifier,
         map_m = float(height * math.tan(poses.tilt_rms))
     return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
-            "inliers": float(verified.inliers)}
+            "inliers": float(verified.inliers), "registered": float(verified.registered),
+            "rms_px": float(pose.rms_px) if pose is not None else float("nan"),
+            "tag_m": georef.tag_m, "georef_m": georef.height_m,
+            "untilted_m": math.sqrt(2.0) * georef.tilt_m if pose is None else 0.0}
 
 
 def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.ndarray,
@@ -101,8 +180,14 @@ def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.nd
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
     if registered:
-        parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
-                 config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
+        if config.method == "tilt":
+            parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+                     config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
+        else:  # the map's error, measured two ways (the tags' white noise, radial; the height disagreement): the larger
+            georef = [g for g in (math.sqrt(2.0) * terms["tag_m"], config.georef_k * terms["georef_m"])
+                      if np.isfinite(g)]
+            parts = [config.georef_floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+                     config.formal_k * terms["untilted_m"], terms["rival_m"], max(georef) if georef else float("nan")]
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]

@@ -137,6 +137,7 @@ class Localiser:
         self.calibration = self.own_matches.calibration()
         self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
+        self.map_error = confidence.map_error(self.verifier)  # the map's own georeferencing error, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
     def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap, rows: dict[int, np.ndarray]) -> None:
@@ -253,7 +254,7 @@ class Localiser:
             sigma = confidence.sigma_m(terms, self.config.confidence, False, outside_map)
             return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
                             klass=klass, sigma_m=sigma, evidence=terms)
-        terms = confidence.registered_terms(verified, self.verifier, self.typical)
+        terms = confidence.registered_terms(verified, self.verifier, self.typical, self.map_error)
         terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, klass,
