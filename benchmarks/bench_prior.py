@@ -119,15 +119,27 @@ def base_config_cells(method: str, altitude: float) -> Config:
     return config
 
 
-def naip(root: Path, method: str) -> list[str]:
+NAIP_PRIORS = {"2012": (2012,), "2009-2016": (2009, 2010, 2012, 2014, 2015, 2016)}
+
+
+def naip(root: Path, method: str, priors: str = "2012,2009-2016", attitude_error: tuple[float, float] = (0.0, 0.0),
+         ) -> list[str]:
+    """`attitude_error`: (roll/pitch σ, heading σ) degrees of gaussian error on the attitude and heading hints
+    the flights' manifests give (`noisy_hints`); where not zero, each flight is localised with the exact hints
+    and again with these errors (the frames are rendered at the true attitude)."""
     rasters = {int(p.stem.split("_")[-1][:4]): p for p in sorted(NAIP.glob("m_*.tif"))}
     height = 1300.0  # 2 h tan 30° = 1,501 m across
     lines = ["", HEADER]
     flights = {}
     for year in (2018, 2020):
         sim = SimConfig(altitude_m=height, speed_mps=100.0, lateral_offset_m=200.0, seed=year)
-        flights[year] = read_manifest(simulate(rasters[year], root / f"naip-{year}", sim, progress=False).csv)
-    for name, years in (("2012", (2012,)), ("2009-2016", (2009, 2010, 2012, 2014, 2015, 2016))):
+        csv = simulate(rasters[year], root / f"naip-{year}", sim, progress=False).csv
+        flights[f"{year}"] = read_manifest(csv)
+        if any(attitude_error):
+            flights[f"{year}, hint error {attitude_error[0]:g}° / {attitude_error[1]:g}°"] = \
+                read_manifest(noisy_hints(csv, *attitude_error, seed=year))
+    for name in priors.split(","):
+        years = NAIP_PRIORS[name]
         map_dir = root / f"naip-{name}.map"
         t0 = time.perf_counter()
         for year in years:
@@ -140,6 +152,28 @@ def naip(root: Path, method: str) -> list[str]:
             lines.append(row(f"naip prior {name} ({built:.0f} s), fly {year} at {height:.0f} m", e,
                              "median <= 15, registered >= 80 %"))
     return lines
+
+
+def noisy_hints(csv: Path, attitude_deg: float, heading_deg: float, seed: int = 0) -> Path:
+    """A copy of a simulated flight's manifest whose roll and pitch (what `evaluate` gives the localiser as the
+    attitude hint) carry gaussian errors of σ `attitude_deg`, and its yaw (the heading hint) of σ `heading_deg`:
+    an autopilot's attitude is a few tenths of a degree off, its compass heading a few degrees. The images, and
+    the true positions judged against, are the true attitude's."""
+    import csv as csvlib
+
+    with open(csv, newline="") as f:
+        rows = list(csvlib.DictReader(f))
+    rng = np.random.default_rng(seed)
+    for r in rows:
+        for column, sigma in (("roll_deg", attitude_deg), ("pitch_deg", attitude_deg), ("yaw_deg", heading_deg)):
+            value = float(r[column]) + rng.normal(0.0, sigma)
+            r[column] = f"{value % 360.0 if column == 'yaw_deg' else value:.4f}"
+    out = csv.with_name(f"{csv.stem}-hint-error.csv")
+    with open(out, "w", newline="") as f:
+        writer = csvlib.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return out
 
 
 def learn_part(root: Path, method: str) -> list[str]:
@@ -348,10 +382,15 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="area part: processes building cells (default 1)")
     parser.add_argument("--ray", metavar="ADDRESS", help="area part: build cells on this Ray cluster")
     parser.add_argument("--queries", type=int, default=30, help="area part: frames localised (default 30)")
+    parser.add_argument("--naip-priors", default="2012,2009-2016", help="naip part: which priors (2012, 2009-2016)")
+    parser.add_argument("--hint-error", default="0,0", metavar="ATT,HEADING",
+                        help="naip part: σ degrees of gaussian error on the roll/pitch and heading hints (default 0,0)")
     parser.add_argument("--reuse", action="store_true", help="area part: open the map an earlier run left in --out "
                         "instead of building it again")
     args = parser.parse_args()
-    parts = {"callas": callas, "naip": naip, "learn": learn_part, "scale": scale,
+    hint_error = tuple(float(v) for v in args.hint_error.split(","))
+    parts = {"callas": callas,
+             "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error), "learn": learn_part, "scale": scale,
              "area": lambda root, method: area_part(root, method, args)}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)

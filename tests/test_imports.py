@@ -21,7 +21,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("skyloc.submap", "skyloc.register", "skyloc.features", "skyloc.camera"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
     ("skyloc.configure", "skyloc.confidence", "skyloc.learner", "skyloc.sim.prior"),  # checked configs; learning
-    ("skyloc.localiser",),  # a map → positions
+    ("skyloc.tiles", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
     ("skyloc.cli",),
 ]

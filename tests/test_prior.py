@@ -144,6 +144,45 @@ def test_lazy_opening_gives_the_same_positions_as_reading_every_file(tmp_path: P
     assert index.exists()
 
 
+def _same(e) -> tuple:
+    """What a map opened by area must give as the whole map does (confidence and sigma_m calibrate on what is held)."""
+    return e.enu, e.submap, e.refined, e.inliers, e.heading_deg
+
+
+def test_opening_by_area_gives_the_same_estimates_inside_the_radius(tmp_path: Path, raster: Path,
+                                                                    describer) -> None:
+    map_dir = tmp_path / "p.map"
+    build_prior(raster, map_dir, PRIOR, _config(), describer, progress=False)
+    images, truth, _ = _queries(raster, n=6, seed=2)
+    whole = Localiser(map_dir, describer)
+    want = [_same(whole.localise(image)) for image in images]
+    assert sum(w[2] for w in want) >= 4
+    at = whole.manifest.anchor.to_enu(truth[:, 0], truth[:, 1], 0.0)[:, :2]
+    radius = 60.0  # the cells are 60 m, the views' footprints 46 m wide
+    for image, en, w in zip(images, at, want):
+        window = Localiser(map_dir, describer, radius_m=radius, around=en)
+        assert 0 < len(window.submaps) < len(whole.submaps)  # only the sub-maps about the frame are held
+        assert not window._held._by_file
+        np.testing.assert_equal(_same(window.localise(image, near=(en, 5.0))), w)
+        assert len(window.submaps) < len(whole.submaps) and window.revision == 0  # the window did not move
+    # a frame far outside the window: no position known (or the filter lost), the whole map's keyframes say where
+    corner = np.array([-110.0, -110.0])
+    window = Localiser(map_dir, describer, radius_m=radius, around=corner)
+    far = [k for k, en in enumerate(at) if np.linalg.norm(en - corner) > radius + 30]
+    assert far
+    k = far[0]
+    np.testing.assert_equal(_same(window.localise(images[k])), want[k])
+    assert window.revision > 0 and np.linalg.norm(window.centre - corner) > radius  # it moved
+    # a confident prediction at the corner keeps the search there: the frame is not found about it
+    cornered = Localiser(map_dir, describer, radius_m=radius, around=corner)
+    e = cornered.localise(images[k], near=(corner, 5.0))
+    assert cornered.revision == 0 and np.linalg.norm(e.enu[:2] - at[k]) > 30
+    (map_dir / mapstore.INDEX).unlink()  # a map from before the index opens by area too (and gains one)
+    window = Localiser(map_dir, describer, radius_m=radius, around=at[0])
+    np.testing.assert_equal(_same(window.localise(images[0], near=(at[0], 5.0))), want[0])
+    assert (map_dir / mapstore.INDEX).exists()
+
+
 def sub_map_hashes(map_dir: Path) -> list[tuple]:
     """Each sub-map's cell, frames and file hash: equal for two builds of the same raster, byte for byte."""
     return [(r.id, r.cell, r.frames, r.sha256) for r in mapstore.read_manifest(map_dir).submaps]

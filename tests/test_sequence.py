@@ -32,7 +32,7 @@ class Scripted:
         self.calibration = Calibration(0.1, 0.5, 10)
         self.submaps = []
 
-    def localise(self, image, weigh=None, *, hint=None):
+    def localise(self, image, weigh=None, *, hint=None, near=None):
         enu = np.array(self.answers.pop(0), float)
         lat, lon, alt = ANCHOR.to_geodetic(enu)
         return Estimate(enu, lat, lon, alt, 0, 0.1, {"total": 1.0}, refined=self.refined, confidence=1.0)

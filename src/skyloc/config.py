@@ -76,6 +76,10 @@ class SearchConfig:
     # χ² under the corner layout's rotations: 1 is the papers'; 2 also tries the query turned 180° (a return leg),
     # 4 every quarter turn (`skyloc.descriptor.chi2_distances`)
     histogram_rotations: int = 1
+    # > 0: the map is opened by area (`skyloc.tiles`): only the sub-maps within this many metres of the sequence
+    # filter's predicted position are held and searched (the keyframes of all where no position is known); 0:
+    # the whole map (a prior of more than ~10 km² at 80 m needs this, docs/prior.md)
+    radius_m: float = 0.0
 
 
 @dataclass
@@ -194,6 +198,8 @@ class Config:
         if self.search.histogram_rotations not in (1, 2, 4):
             raise SkylocError(f"config: search.histogram_rotations must be 1, 2 or 4, "
                               f"not {self.search.histogram_rotations!r}")
+        if not self.search.radius_m >= 0:
+            raise SkylocError(f"config: search.radius_m must be >= 0 (0: the whole map), not {self.search.radius_m!r}")
         e = self.estimator
         if e.placement not in ("camera", "similarity") or not 0 <= e.camera_fov_deg < 180:
             raise SkylocError(f"config: estimator.placement must be 'camera' or 'similarity' (got {e.placement!r}) "

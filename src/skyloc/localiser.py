@@ -17,6 +17,7 @@ from skyloc.hint import Hint
 from skyloc.search import add_submap, make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verified, Verifier
+from skyloc.tiles import Tiles
 
 HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
@@ -50,10 +51,16 @@ class Localiser:
     `lazy` (the default): opening reads the map's index (`mapstore.open_index`); a sub-map's model and keypoints
     are read from its file when it is first a candidate, and kept for the `held` sub-maps used last. `lazy=False`
     reads every sub-map's file on opening and keeps all (nothing is read while localising). Both give the same
-    positions."""
+    positions.
+
+    `radius_m` (default the map's `search.radius_m`; 0: the whole map): open the map by area (`skyloc.tiles`),
+    holding only the sub-maps within that radius of `around` (east/north; default the map's anchor) and moving
+    that window with the sequence filter's predicted position (`localise(near=...)`). Per-sub-map estimators
+    opened lazily only; others open the whole map."""
 
     def __init__(self, map_dir: Path, describer: Describer | None = None, search: str | None = None, *,
-                 lazy: bool = True, held: int = HELD) -> None:
+                 lazy: bool = True, held: int = HELD, radius_m: float | None = None,
+                 around: np.ndarray | None = None) -> None:
         self.map_dir = Path(map_dir)
         self.manifest = mapstore.read_manifest(self.map_dir)
         if not self.manifest.submaps:
@@ -75,12 +82,21 @@ class Localiser:
         # what the search needs of every sub-map, in memory (`mapstore.open_index`); models and keypoints are read
         # from a sub-map's file when it is first a candidate and kept for the `held` sub-maps used last
         self._held = _Held(self.map_dir, estimator, self.scope == "submap", None if not lazy else held)
-        if lazy:
+        self.radius_m = self.config.search.radius_m if radius_m is None else float(radius_m)
+        self.tiles = None  # opened by area: every sub-map's centre, the window's arrays read on demand
+        if self.radius_m > 0 and lazy and self.scope == "submap" and self.inputs != "keypoints":
+            self.tiles = Tiles(self.map_dir, self.manifest.submaps)
+            self.centre = np.zeros(2) if around is None else np.asarray(around, float)[:2]
+            self._records = self.tiles.within(self.centre, self.radius_m)  # the window's, as `submaps`
+            self.submaps = [self.tiles.submap(r) for r in self._records]
+        elif lazy:
+            self._records = list(self.manifest.submaps)
             self.submaps = mapstore.open_index(self.map_dir, self.manifest.submaps)
         else:  # every file read now, as a map opened before the index: nothing is read while localising
             full = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
             for r, s in zip(self.manifest.submaps, full):
                 self._held.keep(r, s)
+            self._records = list(self.manifest.submaps)
             self.submaps = [mapstore.light(s) for s in full]
         self.recogniser = make_search(self.config.search.method)
         if isinstance(self.recogniser, Recogniser):
@@ -93,16 +109,59 @@ class Localiser:
         self.verifier = Verifier.from_config(e, clahe=self.inputs != "keypoints")
         self.registrar = self.verifier.registrar
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
-        # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²)
-        self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps)
+        # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²); a
+        # window's are computed (O(its samples²): what it holds, not the map)
+        self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps) \
+            if self.tiles is None else self._window_matches()
         rows = self.own_matches.rows()
-        for r, s in zip(self.manifest.submaps, self.submaps):
+        for r, s in zip(self._records, self.submaps):
             self._verify_with(r, s, rows)
         self.global_model: Model | None = None
         if self.scope == "map":
             self.global_model = estimator.load(mapstore.load_global_model(self.map_dir, self.manifest))
         self._derive()
-        self.revision = 0  # counts sub-maps taken in since opening: what caches of `submaps` compare
+        self.revision = 0  # counts changes to `submaps` since opening (taken in, window moved): what caches compare
+
+    def _window_matches(self) -> outside.OwnMatches:
+        own = outside.OwnMatches(self.submaps[0].features.shape[1])
+        for s in self.submaps:
+            own.add(s.features, len(s.track), s.id)
+        return own
+
+    def _follow(self, near: tuple[np.ndarray, float] | None, feature: np.ndarray) -> None:
+        """Move the window (opened by area) where the frame is: to the predicted position `near` (east/north, its
+        1-σ metres) when the window holds its 3-σ disc, else to the sub-map of the best keyframe of the whole map;
+        only once that is more than half the radius from the window's centre."""
+        if near is not None and np.isfinite(near[0]).all() and 3 * near[1] <= self.radius_m / 2:
+            target = np.asarray(near[0], float)[:2]
+        else:
+            target = self.tiles.best(feature)
+        if np.linalg.norm(target - self.centre) <= self.radius_m / 2:
+            return
+        self.centre = target
+        records = self.tiles.within(target, self.radius_m)
+        keep = {r.id for r in records}
+        held = {r.id: s for r, s in zip(self._records, self.submaps) if r.id in keep}
+        for r in self._records:
+            if r.id not in keep:
+                self.recogniser.remove(r.id)
+                self.verifier.remove(r.id)
+                self._fixed.pop(r.id, None)
+        new = [r for r in records if r.id not in held]
+        self._records = records
+        self.submaps = [held.get(r.id) or self.tiles.submap(r) for r in records]
+        for r, s in zip(self._records, self.submaps):
+            if r in new:
+                add_submap(self.recogniser, self.config.search.method, s)
+        self.own_matches = self._window_matches()
+        rows = self.own_matches.rows()
+        for r, s in zip(self._records, self.submaps):
+            if r in new:
+                self._verify_with(r, s, rows)
+            elif s.id in self.verifier.frames:
+                self.verifier.frames[s.id].features = rows[s.id]
+        self._derive()
+        self.revision += 1
 
     def add_submap(self, record: mapstore.SubmapRecord) -> None:
         """Take in a sub-map closed since the map was opened (live learning); per-sub-map estimators only.
@@ -111,13 +170,19 @@ class Localiser:
         full = mapstore.load_submap(self.map_dir, record)
         self._held.keep(record, full)
         s = mapstore.light(full)
+        if self.tiles is not None:  # it joins the window (it is under the aircraft) and the map's tiles
+            self.tiles.add(record, s)
+        known = next((i for i, r in enumerate(self.manifest.submaps) if r.id == s.id), None)
+        if known is None:
+            self.manifest.submaps.append(record)
+        else:
+            self.manifest.submaps[known] = record
         held = next((i for i, old in enumerate(self.submaps) if old.id == s.id), None)
         if held is None:
             self.submaps.append(s)
-            self.manifest.submaps.append(record)
+            self._records.append(record)
         else:
-            self.submaps[held] = s
-            self.manifest.submaps[next(i for i, r in enumerate(self.manifest.submaps) if r.id == s.id)] = record
+            self.submaps[held], self._records[held] = s, record
             self.recogniser.remove(s.id)
             self.verifier.remove(s.id)
             self.own_matches.remove(s.id)
@@ -193,13 +258,16 @@ class Localiser:
                 return learnt
         return float(pose.centre[2])
 
-    def localise(self, image: np.ndarray, weigh=None, *, hint: Hint | None = None) -> Estimate:
+    def localise(self, image: np.ndarray, weigh=None, *, hint: Hint | None = None,
+                 near: tuple[np.ndarray, float] | None = None) -> Estimate:
         """Position of one RGB image (H, W, 3) uint8.
 
         `weigh(owners, distances)` may re-score the keyframe distances of the sub-map search (the sequence
         filter's prior, `skyloc.search.sequence`); the nearest keyframe after re-scoring picks the sub-map.
         `hint`: the aircraft's altitude (the map's GPS datum) and heading, when known: the query is scaled and
         turned to each candidate frame before registration (`skyloc.search.verify`).
+        `near`: the filter's predicted east/north and its 1-σ metres, where it has a track: a map opened by area
+        searches the sub-maps around it (`_follow`); None: the whole map's keyframes pick where.
         """
         if self.inputs == "keypoints":
             return self._relocalise(image)
@@ -208,6 +276,9 @@ class Localiser:
         description = self.describer.describe(image, histogram=searching and needs_histogram(self.config.search.method))
         inputs = description.thumbnail[None] if self.inputs == "thumbnails" else description.feature
         t1 = time.perf_counter()
+        if self.tiles is not None:
+            self._follow(near, description.feature)
+        t_window = time.perf_counter()
         submap, score = None, float("nan")
         if searching:
             match = self.recogniser.search(description.histogram, description.feature, weigh)
@@ -235,8 +306,10 @@ class Localiser:
             enu = np.array([verified.en[0], verified.en[1], self._height(verified, float(enu[2]))])
         t4 = time.perf_counter()
         lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
-        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t1) * 1e3, "estimate": (t4 - t3) * 1e3,
+        ms = {"describe": (t1 - t0) * 1e3, "search": (t2 - t_window) * 1e3, "estimate": (t4 - t3) * 1e3,
               "refine": (t3 - t2) * 1e3}
+        if self.tiles is not None:  # moving the window: reading its sub-maps, its own matches
+            ms["window"] = (t_window - t1) * 1e3
         ms["total"] = sum(ms.values())
         nearest = self.own_matches.nearest(description.feature)
         match = outside.confidence(nearest, self.calibration)

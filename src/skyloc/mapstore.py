@@ -19,6 +19,8 @@ the manifest gives its file. Models and keypoints stay in the sub-map files, rea
 (`skyloc.localiser`). The index is derived data, never named by the manifest: a sub-map it lacks (or holds
 under another hash: refitted since) is read from its file and the index rewritten (atomically, best effort),
 so an old map opens as before and a kill at any moment leaves an index that is whole or ignored (zip CRCs).
+The index's arrays are stored uncompressed, so `IndexRows` can memory-map them and read only the rows of the
+sub-maps asked for (a map opened by area, `skyloc.tiles.IndexRows`).
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ class Localises(Protocol):
     manifest: Any  # with `anchor.to_geodetic(enu)`
 
     def localise(self, image: np.ndarray, weigh: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 *, hint: Any = None) -> Placed: ...
+                 *, hint: Any = None, near: tuple[np.ndarray, float] | None = None) -> Placed: ...
 
 
 @dataclass
@@ -133,6 +133,13 @@ class SequenceFilter:
         tau = max(self.localiser.calibration.typical, 0.01)
         return distances / tau - log_prior
 
+    def near(self) -> tuple[np.ndarray, float] | None:
+        """The predicted east/north and its 1-σ (metres, radial) for a map opened by area (`skyloc.tiles`); None
+        with no track yet or after a rejected fix (lost: the localiser searches the whole map)."""
+        if self.x is None or self.rejections:
+            return None
+        return self.x[:2].copy(), float(np.sqrt(self.P[0, 0] + self.P[1, 1]))
+
     def _submap_points(self) -> tuple[np.ndarray, np.ndarray]:
         submaps = self.localiser.submaps
         if self._tracks is None or self._tracks_revision != self.localiser.revision:
@@ -147,7 +154,7 @@ class SequenceFilter:
         c = self.config
         if self.x is not None:
             self.predict(time)
-        raw = self.localiser.localise(image, self.weigh, hint=hint)
+        raw = self.localiser.localise(image, self.weigh, hint=hint, near=self.near())
         sigma = fix_sigma(raw, c)
         rejected = False
         if self.x is None:
