@@ -291,30 +291,116 @@ def area_part(root: Path, method: str, args: argparse.Namespace) -> list[str]:
              f"{np.median(keypoints):.0f} |", "",
              "Per frame, ms median: the first pass over the frames / the second (lazy: the first reads the sub-maps "
              "it needs from their files). Estimate: the sub-map's model (read on first use when lazy).", "",
-             "| opening (fresh process) | open s | RSS MB after opening | after localising | sub-maps read | "
-             "search ms | verification ms | estimate ms | registered | h median m |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             *PROBE_HEADER]
+    near, far = f"near:{args.radius:g}", f"global:{args.radius:g}"
+    modes = [("every sub-map file read (lazy=False)", "eager"), ("lazy, no index yet (a map from before it)", "first"),
+             ("lazy, index", "lazy"), ("lazy, index (again)", "lazy"), ("every sub-map file read (again)", "eager"),
+             (f"by area, {args.radius:g} m about the filter's position", near),
+             (f"by area, {args.radius:g} m, no position known (whole map's keyframes)", far)]
+    if args.quick:
+        modes = [m for m in modes if m[1] != "first" and "again" not in m[0]]
     runs = {}
-    for name, mode in (("every sub-map file read (lazy=False)", "eager"),
-                       ("lazy, no index yet (a map from before it)", "first"), ("lazy, index", "lazy"),
-                       ("lazy, index (again)", "lazy"), ("every sub-map file read (again)", "eager")):
+    for name, mode in modes:
         if mode == "first":
             (map_dir / mapstore.INDEX).unlink()
-        runs.setdefault(mode, []).append(p := probe_in_process(map_dir, "eager" if mode == "eager" else "lazy",
-                                                               queries))
-        h = np.hypot(*(np.array(p["en"]) - truth).T)
-        twice = {k: f"{np.median(p[k + '_ms']):.2f} / {np.median(p[k + '_ms_again']):.2f}"
-                 for k in ("search", "refine", "estimate")}
-        lines.append(f"| {name} | {p['open_s']:.2f} | {p['rss_open_mb']:.0f} | {p['rss_after_mb']:.0f} | "
-                     f"{p['held']} | {twice['search']} | {twice['refine']} | {twice['estimate']} | "
-                     f"{100 * np.mean(p['refined']):.0f} % | {np.median(h):.1f} |")
-    same = all(q["en"] == runs["eager"][0]["en"] and q["submap"] == runs["eager"][0]["submap"]
-               for q in runs["lazy"] + runs["first"] + runs["eager"])
+        runs.setdefault(mode, []).append(p := probe_in_process(map_dir, "lazy" if mode == "first" else mode, queries))
+        lines.append(_probe_row(name, p, truth))
+    eager = runs["eager"][0]
+    inside = np.hypot(*(np.array(eager["en"]) - truth).T) <= args.radius / 2  # placed within the window's reach
+    same = {}
+    for mode in runs:
+        equal = np.array([[a == b and s == t for a, b, s, t in zip(q["en"], eager["en"], q["submap"], eager["submap"])]
+                          for q in runs[mode]]).all(0)
+        same[mode] = f"{equal.sum()}/{len(equal)} ({equal[inside].sum()}/{inside.sum()} of those placed within " \
+                     f"{args.radius / 2:g} m)"
     ratio = np.median([q["open_s"] for q in runs["eager"]]) / np.median([q["open_s"] for q in runs["lazy"]])
-    lines += ["", f"Same estimates lazy and with every file read: {'yes' if same else 'NO'} ({args.queries} frames). "
-              f"Lazy opening {ratio:.1f}× faster than reading every file (medians of 2). "
+    lines += ["", "Same position and sub-map as with every file read: " + "; ".join(f"{m} {v}" for m, v in same.items())
+              + f". Lazy opening {ratio:.1f}× faster than reading every file. By area the frames are far apart, so "
+              "the window moves at every frame (window ms: reading its sub-maps and computing its own matches). "
               "Targets (a 10 km² prior): open < 2 s, search < 2 ms."]
+    if args.copies > 1:
+        lines += ["", *tiled(map_dir, root, args, queries, truth)]
     return lines
+
+
+PROBE_HEADER = ["| opening (fresh process) | open s | RSS MB after opening | after localising (anonymous) | "
+                "sub-maps read (held in the window) | window ms | search ms | verification ms | estimate ms | "
+                "registered | h median m |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+
+def _probe_row(name: str, p: dict, truth: np.ndarray) -> str:
+    h = np.hypot(*(np.array(p["en"]) - truth).T)
+    twice = {k: f"{np.median(p[k + '_ms']):.2f} / {np.median(p[k + '_ms_again']):.2f}"
+             for k in ("window", "search", "refine", "estimate")}
+    held = f"{p['held']} ({p['window']})" if p["window"] else f"{p['held']}"
+    return (f"| {name} | {p['open_s']:.2f} | {p['rss_open_mb']:.0f} | {p['rss_after_mb']:.0f} "
+            f"({p['anon_after_mb']:.0f}) | {held} | "
+            f"{twice['window']} | {twice['search']} | {twice['refine']} | {twice['estimate']} | "
+            f"{100 * np.mean(p['refined']):.0f} % | {np.median(h):.1f} |")
+
+
+def tiled(map_dir: Path, root: Path, args: argparse.Namespace, queries: Path, truth: np.ndarray) -> list[str]:
+    """The same openings on a synthetic map of `args.copies`² copies of the built one side by side (`tile_map`):
+    how opening and memory grow with the area, whole and by area."""
+    big = root / f"{map_dir.stem}-x{args.copies}.map"
+    if not (big / mapstore.MANIFEST).exists():
+        t0 = time.perf_counter()
+        tile_map(map_dir, big, args.copies)
+        print(f"tiled map written in {time.perf_counter() - t0:.0f} s", flush=True)
+    manifest = mapstore.read_manifest(big)
+    views = sum(r.n_frames for r in manifest.submaps)
+    km2 = args.copies ** 2 * args.area
+    lines = [f"Synthetic map: {args.copies} × {args.copies} copies of it side by side, ~{km2:g} km², {views} views, "
+             f"{len(manifest.submaps)} sub-maps, {mapstore.map_bytes(big) / 1e6:.0f} MB, index "
+             f"{(big / mapstore.INDEX).stat().st_size / 1e6:.0f} MB. The frames are in the first copy. Its copies' "
+             "views are identical, so the whole map's keyframes cannot tell the copies apart (accuracy only with "
+             "the filter's position).", "", *PROBE_HEADER]
+    for name, mode in (("whole map, lazy, index", "lazy"),
+                       (f"by area, {args.radius:g} m about the filter's position", f"near:{args.radius:g}"),
+                       (f"by area, {args.radius:g} m, no position known", f"global:{args.radius:g}")):
+        lines.append(_probe_row(name, probe_in_process(big, mode, queries), truth))
+    return lines
+
+
+def tile_map(source: Path, out: Path, copies: int) -> None:
+    """A synthetic map: `copies` × `copies` copies of `source`'s cells side by side (positions and camera poses
+    shifted by its extent, cells and ids renumbered), its index, and its own matches (MAP/outside.npz) as the
+    source's, copy by copy (computing them for the whole map is O(samples²): what a first opening of so large a
+    map would cost, once). The models are the source's (an unregistered frame is placed in the first copy)."""
+    manifest = mapstore.read_manifest(source)
+    cells = np.array([r.cell for r in manifest.submaps])
+    width = int((cells.max(0) - cells.min(0)).max()) + 1
+    cell_m = manifest.submaps[0].cell_m
+    own = np.load(source / "outside.npz")
+    records, light, best, best_owner, counts = [], [], [], [], []
+    out.mkdir(parents=True)
+    next_id = 0
+    for i in range(copies):
+        for j in range(copies):
+            renumber = {}
+            for r in manifest.submaps:
+                s = mapstore.load_submap(source, r)
+                shift = np.array([i * width * cell_m, j * width * cell_m, 0.0])
+                s.positions = s.positions + shift
+                s.refine["pose_centres"] = s.refine["pose_centres"] + shift
+                renumber[r.id] = s.id = next_id
+                next_id += 1
+                data = mapstore._submap_bytes(s)  # written as `save_submap` does, the manifest once at the end
+                name = f"submaps/{s.id:06d}.npz"
+                mapstore.atomic_write(out / name, data)
+                records.append(mapstore._record(s, name, data, [f"{i}-{j}/{f}" for f in r.frames], r.path_length_m,
+                                                r.train_ms, [r.cell[0] + i * width, r.cell[1] + j * width], cell_m, 0))
+                light.append(mapstore.light(s))
+            best.append(own["best"])
+            best_owner.append(np.vectorize(renumber.get)(own["best_owner"]))
+            counts.append(own["counts"])
+    manifest.submaps = records
+    mapstore.write_manifest(out, manifest)
+    mapstore.write_index(out, records, light)
+    arrays = {"version": own["version"], "ids": np.array([r.id for r in records], np.int64),
+              "sha256": np.array([r.sha256 for r in records]), "best": np.concatenate(best),
+              "best_owner": np.concatenate(best_owner), "counts": np.concatenate(counts)}
+    mapstore.atomic_write(out / "outside.npz", mapstore.npz_bytes(arrays))
 
 
 def _keypoint_counts(map_dir: Path, manifest: mapstore.Manifest):
@@ -337,30 +423,44 @@ def _area_queries(ortho, anchor: Anchor, half: float, height: float, n: int, out
         if valid.all():
             images.append(photometric(image[..., :3], brightness=-20, contrast=0.85, blur_sigma_px=0.8))
             truth.append(anchor.to_enu(np.array([lat]), np.array([lon]), 0.0)[0, :2])
-    np.savez(out, images=np.stack(images))
+    np.savez(out, images=np.stack(images), truth=np.array(truth))
     return np.array(truth)
 
 
 def probe(map_dir: str, mode: str, queries: str) -> None:
-    """In a fresh process: open the map (`mode` "lazy" or "eager"), localise the saved frames; print JSON."""
+    """In a fresh process: open the map (`mode` "lazy", "eager", "near:R": by area, radius R m, about the first
+    frame, each frame given its true position as the filter's prediction (σ 10 m), or "global:R": by area with no
+    position known), localise the saved frames; print JSON."""
     from bench_live import rss_mb
     from skyloc.describe import make_describer
 
     describer = make_describer(Config().descriptor)
-    images = np.load(queries)["images"]
-    base = rss_mb()
+    saved = np.load(queries)
+    images, truth = saved["images"], saved["truth"]
+    kind, _, radius = mode.partition(":")
+    base, anon = rss_mb(), anon_mb()
     t0 = time.perf_counter()
-    localiser = Localiser(Path(map_dir), describer, lazy=mode == "lazy")
+    localiser = Localiser(Path(map_dir), describer, lazy=mode != "eager", radius_m=float(radius or 0),
+                          around=truth[0])
     out = {"open_s": time.perf_counter() - t0, "rss_open_mb": rss_mb() - base}
-    estimates = [localiser.localise(image) for image in images]  # sub-maps read on first use when lazy
-    again = [localiser.localise(image) for image in images]  # what they already read
+    near = [(t, 10.0) if kind == "near" else None for t in truth]
+    estimates = [localiser.localise(image, near=n) for image, n in zip(images, near)]  # sub-maps read on first use
+    again = [localiser.localise(image, near=n) for image, n in zip(images, near)]  # what they already read
     anchor = localiser.manifest.anchor
-    out.update(rss_after_mb=rss_mb() - base, refined=[e.refined for e in estimates],
+    out.update(rss_after_mb=rss_mb() - base, anon_after_mb=anon_mb() - anon, refined=[e.refined for e in estimates],
                submap=[e.submap for e in estimates], held=len(localiser._held._by_file),
-               **{f"{k}_ms": [e.ms[k] for e in estimates] for k in ("search", "refine", "estimate")},
-               **{f"{k}_ms_again": [e.ms[k] for e in again] for k in ("search", "refine", "estimate")},
+               window=len(localiser.submaps) if localiser.tiles is not None else 0, moves=localiser.revision,
+               **{f"{k}_ms": [e.ms.get(k, 0.0) for e in estimates] for k in ("search", "refine", "estimate", "window")},
+               **{f"{k}_ms_again": [e.ms.get(k, 0.0) for e in again] for k in ("search", "refine", "estimate", "window")},
                en=[anchor.to_enu(np.array([e.lat]), np.array([e.lon]), 0.0)[0, :2].tolist() for e in estimates])
     print(json.dumps(out))
+
+
+def anon_mb() -> float:
+    """The process's anonymous resident memory, MB: RSS less the pages of mapped files (the index's, when memory-
+    mapped), which the kernel drops under pressure and reads again."""
+    with open("/proc/self/status") as f:
+        return next((int(line.split()[1]) / 1024 for line in f if line.startswith("RssAnon:")), float("nan"))
 
 
 def probe_in_process(map_dir: Path, mode: str, queries: Path) -> dict:
@@ -385,6 +485,11 @@ def main() -> None:
     parser.add_argument("--naip-priors", default="2012,2009-2016", help="naip part: which priors (2012, 2009-2016)")
     parser.add_argument("--hint-error", default="0,0", metavar="ATT,HEADING",
                         help="naip part: σ degrees of gaussian error on the roll/pitch and heading hints (default 0,0)")
+    parser.add_argument("--radius", type=float, default=600.0, help="area part: the radius of the openings by "
+                        "area, m (default 600)")
+    parser.add_argument("--copies", type=int, default=1, help="area part: also open a synthetic map of this many × "
+                        "this many copies of the built one side by side (default 1: none)")
+    parser.add_argument("--quick", action="store_true", help="area part: each opening once, no opening without index")
     parser.add_argument("--reuse", action="store_true", help="area part: open the map an earlier run left in --out "
                         "instead of building it again")
     args = parser.parse_args()

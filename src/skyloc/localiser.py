@@ -16,7 +16,7 @@ from skyloc.estimators import Model, NearestModel, make_estimator
 from skyloc.hint import Hint
 from skyloc.search import add_submap, make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
-from skyloc.search.verify import Verified, Verifier
+from skyloc.search.verify import WIDEN, Verified, Verifier
 from skyloc.tiles import Tiles
 
 HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
@@ -129,17 +129,26 @@ class Localiser:
         return own
 
     def _follow(self, near: tuple[np.ndarray, float] | None, feature: np.ndarray) -> None:
-        """Move the window (opened by area) where the frame is: to the predicted position `near` (east/north, its
-        1-σ metres) when the window holds its 3-σ disc, else to the sub-map of the best keyframe of the whole map;
-        only once that is more than half the radius from the window's centre."""
+        """Move the window (opened by area) where the frame is. With the filter's predicted position `near`
+        (east/north, its 1-σ metres), where the window's half radius holds its 3-σ disc: the sub-maps within the
+        radius of it, once it is more than half the radius from the window's centre. Else (no position, the filter
+        lost): the sub-maps the whole map's verification would take its candidates from (the best by keyframe,
+        `verify.WIDEN` × `verify_submaps` of them), so that the frame is placed as on the whole map."""
         if near is not None and np.isfinite(near[0]).all() and 3 * near[1] <= self.radius_m / 2:
             target = np.asarray(near[0], float)[:2]
-        else:
-            target = self.tiles.best(feature)
-        if np.linalg.norm(target - self.centre) <= self.radius_m / 2:
+            if self.centre is not None and np.linalg.norm(target - self.centre) <= self.radius_m / 2:
+                return
+            self.centre = target
+            self._hold(self.tiles.within(target, self.radius_m))
             return
-        self.centre = target
-        records = self.tiles.within(target, self.radius_m)
+        best = self.tiles.best(feature, WIDEN * self.config.estimator.verify_submaps)
+        if not {r.id for r in best} <= {r.id for r in self._records}:
+            self.centre = None  # not a disc: the next prediction moves the window
+            self._hold(best)
+
+    def _hold(self, records: list[mapstore.SubmapRecord]) -> None:
+        """The window becomes these sub-maps: those leaving are dropped from the search and the verifier, those
+        joining read from the index; the own matches computed again over them."""
         keep = {r.id for r in records}
         held = {r.id: s for r, s in zip(self._records, self.submaps) if r.id in keep}
         for r in self._records:
@@ -147,16 +156,15 @@ class Localiser:
                 self.recogniser.remove(r.id)
                 self.verifier.remove(r.id)
                 self._fixed.pop(r.id, None)
-        new = [r for r in records if r.id not in held]
-        self._records = records
+        self._records = list(records)
         self.submaps = [held.get(r.id) or self.tiles.submap(r) for r in records]
-        for r, s in zip(self._records, self.submaps):
-            if r in new:
+        for s in self.submaps:
+            if s.id not in held:
                 add_submap(self.recogniser, self.config.search.method, s)
         self.own_matches = self._window_matches()
         rows = self.own_matches.rows()
         for r, s in zip(self._records, self.submaps):
-            if r in new:
+            if s.id not in held:
                 self._verify_with(r, s, rows)
             elif s.id in self.verifier.frames:
                 self.verifier.frames[s.id].features = rows[s.id]

@@ -8,7 +8,8 @@ only their rows' pages are read), and opening costs what the window holds, not w
 follows the sequence filter's predicted position (re-centred once the prediction is more than half the radius
 from its centre, so every sub-map within half the radius of it is held); where no position is known, or the
 filter is lost, the keyframes of every sub-map are searched (`Tiles.best`, built on first use) and the window
-moves to the best one's sub-map. An old map without an index gains one at its first opening, as before.
+becomes the sub-maps the whole map's verification would take its candidates from, so the frame is placed as on
+the whole map. An old map without an index gains one at its first opening, as before.
 """
 
 from __future__ import annotations
@@ -173,14 +174,13 @@ class Tiles:
         self.boxes[held] = self._box(record)
         self._keyframes = None
 
-    def best(self, feature: np.ndarray) -> np.ndarray:
-        """Centre of the bounds of the sub-map of the keyframe most like the query among every sub-map's (the
-        whole map: its keyframes are read once, at the first search that needs them)."""
+    def best(self, feature: np.ndarray, n: int) -> list[mapstore.SubmapRecord]:
+        """The records of the `n` sub-maps most like the query by keyframe among every sub-map's (the whole map:
+        its keyframes are read once, at the first search that needs them), best first."""
         if self._keyframes is None:
             self._keyframes = Recogniser("cnn")
             for r in self.records:
                 features = self._keyframe_features(r)
                 self._keyframes.add(r.id, features, features)
-        match = self._keyframes.search(None, feature)
-        box = self.boxes[next(k for k, r in enumerate(self.records) if r.id == match.submap)]
-        return (box[:2] + box[2:]) / 2
+        at = {r.id: r for r in self.records}
+        return [at[m.submap] for m in self._keyframes.top_submaps(None, feature, n)]
