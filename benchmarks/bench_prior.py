@@ -3,6 +3,7 @@
     nice .venv/bin/python benchmarks/bench_prior.py [--parts callas,naip,learn,scale,area] [--out DIR]
                                                     [--method orb|xfeat] [--area KM2] [--height M]
                                                     [--raster FILE] [--workers N] [--ray ADDRESS] [--reuse]
+                                                    [--radius M] [--copies K] [--quick] [--maps A,B]
 
 - callas: a prior of ../shared/data/ortho/callas.tif at 80 m; simulated flights over the same mosaic with GPS
   never seen (`evaluate`, frame by frame; the nominal flight also through `fly --gps-loss 0`, filtered), each
@@ -20,7 +21,12 @@
   opening) and reading every sub-map file (`Localiser(lazy=False)`, as every map opened before), the memory it
   holds after opening and after localising; search and verification ms per frame with that many sub-maps, over
   frames rendered from the raster (10 % higher, any heading, darker, blurred), and that both openings give the
-  same estimates. Targets: opening a 10 km² prior < 2 s, search < 2 ms.
+  same estimates. With `--radius R`, also opened by area (`search.radius_m`): about the filter's position (each
+  frame's true one) and with no position known; with `--copies K`, the same on a synthetic map of K × K copies
+  of it side by side (`tile_map`), for how opening and memory grow with the area. `--quick`: each opening once.
+- opens: `--maps A,B,...` opened in fresh processes, whole and by area (`--radius`), `--repeat` times in turn.
+- naip `--hint-error ATT,HEADING`: each flight also with gaussian errors of these σ degrees on its roll/pitch
+  and heading hints (`--naip-priors 2012` for one prior).
 Errors are 3-D (what `evaluate` reports) and horizontal ("h"). Timing figures on shared cores are noisy.
 """
 
@@ -243,15 +249,35 @@ def scale(root: Path, method: str) -> list[str]:
     return lines
 
 
-def open_cost(map_dir: Path) -> tuple[float, float]:
-    """Seconds to open the map in a fresh process (backbone loaded first) and the resident memory it adds, MB."""
+def open_cost(map_dir: Path, radius_m: float = 0.0) -> tuple[float, float]:
+    """Seconds to open the map in a fresh process (backbone loaded first) and the resident memory it adds, MB;
+    `radius_m` > 0: by area, about the anchor."""
     code = ("import time, sys; sys.path[:0] = {path!r}; from skyloc.localiser import Localiser; "
             "from skyloc.describe import make_describer; from skyloc.config import Config; "
             "from bench_live import rss_mb; d = make_describer(Config().descriptor); r = rss_mb(); "
-            "t = time.perf_counter(); l = Localiser({map!r}, d); print(time.perf_counter() - t, rss_mb() - r)")
-    out = subprocess.run([sys.executable, "-c", code.format(path=[str(Path(__file__).parent)], map=str(map_dir))],
+            "t = time.perf_counter(); l = Localiser({map!r}, d, radius_m={radius!r}); "
+            "print(time.perf_counter() - t, rss_mb() - r)")
+    out = subprocess.run([sys.executable, "-c", code.format(path=[str(Path(__file__).parent)], map=str(map_dir),
+                                                            radius=radius_m)],
                          capture_output=True, text=True, check=True).stdout.split()
     return float(out[-2]), float(out[-1])
+
+
+def opens(args: argparse.Namespace) -> list[str]:
+    """Opening the maps of `--maps` in fresh processes, whole (lazily, from the index) and by area (`--radius`),
+    taking turns, `--repeat` times each: open s and the RSS it adds."""
+    lines = ["| map | views | opening | open s | RSS MB |", "|---|---|---|---|---|"]
+    maps = [Path(m) for m in args.maps.split(",")]
+    runs: dict[tuple[Path, float], list[tuple[float, float]]] = {}
+    for _ in range(args.repeat):
+        for m in maps:
+            for radius in (0.0, args.radius):
+                runs.setdefault((m, radius), []).append(open_cost(m, radius))
+    for (m, radius), got in runs.items():
+        views = sum(r.n_frames for r in mapstore.read_manifest(m).submaps)
+        lines.append(f"| {m.name} | {views} | {'whole, lazy' if not radius else f'by area, {radius:g} m'} | "
+                     f"{', '.join(f'{t:.2f}' for t, _ in got)} | {', '.join(f'{r:.0f}' for _, r in got)} |")
+    return lines
 
 
 def area_part(root: Path, method: str, args: argparse.Namespace) -> list[str]:
@@ -490,13 +516,15 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=1, help="area part: also open a synthetic map of this many × "
                         "this many copies of the built one side by side (default 1: none)")
     parser.add_argument("--quick", action="store_true", help="area part: each opening once, no opening without index")
+    parser.add_argument("--maps", help="opens part: the maps to open, comma-separated")
+    parser.add_argument("--repeat", type=int, default=3, help="opens part: openings of each (default 3)")
     parser.add_argument("--reuse", action="store_true", help="area part: open the map an earlier run left in --out "
                         "instead of building it again")
     args = parser.parse_args()
     hint_error = tuple(float(v) for v in args.hint_error.split(","))
     parts = {"callas": callas,
              "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error), "learn": learn_part, "scale": scale,
-             "area": lambda root, method: area_part(root, method, args)}
+             "area": lambda root, method: area_part(root, method, args), "opens": lambda root, method: opens(args)}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
