@@ -174,6 +174,7 @@ def test_opening_by_area_gives_the_same_estimates_inside_the_radius(tmp_path: Pa
     k = far[0]
     np.testing.assert_equal(_same(window.localise(images[k])), want[k])
     assert window.revision > 0  # it moved
+    assert sorted(s.id for s in window.every_submap()) == sorted(s.id for s in whole.submaps)  # what evaluate judges on
     # a confident prediction at the corner keeps the search there: the frame is not found about it
     cornered = Localiser(map_dir, describer, radius_m=radius, around=corner)
     e = cornered.localise(images[k], near=(corner, 5.0))

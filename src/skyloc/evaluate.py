@@ -53,13 +53,14 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
     if not test.frames:
         raise SkylocError(f"{test.source}: test flight has no frames")
     truth_all = flight_enu(test, localiser.manifest.anchor)
-    train_positions = np.concatenate([s.positions for s in localiser.submaps])
-    train_owner = np.concatenate([[s.id] * len(s.positions) for s in localiser.submaps])
+    every = localiser.every_submap()  # (a map opened by area holds only the sub-maps about the aircraft)
+    train_positions = np.concatenate([s.positions for s in every])
+    train_owner = np.concatenate([[s.id] * len(s.positions) for s in every])
     rows, skipped = [], list(test.skipped)
     headings = true_headings(test)
     attitude = [manifest_column(test, c) for c in ("roll_deg", "pitch_deg")]
     attitude = [np.full(len(test.frames), np.nan) if a is None else a for a in attitude]
-    submap_positions = {s.id: s.track for s in localiser.submaps}
+    submap_positions = {s.id: s.track for s in every}
     track = None
     if sequence:
         from skyloc.search.sequence import SequenceFilter
@@ -118,7 +119,7 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         "path_length_m": path_m,
         "percent_of_path": float(figures["error_3d_m"]["mean"] / path_m * 100) if path_m > 0 else None,
         "ms_per_frame": ms,
-        "n_submaps": len(localiser.submaps),
+        "n_submaps": len(every),
         "sequence": sequence,
         "hints": hints,
         "outside_map_share": float(np.mean([r["outside_map"] for r in rows])),
@@ -149,7 +150,7 @@ def _stats(error: np.ndarray) -> dict[str, float]:
 def map_overlap(localiser: Localiser, truth: np.ndarray) -> list[float] | None:
     """Per test position (n, 3 ENU), the share of its footprint within some training frame's footprint (see the
     module docstring); None when the map's sub-maps have no camera poses (no fitted ground or focal length)."""
-    footprints = localiser.footprints
+    footprints = localiser.footprints if localiser.tiles is None else outside.Footprints.of(localiser.every_submap())
     if footprints is None:
         return None
     return [footprints.overlap(t[:2], t[2]) for t in truth]

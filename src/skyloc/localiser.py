@@ -122,6 +122,11 @@ class Localiser:
         self._derive()
         self.revision = 0  # counts changes to `submaps` since opening (taken in, window moved): what caches compare
 
+    def every_submap(self) -> list[mapstore.Submap]:
+        """Every sub-map as `mapstore.light` gives it: those held, or, opened by area, all read from the index (what
+        `evaluate` judges against; O(the map))."""
+        return self.submaps if self.tiles is None else [self.tiles.submap(r) for r in self.tiles.records]
+
     def _window_matches(self) -> outside.OwnMatches:
         own = outside.OwnMatches(self.submaps[0].features.shape[1])
         for s in self.submaps:
