@@ -105,6 +105,8 @@ BREAKS = {
                                ["tests/test_search_ranges.py"]),
     "height-learnt": Break("a registered frame's height is always the estimator's",
                            ["tests/test_camera.py::test_a_query_flown_higher_than_learnt_takes_the_pose_height"]),
+    "area-near-ignored": Break("a map opened by area ignores the filter's position (always the whole map's keyframes)",
+                               ["tests/test_prior.py::test_opening_by_area_gives_the_same_estimates_inside_the_radius"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -314,6 +316,13 @@ def _sequence_noweigh() -> None:
     Localiser.localise = localise
 
 
+def _area_near_ignored() -> None:
+    from skyloc.localiser import Localiser
+
+    real = Localiser._follow
+    Localiser._follow = lambda self, near, feature, *args, **kwargs: real(self, None, feature, *args, **kwargs)
+
+
 def _gps_never_lost() -> None:
     from skyloc.live.gps import GpsState
 
@@ -365,7 +374,7 @@ def apply(name: str) -> None:
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
-         "height-learnt": _height_learnt}[name]()
+         "height-learnt": _height_learnt, "area-near-ignored": _area_near_ignored}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

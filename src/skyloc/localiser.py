@@ -83,7 +83,7 @@ class Localiser:
         # from a sub-map's file when it is first a candidate and kept for the `held` sub-maps used last
         self._held = _Held(self.map_dir, estimator, self.scope == "submap", None if not lazy else held)
         self.radius_m = self.config.search.radius_m if radius_m is None else float(radius_m)
-        self.tiles = None  # opened by area: every sub-map's centre, the window's arrays read on demand
+        self.tiles = None  # opened by area: every sub-map's bounds, the window's arrays read on demand
         if self.radius_m > 0 and lazy and self.scope == "submap" and self.inputs != "keypoints":
             self.tiles = Tiles(self.map_dir, self.manifest.submaps)
             self.centre = np.zeros(2) if around is None else np.asarray(around, float)[:2]

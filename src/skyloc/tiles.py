@@ -107,7 +107,7 @@ def index_rows(map_dir: Path) -> IndexRows | None:
 
 
 class Tiles:
-    """Every sub-map's centre, and its `light` arrays on demand (from the memory-mapped index, or as given when
+    """Every sub-map's bounds, and its `light` arrays on demand (from the memory-mapped index, or as given when
     taken in since opening); the global keyframe search."""
 
     def __init__(self, map_dir: Path, records: list[mapstore.SubmapRecord]) -> None:
