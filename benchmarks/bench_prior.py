@@ -24,6 +24,7 @@
   same estimates. With `--radius R`, also opened by area (`search.radius_m`): about the filter's position (each
   frame's true one) and with no position known; with `--copies K`, the same on a synthetic map of K × K copies
   of it side by side (`tile_map`), for how opening and memory grow with the area. `--quick`: each opening once.
+- callas `--fly-radius R`: the nominal `fly --gps-loss 0` also on the prior opened by area (radius R).
 - opens: `--maps A,B,...` opened in fresh processes, whole and by area (`--radius`), `--repeat` times in turn.
 - naip `--hint-error ATT,HEADING`: each flight also with gaussian errors of these σ degrees on its roll/pitch
   and heading hints (`--naip-priors 2012` for one prior).
@@ -83,7 +84,9 @@ HEADER = ("| run | frames | median m | p90 m | h median m | h p90 m | registered
           "|---|---|---|---|---|---|---|---|---|")
 
 
-def callas(root: Path, method: str) -> list[str]:
+def callas(root: Path, method: str, fly_radius: float = 0.0) -> list[str]:
+    """`fly_radius` > 0: the nominal flight through `fly --gps-loss 0` also on the prior opened by area
+    (`search.radius_m` set in a copy's manifest)."""
     map_dir = root / "callas-80.map"
     t0 = time.perf_counter()
     report = build_prior(CALLAS, map_dir, PriorConfig(altitude_m=80.0), base_config_cells(method, 80.0),
@@ -114,6 +117,19 @@ def callas(root: Path, method: str) -> list[str]:
             err = np.array(fr.errors_m)
             lines.append(f"| callas, nominal, fly --gps-loss 0 (filtered) | {len(err)} | {np.median(err):.1f} | "
                          f"{np.percentile(err, 90):.1f} | | | | | median <= 3, p90 <= 10 |")
+            if fly_radius > 0:
+                by_area = root / "callas-fly-area.map"
+                shutil.copytree(map_dir, by_area)
+                manifest = mapstore.read_manifest(by_area)
+                manifest.config["search"]["radius_m"] = fly_radius
+                mapstore.write_manifest(by_area, manifest)
+                held = len(Localiser(by_area).submaps)
+                fr = fly(ManifestSource(out.csv), by_area, root / "callas-live-area", Config(),
+                         FlyOptions(gps_loss=(0.0, None), speed="max", status=False))
+                err = np.array(fr.errors_m)
+                lines.append(f"| callas, nominal, fly --gps-loss 0, opened by area ({fly_radius:g} m: {held} of "
+                             f"{len(manifest.submaps)} sub-maps held at first) | {len(err)} | {np.median(err):.2f} | "
+                             f"{np.percentile(err, 90):.2f} | | | | | median <= 3, p90 <= 10 |")
     return lines
 
 
@@ -516,13 +532,15 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=1, help="area part: also open a synthetic map of this many × "
                         "this many copies of the built one side by side (default 1: none)")
     parser.add_argument("--quick", action="store_true", help="area part: each opening once, no opening without index")
+    parser.add_argument("--fly-radius", type=float, default=0.0, help="callas part: also fly the nominal flight "
+                        "on the prior opened by area, this radius (m)")
     parser.add_argument("--maps", help="opens part: the maps to open, comma-separated")
     parser.add_argument("--repeat", type=int, default=3, help="opens part: openings of each (default 3)")
     parser.add_argument("--reuse", action="store_true", help="area part: open the map an earlier run left in --out "
                         "instead of building it again")
     args = parser.parse_args()
     hint_error = tuple(float(v) for v in args.hint_error.split(","))
-    parts = {"callas": callas,
+    parts = {"callas": lambda root, method: callas(root, method, args.fly_radius),
              "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error), "learn": learn_part, "scale": scale,
              "area": lambda root, method: area_part(root, method, args), "opens": lambda root, method: opens(args)}
     with tempfile.TemporaryDirectory() as tmp:
