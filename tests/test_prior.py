@@ -191,6 +191,11 @@ def test_opening_by_area_gives_the_same_estimates_inside_the_radius(tmp_path: Pa
     window = Localiser(map_dir, describer, radius_m=radius, around=at[0])
     np.testing.assert_equal(_same(window.localise(images[0], near=(at[0], 5.0))), want[0])
     assert (map_dir / mapstore.INDEX).exists()
+    with np.load(map_dir / mapstore.INDEX) as npz:  # an index that cannot be memory-mapped is written again
+        np.savez_compressed(map_dir / mapstore.INDEX, **{k: npz[k] for k in npz.files})
+    window = Localiser(map_dir, describer, radius_m=radius, around=at[0])
+    np.testing.assert_equal(_same(window.localise(images[0], near=(at[0], 5.0))), want[0])
+    assert window.tiles.index is not None
 
 
 def sub_map_hashes(map_dir: Path) -> list[tuple]:

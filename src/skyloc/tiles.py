@@ -14,6 +14,7 @@ the whole map. An old map without an index gains one at its first opening, as be
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import zipfile
 from pathlib import Path
@@ -112,19 +113,24 @@ class Tiles:
 
     def __init__(self, map_dir: Path, records: list[mapstore.SubmapRecord]) -> None:
         self.map_dir, self.records = Path(map_dir), list(records)
-        index = index_rows(map_dir)
-        if index is None or any(index.find(r) is None for r in self.records):  # an old or stale index: rewritten
-            given = {r.id: s for r, s in zip(self.records, mapstore.open_index(map_dir, self.records))}
+        index, given = index_rows(map_dir), {}
+        if not self._whole(index):  # none yet, stale, or not memory-mappable (compressed): written again
+            submaps = mapstore.open_index(map_dir, self.records)
             index = index_rows(map_dir)
-            if index is not None and any(index.find(r) is None for r in self.records):
-                index = None
-        else:
-            given = {}
+            if not self._whole(index):
+                with contextlib.suppress(OSError):
+                    mapstore.write_index(map_dir, self.records, submaps)
+                index = index_rows(map_dir)
+            if not self._whole(index):
+                index, given = None, {r.id: s for r, s in zip(self.records, submaps)}
         self.index = index
         # where the index could not be written (a read-only map): the sub-maps as read from their files
-        self._given: dict[int, mapstore.Submap] = given if index is None else {}
+        self._given: dict[int, mapstore.Submap] = given
         self.boxes = np.array([self._box(r) for r in self.records]).reshape(-1, 4)
         self._keyframes: Recogniser | None = None
+
+    def _whole(self, index: IndexRows | None) -> bool:
+        return index is not None and all(index.find(r) is not None for r in self.records)
 
     def _box(self, record: mapstore.SubmapRecord) -> np.ndarray:
         """East/north bounds (min e, min n, max e, max n) of the sub-map's frames: a cell's square from the
