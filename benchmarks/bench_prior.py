@@ -469,6 +469,9 @@ def _area_queries(ortho, anchor: Anchor, half: float, height: float, n: int, out
     return np.array(truth)
 
 
+STAGES = ("search", "refine", "estimate", "window")  # the Estimate.ms the probes report
+
+
 def probe(map_dir: str, mode: str, queries: str) -> None:
     """In a fresh process: open the map (`mode` "lazy", "eager", "near:R": by area, radius R m, about the first
     frame, each frame given its true position as the filter's prediction (σ 10 m), or "global:R": by area with no
@@ -492,8 +495,8 @@ def probe(map_dir: str, mode: str, queries: str) -> None:
     out.update(rss_after_mb=rss_mb() - base, anon_after_mb=anon_mb() - anon, refined=[e.refined for e in estimates],
                submap=[e.submap for e in estimates], held=len(localiser._held._by_file),
                window=len(localiser.submaps) if localiser.tiles is not None else 0, moves=localiser.revision,
-               **{f"{k}_ms": [e.ms.get(k, 0.0) for e in estimates] for k in ("search", "refine", "estimate", "window")},
-               **{f"{k}_ms_again": [e.ms.get(k, 0.0) for e in again] for k in ("search", "refine", "estimate", "window")},
+               **{f"{k}_ms": [e.ms.get(k, 0.0) for e in estimates] for k in STAGES},
+               **{f"{k}_ms_again": [e.ms.get(k, 0.0) for e in again] for k in STAGES},
                en=[anchor.to_enu(np.array([e.lat]), np.array([e.lon]), 0.0)[0, :2].tolist() for e in estimates])
     print(json.dumps(out))
 
@@ -526,7 +529,8 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=30, help="area part: frames localised (default 30)")
     parser.add_argument("--naip-priors", default="2012,2009-2016", help="naip part: which priors (2012, 2009-2016)")
     parser.add_argument("--hint-error", default="0,0", metavar="ATT,HEADING",
-                        help="naip part: σ degrees of gaussian error on the roll/pitch and heading hints (default 0,0)")
+                        help="naip part: σ degrees of gaussian error on the roll/pitch and heading hints "
+                        "(default 0,0)")
     parser.add_argument("--radius", type=float, default=600.0, help="area part: the radius of the openings by "
                         "area, m (default 600)")
     parser.add_argument("--copies", type=int, default=1, help="area part: also open a synthetic map of this many × "
@@ -541,7 +545,8 @@ def main() -> None:
     args = parser.parse_args()
     hint_error = tuple(float(v) for v in args.hint_error.split(","))
     parts = {"callas": lambda root, method: callas(root, method, args.fly_radius),
-             "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error), "learn": learn_part, "scale": scale,
+             "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error),
+             "learn": learn_part, "scale": scale,
              "area": lambda root, method: area_part(root, method, args), "opens": lambda root, method: opens(args)}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)

@@ -64,7 +64,8 @@ class IndexRows:
     def __init__(self, arrays: dict[str, np.ndarray]) -> None:
         self.arrays = arrays
         n = len(arrays["ids"])
-        self.at = {(int(i), str(h)): k for k, (i, h) in enumerate(zip(arrays["ids"].tolist(), arrays["sha256"].tolist()))}
+        pairs = zip(arrays["ids"].tolist(), arrays["sha256"].tolist())
+        self.at = {(int(i), str(h)): k for k, (i, h) in enumerate(pairs)}
         self.spans: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # key → (first row, rows) per sub-map
         for key in mapstore.INDEX_KEYS:
             if key in arrays:
