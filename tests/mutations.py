@@ -97,6 +97,10 @@ BREAKS = {
                               ["tests/test_camera.py::test_the_attitude_hint_places_a_high_tilted_query_where_the_images_cannot"]),
     "no-inverted-retry": Break("the verifier never tries the query with its intensities inverted",
                                ["tests/test_verify.py::test_a_contrast_inverted_query_registers_by_its_inverted_retry"]),
+    "eager-retry-detection": Break("every query pays the inverted retry's detection, registered or not",
+                                   ["tests/test_verify.py::test_a_query_registered_at_once_costs_no_retry_detection"]),
+    "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
+                                ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
                                ["tests/test_features.py::test_a_registration_as_the_hints_predicted_needs_fewer_inliers"]),
     "estimators-every-turn": Break("the estimators learn every learnt turn of a frame, quarter turns too",
@@ -264,6 +268,25 @@ def _no_inverted_retry() -> None:
     Verifier._stages = lambda self, *args, **kwargs: [s for s in real(self, *args, **kwargs) if not s[3]]
 
 
+def _eager_retry_detection() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier.verify
+
+    def verify(self, query, feature, image=None, *args, **kwargs):
+        if image is not None and self.search:
+            self.registrar.detect(255 - image, first_only=True)
+        return real(self, query, feature, image, *args, **kwargs)
+    Verifier.verify = verify
+
+
+def _faiss_cross_always() -> None:
+    from skyloc import features
+
+    real = features._hamming_match
+    features._hamming_match = lambda faiss, a, b, matching, *args, **kwargs: real(faiss, a, b, "cross")
+
+
 def _predicted_ignored() -> None:
     from skyloc import features
 
@@ -362,6 +385,7 @@ def apply(name: str) -> None:
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
          "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
+         "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,

@@ -114,3 +114,18 @@ def test_a_registration_as_the_hints_predicted_needs_fewer_inliers():
         assert features.MIN_INLIERS_PREDICTED["xfeat"] <= reg.inliers < features.MIN_INLIERS["xfeat"]
         error = np.linalg.norm(reg.M[:, :2] @ centre + reg.M[:, 2] - (centre + [dx, dy]))
         assert error < 5.0 and error < 0.2 * np.hypot(dx, dy)  # measured 2.5, 2.0, 4.4 px; no shift: 22–36 px
+
+
+@pytest.mark.parametrize("matching", register.MATCHING)
+def test_orb_matching_by_faiss_gives_opencvs_pairs(matching, monkeypatch):
+    """ORB's exact Hamming matcher (faiss, 4× faster) pairs the keypoints of two views as OpenCV's brute force
+    does, in every matching mode, and enough of them for a registration (a shifted view)."""
+    if features._faiss() is None:
+        pytest.skip("faiss-cpu not installed")
+    orb = features.get("orb")
+    grey = [cv2.cvtColor(crop(x), cv2.COLOR_RGB2GRAY) for x in (300, 320)]
+    (_, a), (_, b) = (orb.detect(g, 500) for g in grey)
+    fast = orb.match(a, b, matching)
+    monkeypatch.setattr(features, "_faiss", lambda: None)
+    assert len(fast) >= register.MIN_INLIERS
+    np.testing.assert_array_equal(fast, orb.match(a, b, matching))

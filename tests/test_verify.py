@@ -185,3 +185,23 @@ def test_a_contrast_inverted_query_registers_by_its_inverted_retry():
             continue
         assert verified is not None and verified.inliers >= register.MIN_INLIERS
         np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)  # the candidates' own track: ≥ 20 m off
+
+
+def test_a_query_registered_at_once_costs_no_retry_detection(monkeypatch):
+    """The retries (inverted query, scale pyramid) detect only where nothing registered before them: a query that
+    registers by its own keypoints costs no detection beyond them, and the inverted one detects again."""
+    texture = ground_texture(seed=3)
+    kp, f, track = _submap(texture, [300, 340, 380, 420])
+    detections = []
+    detect = register.Registrar.detect
+    monkeypatch.setattr(register.Registrar, "detect", lambda self, *a, **k: detections.append(1) or detect(self, *a, **k))
+    for image, retried in ((np.ascontiguousarray(texture[80:208, 296:424]), False),
+                           (255 - np.ascontiguousarray(texture[80:208, 296:424]), True)):
+        verifier = Verifier(R, k=4, submaps=1)
+        verifier.add(0, np.eye(4, 8)[[0, 3]], np.eye(4, 8), kp, f, track)
+        query = R.detect(image)
+        detections.clear()
+        verified = verifier.verify(query, np.eye(4, 8)[1], image)
+        assert verified is not None
+        np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)
+        assert (len(detections) > 0) == retried

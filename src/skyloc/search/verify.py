@@ -175,6 +175,8 @@ class Verifier:
 
             def run(chosen: list[Candidate], which) -> None:
                 for k in which:
+                    if placed:  # before the stage's detection: a later stage runs only where nothing registered
+                        return
                     registrar, second, scales, inverted = stages[k]
                     if prepared[k] is None:
                         source = 255 - image if inverted else image
