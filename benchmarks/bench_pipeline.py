@@ -114,13 +114,13 @@ def main() -> None:
                     if profile and name == "default":
                         profile.enable()
                     t0 = time.perf_counter()
-                    verifier.verify(verifier.registrar.detect(image, first_only=True), feature, image)  # as Localiser
+                    verifier.verify(None, feature, image)  # as Localiser: the query detected as needed
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
                     if profile and name == "default":
                         profile.disable()
                 t0 = time.perf_counter()  # the default with the frame's altitude (evaluate's hint; fly's from MAVLink)
                 v = verifiers["default"]
-                v.verify(v.registrar.detect(image, first_only=True), feature, image, frame.alt - anchor.alt)
+                v.verify(None, feature, image, frame.alt - anchor.alt)
                 refine_ms[HINTED].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
         scale = candidate_search_at_scale(backbone.dim)

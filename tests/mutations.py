@@ -99,6 +99,8 @@ BREAKS = {
                                ["tests/test_verify.py::test_a_contrast_inverted_query_registers_by_its_inverted_retry"]),
     "eager-retry-detection": Break("every query pays the inverted retry's detection, registered or not",
                                    ["tests/test_verify.py::test_a_query_registered_at_once_costs_no_retry_detection"]),
+    "eager-plain-detection": Break("the verifier detects the query's unprepared keypoints whether a candidate needs them or not",
+                                   ["tests/test_verify.py::test_a_query_turned_to_its_candidates_never_detects_unturned"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
@@ -280,6 +282,18 @@ def _eager_retry_detection() -> None:
     Verifier.verify = verify
 
 
+def _eager_plain_detection() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier.verify
+
+    def verify(self, query, feature, image=None, *args, **kwargs):
+        if query is None and image is not None:
+            query = self.registrar.detect(image, first_only=True)
+        return real(self, query, feature, image, *args, **kwargs)
+    Verifier.verify = verify
+
+
 def _faiss_cross_always() -> None:
     from skyloc import features
 
@@ -386,6 +400,7 @@ def apply(name: str) -> None:
          "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
+         "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,

@@ -217,7 +217,7 @@ class Localiser:
         if self.refine and self.verifier.frames:  # the sub-map the image geometrically agrees with
             hint = hint or Hint()
             up = hint.alt - self.manifest.anchor.alt if hint.has_alt else float("nan")  # ENU up, near the anchor
-            verified = self.verifier.verify(self.registrar.detect(image, first_only=True), description.feature, image,
+            verified = self.verifier.verify(None, description.feature, image,  # the query detected as needed
                                             up, hint.heading_deg, hint.alt_assumed, hint.attitude_rad)
             if verified is not None and self.scope == "submap":
                 submap = verified.submap

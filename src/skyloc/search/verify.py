@@ -153,7 +153,7 @@ class Verifier:
         found.sort(key=lambda c: -c.similarity)
         return found[:widen * self.k]
 
-    def verify(self, query: register.Keypoints, feature: np.ndarray, image: np.ndarray | None = None,
+    def verify(self, query: register.Keypoints | None, feature: np.ndarray, image: np.ndarray | None = None,
                up: float = float("nan"), heading_deg: float = float("nan"), up_assumed: bool = False,
                attitude: tuple[float, float] = (float("nan"), float("nan"))) -> Verified | None:
         """Register the query to each candidate frame; None when none registers with a known pixel → ground map.
@@ -164,7 +164,9 @@ class Verifier:
         first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
         then, where no height is known (or `up_assumed`: a height held from the last GPS fix, not measured), a
         small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the candidates.
-        `attitude`: the query camera's roll and pitch (radians) where known, for its pose (`skyloc.camera.locate`)."""
+        `attitude`: the query camera's roll and pitch (radians) where known, for its pose (`skyloc.camera.locate`).
+        `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
+        turned to every candidate's heading never does)."""
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
@@ -180,8 +182,8 @@ class Verifier:
                     registrar, second, scales, inverted = stages[k]
                     if prepared[k] is None:
                         source = 255 - image if inverted else image
-                        plain = registrar.detect(source, first_only=True) if inverted else query
-                        prepared[k] = _Prepared(self, registrar, source, plain, second, up, heading_deg)
+                        prepared[k] = _Prepared(self, registrar, source, None if inverted else query, second, up,
+                                                heading_deg)
                     for scale in scales:
                         if placed:
                             return
@@ -196,7 +198,8 @@ class Verifier:
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
-        pose = self._pose(query.size, agree, attitude) if self.placement == "camera" else None
+        size = query.size if query is not None else (image.shape[1], image.shape[0])
+        pose = self._pose(size, agree, attitude) if self.placement == "camera" else None
         en = fused.en if pose is None else pose.centre[:2].copy()
         heading = fused.heading_deg if pose is None else pose.heading_deg
         return Verified(best_c.submap, best_c.frame, en, heading, best.inliers, len(agree), pose,
@@ -274,16 +277,17 @@ class Verifier:
 
 class _Prepared:
     """One stage's query keypoints per preparation: the image turned to a candidate's heading and scaled to its
-    ground resolution, each preparation detected once (rounded to SCALE_STEP and TURN_STEP_DEG)."""
+    ground resolution, each preparation detected once (rounded to SCALE_STEP and TURN_STEP_DEG), the unprepared
+    one too (`query`, where already detected)."""
 
     def __init__(self, verifier: Verifier, registrar: register.Registrar, image: np.ndarray,
-                 query: register.Keypoints, second: bool, up: float, heading_deg: float) -> None:
+                 query: register.Keypoints | None, second: bool, up: float, heading_deg: float) -> None:
         self.verifier, self.registrar, self.image = verifier, registrar, image
         self.up, self.heading_deg = up, heading_deg
         self.turns = registrar.methods[0] not in ROTATION_INVARIANT
         self.tolerance = SCALE_TOLERANCE.get(registrar.methods[0], SCALE_STEP)
         self.cache: dict[tuple[int, int], register.Keypoints] = {}
-        if not second:  # the first method's unprepared keypoints: already detected
+        if not second and query is not None:  # the first method's unprepared keypoints: already detected
             self.cache[0, 0] = query
 
     def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints:
