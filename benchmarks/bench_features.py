@@ -4,7 +4,8 @@
 
 On a Seneca frame decoded at 512 px (as registration decodes it): the backbone's bare forward pass (224 px,
 onnxruntime), ORB detection (1000 keypoints), XFeat detection (1000 keypoints) through onnxruntime and through
-torch, and XFeat matching of 500 query against 1000 training descriptors. Prints medians and ratios to the forward.
+torch, XFeat matching of 500 query against 1000 training descriptors, and ORB's (skyloc's: faiss where installed;
+and OpenCV's brute force). Prints medians and ratios to the forward.
 """
 
 from __future__ import annotations
@@ -36,18 +37,24 @@ def main() -> None:
     onnx, torch_ = features.XFeatFeatures("onnx", 2), features.XFeatFeatures("torch", 2)
     orb = features.get("orb")
     _, d = onnx.detect(grey, 1000)
+    _, o = orb.detect(grey, 1000)
     steps = {"forward": lambda: backbone.describe(thumb), "orb detect": lambda: orb.detect(grey, 1000),
              "xfeat detect (onnx)": lambda: onnx.detect(grey, 1000),
-             "xfeat detect (torch)": lambda: torch_.detect(grey, 1000),
-             "xfeat match 500 × 1000": lambda: onnx.match(d[:500], d, "nearest")}
-    for step in steps.values():
-        step()
-    times: dict[str, list[float]] = {k: [] for k in steps}
-    for _ in range(args.repeat):
-        for name, step in steps.items():
-            t0 = time.perf_counter()
+             "xfeat match 500 × 1000": lambda: onnx.match(d[:500], d, "nearest"),
+             "orb match 500 × 1000": lambda: orb.match(o[:500], o, "nearest"),  # faiss where installed
+             "orb match (OpenCV)": lambda: cv2.BFMatcher(cv2.NORM_HAMMING).match(o[:500], o)}
+    times: dict[str, list[float]] = {}
+    # torch's XFeat timed after the others: its OpenMP threads keep spinning after each call and slowed what ran
+    # beside them (ORB's faiss matching 0.8 → 6.9 ms)
+    for group in (steps, {"xfeat detect (torch)": lambda: torch_.detect(grey, 1000)}):
+        for step in group.values():
             step()
-            times[name].append((time.perf_counter() - t0) * 1e3)
+        times.update({k: [] for k in group})
+        for _ in range(args.repeat):
+            for name, step in group.items():
+                t0 = time.perf_counter()
+                step()
+                times[name].append((time.perf_counter() - t0) * 1e3)
     forward = float(np.median(times["forward"]))
     print(f"{path.name} at {grey.shape[1]}×{grey.shape[0]}, {args.repeat} repeats, interleaved:")
     for name, t in times.items():

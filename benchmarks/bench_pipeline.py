@@ -1,6 +1,7 @@
 """Per-stage cost of localising one frame, against the backbone's bare forward pass measured in the same run.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--data ../shared/data/seneca] [--repeat 3] [--profile] [--enough N]
+        [--method xfeat]
 
 Learns the flight's train.csv into a temporary map (timing each sub-map from close to models on disk), then
 localises every test.csv frame `--repeat` times with each sub-map search, timing each stage separately, the
@@ -29,6 +30,7 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.configure import load_config
 from skyloc.descriptor import colour_histogram
+from skyloc.features import XFeatFeatures
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
@@ -50,8 +52,11 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="also print where the default's verification spends "
                         "its time (cProfile, the functions of most own time)")
     parser.add_argument("--enough", type=int, help="also time the default with this verify_enough (a before/after)")
+    parser.add_argument("--method", help="also time the defaults with this refine_method (e.g. xfeat) on a map learnt "
+                        "with it, and its features' own cost per frame (detection and matching)")
     args = parser.parse_args()
     profile = cProfile.Profile() if args.profile else None
+    own = Own()
 
     with tempfile.TemporaryDirectory() as tmp:
         map_dir = Path(tmp) / "map"
@@ -87,6 +92,11 @@ def main() -> None:
                                for r in localisers["cnn"].manifest.submaps])
 
         refining = {"default": Config(), "fast": load_config(FAST), "orb": load_config(ORB)}  # one map (default)
+        if args.method:  # its own map: the training frames' keypoints are the method's
+            refining[args.method] = Config()
+            refining[args.method].estimator.refine_method = args.method
+            learn(read_manifest(args.data / "train.csv"), Path(tmp) / args.method, refining[args.method],
+                  progress=False)
         if args.enough is not None:
             refining[f"default, verify_enough {args.enough}"] = Config()
             refining[f"default, verify_enough {args.enough}"].estimator.verify_enough = args.enough
@@ -96,8 +106,9 @@ def main() -> None:
             assert config.estimator.refine_features == refining["default"].estimator.refine_features, \
                 "presets share the map"
             verifiers[name] = Verifier.from_config(config.estimator)
-            for r in refiner.manifest.submaps:  # whole sub-maps: the localiser holds only what its search needs
-                verifiers[name].add_submap(mapstore.load_submap(refiner.map_dir, r))
+            source = Path(tmp) / args.method if name == args.method else refiner.map_dir
+            for r in mapstore.read_manifest(source).submaps:  # whole sub-maps: the localiser holds only its search's
+                verifiers[name].add_submap(mapstore.load_submap(source, r))
         refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}, HINTED: []}
         anchor = refiner.manifest.anchor
         for _ in range(args.repeat):
@@ -113,9 +124,11 @@ def main() -> None:
                     verifier = verifiers[name]
                     if profile and name == "default":
                         profile.enable()
+                    own.active = name == args.method
                     t0 = time.perf_counter()
                     verifier.verify(None, feature, image)  # as Localiser: the query detected as needed
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
+                    own.active = False
                     if profile and name == "default":
                         profile.disable()
                 t0 = time.perf_counter()  # the default with the frame's altitude (evaluate's hint; fly's from MAVLink)
@@ -154,9 +167,14 @@ def main() -> None:
           f"[{np.mean(refine_ms[HINTED]) / np.mean(refine_ms['forward']):.2f} ×]")
     cnn = {k: float(np.median(v)) for k, v in stages["cnn"].items()}  # the default search's stages but the forward
     whole = 1 + sum(v for k, v in cnn.items() if k not in ("forward", "load")) / cnn["forward"]
-    for name in ("default", HINTED, "orb", *(n for n in refining if n.startswith("default, verify_enough"))):
+    for name in ("default", HINTED, "orb", *(n for n in refining if n.startswith("default, verify_enough")),
+                 *([args.method] if args.method else [])):
         print(f"  a whole frame, {name}: {whole + r[name] / r['forward']:.2f} × forward (medians; target ≤ 3)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
+    if args.method:
+        n, f = len(refine_ms[args.method]), r["forward"]
+        print(f"  {args.method}'s own cost per frame (means over {n} verifications): " + ", ".join(
+            f"{k} {c / n:.2f} calls, {t * 1e3 / n:.1f} ms = {t * 1e3 / n / f:.2f} × forward" for k, (c, t) in own.calls.items()))
     if profile:
         print("\nthe default's verification, by own time (cProfile):")
         pstats.Stats(profile).sort_stats("tottime").print_stats(8)
@@ -165,6 +183,27 @@ def main() -> None:
           f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms); the exact scan "
           f"{scale['exact scan']:.3f} ms; the search names the exact scan's sub-map for {scale['agree']:.1%} "
           f"of queries")
+
+
+class Own:
+    """Times the learned features' own detection and matching (`XFeatFeatures`) while `active`."""
+
+    def __init__(self) -> None:
+        self.active = False
+        self.calls = {"detect": [0, 0.0], "match": [0, 0.0]}
+        for name in self.calls:
+            setattr(XFeatFeatures, name, self._timed(name, getattr(XFeatFeatures, name)))
+
+    def _timed(self, name: str, method):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                if self.active:
+                    self.calls[name][0] += 1
+                    self.calls[name][1] += time.perf_counter() - t0
+        return timed
 
 
 def candidate_search_at_scale(dim: int, queries: int = 200) -> dict[str, float]:
