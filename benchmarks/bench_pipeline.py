@@ -174,7 +174,8 @@ def main() -> None:
     if args.method:
         n, f = len(refine_ms[args.method]), r["forward"]
         print(f"  {args.method}'s own cost per frame (means over {n} verifications): " + ", ".join(
-            f"{k} {c / n:.2f} calls, {t * 1e3 / n:.1f} ms = {t * 1e3 / n / f:.2f} × forward" for k, (c, t) in own.calls.items()))
+            f"{k} {c / n:.2f} calls, {t * 1e3 / n:.1f} ms = {t * 1e3 / n / f:.2f} × forward"
+            for k, (c, t) in own.calls.items()))
     if profile:
         print("\nthe default's verification, by own time (cProfile):")
         pstats.Stats(profile).sort_stats("tottime").print_stats(8)

@@ -99,7 +99,7 @@ BREAKS = {
                                ["tests/test_verify.py::test_a_contrast_inverted_query_registers_by_its_inverted_retry"]),
     "eager-retry-detection": Break("every query pays the inverted retry's detection, registered or not",
                                    ["tests/test_verify.py::test_a_query_registered_at_once_costs_no_retry_detection"]),
-    "eager-plain-detection": Break("the verifier detects the query's unprepared keypoints whether a candidate needs them or not",
+    "eager-plain-detection": Break("the verifier detects the query's unprepared keypoints, needed or not",
                                    ["tests/test_verify.py::test_a_query_turned_to_its_candidates_never_detects_unturned"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),

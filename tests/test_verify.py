@@ -196,7 +196,8 @@ def test_a_query_registered_at_once_costs_no_retry_detection(monkeypatch):
     kp, f, track = _submap(texture, [300, 340, 380, 420])
     detections = []
     detect = register.Registrar.detect
-    monkeypatch.setattr(register.Registrar, "detect", lambda self, *a, **k: detections.append(1) or detect(self, *a, **k))
+    monkeypatch.setattr(register.Registrar, "detect",
+                        lambda self, *a, **k: detections.append(1) or detect(self, *a, **k))
     for image, retried in ((np.ascontiguousarray(texture[80:208, 296:424]), False),
                            (255 - np.ascontiguousarray(texture[80:208, 296:424]), True)):
         verifier = Verifier(R, k=4, submaps=1)
@@ -220,7 +221,8 @@ def test_a_query_turned_to_its_candidates_never_detects_unturned(monkeypatch):
     image = np.ascontiguousarray(np.rot90(texture[80:208, 296:424]))  # around column 360, 6 px north; nose east
     detections = []
     detect = register.Registrar.detect
-    monkeypatch.setattr(register.Registrar, "detect", lambda self, *a, **k: detections.append(k) or detect(self, *a, **k))
+    monkeypatch.setattr(register.Registrar, "detect",
+                        lambda self, *a, **k: detections.append(k) or detect(self, *a, **k))
     verifier = Verifier(r, k=4, submaps=1)
     verifier.add(0, np.eye(4, 8)[[0, 3]], np.eye(4, 8), kp, np.full(4, 1.0 + 0j),
                  np.array([[float(x), 0.0, 0.0] for x in xs]))
