@@ -105,6 +105,10 @@ BREAKS = {
                                ["tests/test_search_ranges.py"]),
     "height-learnt": Break("a registered frame's height is always the estimator's",
                            ["tests/test_camera.py::test_a_query_flown_higher_than_learnt_takes_the_pose_height"]),
+    "fusion-joint": Break("fusion \"median\" makes one joint PnP, as \"joint\" does",
+                          ["tests/test_placement_fit.py"]),
+    "fit-unchecked": Break("a sub-map's fit is never judged degenerate (factors always explain the GPS, every pose "
+                           "is sane)", ["tests/test_placement_fit.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -290,6 +294,19 @@ def _height_learnt() -> None:
     Localiser._height = lambda self, verified, learnt: learnt
 
 
+def _fusion_joint() -> None:
+    from skyloc.search.verify import Verifier
+
+    Verifier._pose = lambda self, size, chosen, *args, **kwargs: self._locate(size, chosen, *args, **kwargs)
+
+
+def _fit_unchecked() -> None:
+    from skyloc import camera, register
+
+    register.explains_gps = lambda *args, **kwargs: True
+    camera.sane = lambda poses, *args, **kwargs: np.ones(len(poses.angles), bool)
+
+
 def _sequence_raw() -> None:
     from skyloc.search.sequence import SequenceFilter
 
@@ -365,7 +382,7 @@ def apply(name: str) -> None:
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
-         "height-learnt": _height_learnt}[name]()
+         "height-learnt": _height_learnt, "fusion-joint": _fusion_joint, "fit-unchecked": _fit_unchecked}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

@@ -350,6 +350,17 @@ def plausible(pose: QueryPose, heights: np.ndarray, ground_z: float) -> bool:
             and HEIGHT_RANGE[0] * typical <= height <= HEIGHT_RANGE[1] * typical)
 
 
+def sane(poses: Poses, typical_height: float) -> np.ndarray:
+    """Which frames' fitted poses are physically plausible: tilted at most MAX_TILT_DEG, at a height above the
+    ground within HEIGHT_RANGE of `typical_height` (the earlier sub-maps'). A sub-map whose registrations contradict
+    its GPS (chance or banked-turn registrations) can fit a frame 20° tilted at four times the flight's height."""
+    height = poses.centres[:, 2] - poses.ground_z
+    tilt = np.degrees(np.arccos(np.clip(np.cos(poses.angles[:, 0]) * np.cos(poses.angles[:, 1]), -1.0, 1.0)))
+    with np.errstate(invalid="ignore"):
+        return ((tilt <= MAX_TILT_DEG) & (height >= HEIGHT_RANGE[0] * typical_height)
+                & (height <= HEIGHT_RANGE[1] * typical_height))
+
+
 def learnt_heights(poses: Poses, track: np.ndarray) -> tuple[float, float]:
     """The heights (ENU up, lowest and highest) a sub-map's frames were learnt at: their GPS heights, widened by
     the camera model's height error on those frames (the RMS of each posed frame's fitted height less its GPS

@@ -117,6 +117,16 @@ class EstimatorConfig:
     # "similarity" (today's: GPS under the image centre, a scale and rotation per frame) where the pose is poor.
     placement: str = "camera"
     camera_fov_deg: float = 0.0  # horizontal field of view; 0: a manifest's fov_deg, EXIF, else 60°
+    # A sub-map's fit checked against its GPS (`skyloc.learner.Learner._write`; false: the fit before): similarity
+    # factors that leave the GPS baselines unexplained are refitted frame by frame (`skyloc.register.explains_gps`),
+    # and a pose fit whose height above ground lies outside camera.HEIGHT_RANGE of the earlier sub-maps' is
+    # replaced by prior poses (`skyloc.camera.with_priors`). docs/registration.md, "Checking a sub-map's fit".
+    check_fit: bool = True
+    # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`): "joint",
+    # one PnP over the agreeing candidates' matches; "median", a PnP per candidate, their inlier-weighted median.
+    # "joint" stays the default: "median" wins where every candidate is registered (verify_enough = 0), and is
+    # even at the default early stop (docs/registration.md, "Fusing the candidates").
+    pose_fusion: str = "joint"
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by
@@ -200,6 +210,8 @@ class Config:
                               f"and camera_fov_deg in [0, 180) (got {e.camera_fov_deg!r})")
         if e.height not in ("auto", "learnt", "pose"):
             raise SkylocError(f"config: estimator.height must be 'auto', 'learnt' or 'pose', not {e.height!r}")
+        if e.pose_fusion not in ("joint", "median"):
+            raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
         if e.verify_k < 1 or e.verify_submaps < 1 or e.verify_enough < 0 or e.refine_query_features < 0:
             raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1, verify_enough and "
                               "refine_query_features >= 0")

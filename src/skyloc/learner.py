@@ -275,6 +275,8 @@ class Learner:
         refine = {}
         if group.frames[0].keypoints is not None:
             factors = register.factors_from_pairs(track, group.offsets, group.relations)
+            if self.config.estimator.check_fit and not register.explains_gps(track, group.offsets, factors):
+                factors = register.factors_from_pairs(track, group.offsets)  # frame by frame, not tied together
             poses = self._poses(group, track, factors) if self._camera else None  # fills factors from prior poses
             refine = register.pack([f.keypoints for f in group.frames], factors) | (camera.pack(poses) if poses else {})
             fixed = np.array([f.angles is not None for f in group.frames])
@@ -320,6 +322,13 @@ class Learner:
             if not np.isfinite(poses.tilt_rms):
                 poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fixed, :2] ** 2)))
         fitted = np.isfinite(poses.angles).all(axis=1) & ~fixed
+        if self.config.estimator.check_fit and len(self._heights) >= camera.MIN_PRIOR_FRAMES:
+            bad = fitted & ~camera.sane(poses, float(np.median(self._heights)))  # they get prior poses (below)
+            poses.angles[bad] = np.nan
+            poses.centres[bad, 2] = track[bad, 2]
+            fitted &= ~bad
+            if bad.any():
+                poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fitted, :2] ** 2))) if fitted.any() else np.nan
         if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
             offset = float(np.angle(np.mean(np.exp(1j * np.array(self._yaw_offsets)))))
             poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset)

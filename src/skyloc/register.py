@@ -53,6 +53,8 @@ MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
 # corners in a frame of smooth fields (8 of 23 such frames registered); with it 824 (23 of 23).
 RELATION_WEIGHT = 30.0  # see _joint_factors
+PAIR_BASELINE_M = 5.0  # `explains_gps`: baselines shorter than this are GPS noise as much as distance
+GPS_MISFIT = 0.5  # ... and the median misfit, as a share of the baseline, beyond which factors are degenerate
 _LOCAL = threading.local()  # one CLAHE object per thread: OpenCV's is not thread-safe (two threads applying one at
 # once corrupted 63 and 69 of 300 images in a test), and `skyloc fly` detects on its learning and main threads
 ORB_LEVELS = features.ORB_LEVELS
@@ -283,6 +285,20 @@ def factors_from_pairs(positions: np.ndarray, offsets: dict[tuple[int, int], com
             p, m = np.array(pairs).T
             factors[i] = np.vdot(p, m) / np.vdot(p, p)
     return factors
+
+
+def explains_gps(positions: np.ndarray, offsets: dict[tuple[int, int], complex], factors: np.ndarray) -> bool:
+    """Whether fitted factors explain a sub-map's GPS baselines: the median over its registrations (baselines of at
+    least PAIR_BASELINE_M) of |factor_i · offset_ij − baseline_ij| / |baseline_ij| is at most GPS_MISFIT. A joint
+    fit whose registrations contradict each other (a loop of chance or banked-turn registrations) can shrink every
+    factor towards 0, leaving the GPS unexplained; a frame-by-frame fit cannot."""
+    ground = positions[:, 0] + 1j * positions[:, 1]
+    misfit = []
+    for (i, j), z in offsets.items():
+        baseline = ground[j] - ground[i]
+        if abs(baseline) >= PAIR_BASELINE_M and np.isfinite(factors[i]):
+            misfit.append(abs(factors[i] * z - baseline) / abs(baseline))
+    return not misfit or float(np.median(misfit)) <= GPS_MISFIT
 
 
 def _joint_factors(positions: np.ndarray, offsets: dict[tuple[int, int], complex],

@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from skyloc.mapstore import Submap
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
+POSE_AGREE_M = 20.0  # fusion "median": per-candidate poses within this of the best-supported one's are fused
 ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
 PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the query enlarged by these (it flew
 # higher, lower than learnt or than the height held from the last GPS fix)
@@ -95,12 +96,13 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True) -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint") -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
+        self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.frames: dict[int, FrameSet] = {}
 
@@ -111,7 +113,7 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -194,7 +196,9 @@ class Verifier:
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
-        pose = self._pose(query.size, agree, attitude) if self.placement == "camera" else None
+        pose = None
+        if self.placement == "camera":
+            pose = self._pose(query.size, placed if self.fusion == "median" else agree, attitude)
         en = fused.en if pose is None else pose.centre[:2].copy()
         heading = fused.heading_deg if pose is None else pose.heading_deg
         return Verified(best_c.submap, best_c.frame, en, heading, best.inliers, len(agree), pose,
@@ -243,10 +247,31 @@ class Verifier:
                     return
 
     def _pose(self, query_size: tuple[int, int],
-              agree: list[tuple[Candidate, register.Placement, register.Registration]],
+              chosen: list[tuple[Candidate, register.Placement, register.Registration]],
               attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
-        """One PnP over every agreeing candidate's inlier matches (query pixels ↔ ground points through the
-        candidate frame's pose); None where no candidate has a pose or the pose is not plausible."""
+        """The query camera from the chosen candidates: fusion "joint", one PnP over all their inlier matches
+        (`_locate`); "median", a PnP per candidate and the inlier-weighted median of those within POSE_AGREE_M of
+        the best-supported one (each training frame's fitted pose errs on its own, and a joint RANSAC keeps the
+        matches of one frame: the median averages the frames' errors instead). None where no pose is plausible."""
+        if self.fusion != "median":
+            return self._locate(query_size, chosen, attitude)
+        poses = []
+        for cpr in chosen:
+            pose = self._locate(query_size, [cpr], attitude)
+            if pose is not None:
+                poses.append((pose, cpr[2].inliers))
+        if len(poses) < 2:
+            return poses[0][0] if poses else None
+        best = max(poses, key=lambda pw: pw[1])[0]
+        near = [(p, w) for p, w in poses if np.linalg.norm(p.centre[:2] - best.centre[:2]) <= POSE_AGREE_M]
+        centres, weights = np.array([p.centre for p, _ in near]), np.array([w for _, w in near], float)
+        return replace(best, centre=np.array([register.weighted_median(centres[:, k], weights) for k in range(3)]))
+
+    def _locate(self, query_size: tuple[int, int],
+                agree: list[tuple[Candidate, register.Placement, register.Registration]],
+                attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
+        """One PnP over the candidates' inlier matches (query pixels ↔ ground points through the candidate frame's
+        pose); None where no candidate has a pose or the pose is not plausible."""
         pixels, ground, heights, ground_z, focal, tilts = [], [], [], [], [], []
         for c, _, r in agree:
             frames = self.frames[c.submap]
