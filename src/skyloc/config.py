@@ -122,11 +122,11 @@ class EstimatorConfig:
     # and a pose fit whose height above ground lies outside camera.HEIGHT_RANGE of the earlier sub-maps' is
     # replaced by prior poses (`skyloc.camera.with_priors`). docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True
-    # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`): "joint",
-    # one PnP over the agreeing candidates' matches; "median", a PnP per candidate, their inlier-weighted median.
-    # "joint" stays the default: "median" wins where every candidate is registered (verify_enough = 0), and is
-    # even at the default early stop (docs/registration.md, "Fusing the candidates").
-    pose_fusion: str = "joint"
+    # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
+    # "median", a PnP per candidate and their inlier-weighted median (each training frame's fitted pose errs on its
+    # own: the median averages them); "joint", one PnP over the agreeing candidates' matches (the way before).
+    # Measured on the real splits and the simulated ones: docs/registration.md, "Fusing the candidates".
+    pose_fusion: str = "median"
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by
