@@ -119,13 +119,13 @@ class EstimatorConfig:
     camera_fov_deg: float = 0.0  # horizontal field of view; 0: a manifest's fov_deg, EXIF, else 60°
     # A sub-map's fit checked against its GPS (`skyloc.learner.Learner._write`; false: the fit before): similarity
     # factors that leave the GPS baselines unexplained are refitted frame by frame (`skyloc.register.explains_gps`),
-    # and a pose fit whose height above ground lies outside camera.HEIGHT_RANGE of the earlier sub-maps' is
-    # replaced by prior poses (`skyloc.camera.with_priors`). docs/registration.md, "Checking a sub-map's fit".
+    # and a frame's pose tilted past camera.MAX_TILT_DEG or off the earlier sub-maps' height (`skyloc.camera.sane`)
+    # is replaced by a prior pose (`skyloc.camera.with_priors`). docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True
     # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
     # "median", a PnP per candidate and their inlier-weighted median (each training frame's fitted pose errs on its
     # own: the median averages them); "joint", one PnP over the agreeing candidates' matches (the way before).
-    # Measured on the real splits and the simulated ones: docs/registration.md, "Fusing the candidates".
+    # Measured on the real splits and the simulated ones: docs/registration.md, "Placing the query".
     pose_fusion: str = "median"
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
