@@ -73,7 +73,7 @@ def test_a_higher_query_registers_once_scaled_by_its_height(seneca):
     assert np.mean(hinted) >= np.mean(plain) + 0.3  # measured 0.92 vs 0.54 of 13 frames
     centre = np.median([np.linalg.norm(t[:2] - train[:, :2].mean(0)) for _, t in frames])
     first = np.median([np.linalg.norm(t[:2] - train[0, :2]) for _, t in frames])
-    assert np.median(errors) < 0.7 * np.median(plain_errors)  # measured 5.8 vs 9.2 m (5.7 vs 13.6 m, pose_fusion joint)
+    assert np.median(errors) < 0.5 * np.median(plain_errors)  # measured 5.7 vs 13.6 m
     assert np.median(errors) < 0.1 * min(centre, first)
 
 

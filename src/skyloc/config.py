@@ -123,10 +123,11 @@ class EstimatorConfig:
     # is replaced by a prior pose (`skyloc.camera.with_priors`). docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True
     # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
-    # "median", a PnP per candidate and their inlier-weighted median (each training frame's fitted pose errs on its
-    # own: the median averages them); "joint", one PnP over the agreeing candidates' matches (the way before).
-    # Measured on the real splits and the simulated ones: docs/registration.md, "Placing the query".
-    pose_fusion: str = "median"
+    # "joint", one PnP over the agreeing candidates' matches; "median", a PnP per candidate and their inlier-weighted
+    # median (each training frame's fitted pose errs on its own: the median averages them). "joint" stays the
+    # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
+    # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
+    pose_fusion: str = "joint"
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by

@@ -7,8 +7,8 @@ those frames): the query is registered to each (local features + RANSAC, `skyloc
 inliers re-rank them. The chosen sub-map is the best-supported candidate's; the position is the inlier-weighted
 median of the candidates that agree with it, the heading their inlier-weighted circular mean. With placement
 "camera" the candidates' inlier matches, cast onto the ground through their frames' fitted poses, place the query's
-camera instead (`skyloc.camera.locate`: position, height and heading): a PnP per candidate and their inlier-weighted
-median (fusion "median"), or one PnP over the agreeing candidates' matches ("joint"); the similarity median stays
+camera instead (`skyloc.camera.locate`: position, height and heading): one PnP over the agreeing candidates' matches
+(fusion "joint"), or a PnP per candidate and their inlier-weighted median ("median"); the similarity median stays
 where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller falls back to the plain
 search and its estimator, and says so. With `enough`, registering stops at the first candidate with that many
 inliers (cheaper; the fusion of several registrations is what it gives up).
@@ -97,7 +97,7 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "median") -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint") -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
