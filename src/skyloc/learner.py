@@ -326,9 +326,7 @@ class Learner:
             bad = fitted & ~camera.sane(poses, float(np.median(self._heights)))  # they get prior poses (below)
             poses.angles[bad] = np.nan
             poses.centres[bad, 2] = track[bad, 2]
-            fitted &= ~bad
-            if bad.any():
-                poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fitted, :2] ** 2))) if fitted.any() else np.nan
+            fitted &= ~bad  # (tilt_rms keeps their tilts: it says how far this sub-map's GPS and images disagree)
         if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
             offset = float(np.angle(np.mean(np.exp(1j * np.array(self._yaw_offsets)))))
             poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset)
