@@ -62,6 +62,11 @@ def test_not_a_map(tmp_path, capsys):
     one_line_error(capsys, main(["localise", str(tmp_path), str(tmp_path / "x.jpg")]), "not a skyloc map")
 
 
+def test_a_radius_is_a_distance(tmp_path, capsys):
+    for command in (["localise", str(tmp_path), str(tmp_path / "x.jpg")], ["evaluate", str(tmp_path), "t.csv"]):
+        one_line_error(capsys, main([*command, "--radius", "-5"]), "--radius", "-5")
+
+
 def test_bad_config(tmp_path, capsys, line_flight):
     (tmp_path / "c.toml").write_text("[estimator]\nkind = 'no-such-estimator'\n")
     code = main(["learn", str(line_flight[0]), "--map", str(tmp_path / "m"), "--config", str(tmp_path / "c.toml")])

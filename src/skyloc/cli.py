@@ -59,10 +59,17 @@ def report_skips(skipped: list[tuple[str, str]]) -> None:
             print(f"  {why}" if name in why else f"  {name}: {why}", file=sys.stderr)
 
 
+def checked_radius(args: argparse.Namespace) -> float | None:
+    """`--radius`, checked: None where not given (the map's own setting)."""
+    if args.radius is not None and not args.radius >= 0:
+        raise SkylocError(f"--radius must be 0 (the whole map) or a positive number of metres, not {args.radius}")
+    return args.radius
+
+
 def cmd_localise(args: argparse.Namespace) -> None:
     from skyloc.localiser import Localiser
 
-    localiser = Localiser(args.map, search=args.search)
+    localiser = Localiser(args.map, search=args.search, radius_m=checked_radius(args))
     fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms", "heading_deg", "refined", "inliers",
               "sigma_m", "outside_map"]
     rows, failed = [], []
@@ -98,7 +105,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from skyloc.io.sources import read_flight
     from skyloc.localiser import Localiser
 
-    localiser = Localiser(args.map, search=args.search)
+    localiser = Localiser(args.map, search=args.search, radius_m=checked_radius(args))
     test = read_flight(args.test_flight, altitude=args.altitude)
     results = evaluate(localiser, test, progress=not args.quiet, hints=not args.no_hints)
     table = [(method_name(results), results)]
@@ -174,7 +181,7 @@ def cmd_fly(args: argparse.Namespace) -> None:
                          filter=FilterConfig(max_speed_mps=args.max_speed), status=not args.quiet,
                          mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea,
                          hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading,
-                                          camera_mount=args.camera_mount))
+                                          camera_mount=args.camera_mount), radius_m=checked_radius(args))
     out = args.out or Path(f"{args.map}.fly")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
@@ -260,6 +267,12 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--quiet", action="store_true", help="no progress bars")
 
+    def radius(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--radius", type=float, metavar="M",
+                       help="open the map by area: hold only the sub-maps within M metres of the aircraft, as the "
+                            "sequence filter predicts it (a large prior; default the map's search.radius_m, 0: the "
+                            "whole map; docs/prior.md)")
+
     p = sub.add_parser("learn", help="learn a flight (CSV manifest or image folder) into a map, in flight order")
     p.add_argument("flight", type=Path, help="manifest CSV (file,lat,lon,alt[,time]) or a folder of GPS-tagged images")
     p.add_argument("--map", type=Path, required=True, help="map directory (created, or appended to)")
@@ -290,6 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", type=Path, nargs="+")
     p.add_argument("--csv", type=Path, help="write rows here instead of stdout")
     p.add_argument("--search", choices=list(SEARCHES), help="override the map's sub-map search")
+    radius(p)
     common(p)
     p.set_defaults(func=cmd_localise)
 
@@ -304,6 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also run the flight through the sequence filter (Kalman + sub-map prior) and compare")
     p.add_argument("--no-hints", action="store_true",
                    help="localise from the images alone: no altitude or heading from the manifest (skyloc.hint)")
+    radius(p)
     common(p)
     p.set_defaults(func=cmd_evaluate)
 
@@ -371,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-mount", choices=["gimbal", "fixed"], default="gimbal",
                    help="fixed: the camera is fixed to the airframe looking down, so MAVLink ATTITUDE's roll and pitch"
                         " are its own and the query's pose is pulled to them (default gimbal: they are not)")
+    radius(p)
     common(p)
     p.set_defaults(func=cmd_fly, search=None, estimator=None, submap_length=None, min_frames=None, keyframes=None,
                    submaps=None, cell=None, backbone=None, weights=None, runtime=None, refine=None)

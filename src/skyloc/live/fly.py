@@ -73,6 +73,7 @@ class FlyOptions:
     nmea: str | None = None  # NMEA out: tcp:HOST:PORT, udp:HOST:PORT or a serial DEVICE[,BAUD]
     hints: HintConfig = field(default_factory=HintConfig)  # each localised frame's altitude and heading
     status: bool = True  # the one-line live status on stderr
+    radius_m: float | None = None  # open the map by area around the filter's position (None: the map's setting)
     geojson_every_s: float = 2.0  # rewrite track.geojson at most this often,
     geojson_share: float = 0.02  # and no more often than keeps its rebuilding to this share of the time
 
@@ -100,7 +101,7 @@ class _Flight:
         # runtimes spinning several threads per call lose more to contention than they gain (measured 2x slower)
         self.describer = describer or self._single_threaded(self.config)
         learn_describer = describer or self._single_threaded(self.config)
-        self.localiser = Localiser(map_dir, self.describer) if manifest and manifest.submaps else None
+        self.localiser = self._localiser() if manifest and manifest.submaps else None
         self.learnt_names = {n for r in manifest.submaps for n in r.frames} if manifest else set()
         # the filter follows GPS from the start (the stream predicts from it); it localises once a map exists
         self.filter = SequenceFilter(self.localiser, options.filter)
@@ -308,8 +309,11 @@ class _Flight:
         reading the manifest and loading the files (the learner writes while this thread reads)."""
         for _ in range(2):
             with contextlib.suppress(SkylocError):
-                return Localiser(self.map_dir, self.describer)
-        return Localiser(self.map_dir, self.describer)
+                return self._localiser()
+        return self._localiser()
+
+    def _localiser(self) -> Localiser:
+        return Localiser(self.map_dir, self.describer, radius_m=self.options.radius_m)
 
     def _publish(self, source: str, read_at: float, **kwargs) -> None:
         """The filter after this frame, to the stream (the autopilot routes predict from it until the next)."""
