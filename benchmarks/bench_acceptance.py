@@ -21,10 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc import register
 from skyloc.evaluate import flight_enu
 from skyloc.io.sources import read_manifest
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 from skyloc.search.verify import _Prepared
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc import features, register
 from skyloc.backbone import make_backbone
+from skyloc.registration import features, register
 
 DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared/data")
 

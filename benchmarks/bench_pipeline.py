@@ -30,10 +30,10 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.configure import load_config
 from skyloc.descriptor import colour_histogram
-from skyloc.features import XFeatFeatures
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration.features import XFeatFeatures
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import Verifier
 from skyloc.submap import keyframe_indices

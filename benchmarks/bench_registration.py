@@ -29,7 +29,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc import register
 from skyloc.config import Config
 from skyloc.flight import flight_enu
 from skyloc.heading import true_headings
@@ -37,6 +36,7 @@ from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 
 DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared/data")  # ../shared/data
 FLIGHTS = {"seneca": "seneca", "brighton": "brighton", "m2ea": "thermal/m2ea", "m3t": "thermal/m3t"}

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import register
 from skyloc.config import Config
 from skyloc.demo import demo_flight
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 from skyloc.sim.simulate import simulate
 from skyloc.sim.world import ensure_world
 

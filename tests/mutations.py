@@ -220,7 +220,7 @@ def _verify_offset() -> None:
 
 def _verify_second() -> None:
     """The placement of the candidate with the second most inliers (where two registered), not the best one's."""
-    from skyloc import register
+    from skyloc.registration import register
     from skyloc.search.verify import Verifier
 
     real = Verifier.verify
@@ -267,13 +267,13 @@ def _georef_ignored() -> None:
 
 
 def _plausible_always() -> None:
-    from skyloc import camera
+    from skyloc.registration import camera
 
     camera.plausible = lambda *args, **kwargs: True
 
 
 def _attitude_ignored() -> None:
-    from skyloc import camera
+    from skyloc.registration import camera
 
     real = camera.locate
     camera.locate = lambda xy, ground, K, tilt_rms=float("nan"), attitude=None: real(xy, ground, K, tilt_rms)
@@ -311,14 +311,14 @@ def _eager_plain_detection() -> None:
 
 
 def _faiss_cross_always() -> None:
-    from skyloc import features
+    from skyloc.registration import features
 
     real = features._hamming_match
     features._hamming_match = lambda faiss, a, b, matching, *args, **kwargs: real(faiss, a, b, "cross")
 
 
 def _predicted_ignored() -> None:
-    from skyloc import features
+    from skyloc.registration import features
 
     for name, n in features.MIN_INLIERS.items():
         features.MIN_INLIERS_PREDICTED[name] = n
@@ -350,7 +350,7 @@ def _fusion_joint() -> None:
 
 
 def _fit_unchecked() -> None:
-    from skyloc import camera, register
+    from skyloc.registration import camera, register
 
     register.explains_gps = lambda *args, **kwargs: True
     camera.sane = lambda poses, *args, **kwargs: np.ones(len(poses.angles), bool)

@@ -14,7 +14,7 @@ from rasterio.crs import CRS
 from rasterio.transform import Affine
 from rasterio.warp import transform as warp_transform
 
-from skyloc import camera, mapstore, register
+from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.describe import make_describer
 from skyloc.errors import SkylocError
@@ -23,6 +23,7 @@ from skyloc.flight import Anchor
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration import camera, register
 from skyloc.sim.render import Camera, Ortho, Pose, camera_rotation, render_frame
 
 from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors

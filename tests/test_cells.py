@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skyloc import mapstore, register
+from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.errors import SkylocError
 from skyloc.io.source import ManifestSource
@@ -19,6 +19,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.live.fly import FlyOptions, fly
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 from skyloc.submap import cell_of
 
 from conftest import trivial_errors, write_line_flight

@@ -7,14 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from skyloc import camera, confidence, register
+from skyloc import confidence
 from skyloc.config import Config, ConfidenceConfig
-from skyloc.errors import SkylocError
 from skyloc.describe import make_describer
+from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
+from skyloc.registration import camera, register
 from skyloc.search.outside import Footprints, is_outside, Calibration
 from skyloc.search.sequence import FilterConfig, fix_sigma
 from skyloc.search.verify import FrameSet

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from skyloc import features, register
 from skyloc.errors import SkylocError
+from skyloc.registration import features, register
 from conftest import DATA, ground_texture
 
 TEXTURE = ground_texture(seed=3)

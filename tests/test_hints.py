@@ -10,13 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from skyloc import register
 from skyloc.config import Config
 from skyloc.flight import flight_enu
 from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 from skyloc.search.keyframe import Recogniser
 from conftest import DATA
 

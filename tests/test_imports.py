@@ -18,7 +18,7 @@ LAYERS: list[tuple[str, ...]] = [
      "skyloc.cluster"),  # plain values; the optional Ray cluster
     ("skyloc.io", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulated flights
     ("skyloc.descriptor", "skyloc.backbone", "skyloc.describe", "skyloc.heading"),  # a frame → its description
-    ("skyloc.submap", "skyloc.register", "skyloc.features", "skyloc.camera"),  # frames → sub-maps, registration
+    ("skyloc.submap", "skyloc.registration"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
     ("skyloc.configure", "skyloc.confidence", "skyloc.learner", "skyloc.sim.prior"),  # checked configs; learning
     ("skyloc.tiles", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions

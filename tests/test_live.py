@@ -230,10 +230,10 @@ def test_geojson_is_rewritten_rarely_enough_to_stay_a_small_share(tmp_path, flig
 
 def test_keypoint_contrast_equalisation_is_safe_on_several_threads():
     """fly detects keypoints on the learning thread and the main thread at once: OpenCV's CLAHE object is not
-    thread-safe, so `skyloc.register.equalise` must give every thread the same as one thread alone."""
+    thread-safe, so `skyloc.registration.register.equalise` must give every thread the same as one thread alone."""
     import cv2
 
-    from skyloc import register
+    from skyloc.registration import register
 
     rng = np.random.default_rng(0)
     images = [cv2.GaussianBlur(rng.integers(0, 255, (192, 256), dtype=np.uint8), (0, 0), s) for s in (1, 3)]

@@ -8,7 +8,7 @@ from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.register import detect
+from skyloc.registration.register import detect
 
 from conftest import ground_texture, write_line_flight
 

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from skyloc import camera, register
-from skyloc.features import Keypoints
+from skyloc.registration import camera, register
+from skyloc.registration.features import Keypoints
 from skyloc.search.verify import Candidate, FrameSet, Verifier
 
 HEIGHT, SIZE = 60.0, (512, 384)

@@ -13,12 +13,13 @@ from rasterio.crs import CRS
 from rasterio.transform import Affine
 from rasterio.warp import Resampling, calculate_default_transform, reproject
 
-from skyloc import camera, mapstore
+from skyloc import mapstore
 from skyloc.cli import main
 from skyloc.config import Config
 from skyloc.flight import Anchor
 from skyloc.learner import Learner
 from skyloc.localiser import Localiser
+from skyloc.registration import camera
 from skyloc.search.sequence import SequenceFilter
 from skyloc.sim.prior import PriorConfig, build_prior
 from skyloc.sim.render import Camera, Pose, load_ortho, photometric, render_frame

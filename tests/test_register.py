@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from skyloc import register
 from skyloc.config import Config
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 
 from conftest import ground_texture, write_line_flight
 

@@ -6,12 +6,12 @@ import importlib.util
 import numpy as np
 import pytest
 
-from skyloc import register
 from skyloc.config import Config
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
+from skyloc.registration import register
 from skyloc.search.keyframe import Recogniser, top_k
 from skyloc.search.verify import Verifier
 

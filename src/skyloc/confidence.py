@@ -43,8 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from skyloc import camera
 from skyloc.config import ConfidenceConfig
+from skyloc.registration import camera
 from skyloc.search.verify import Verified, Verifier
 
 

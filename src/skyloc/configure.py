@@ -2,7 +2,7 @@
 
 `skyloc.config` imports no stage, so that every stage can read its own settings; the names of searches,
 estimators and registration methods live in the modules that define them (`skyloc.search.SEARCHES`,
-`skyloc.estimators.ESTIMATORS`, `skyloc.register.METHODS`, …) and are checked here, above both. Whatever reads a
+`skyloc.estimators.ESTIMATORS`, `registration.register.METHODS`, …) and are checked here, above both. Whatever reads a
 config a person wrote (a TOML file, command-line options, a map's manifest) goes through this module.
 """
 
@@ -16,10 +16,10 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from skyloc import register
 from skyloc.config import Config
 from skyloc.errors import SkylocError
 from skyloc.estimators import check_kind
+from skyloc.registration import register
 from skyloc.search import check_method
 
 

@@ -5,7 +5,7 @@ In flight both are known when GPS is lost: the altitude from the barometer, the 
 registration uses them to turn and scale the query to each candidate training frame before matching
 (`skyloc.search.verify`): a UAV that comes home 50 % higher than it learnt sees the ground at two thirds of the
 resolution, and learned features (XFeat) are neither rotation- nor much scale-invariant. The attitude (roll and
-pitch, MAVLink `ATTITUDE`, or a gimbal's) goes into the query camera's pose (`skyloc.camera.locate`): high up, a
+pitch, MAVLink `ATTITUDE`, or a gimbal's) goes into the query camera's pose (`registration.camera.locate`): high up, a
 degree of tilt moves the image centre h·tan 1° (23 m at 1,300 m), which the images hardly tell from a shift.
 Unknown is NaN.
 """
@@ -22,7 +22,7 @@ class Hint:
     compass azimuth (degrees clockwise from north) of the image's "up" (for a camera fixed nadir, the nose);
     `alt_assumed`: the altitude is an assumption (the last GPS fix's, held), not a measurement: where the query
     registers nowhere at its scale, the scale search still runs; `roll_deg`, `pitch_deg`: the camera's attitude
-    (aerospace roll and pitch, as `skyloc.camera.rotation`)."""
+    (aerospace roll and pitch, as `skyloc.registration.camera.rotation`)."""
 
     alt: float = math.nan
     heading_deg: float = math.nan

@@ -23,12 +23,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from skyloc import camera, mapstore, register
+from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
+from skyloc.registration import camera, register
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
@@ -310,7 +311,7 @@ class Learner:
 
     def _poses(self, group: Group, track: np.ndarray, factors: np.ndarray) -> camera.Poses:
         """The sub-map's fitted cameras; frames without a registration get a prior pose from what earlier
-        sub-maps fitted (`skyloc.camera.with_priors`), and then a factor from it."""
+        sub-maps fitted (`skyloc.registration.camera.with_priors`), and then a factor from it."""
         sizes = np.array([f.keypoints.size for f in group.frames])
         fixed = np.array([f.angles is not None for f in group.frames])
         poses = camera.fit_submap(track, group.pairs, sizes, np.array([f.focal for f in group.frames]), factors)

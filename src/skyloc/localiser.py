@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import camera, confidence, configure, mapstore, register
+from skyloc import confidence, configure, mapstore
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
 from skyloc.hint import Hint
+from skyloc.registration import camera, register
 from skyloc.search import add_submap, make_search, needs_histogram, outside
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.verify import WIDEN, Verified, Verifier
@@ -256,7 +257,7 @@ class Localiser:
     def _height(self, verified: Verified, learnt: float) -> float:
         """A registered frame's height (ENU up): the estimator's (`learnt`, from the flight's GPS heights) or the
         PnP pose's, as `estimator.height` says. "auto": the pose's where it is outside the heights the sub-map
-        learnt (`skyloc.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical
+        learnt (`registration.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical
         σ × `confidence.formal_k`, the factor `sigma_m` puts on the same fit's horizontal σ): the query flies a
         height the estimator never learnt and cannot place; else the learnt one (Brighton's PnP heights are ~1 m
         off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's

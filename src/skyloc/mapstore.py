@@ -117,7 +117,7 @@ class Submap:
     keyframes: np.ndarray  # (k,) sample indices of the keyframes (at every rotation)
     keyframe_histograms: np.ndarray  # (k, H)
     model: dict[str, np.ndarray]  # the estimator's arrays, empty for estimators without per-sub-map models
-    refine: dict[str, np.ndarray] = field(default_factory=dict)  # keypoints for registration (skyloc.register)
+    refine: dict[str, np.ndarray] = field(default_factory=dict)  # keypoints for registration (registration.register)
     thumbnails: np.ndarray | None = None  # (m, S, S, 3) uint8 per sample, kept for whole-map networks on pixels
     histograms: np.ndarray | None = None  # (m, H) per sample, kept in cells to pick keyframes again on a refit
 

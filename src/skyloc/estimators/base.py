@@ -11,7 +11,7 @@ Its `inputs` say what one row of `fit`'s and `predict`'s first argument is:
 - "features": the describer's backbone feature of a sample (N, D) — the papers' SVRs, nearest;
 - "thumbnails": the frame's pixels as the describer squashed them, (N, S, S, 3) uint8 — networks that read
   images (BitNet, the 4-layer CNN);
-- "keypoints": a list of `skyloc.register.Keypoints`, one per frame — ORB relocalisation.
+- "keypoints": a list of `skyloc.registration.register.Keypoints`, one per frame — ORB relocalisation.
 """
 
 from __future__ import annotations

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from skyloc import register
-from skyloc.register import Keypoints
+from skyloc.registration import register
+from skyloc.registration.register import Keypoints
 
 WORDS = 500  # vocabulary size
 VOCABULARY_SAMPLE = 20_000  # descriptors the vocabulary is learnt on

@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from skyloc import mapstore
-from skyloc.register import MIN_INLIERS
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
+from skyloc.registration.register import MIN_INLIERS
 
 CACHE = "outside.npz"  # in the map folder: each sample's best match, for the sub-maps it names
 CACHE_VERSION = 2  # 2: with the sub-map of each sample's best match
@@ -195,7 +195,7 @@ class Footprints:
     @classmethod
     def of(cls, submaps: list[mapstore.Submap]) -> Footprints | None:
         """From the sub-maps' camera poses and keypoint image sizes (`refine.size`); None when one has no poses."""
-        from skyloc import camera
+        from skyloc.registration import camera
 
         parts = []
         for s in submaps:

@@ -3,15 +3,15 @@
 The CNN (or histogram) search picks the sub-map of the most similar keyframe; a wrong one puts a frame hundreds
 of metres off, and nothing says so. Here the candidates are the training frames most like the query by CNN
 feature, across every sub-map (the frames of the `submaps` best sub-maps by keyframe, then the `k` best of
-those frames): the query is registered to each (local features + RANSAC, `skyloc.register`), and the verified
+those frames): the query is registered to each (local features + RANSAC, `registration.register`), and the verified
 inliers re-rank them. The chosen sub-map is the best-supported candidate's; the position is the inlier-weighted
 median of the candidates that agree with it, the heading their inlier-weighted circular mean. With placement
 "camera" the candidates' inlier matches, cast onto the ground through their frames' fitted poses, place the query's
-camera instead (`skyloc.camera.locate`: position, height and heading): one PnP over the agreeing candidates' matches
-(fusion "joint"), or a PnP per candidate and their inlier-weighted median ("median"); the similarity median stays
-where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller falls back to the plain
-search and its estimator, and says so. With `enough`, registering stops at the first candidate with that many
-inliers (cheaper; the fusion of several registrations is what it gives up).
+camera instead (`registration.camera.locate`: position, height and heading): one PnP over the agreeing
+candidates' matches (fusion "joint"), or a PnP per candidate and their inlier-weighted median ("median"); the
+similarity median stays where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller
+falls back to the plain search and its estimator, and says so. With `enough`, registering stops at the first
+candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up).
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from skyloc import camera, register
 from skyloc.descriptor import normalise
+from skyloc.registration import camera, register
 from skyloc.search.keyframe import Recogniser
 
 if TYPE_CHECKING:
@@ -167,7 +167,8 @@ class Verifier:
         first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
         then, where no height is known (or `up_assumed`: a height held from the last GPS fix, not measured), a
         small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the candidates.
-        `attitude`: the query camera's roll and pitch (radians) where known, for its pose (`skyloc.camera.locate`).
+        `attitude`: the query camera's roll and pitch (radians) where known, for its pose
+        (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
         turned to every candidate's heading never does)."""
         candidates = self.candidates(feature)

@@ -43,15 +43,16 @@ from rasterio.errors import RasterioError
 from rasterio.warp import transform as warp_transform
 from tqdm import tqdm
 
-from skyloc import camera, mapstore, register
+from skyloc import mapstore
 from skyloc.cluster import connected, why
 from skyloc.config import Config
 from skyloc.describe import Describer
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, Frame
 from skyloc.learner import Learner, LearntFrame
-from skyloc.submap import Cell, cell_of
+from skyloc.registration import camera, register
 from skyloc.sim.render import Camera, Ortho, Pose, load_ortho, render_frame
+from skyloc.submap import Cell, cell_of
 
 MAX_ALTITUDE_M = 20_000.0  # above this a "flight height" is not one (a typo: feet, or centimetres)
 MIN_ALTITUDE_M = 5.0

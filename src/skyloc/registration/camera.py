@@ -1,6 +1,6 @@
 """The camera model: intrinsics, each training frame's pose over a ground plane, and the query's pose (PnP).
 
-The similarity placement (`skyloc.register.place`) assumes each frame's GPS lies under its image centre. A
+The similarity placement (`skyloc.registration.register.place`) assumes each frame's GPS lies under its image centre. A
 camera without a gimbal tilts with the aircraft: at height h a tilt θ moves the image centre h·tan θ away from
 the GPS point (a fixed-wing banking 10° at 50 m: 9 m). Here each training frame is a pinhole camera at its GPS
 position whose attitude (roll, pitch, yaw) and the sub-map's ground height are fitted when the sub-map closes,
@@ -373,7 +373,7 @@ def learnt_heights(poses: Poses, track: np.ndarray) -> tuple[float, float]:
 
 
 def pack(poses: Poses) -> dict[str, np.ndarray]:
-    """A sub-map's poses as plain arrays for its refine arrays (`skyloc.register.pack`)."""
+    """A sub-map's poses as plain arrays for its refine arrays (`skyloc.registration.register.pack`)."""
     return {"pose_angles": poses.angles.astype(np.float64), "pose_centres": poses.centres.astype(np.float64),
             "pose_focal": poses.focal.astype(np.float64), "pose_ground_z": np.array([poses.ground_z]),
             "pose_tilt_rms": np.array([poses.tilt_rms])}

@@ -8,7 +8,7 @@ GPS is known) give that frame's pixel → east/north map (scale and rotation, on
 camera's intrinsics nor its height need to be known. The same transform's rotation turns the training frame's
 image "up" (known in east/north from its factor) into the query's: the UAV's heading.
 
-Features (`skyloc.features`, one protocol): ORB (fastest, 32 bytes a keypoint), SIFT (128 bytes; OpenCV, no
+Features (`skyloc.registration.features`, one protocol): ORB (fastest, 32 bytes a keypoint), SIFT (128 bytes; OpenCV, no
 downloaded weights), XFeat (learned, 64 float16 values; registers across years, palettes and low texture) or a
 cascade "orb+xfeat" (ORB first; XFeat where ORB registers nowhere). Matching: each query keypoint's nearest
 training descriptor within a radius (default: less than half the cost of a cross-check, and as accurate once
@@ -28,16 +28,16 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from skyloc import features
 from skyloc.errors import SkylocError
-from skyloc.features import Keypoints
+from skyloc.registration import features
+from skyloc.registration.features import Keypoints
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
 
 __all__ = ["Keypoints", "Registrar", "Registration"]
 
-MIN_INLIERS = features.MIN_INLIERS["orb"]  # ORB's and SIFT's; XFeat needs more (`skyloc.features.MIN_INLIERS`)
+MIN_INLIERS = features.MIN_INLIERS["orb"]  # ORB's and SIFT's; XFeat needs more (`registration.features.MIN_INLIERS`)
 SCALE_RANGE = (0.7, 1.4)  # query vs training frame, after the query's preparation: the same ground resolution
 # A registration "as predicted" by a query prepared from the aircraft's heading and height (`Keypoints.turn_deg`):
 # turned within this of the turn given (the preparation rounds turns to 15°, the candidate's fitted heading is
@@ -63,7 +63,7 @@ ORB_LEVELS = features.ORB_LEVELS
 @dataclass
 class Registration:
     """A query registered to a training frame: the 2×3 (or 3×3) map from query to frame pixels, its inlier count
-    and the inlier matches' pixels in each frame (for the camera model, `skyloc.camera`)."""
+    and the inlier matches' pixels in each frame (for the camera model, `skyloc.registration.camera`)."""
 
     M: np.ndarray
     inliers: int
