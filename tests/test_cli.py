@@ -63,7 +63,8 @@ def test_not_a_map(tmp_path, capsys):
 
 
 def test_a_radius_is_a_distance(tmp_path, capsys):
-    for command in (["localise", str(tmp_path), str(tmp_path / "x.jpg")], ["evaluate", str(tmp_path), "t.csv"]):
+    for command in (["localise", str(tmp_path), str(tmp_path / "x.jpg")], ["evaluate", str(tmp_path), "t.csv"],
+                    ["fly", str(tmp_path / "x.csv"), "--map", str(tmp_path / "m")]):
         one_line_error(capsys, main([*command, "--radius", "-5"]), "--radius", "-5")
 
 

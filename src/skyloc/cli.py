@@ -168,6 +168,7 @@ def cmd_fly(args: argparse.Namespace) -> None:
     config = resolve_config(args)
     if args.mavlink_rate <= 0 or args.gps_id not in (0, 1, 2):
         raise SkylocError("--mavlink-rate must be positive and --gps-id 0, 1 or 2")
+    radius_m = checked_radius(args)  # before the source is opened (a camera, a link)
     gps = args.gps or (f"mavlink:{args.mavlink}" if args.camera and args.mavlink else None)  # one link, both ways
     source = open_source(args.source, camera=args.camera, gps=gps, image_topic=args.image_topic,
                          fix_topic=args.fix_topic, rate_hz=args.fps, altitude=args.altitude)
@@ -181,7 +182,7 @@ def cmd_fly(args: argparse.Namespace) -> None:
                          filter=FilterConfig(max_speed_mps=args.max_speed), status=not args.quiet,
                          mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea,
                          hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading,
-                                          camera_mount=args.camera_mount), radius_m=checked_radius(args))
+                                          camera_mount=args.camera_mount), radius_m=radius_m)
     out = args.out or Path(f"{args.map}.fly")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
