@@ -323,17 +323,20 @@ class Learner:
             if not np.isfinite(poses.tilt_rms):
                 poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fixed, :2] ** 2)))
         fitted = np.isfinite(poses.angles).all(axis=1) & ~fixed
+        straight = self.config.estimator.prior_straight_deg
         if self.config.estimator.check_fit and len(self._heights) >= camera.MIN_PRIOR_FRAMES:
             bad = fitted & ~camera.sane(poses, float(np.median(self._heights)))  # they get prior poses (below)
             poses.angles[bad] = np.nan
             poses.centres[bad, 2] = track[bad, 2]
             fitted &= ~bad  # (tilt_rms keeps their tilts: it says how far this sub-map's GPS and images disagree)
         if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
-            offset = float(np.angle(np.mean(np.exp(1j * np.array(self._yaw_offsets)))))
-            poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset)
+            offsets = np.array(self._yaw_offsets)
+            offsets = offsets[np.isfinite(offsets)]
+            offset = float(np.angle(np.mean(np.exp(1j * offsets)))) if len(offsets) else 0.0
+            poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset, straight)
             factors[prior] = camera.factors(poses, sizes)[prior]
         self._heights.extend(poses.centres[fitted, 2] - poses.ground_z)
-        self._yaw_offsets.extend(camera.yaw_offsets(poses, fitted))
+        self._yaw_offsets.extend(camera.yaw_offsets(poses, fitted, straight))
         return poses
 
     def close(self) -> list[mapstore.SubmapRecord]:

@@ -402,30 +402,46 @@ def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarra
     return fit_poses(centres, usable, sizes, focal, yaw0, height0)
 
 
-def track_azimuth(centres: np.ndarray) -> np.ndarray:
-    """Compass azimuth (radians) of the flight direction at each frame, from its neighbours (NaN for one frame)."""
+def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
+    """Compass azimuth (radians) of the flight direction at each frame, from its neighbours (NaN for one frame).
+    With `straight_deg` > 0 (and three frames or more), NaN where the path through the frame turns by more than
+    that: between the segments into and out of it (the first two segments for the first frame, the last two for
+    the last). A sub-map's frames are consecutive in what was learnt, not in the flight: where frames between
+    them were left out (a split, `submap.min_spacing_m`) or the flight turns onto its next line, a frame's
+    neighbours can lie on another line, and their direction is not its heading (Seneca: 12 of 125 prior poses
+    yawed 45–180° off the aircraft's track)."""
     n = len(centres)
     if n < 2:
         return np.full(n, np.nan)
     ahead = centres[np.minimum(np.arange(n) + 1, n - 1), :2] - centres[np.maximum(np.arange(n) - 1, 0), :2]
-    return np.arctan2(ahead[:, 0], ahead[:, 1])
+    azimuth = np.arctan2(ahead[:, 0], ahead[:, 1])
+    if straight_deg <= 0 or n < 3:
+        return azimuth
+    step = np.diff(centres[:, :2], axis=0)
+    segment = np.arctan2(step[:, 0], step[:, 1])
+    into, out = segment[np.clip(np.arange(n) - 1, 0, n - 3)], segment[np.clip(np.arange(n), 1, n - 2)]
+    turn = np.abs(np.angle(np.exp(1j * (out - into))))
+    return np.where(turn <= math.radians(straight_deg), azimuth, np.nan)
 
 
-def yaw_offsets(poses: Poses, frames: np.ndarray) -> np.ndarray:
-    """Yaw less the flight direction, wrapped to (−π, π], of the frames a boolean mask selects."""
-    return np.angle(np.exp(1j * (poses.angles[frames, 2] - track_azimuth(poses.centres)[frames])))
+def yaw_offsets(poses: Poses, frames: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
+    """Yaw less the flight direction, wrapped to (−π, π], of the frames a boolean mask selects (NaN where the
+    direction is not known: `track_azimuth`)."""
+    return np.angle(np.exp(1j * (poses.angles[frames, 2] - track_azimuth(poses.centres, straight_deg)[frames])))
 
 
-def with_priors(poses: Poses, height: float, yaw_offset: float) -> tuple[Poses, np.ndarray]:
+def with_priors(poses: Poses, height: float, yaw_offset: float,
+                straight_deg: float = 0.0) -> tuple[Poses, np.ndarray]:
     """Frames the fit left without a pose (no registration with a neighbour: little overlap, a turn, water) get
     a level camera whose yaw is the flight direction plus `yaw_offset` (the camera's mounting and the crab
-    angle, as fitted on earlier frames). The ground height is the sub-map's fitted one, or else the GPS
+    angle, as fitted on earlier frames), where that direction is known (`track_azimuth` with `straight_deg`:
+    not at a turn); the others stay unposed. The ground height is the sub-map's fitted one, or else the GPS
     altitude less `height` (the typical height above ground fitted earlier). Returns the poses and which
     frames got a prior."""
     prior = ~np.isfinite(poses.angles).all(axis=1)
     if prior.all():
         poses.ground_z = float(np.median(poses.centres[:, 2]) - height)
-    azimuth = track_azimuth(poses.centres)
+    azimuth = track_azimuth(poses.centres, straight_deg)
     prior &= np.isfinite(azimuth)
     poses.angles[prior] = np.column_stack([np.zeros(prior.sum()), np.zeros(prior.sum()), azimuth[prior] + yaw_offset])
     return poses, prior
