@@ -404,9 +404,10 @@ def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarra
 
 def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
     """Compass azimuth (radians) of the flight direction at each frame, from its neighbours (NaN for one frame).
-    With `straight_deg` > 0 (and three frames or more), NaN where the path through the frame turns by more than
-    that: between the segments into and out of it (the first two segments for the first frame, the last two for
-    the last). A sub-map's frames are consecutive in what was learnt, not in the flight: where frames between
+    With `straight_deg` > 0 (and three frames or more), only where the frame lies on a straight run of three
+    frames (the path turning by at most that between the run's two segments): centred on it (the direction from
+    the frame before to the one after), else ending or starting at it (the direction of its segment in the run);
+    NaN elsewhere, and where two such runs disagree (a line's last frame before a U-turn to a straight return). A sub-map's frames are consecutive in what was learnt, not in the flight: where frames between
     them were left out (a split, `submap.min_spacing_m`) or the flight turns onto its next line, a frame's
     neighbours can lie on another line, and their direction is not its heading (Seneca: 12 of 125 prior poses
     yawed 45–180° off the aircraft's track)."""
@@ -418,10 +419,17 @@ def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
     if straight_deg <= 0 or n < 3:
         return azimuth
     step = np.diff(centres[:, :2], axis=0)
-    segment = np.arctan2(step[:, 0], step[:, 1])
-    into, out = segment[np.clip(np.arange(n) - 1, 0, n - 3)], segment[np.clip(np.arange(n), 1, n - 2)]
-    turn = np.abs(np.angle(np.exp(1j * (out - into))))
-    return np.where(turn <= math.radians(straight_deg), azimuth, np.nan)
+    segment = np.arctan2(step[:, 0], step[:, 1])  # segment k: frame k → k + 1
+    straight = np.abs(np.angle(np.exp(1j * np.diff(segment)))) <= math.radians(straight_deg)  # run k, k+1, k+2
+    out = np.full(n, np.nan)
+    limit = math.radians(straight_deg)
+    for k in range(n):  # the runs centred on k, ending at it, starting at it: the first, unless two disagree
+        runs = ((k - 1, azimuth[k]), (k - 2, segment[k - 1] if k >= 1 else np.nan),
+                (k, segment[k] if k < n - 1 else np.nan))
+        found = [value for run, value in runs if 0 <= run < n - 2 and straight[run]]
+        if found and all(abs(np.angle(np.exp(1j * (v - found[0])))) <= limit for v in found):
+            out[k] = found[0]
+    return out
 
 
 def yaw_offsets(poses: Poses, frames: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
