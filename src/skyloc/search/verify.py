@@ -97,14 +97,13 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "checked") -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint") -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
         self.enough = enough  # stop registering candidates once one has this many inliers (0: register all k)
         self.placement = placement
-        self.fusion = fusion  # "joint": one PnP over the agreeing candidates ("checked": against the best one's own);
-        # "median": one each, fused (`_pose`)
+        self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.frames: dict[int, FrameSet] = {}
 
@@ -258,20 +257,11 @@ class Verifier:
               chosen: list[tuple[Candidate, register.Placement, register.Registration]],
               attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
         """The query camera from the chosen candidates: fusion "joint", one PnP over all their inlier matches
-        (`_locate`); "checked", that PnP where it lies within AGREE_M of the best-supported candidate's own, else
-        (or where it is not plausible) the latter; "median", a PnP per candidate and the inlier-weighted median of those within POSE_AGREE_M of
+        (`_locate`); "median", a PnP per candidate and the inlier-weighted median of those within POSE_AGREE_M of
         the best-supported one (each training frame's fitted pose errs on its own, and a joint RANSAC keeps the
         matches of one frame: the median averages the frames' errors instead). None where no pose is plausible."""
         if self.fusion != "median":
-            pose = self._locate(query_size, chosen, attitude)
-            if self.fusion == "joint" or (len(chosen) < 2 and pose is not None):
-                return pose
-            # "checked": the joint PnP over matches of frames whose fitted poses disagree (sub-maps fitted at other
-            # ground heights) can tilt the query to reconcile them; the best-supported candidate's own PnP cannot
-            own = self._locate(query_size, [max(chosen, key=lambda cpr: cpr[2].inliers)], attitude)
-            if pose is None or (own is not None and np.linalg.norm(pose.centre[:2] - own.centre[:2]) > AGREE_M):
-                return own
-            return pose
+            return self._locate(query_size, chosen, attitude)
         poses = []
         for cpr in chosen:
             pose = self._locate(query_size, [cpr], attitude)
