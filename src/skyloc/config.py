@@ -128,18 +128,17 @@ class EstimatorConfig:
     # sub-maps' height (`registration.camera.sane`) is replaced by a prior pose (`registration.camera.with_priors`).
     # docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True
-    # A frame without a fitted pose gets a prior one yawed along the flight direction only where the path through it
-    # turns by at most this (degrees; `registration.camera.track_azimuth`): a sub-map's neighbouring frames can lie
-    # on another line (frames left out, a turn). 0: any path (the way before). docs/registration.md, "Large errors".
+    # A frame without a fitted pose gets a prior one yawed along the flight direction only where it lies on a straight
+    # run of three frames (turning by at most this many degrees; `registration.camera.track_azimuth`): a sub-map's
+    # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
+    # docs/registration.md, "Large errors on the real flights".
     prior_straight_deg: float = 30.0
     # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
-    # "joint", one PnP over the agreeing candidates' matches (the way before); "checked" (default), that PnP unless it
-    # lies more than verify.AGREE_M from the best-supported candidate's own PnP, or is not plausible: then the
-    # latter (frames of sub-maps fitted at other ground heights can tilt a joint PnP; docs/registration.md, "Large
-    # errors"); "median", a PnP per candidate and their inlier-weighted median (each training frame's fitted pose
-    # errs on its own: the median averages them; it wins Seneca's track maps and loses its cells map, m2ea's p90
-    # and sigma_m's coverage, for a PnP per candidate: docs/registration.md, "Placing the query").
-    pose_fusion: str = "checked"
+    # "joint", one PnP over the agreeing candidates' matches; "median", a PnP per candidate and their inlier-weighted
+    # median (each training frame's fitted pose errs on its own: the median averages them). "joint" stays the
+    # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
+    # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
+    pose_fusion: str = "joint"
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by
@@ -230,9 +229,8 @@ class Config:
                               f"and camera_fov_deg in [0, 180) (got {e.camera_fov_deg!r})")
         if e.height not in ("auto", "learnt", "pose"):
             raise SkylocError(f"config: estimator.height must be 'auto', 'learnt' or 'pose', not {e.height!r}")
-        if e.pose_fusion not in ("checked", "joint", "median"):
-            raise SkylocError(f"config: estimator.pose_fusion must be 'checked', 'joint' or 'median' "
-                              f"(got {e.pose_fusion!r})")
+        if e.pose_fusion not in ("joint", "median"):
+            raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")
