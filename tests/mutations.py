@@ -117,6 +117,8 @@ BREAKS = {
                           ["tests/test_placement_fit.py"]),
     "fit-unchecked": Break("a sub-map's fit is never judged degenerate (factors always explain the GPS, every pose "
                            "is sane)", ["tests/test_placement_fit.py"]),
+    "prior-any-path": Break("a prior pose is yawed along its neighbours' direction whatever the path (across a gap or a "
+                            "turn)", ["tests/test_prior_poses.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -356,6 +358,13 @@ def _fit_unchecked() -> None:
     camera.sane = lambda poses, *args, **kwargs: np.ones(len(poses.angles), bool)
 
 
+def _prior_any_path() -> None:
+    from skyloc.registration import camera
+
+    real = camera.track_azimuth
+    camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
+
+
 def _sequence_raw() -> None:
     from skyloc.search.sequence import SequenceFilter
 
@@ -442,7 +451,7 @@ def apply(name: str) -> None:
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
-         "fit-unchecked": _fit_unchecked}[name]()
+         "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 
