@@ -407,10 +407,11 @@ def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
     With `straight_deg` > 0 (and three frames or more), only where the frame lies on a straight run of three
     frames (the path turning by at most that between the run's two segments): centred on it (the direction from
     the frame before to the one after), else ending or starting at it (the direction of its segment in the run);
-    NaN elsewhere, and where two such runs disagree (a line's last frame before a U-turn to a straight return). A sub-map's frames are consecutive in what was learnt, not in the flight: where frames between
-    them were left out (a split, `submap.min_spacing_m`) or the flight turns onto its next line, a frame's
-    neighbours can lie on another line, and their direction is not its heading (Seneca: 12 of 125 prior poses
-    yawed 45–180° off the aircraft's track)."""
+    NaN elsewhere, and where two such runs disagree (a line's last frame before a U-turn to a straight return).
+    A sub-map's frames are consecutive in what was learnt, not in the flight: where frames between them were left
+    out (a split, `submap.min_spacing_m`) or the flight turns onto its next line, a frame's neighbours can lie on
+    another line, and their direction is not its heading (Seneca: 12 of 125 prior poses yawed 45–180° off the
+    aircraft's course)."""
     n = len(centres)
     if n < 2:
         return np.full(n, np.nan)
@@ -420,9 +421,9 @@ def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
         return azimuth
     step = np.diff(centres[:, :2], axis=0)
     segment = np.arctan2(step[:, 0], step[:, 1])  # segment k: frame k → k + 1
-    straight = np.abs(np.angle(np.exp(1j * np.diff(segment)))) <= math.radians(straight_deg)  # run k, k+1, k+2
-    out = np.full(n, np.nan)
     limit = math.radians(straight_deg)
+    straight = np.abs(np.angle(np.exp(1j * np.diff(segment)))) <= limit  # the run of frames k, k + 1, k + 2
+    out = np.full(n, np.nan)
     for k in range(n):  # the runs centred on k, ending at it, starting at it: the first, unless two disagree
         runs = ((k - 1, azimuth[k]), (k - 2, segment[k - 1] if k >= 1 else np.nan),
                 (k, segment[k] if k < n - 1 else np.nan))
