@@ -46,7 +46,7 @@ def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_bette
     median 5.3 m, p90 25.6 m (the old rule: 5.9 / 28.8 m), against the nearest training frame's 8.5 m."""
     need_data(DATA / "seneca" / "train.csv")
     course = {r["file"]: math.radians(float(r["gps_track_deg"]))
-              for r in csv.DictReader(open(DATA / "seneca" / "gps.csv"))}
+              for r in csv.DictReader((DATA / "seneca" / "gps.csv").read_text().splitlines())}
     describer = make_describer(Config().descriptor)
     learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / "map", Config(), describer, progress=False)
     manifest = mapstore.read_manifest(tmp_path / "map")
@@ -62,7 +62,7 @@ def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_bette
             if np.isfinite(poses.angles[k]).all():
                 offsets.append(abs(np.angle(np.exp(1j * (poses.angles[k, 2] - truth)))))
     assert len(offsets) >= 10
-    assert np.degrees(max(offsets)) < 45.0  # (the fitted yaw offset, Seneca's crab, is within about 10°)
+    assert np.degrees(max(offsets)) < 45.0  # (a prior's yaw is the direction plus the yaw offset fitted earlier)
     assert np.sum(np.degrees(old_offsets) > 45.0) >= 3  # the same frames by the old rule: this can fail
 
     results = evaluate(Localiser(tmp_path / "map", describer), read_manifest(DATA / "seneca" / "test.csv"),
