@@ -128,6 +128,11 @@ class EstimatorConfig:
     # sub-maps' height (`registration.camera.sane`) is replaced by a prior pose (`registration.camera.with_priors`).
     # docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True
+    # A frame without a fitted pose gets a prior one yawed along the flight direction only where it lies on a straight
+    # run of three frames (turning by at most this many degrees; `registration.camera.track_azimuth`): a sub-map's
+    # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
+    # docs/registration.md, "Large errors on the real flights".
+    prior_straight_deg: float = 30.0
     # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
     # "joint", one PnP over the agreeing candidates' matches; "median", a PnP per candidate and their inlier-weighted
     # median (each training frame's fitted pose errs on its own: the median averages them). "joint" stays the
@@ -226,6 +231,9 @@ class Config:
             raise SkylocError(f"config: estimator.height must be 'auto', 'learnt' or 'pose', not {e.height!r}")
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
+        if not 0 <= e.prior_straight_deg <= 180:
+            raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
+                              f"not {e.prior_straight_deg!r}")
         if e.verify_k < 1 or e.verify_submaps < 1 or e.verify_enough < 0 or e.refine_query_features < 0:
             raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1, verify_enough and "
                               "refine_query_features >= 0")
