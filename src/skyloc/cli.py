@@ -49,6 +49,8 @@ def cmd_learn(args: argparse.Namespace) -> None:
     print(f"learnt {report.frames_used} frames ({report.path_length_m:.0f} m{closer}) into {args.map}: {new}{refits}, "
           f"{report.describe_ms:.1f} ms/frame to describe, "
           f"max {max(report.train_ms):.1f} ms from sub-map close to models on disk")
+    if report.tag_offset is not None:
+        print(report.tag_offset.summary())
     report_skips(report.skipped)
 
 

@@ -134,6 +134,11 @@ class EstimatorConfig:
     # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
     # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
     pose_fusion: str = "joint"
+    # Which registered candidates place the query (`skyloc.search.verify.Verifier._own_direction`): "own", those
+    # flown the query's way (image "up" within 45° of its heading) where there are some, else all; "all", every one
+    # (the way before). A GPS tag offset in the aircraft's frame (a camera–GPS lag) cancels within one direction of
+    # flight and doubles across two (docs/registration.md, "Direction of flight").
+    direction: str = "own"
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by
@@ -226,6 +231,8 @@ class Config:
             raise SkylocError(f"config: estimator.height must be 'auto', 'learnt' or 'pose', not {e.height!r}")
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
+        if e.direction not in ("own", "all"):
+            raise SkylocError(f"config: estimator.direction must be 'own' or 'all' (got {e.direction!r})")
         if e.verify_k < 1 or e.verify_submaps < 1 or e.verify_enough < 0 or e.refine_query_features < 0:
             raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1, verify_enough and "
                               "refine_query_features >= 0")

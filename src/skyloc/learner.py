@@ -28,8 +28,8 @@ from skyloc.config import Config
 from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
-from skyloc.flight import Anchor, Flight, Frame, path_length
-from skyloc.registration import camera, register
+from skyloc.flight import Anchor, Flight, Frame, flight_enu, path_length
+from skyloc.registration import camera, offset, register
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
@@ -49,6 +49,7 @@ class LearnReport:
     global_train_ms: float | None = None  # whole-map estimators: the refit at the end of the flight
     refits: int = 0  # cells: times a cell's sub-map was refitted on a revisit
     too_close: int = 0  # frames not learnt: nearer the last learnt frame than submap.min_spacing_m
+    tag_offset: offset.TagOffset | None = None  # the GPS tags' offset from the images, where the map measures it
 
 
 def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path) -> None:
@@ -370,6 +371,18 @@ class Learner:
         else:
             mapstore.write_manifest(self.map_dir, self.manifest)
 
+    def measure_tag_offset(self, flight: Flight) -> offset.TagOffset | None:
+        """The GPS tags' offset from the images over the whole map (`skyloc.registration.offset`), recorded with
+        this flight in the manifest ("tag_offset"); None where the map holds no ground flown both ways."""
+        submaps = [mapstore.load_submap(self.map_dir, r) for r in self.manifest.submaps]
+        speed = offset.ground_speed(np.array([np.nan if f.time is None else f.time for f in flight.frames]),
+                                    flight_enu(flight, self.manifest.anchor))
+        tags = offset.measure(submaps, register.make_registrar(self.config.estimator), speed)
+        if tags is not None:
+            self.manifest.flights[-1]["tag_offset"] = tags.to_json()
+            mapstore.write_manifest(self.map_dir, self.manifest)
+        return tags
+
     def submap_ids(self) -> list[int]:
         """The sub-maps this learner wrote (created or refitted), in id order."""
         return sorted({r.id for r in self.written})
@@ -412,6 +425,7 @@ def learn(flight: Flight, map_dir: Path, config: Config, describer: Describer | 
                         "altitude_datum": flight.altitude_datum, "path_length_m": round(length, 3),
                         "submap_config": dataclasses.asdict(config.submap),
                         "learnt_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+        tags = learner.measure_tag_offset(flight) if config.estimator.refine else None
     return LearnReport(Path(map_dir), len(describe_ms), skipped, learner.new_submaps, length,
                        float(np.mean(describe_ms)), [r.train_ms for r in learner.written], learner.global_train_ms,
-                       learner.refits, learner.too_close)
+                       learner.refits, learner.too_close, tags)

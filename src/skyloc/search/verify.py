@@ -32,6 +32,9 @@ if TYPE_CHECKING:
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
 POSE_AGREE_M = 20.0  # fusion "median": per-candidate poses within this of the best-supported one's are fused
+# Direction of flight (`Verifier._own_direction`): a candidate frame whose image "up" lies within this of the
+# query's was flown the query's way (a camera fixed to the airframe, or a gimbal following its yaw)
+OWN_DIRECTION_DEG = 45.0
 ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
 PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the query enlarged by these (it flew
 # higher, lower than learnt or than the height held from the last GPS fix)
@@ -97,7 +100,7 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint") -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", direction: str = "own") -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -105,6 +108,7 @@ class Verifier:
         self.placement = placement
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
+        self.direction = direction  # "own": placed from the candidates flown the query's way where there are some
         self.frames: dict[int, FrameSet] = {}
 
     @classmethod
@@ -114,7 +118,7 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search, estimator.pose_fusion)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.direction)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -174,7 +178,7 @@ class Verifier:
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
-            self._register(candidates, lambda c: query, self.registrar, False, placed)
+            self._register(candidates, lambda c: query, self.registrar, False, placed, heading_deg)
         else:
             stages = self._stages(not np.isfinite(up) or up_assumed)
             prepared: list[_Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
@@ -191,7 +195,8 @@ class Verifier:
                     for scale in scales:
                         if placed:
                             return
-                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed)
+                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed,
+                                       heading_deg)
 
             run(candidates, range(len(stages)))
             if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
@@ -199,6 +204,7 @@ class Verifier:
                 run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
         if not placed:
             return None
+        placed = self._own_direction(placed, heading_deg)
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
@@ -235,9 +241,11 @@ class Verifier:
         return stages
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
-                  placed: list[tuple[Candidate, register.Placement, register.Registration]]) -> None:
+                  placed: list[tuple[Candidate, register.Placement, register.Registration]],
+                  heading_deg: float = float("nan")) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
-        `second`: against the training frames' second (cascade) keypoints."""
+        `second`: against the training frames' second (cascade) keypoints. With `enough`, stop at a registration with
+        that many inliers (direction "own": to a frame flown the query's way, `heading_deg` or as registered)."""
         for c in candidates:
             frames = self.frames[c.submap]
             reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
@@ -250,8 +258,30 @@ class Verifier:
             placement = register.place(registration, query, reference, frames.factors[c.frame], frames.track[c.frame])
             if placement is not None:
                 placed.append((c, placement, registration))
-                if self.enough and placement.inliers >= self.enough:
+                if self.enough and placement.inliers >= self.enough and (
+                        self.direction != "own" or self._own_way(c, placement, heading_deg)):
                     return
+
+    def _own_way(self, c: Candidate, placement: register.Placement, heading_deg: float) -> bool:
+        """Whether candidate frame c was flown the query's way: its image "up" within OWN_DIRECTION_DEG of the
+        query's (`heading_deg`, the aircraft's, where known; else as this registration turns the frame's)."""
+        query = heading_deg if np.isfinite(heading_deg) else placement.heading_deg
+        gap = abs((self.frames[c.submap].heading_deg(c.frame) - query + 180.0) % 360.0 - 180.0)
+        return bool(gap <= OWN_DIRECTION_DEG)
+
+    def _own_direction(self, placed: list[tuple[Candidate, register.Placement, register.Registration]],
+                       heading_deg: float) -> list[tuple[Candidate, register.Placement, register.Registration]]:
+        """Direction "own": where the registered candidates include frames flown the query's way and frames flown
+        otherwise, those of its own way alone (else all). A GPS tag offset from the image in the aircraft's frame (a
+        camera–GPS time lag, a pitched camera) is the same on every frame flown one way, so a query placed from
+        frames flown its way is placed in its own tags' convention; from frames flown the other way it is off by
+        twice the offset (Seneca: +12 m along the track; docs/registration.md, "Direction of flight"). The query's
+        heading: the aircraft's where known, else the best-supported registration's."""
+        if self.direction != "own":
+            return placed
+        best = max(placed, key=lambda cpr: cpr[1].inliers)[1]
+        own = [cpr for cpr in placed if self._own_way(cpr[0], best, heading_deg)]
+        return own if own else placed
 
     def _pose(self, query_size: tuple[int, int],
               chosen: list[tuple[Candidate, register.Placement, register.Registration]],
