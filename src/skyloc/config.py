@@ -134,11 +134,16 @@ class EstimatorConfig:
     # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
     # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
     pose_fusion: str = "joint"
-    # Which registered candidates place the query (`skyloc.search.verify.Verifier._own_direction`): "own", those
-    # flown the query's way (image "up" within 45° of its heading) where there are some, else all; "all", every one
-    # (the way before). A GPS tag offset in the aircraft's frame (a camera–GPS lag) cancels within one direction of
-    # flight and doubles across two (docs/registration.md, "Direction of flight").
-    direction: str = "own"
+    # Which registered candidates place the query (`skyloc.search.verify.Verifier._own_direction`): "all", every one
+    # (the default); "own", those flown the query's way (image "up" within 45° of its heading) where there are some.
+    # A GPS tag offset in the aircraft's frame (a camera-GPS lag) cancels within one direction of flight and doubles
+    # across two. "own" wins seneca-lines (14.1 -> 10.6 m) and loses m2ea, m3t and Callas' p90 (docs/registration.md,
+    # "Direction of flight").
+    direction: str = "all"
+    # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
+    # where the map holds ground flown both ways (`skyloc.registration.offset`; none measured: no correction). Off by
+    # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
+    tag_offset: bool = False
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by

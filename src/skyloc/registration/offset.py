@@ -9,9 +9,10 @@ r = R(ψ_j)·b − R(ψ_i)·b (ψ the frames' headings, R turning (along, across
 over common ground, is registered; each frame is placed by PnP on the other's ground points
 (`skyloc.registration.camera.locate`), and b is the robust least-squares solution of those residuals.
 
-b is in the frame of each image's "up" (the heading the registration sees: the nose, for a camera fixed to the
-airframe or a gimbal that follows its yaw): along is forward, across is to the right. A lag is along the direction
-of travel; where the camera is crabbed, across takes a share of it. The lag equivalent is −along / ground speed.
+The fit is made in the frame of each image's "up" (the heading a registration sees, for the query too); b is
+reported along the flight and to its right, turned by the map's mount angle (the circular mean of image "up" less
+the GPS track over its frames: 0 for a camera whose "up" is the nose, ±90° for one mounted across; a crab angle
+adds to it). A lag is along the flight; the lag equivalent is −along / ground speed.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ class TagOffset:
     across_m: float
     sigma_m: float
     pairs: int
+    mount_deg: float = 0.0  # image "up" less the direction of flight (circular mean over the map's frames)
     speed_mps: float = float("nan")
     lag_s: float = float("nan")
 
@@ -56,15 +58,16 @@ class TagOffset:
         if not data:
             return None
         return cls(float(data["along_m"]), float(data["across_m"]), float(data["sigma_m"]), int(data["pairs"]),
-                   float(data.get("speed_mps", float("nan"))), float(data.get("lag_s", float("nan"))))
+                   float(data.get("mount_deg", 0.0)), float(data.get("speed_mps", float("nan"))),
+                   float(data.get("lag_s", float("nan"))))
 
     def vector(self, heading_deg: float) -> np.ndarray:
         """The offset in east/north metres for a frame whose image "up" points at `heading_deg`."""
-        return turn(heading_deg) @ np.array([self.along_m, self.across_m])
+        return turn(heading_deg - self.mount_deg) @ np.array([self.along_m, self.across_m])
 
     def summary(self) -> str:
         lag = f", {self.lag_s:+.2f} s of camera–GPS lag at {self.speed_mps:.1f} m/s" if np.isfinite(self.lag_s) else ""
-        return (f"GPS tags off the images by {self.along_m:+.1f} m along the heading, {self.across_m:+.1f} m across "
+        return (f"GPS tags off the images by {self.along_m:+.1f} m along the flight, {self.across_m:+.1f} m to its right "
                 f"(± {self.sigma_m:.1f} m, from {self.pairs} registrations between frames flown opposite ways{lag})")
 
 
@@ -78,15 +81,19 @@ def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: flo
     """The tag offset from registrations between frames flown different ways (see the module docstring); None where
     fewer than MIN_PAIRS such pairs place (one direction learnt: the offset is not observable)."""
     frames = []  # (sub-map, frame, keypoints, factor, tag, heading, poses)
+    mount = []  # per frame, image "up" less the GPS track (unit complex)
     for s in submaps:
         if not s.refine or "pose_angles" not in s.refine:
             continue
         keypoints, factors = register.unpack(s.refine)
         poses = camera.unpack(s.refine)
+        track = camera.track_azimuth(s.track)
         for i, (k, f) in enumerate(zip(keypoints, factors)):
             if np.isfinite(f) and poses.known(i):
                 up = f * 1j
                 frames.append((s.id, i, k, f, s.track[i], float(np.degrees(np.arctan2(up.real, up.imag))), poses))
+                if np.isfinite(track[i]):
+                    mount.append(np.exp(1j * (np.arctan2(up.real, up.imag) - track[i])))
     if len(frames) < 2:
         return None
     tags = np.array([f[4][:2] for f in frames])
@@ -115,9 +122,10 @@ def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: flo
         sigma = float(np.sqrt(np.trace(np.linalg.inv(A.T @ A)))) * spread
     except np.linalg.LinAlgError:
         return None
-    along, across = (float(v) for v in fit.x)
+    mount_deg = float(np.degrees(np.angle(np.mean(mount)))) if mount else 0.0
+    along, across = (float(v) for v in turn(-mount_deg).T @ turn(0.0) @ fit.x)  # image-up frame → flight frame
     lag = -along / speed_mps if np.isfinite(speed_mps) and speed_mps > 0 else float("nan")
-    return TagOffset(along, across, sigma, len(rows), speed_mps, lag)
+    return TagOffset(along, across, sigma, len(rows), mount_deg, speed_mps, lag)
 
 
 def _placed(query: tuple, train: tuple, registrar: register.Registrar) -> np.ndarray | None:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from skyloc.descriptor import normalise
-from skyloc.registration import camera, register
+from skyloc.registration import camera, offset, register
 from skyloc.search.keyframe import Recogniser
 
 if TYPE_CHECKING:
@@ -100,7 +100,7 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint", direction: str = "own") -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", direction: str = "all") -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -109,6 +109,7 @@ class Verifier:
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.direction = direction  # "own": placed from the candidates flown the query's way where there are some
+        self.offset: offset.TagOffset | None = None  # the map's measured tag offset, to correct candidates by
         self.frames: dict[int, FrameSet] = {}
 
     @classmethod
@@ -204,14 +205,16 @@ class Verifier:
                 run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
         if not placed:
             return None
-        placed = self._own_direction(placed, heading_deg)
+        query_heading = heading_deg if np.isfinite(heading_deg) else max(placed, key=lambda cpr: cpr[1].inliers)[1] \
+            .heading_deg  # the aircraft's, else as the best-supported registration turns the query
+        placed = [(c, self._corrected(c, p, query_heading), r) for c, p, r in self._own_direction(placed, heading_deg)]
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
         size = query.size if query is not None else (image.shape[1], image.shape[0])
         pose = None
         if self.placement == "camera":
-            pose = self._pose(size, placed if self.fusion == "median" else agree, attitude)
+            pose = self._pose(size, placed if self.fusion == "median" else agree, attitude, query_heading)
         en = fused.en if pose is None else pose.centre[:2].copy()
         heading = fused.heading_deg if pose is None else pose.heading_deg
         return Verified(best_c.submap, best_c.frame, en, heading, best.inliers, len(agree), pose,
@@ -283,18 +286,35 @@ class Verifier:
         own = [cpr for cpr in placed if self._own_way(cpr[0], best, heading_deg)]
         return own if own else placed
 
+    def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
+        """East/north metres that move a placement from candidate c into the query's tag convention: the map's
+        measured tag offset (`registration.offset`) at the query's heading less that at the candidate frame's
+        (zero without a measured offset, or for a frame not flown the opposite way: within
+        180° − offset.MIN_GAP_DEG of the query's heading the offsets are taken as equal)."""
+        heading = self.frames[c.submap].heading_deg(c.frame)
+        gap = abs((heading - query_heading + 180.0) % 360.0 - 180.0)
+        if self.offset is None or not gap >= offset.MIN_GAP_DEG:
+            return np.zeros(2)
+        return self.offset.vector(query_heading) - self.offset.vector(heading)
+
+    def _corrected(self, c: Candidate, p: register.Placement, query_heading: float) -> register.Placement:
+        """Placement p (from candidate c) moved by `_shift`."""
+        shift = self._shift(c, query_heading)
+        return replace(p, en=p.en + shift) if shift.any() else p
+
     def _pose(self, query_size: tuple[int, int],
               chosen: list[tuple[Candidate, register.Placement, register.Registration]],
-              attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
+              attitude: tuple[float, float] = (float("nan"), float("nan")),
+              query_heading: float = float("nan")) -> camera.QueryPose | None:
         """The query camera from the chosen candidates: fusion "joint", one PnP over all their inlier matches
         (`_locate`); "median", a PnP per candidate and the inlier-weighted median of those within POSE_AGREE_M of
         the best-supported one (each training frame's fitted pose errs on its own, and a joint RANSAC keeps the
         matches of one frame: the median averages the frames' errors instead). None where no pose is plausible."""
         if self.fusion != "median":
-            return self._locate(query_size, chosen, attitude)
+            return self._locate(query_size, chosen, attitude, query_heading)
         poses = []
         for cpr in chosen:
-            pose = self._locate(query_size, [cpr], attitude)
+            pose = self._locate(query_size, [cpr], attitude, query_heading)
             if pose is not None:
                 poses.append((pose, cpr[2].inliers))
         if len(poses) < 2:
@@ -306,16 +326,18 @@ class Verifier:
 
     def _locate(self, query_size: tuple[int, int],
                 agree: list[tuple[Candidate, register.Placement, register.Registration]],
-                attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
+                attitude: tuple[float, float] = (float("nan"), float("nan")),
+                query_heading: float = float("nan")) -> camera.QueryPose | None:
         """One PnP over the candidates' inlier matches (query pixels ↔ ground points through the candidate frame's
-        pose); None where no candidate has a pose or the pose is not plausible."""
+        pose, moved by `_shift`); None where no candidate has a pose or the pose is not plausible."""
         pixels, ground, heights, ground_z, focal, tilts = [], [], [], [], [], []
         for c, _, r in agree:
             frames = self.frames[c.submap]
             if frames.poses is None or not frames.poses.known(c.frame):
                 continue
             pixels.append(r.query_xy)
-            ground.append(frames.poses.ground(c.frame, r.train_xy, frames.keypoints[c.frame].size))
+            ground.append(frames.poses.ground(c.frame, r.train_xy, frames.keypoints[c.frame].size)
+                          + [*self._shift(c, query_heading), 0.0])
             heights.append(frames.poses.centres[c.frame, 2] - frames.poses.ground_z)
             ground_z.append(frames.poses.ground_z)
             focal.append(frames.poses.focal[c.frame])

@@ -1,0 +1,113 @@
+"""A GPS tag offset from the image in the aircraft's frame (a camera–GPS lag): measured by the map where it holds
+ground flown both ways, unobservable (not measured) where it holds one way; placement from the frames flown the
+query's own way (`estimator.direction = "own"`) or corrected by the measured offset (`estimator.tag_offset`)."""
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skyloc.config import Config
+from skyloc.evaluate import evaluate
+from skyloc.io.sources import read_manifest
+from skyloc.learner import learn
+from skyloc.localiser import Localiser
+from skyloc.registration import offset
+
+from conftest import ANCHOR, ground_texture, trivial_errors, write_line_flight
+
+LAG_M = 6.0  # each tag lies this far behind its image along the flight (0.6 s at 10 m/s)
+
+
+def _lagged(folder: Path, xs: list[float], name: str, westward: bool, texture: np.ndarray) -> list[list[str]]:
+    """Rows of a line flown east (or west) whose tags trail their images by LAG_M."""
+    path = write_line_flight(folder, xs, name, texture, westward=westward)
+    rows = list(csv.reader(open(path)))[1:]
+    for row, x in zip(rows, xs):
+        lat, lon, _ = ANCHOR.to_geodetic(np.array([x + (LAG_M if westward else -LAG_M), 0.0, 0.0]))
+        row[1], row[2] = f"{lat:.9f}", f"{lon:.9f}"
+    return rows
+
+
+def _write(folder: Path, name: str, rows: list[list[str]]) -> Path:
+    path = folder / name
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows([["file", "lat", "lon", "alt", "time"], *rows])
+    return path
+
+
+def _config(direction: str, tag_offset: bool) -> Config:
+    config = Config()
+    config.estimator.direction, config.estimator.tag_offset = direction, tag_offset
+    return config
+
+
+@pytest.fixture
+def both_ways(tmp_path: Path, describer):
+    """A 600 m line flown east, then back west over the same ground, tags lagging; test frames flown east."""
+    texture = ground_texture(seed=5)
+    xs = [10.0 * i for i in range(60)]
+    east = _lagged(tmp_path, xs, "east.csv", False, texture)
+    west = _lagged(tmp_path, xs[::-1], "west.csv", True, texture)
+    for i, row in enumerate(west):
+        row[4] = str(2000 + i)
+    train = _write(tmp_path, "train.csv", east + west)
+    test = _write(tmp_path, "test.csv", _lagged(tmp_path, [10.0 * i + 5 for i in range(3, 56, 4)], "q.csv", False,
+                                                texture))
+    report = learn(read_manifest(train), tmp_path / "map", _config("own", False), describer, progress=False)
+    return tmp_path / "map", test, report
+
+
+def _errors(map_dir: Path, test: Path, describer, direction: str, tag_offset: bool) -> np.ndarray:
+    """Per test frame, the horizontal error (m) against its tag, with the verifier set this way."""
+    localiser = Localiser(map_dir, describer)
+    localiser.verifier.direction = direction
+    flights = read_manifest_json(map_dir)["flights"]
+    localiser.verifier.offset = offset.TagOffset.from_json(flights[-1].get("tag_offset")) if tag_offset else None
+    result = evaluate(localiser, read_manifest(test), progress=False)
+    return np.array([np.linalg.norm(np.subtract(f["estimate"][:2], f["truth"][:2])) for f in result["frames"]])
+
+
+def test_the_map_measures_the_tag_offset_of_a_line_flown_both_ways(both_ways):
+    map_dir, _, report = both_ways
+    tags = report.tag_offset
+    assert tags is not None and tags.pairs >= offset.MIN_PAIRS
+    assert tags.along_m == pytest.approx(-LAG_M, abs=1.5) and tags.across_m == pytest.approx(0.0, abs=1.5)
+    assert tags.speed_mps == pytest.approx(10.0, rel=0.05) and tags.lag_s == pytest.approx(0.6, abs=0.15)
+    stored = [f["tag_offset"] for f in read_manifest_json(map_dir)["flights"]]
+    assert stored[-1]["along_m"] == pytest.approx(tags.along_m, abs=1e-3)
+
+
+def read_manifest_json(map_dir: Path) -> dict:
+    import json
+
+    return json.loads((map_dir / "manifest.json").read_text())
+
+
+def test_a_line_flown_one_way_measures_no_offset(tmp_path, describer):
+    """One direction learnt: the offset shifts the whole map rigidly, and nothing in its images can see it."""
+    rows = _lagged(tmp_path, [10.0 * i for i in range(60)], "east.csv", False, ground_texture(seed=5))
+    report = learn(read_manifest(_write(tmp_path, "train.csv", rows)), tmp_path / "map", Config(), describer,
+                   progress=False)
+    assert report.tag_offset is None
+    assert "tag_offset" not in read_manifest_json(tmp_path / "map")["flights"][-1]
+
+
+def test_frames_flown_the_querys_way_place_it_in_its_tags_convention(both_ways, describer):
+    """Placed from every candidate, some test frames take the westbound frames' tags (2 × 6 m off); from those
+    flown its own way, or corrected by the measured offset, each is placed near its own (lagging) tag, and better
+    than the trivial answers."""
+    map_dir, test, _ = both_ways
+    every = _errors(map_dir, test, describer, "all", False)
+    own = _errors(map_dir, test, describer, "own", False)
+    corrected = _errors(map_dir, test, describer, "all", True)
+    assert np.max(every) > 1.5 * LAG_M  # the other way's tags: twice the offset
+    assert np.median(own) < 1.5 and np.max(own) < 0.5 * LAG_M
+    assert np.median(corrected) < 2.5 and np.max(corrected) < LAG_M
+    truth = np.array([[10.0 * i + 5 - LAG_M, 0.0] for i in range(3, 56, 4)])
+    track = np.array([[10.0 * i - LAG_M, 0.0] for i in range(60)] + [[10.0 * i + LAG_M, 0.0] for i in range(60)])
+    for name, trivial in trivial_errors(truth, track).items():
+        assert np.median(own) < 0.3 * np.median(trivial), name
+    nearest = np.min(np.linalg.norm(truth[:, None] - track[None], axis=2), axis=1)  # 3 m: a westbound tag
+    assert np.median(own) < 0.5 * np.median(nearest)
