@@ -115,6 +115,10 @@ BREAKS = {
                                ["tests/test_prior.py::test_opening_by_area_gives_the_same_estimates_inside_the_radius"]),
     "fusion-joint": Break("fusion \"median\" makes one joint PnP, as \"joint\" does",
                           ["tests/test_placement_fit.py"]),
+    "direction-all": Break("direction \"own\" places the query from every candidate, as \"all\" does",
+                           ["tests/test_direction.py"]),
+    "tag-offset-never": Break("the map never measures its tags' offset (one direction learnt or two)",
+                              ["tests/test_direction.py"]),
     "fit-unchecked": Break("a sub-map's fit is never judged degenerate (factors always explain the GPS, every pose "
                            "is sane)", ["tests/test_placement_fit.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
@@ -349,6 +353,18 @@ def _fusion_joint() -> None:
     Verifier._pose = lambda self, size, chosen, *args, **kwargs: self._locate(size, chosen, *args, **kwargs)
 
 
+def _direction_all() -> None:
+    from skyloc.search.verify import Verifier
+
+    Verifier._own_direction = lambda self, placed, *args, **kwargs: placed
+
+
+def _tag_offset_never() -> None:
+    from skyloc.registration import offset
+
+    offset.measure = lambda *args, **kwargs: None
+
+
 def _fit_unchecked() -> None:
     from skyloc.registration import camera, register
 
@@ -442,7 +458,7 @@ def apply(name: str) -> None:
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
-         "fit-unchecked": _fit_unchecked}[name]()
+         "fit-unchecked": _fit_unchecked, "direction-all": _direction_all, "tag-offset-never": _tag_offset_never}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

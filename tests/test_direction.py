@@ -3,6 +3,7 @@ ground flown both ways, unobservable (not measured) where it holds one way; plac
 query's own way (`estimator.direction = "own"`) or corrected by the measured offset (`estimator.tag_offset`)."""
 
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,9 @@ from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.registration import offset
 
-from conftest import ANCHOR, ground_texture, trivial_errors, write_line_flight
+from skyloc.describe import Describer
+
+from conftest import ANCHOR, TinyBackbone, ground_texture, trivial_errors, write_line_flight
 
 LAG_M = 6.0  # each tag lies this far behind its image along the flight (0.6 s at 10 m/s)
 
@@ -37,15 +40,10 @@ def _write(folder: Path, name: str, rows: list[list[str]]) -> Path:
     return path
 
 
-def _config(direction: str, tag_offset: bool) -> Config:
-    config = Config()
-    config.estimator.direction, config.estimator.tag_offset = direction, tag_offset
-    return config
-
-
-@pytest.fixture
-def both_ways(tmp_path: Path, describer):
+@pytest.fixture(scope="module")
+def both_ways(tmp_path_factory):
     """A 600 m line flown east, then back west over the same ground, tags lagging; test frames flown east."""
+    tmp_path = tmp_path_factory.mktemp("both_ways")
     texture = ground_texture(seed=5)
     xs = [10.0 * i for i in range(60)]
     east = _lagged(tmp_path, xs, "east.csv", False, texture)
@@ -55,8 +53,12 @@ def both_ways(tmp_path: Path, describer):
     train = _write(tmp_path, "train.csv", east + west)
     test = _write(tmp_path, "test.csv", _lagged(tmp_path, [10.0 * i + 5 for i in range(3, 56, 4)], "q.csv", False,
                                                 texture))
-    report = learn(read_manifest(train), tmp_path / "map", _config("own", False), describer, progress=False)
+    report = learn(read_manifest(train), tmp_path / "map", Config(), Describer(TinyBackbone()), progress=False)
     return tmp_path / "map", test, report
+
+
+def read_manifest_json(map_dir: Path) -> dict:
+    return json.loads((map_dir / "manifest.json").read_text())
 
 
 def _errors(map_dir: Path, test: Path, describer, direction: str, tag_offset: bool) -> np.ndarray:
@@ -77,12 +79,6 @@ def test_the_map_measures_the_tag_offset_of_a_line_flown_both_ways(both_ways):
     assert tags.speed_mps == pytest.approx(10.0, rel=0.05) and tags.lag_s == pytest.approx(0.6, abs=0.15)
     stored = [f["tag_offset"] for f in read_manifest_json(map_dir)["flights"]]
     assert stored[-1]["along_m"] == pytest.approx(tags.along_m, abs=1e-3)
-
-
-def read_manifest_json(map_dir: Path) -> dict:
-    import json
-
-    return json.loads((map_dir / "manifest.json").read_text())
 
 
 def test_a_line_flown_one_way_measures_no_offset(tmp_path, describer):
