@@ -64,9 +64,7 @@ def read_manifest_json(map_dir: Path) -> dict:
 def _errors(map_dir: Path, test: Path, describer, direction: str, tag_offset: bool) -> np.ndarray:
     """Per test frame, the horizontal error (m) against its tag, with the verifier set this way."""
     localiser = Localiser(map_dir, describer)
-    localiser.verifier.direction = direction
-    flights = read_manifest_json(map_dir)["flights"]
-    localiser.verifier.offset = offset.TagOffset.from_json(flights[-1].get("tag_offset")) if tag_offset else None
+    localiser.verifier.direction, localiser.verifier.correct = direction, tag_offset
     result = evaluate(localiser, read_manifest(test), progress=False)
     return np.array([np.linalg.norm(np.subtract(f["estimate"][:2], f["truth"][:2])) for f in result["frames"]])
 

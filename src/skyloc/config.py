@@ -135,10 +135,10 @@ class EstimatorConfig:
     # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
     pose_fusion: str = "joint"
     # Which registered candidates place the query (`skyloc.search.verify.Verifier._own_direction`): "all", every one
-    # (the default); "own", those flown the query's way (image "up" within 45° of its heading) where there are some.
-    # A GPS tag offset in the aircraft's frame (a camera-GPS lag) cancels within one direction of flight and doubles
-    # across two. "own" wins seneca-lines (14.1 -> 10.6 m) and loses m2ea, m3t and Callas' p90 (docs/registration.md,
-    # "Direction of flight").
+    # (the default); "own", those flown the query's way (image "up" within 45° of its heading) where there are some,
+    # on a map that measured a tag offset (`tag_offset` below; without one, leaving candidates out only loses
+    # evidence). A GPS tag offset in the aircraft's frame (a camera-GPS lag) cancels within one direction of flight
+    # and doubles across two. "own" loses Seneca's split (5.9 -> 6.1 m; docs/registration.md, "Direction of flight").
     direction: str = "all"
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none measured: no correction). Off by

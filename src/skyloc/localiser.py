@@ -109,9 +109,8 @@ class Localiser:
         self.refine = e.refine
         self.verifier = Verifier.from_config(e, clahe=self.inputs != "keypoints")
         self.registrar = self.verifier.registrar
-        if e.tag_offset:  # the tags' offset from the images, as learn measured it (the latest flight that did)
-            measured = [f["tag_offset"] for f in self.manifest.flights if f.get("tag_offset")]
-            self.verifier.offset = offset.TagOffset.from_json(measured[-1]) if measured else None
+        measured = [f["tag_offset"] for f in self.manifest.flights if f.get("tag_offset")]  # as learn measured it
+        self.verifier.offset = offset.TagOffset.from_json(measured[-1]) if measured else None
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²); a
         # window's are computed (O(its samples²): what it holds, not the map)

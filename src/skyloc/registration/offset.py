@@ -61,6 +61,11 @@ class TagOffset:
                    float(data.get("mount_deg", 0.0)), float(data.get("speed_mps", float("nan"))),
                    float(data.get("lag_s", float("nan"))))
 
+    @property
+    def significant(self) -> bool:
+        """Larger than twice its 1-σ: there is an offset to speak of."""
+        return bool(np.hypot(self.along_m, self.across_m) > 2.0 * self.sigma_m)
+
     def vector(self, heading_deg: float) -> np.ndarray:
         """The offset in east/north metres for a frame whose image "up" points at `heading_deg`."""
         return turn(heading_deg - self.mount_deg) @ np.array([self.along_m, self.across_m])

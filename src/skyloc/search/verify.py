@@ -100,7 +100,8 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint", direction: str = "all") -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", direction: str = "all",
+                 correct: bool = False) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -109,7 +110,8 @@ class Verifier:
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.direction = direction  # "own": placed from the candidates flown the query's way where there are some
-        self.offset: offset.TagOffset | None = None  # the map's measured tag offset, to correct candidates by
+        self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
+        self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
     @classmethod
@@ -119,7 +121,8 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.direction)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.direction,
+                   estimator.tag_offset)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -262,8 +265,14 @@ class Verifier:
             if placement is not None:
                 placed.append((c, placement, registration))
                 if self.enough and placement.inliers >= self.enough and (
-                        self.direction != "own" or self._own_way(c, placement, heading_deg)):
+                        not self._directed or self._own_way(c, placement, heading_deg)):
                     return
+
+    @property
+    def _directed(self) -> bool:
+        """Direction "own" applies: the map measured a tag offset larger than twice its 1-σ (without one, frames
+        flown the other way place the query as well, and leaving them out only loses their evidence)."""
+        return self.direction == "own" and self.offset is not None and self.offset.significant
 
     def _own_way(self, c: Candidate, placement: register.Placement, heading_deg: float) -> bool:
         """Whether candidate frame c was flown the query's way: its image "up" within OWN_DIRECTION_DEG of the
@@ -279,8 +288,9 @@ class Verifier:
         camera–GPS time lag, a pitched camera) is the same on every frame flown one way, so a query placed from
         frames flown its way is placed in its own tags' convention; from frames flown the other way it is off by
         twice the offset (Seneca: +12 m along the track; docs/registration.md, "Direction of flight"). The query's
-        heading: the aircraft's where known, else the best-supported registration's."""
-        if self.direction != "own":
+        heading: the aircraft's where known, else the best-supported registration's. Only where the map measured an
+        offset (`_directed`)."""
+        if not self._directed:
             return placed
         best = max(placed, key=lambda cpr: cpr[1].inliers)[1]
         own = [cpr for cpr in placed if self._own_way(cpr[0], best, heading_deg)]
@@ -293,7 +303,7 @@ class Verifier:
         180° − offset.MIN_GAP_DEG of the query's heading the offsets are taken as equal)."""
         heading = self.frames[c.submap].heading_deg(c.frame)
         gap = abs((heading - query_heading + 180.0) % 360.0 - 180.0)
-        if self.offset is None or not gap >= offset.MIN_GAP_DEG:
+        if not self.correct or self.offset is None or not gap >= offset.MIN_GAP_DEG:
             return np.zeros(2)
         return self.offset.vector(query_heading) - self.offset.vector(heading)
 
