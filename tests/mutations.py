@@ -458,7 +458,8 @@ def apply(name: str) -> None:
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
-         "fit-unchecked": _fit_unchecked, "direction-all": _direction_all, "tag-offset-never": _tag_offset_never}[name]()
+         "fit-unchecked": _fit_unchecked, "direction-all": _direction_all,
+         "tag-offset-never": _tag_offset_never}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

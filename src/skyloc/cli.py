@@ -51,6 +51,8 @@ def cmd_learn(args: argparse.Namespace) -> None:
           f"max {max(report.train_ms):.1f} ms from sub-map close to models on disk")
     if report.tag_offset is not None:
         print(report.tag_offset.summary())
+    elif config.estimator.refine:
+        print("GPS tags' offset from the images: not measured (the map holds no ground flown both ways)")
     report_skips(report.skipped)
 
 

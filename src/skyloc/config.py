@@ -141,7 +141,7 @@ class EstimatorConfig:
     # and doubles across two. "own" loses Seneca's split (5.9 -> 6.1 m; docs/registration.md, "Direction of flight").
     direction: str = "all"
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
-    # where the map holds ground flown both ways (`skyloc.registration.offset`; none measured: no correction). Off by
+    # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
     # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
     tag_offset: bool = False
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS

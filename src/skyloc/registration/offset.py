@@ -1,4 +1,4 @@
-"""The GPS tag's offset from the image, in the aircraft's frame, as the map measures it: a camera–GPS time lag.
+"""The GPS tags' offset from the images, in the aircraft's frame, as the map measures it (a camera–GPS lag).
 
 Where a frame's GPS tag is not where its image was taken, but off by the same vector b in the aircraft's own frame
 on every frame (a camera–GPS time lag: b = −v·Δt along the flight; a camera pitched on a fixed-wing: h·tan θ), a
@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 from skyloc.registration import camera, register
 
@@ -37,9 +38,10 @@ MAX_PAIRS = 400  # at most this many pairs are registered (the nearest first): a
 
 @dataclass
 class TagOffset:
-    """The tags' offset from the images in the aircraft's frame (metres: along its heading, to its right), its
-    formal 1-σ, the registrations it rests on (each frame of a pair placed on the other), and the equivalent camera–GPS lag at the flight's ground speed (seconds:
-    positive where the tag is where the camera was that long before the image; NaN without a speed)."""
+    """The tags' offset from the images in the aircraft's frame (metres: along the flight, to its right), its
+    formal 1-σ, the registrations it rests on (each frame of a pair placed on the other), and the equivalent
+    camera–GPS lag at the flight's ground speed (seconds: positive where the tag is where the camera was that long
+    before the image; NaN without a speed)."""
 
     along_m: float
     across_m: float
@@ -71,9 +73,12 @@ class TagOffset:
         return turn(heading_deg - self.mount_deg) @ np.array([self.along_m, self.across_m])
 
     def summary(self) -> str:
+        """One line for `skyloc learn`."""
         lag = f", {self.lag_s:+.2f} s of camera–GPS lag at {self.speed_mps:.1f} m/s" if np.isfinite(self.lag_s) else ""
-        return (f"GPS tags off the images by {self.along_m:+.1f} m along the flight, {self.across_m:+.1f} m to its right "
-                f"(± {self.sigma_m:.1f} m, from {self.pairs} registrations between frames flown opposite ways{lag})")
+        size = "" if self.significant else ": not significant"
+        return (f"GPS tags off the images by {self.along_m:+.1f} m along the flight, {self.across_m:+.1f} m to its "
+                f"right (± {self.sigma_m:.1f} m, from {self.pairs} registrations between frames flown opposite ways"
+                f"{lag}){size}")
 
 
 def turn(heading_deg: float) -> np.ndarray:
@@ -105,12 +110,10 @@ def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: flo
     width = np.median([abs(f[3]) * f[2].size[0] for f in frames])  # the footprint's width, metres
     heading = np.array([f[5] for f in frames])
     pairs = []
-    for a in range(len(frames)):
-        d = np.linalg.norm(tags - tags[a], axis=1)
-        gap = np.abs((heading - heading[a] + 180.0) % 360.0 - 180.0)
-        for b in np.flatnonzero((d <= NEAR * width) & (gap >= MIN_GAP_DEG)):
-            if b > a and frames[a][0] != frames[b][0]:
-                pairs.append((float(d[b]), a, int(b)))
+    for a, b in cKDTree(tags).query_pairs(NEAR * width):
+        gap = abs((heading[b] - heading[a] + 180.0) % 360.0 - 180.0)
+        if gap >= MIN_GAP_DEG and frames[a][0] != frames[b][0]:
+            pairs.append((float(np.linalg.norm(tags[a] - tags[b])), a, b))
     rows, residuals = [], []
     for _, a, b in sorted(pairs)[:MAX_PAIRS]:
         for i, j in ((a, b), (b, a)):

@@ -299,11 +299,11 @@ class Verifier:
     def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
         """East/north metres that move a placement from candidate c into the query's tag convention: the map's
         measured tag offset (`registration.offset`) at the query's heading less that at the candidate frame's
-        (zero without a measured offset, or for a frame not flown the opposite way: within
+        (zero without a significant measured offset, or for a frame not flown the opposite way: within
         180° − offset.MIN_GAP_DEG of the query's heading the offsets are taken as equal)."""
         heading = self.frames[c.submap].heading_deg(c.frame)
         gap = abs((heading - query_heading + 180.0) % 360.0 - 180.0)
-        if not self.correct or self.offset is None or not gap >= offset.MIN_GAP_DEG:
+        if not self.correct or self.offset is None or not self.offset.significant or not gap >= offset.MIN_GAP_DEG:
             return np.zeros(2)
         return self.offset.vector(query_heading) - self.offset.vector(heading)
 
