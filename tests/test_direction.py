@@ -11,14 +11,15 @@ import pytest
 
 from skyloc.config import Config
 from skyloc.evaluate import evaluate
+from skyloc.flight import Flight, flight_enu
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.registration import offset
 
-from skyloc.describe import Describer
+from skyloc.describe import Describer, make_describer
 
-from conftest import ANCHOR, TinyBackbone, ground_texture, trivial_errors, write_line_flight
+from conftest import ANCHOR, DATA, TinyBackbone, ground_texture, need_data, trivial_errors, write_line_flight
 
 LAG_M = 6.0  # each tag lies this far behind its image along the flight (0.6 s at 10 m/s)
 
@@ -105,3 +106,33 @@ def test_frames_flown_the_querys_way_place_it_in_its_tags_convention(both_ways, 
         assert np.median(own) < 0.3 * np.median(trivial), name
     nearest = np.min(np.linalg.norm(truth[:, None] - track[None], axis=2), axis=1)  # 3 m: a westbound tag
     assert np.median(own) < 0.5 * np.median(nearest)
+
+
+@pytest.mark.slow
+def test_the_offset_m2ea_measures_flown_both_ways_explains_and_removes_its_one_way_shift(tmp_path):
+    """m2ea (real, thermal): learnt eastbound, its westbound test frames are placed ~10 m east of their tags. Its
+    frames both ways together measure the tags' offset; −2·b predicts that shift, and applied to the one-way map
+    it places the frames closer than without it and than the trivial answers. (b is measured with the test frames'
+    own tags: this checks the measurement and the correction, it is not a result of the split.)"""
+    folder = need_data(DATA / "thermal" / "m2ea")
+    train, test = read_manifest(folder / "train.csv"), read_manifest(folder / "test.csv")
+    describer = make_describer(Config().descriptor)
+    both = Flight(sorted(train.frames + test.frames, key=lambda f: f.time), train.source)
+    tags = learn(both, tmp_path / "both", Config(), describer, progress=False).tag_offset
+    assert tags is not None and tags.significant
+    learn(train, tmp_path / "one", Config(), describer, progress=False)
+    localiser = Localiser(tmp_path / "one", describer)
+    result = evaluate(localiser, test, progress=False)
+    truth, estimate = (np.array([f[k][:2] for f in result["frames"]]) for k in ("truth", "estimate"))
+    west = np.array([-1.0, 0.0])  # the test line's direction of flight
+    shift = float(np.median((estimate - truth) @ west))
+    assert shift == pytest.approx(-2.0 * tags.along_m, abs=3.0)
+    localiser.verifier.offset, localiser.verifier.correct = tags, True
+    fixed = evaluate(localiser, test, progress=False)
+    after = np.median([np.linalg.norm(np.subtract(f["estimate"][:2], f["truth"][:2])) for f in fixed["frames"]])
+    before = np.median(np.linalg.norm(estimate - truth, axis=1))
+    assert after < 0.6 * before
+    track = flight_enu(train, localiser.manifest.anchor)[:, :2]
+    nearest = np.min(np.linalg.norm(truth[:, None] - track[None], axis=2), axis=1)
+    for name, trivial in {**trivial_errors(truth, track), "nearest": nearest}.items():
+        assert after < 0.3 * np.median(trivial), name
