@@ -99,7 +99,7 @@ def splits(names: list[str], work: Path, describer) -> None:
             continue
         predicted = -2.0 * np.array([tags.along_m, tags.across_m])
         _, fixed, _ = _frames(_run(one, scenario.test, describer, correct=True, tags=tags))
-        print(f"{name:14} {tags.along_m:+8.1f} {tags.across_m:+7.1f} {tags.sigma_m:5.1f} {tags.pairs:5d} "
+        print(f"{name:14} {tags.along_m:+8.1f} {tags.across_m:+7.1f} {tags.sigma_m:5.1f} {tags.registrations:5d} "
               f"{tags.lag_s:+6.2f} | {predicted[0]:+6.1f} {predicted[1]:+6.1f} | {observed[0]:+6.1f} {observed[1]:+6.1f}"
               f" | {_figures(error)} | {_figures(fixed)}{'' if tags.significant else ' (b not significant)'}")
 

@@ -73,7 +73,7 @@ def _errors(map_dir: Path, test: Path, describer, direction: str, tag_offset: bo
 def test_the_map_measures_the_tag_offset_of_a_line_flown_both_ways(both_ways):
     map_dir, _, report = both_ways
     tags = report.tag_offset
-    assert tags is not None and tags.pairs >= offset.MIN_PAIRS
+    assert tags is not None and tags.registrations >= offset.MIN_PLACED
     assert tags.along_m == pytest.approx(-LAG_M, abs=1.5) and tags.across_m == pytest.approx(0.0, abs=1.5)
     assert tags.speed_mps == pytest.approx(10.0, rel=0.05) and tags.lag_s == pytest.approx(0.6, abs=0.15)
     stored = [f["tag_offset"] for f in read_manifest_json(map_dir)["flights"]]

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 MIN_GAP_DEG = 120.0  # pairs flown at least this far apart in heading (opposite directions: the residual is 2b)
 NEAR = 0.35  # ... whose tags lie within this share of the footprint's width (enough common ground to register)
-MIN_PAIRS = 8  # fewer placed pairs: the offset is not measured
+MIN_PLACED = 8  # fewer placements (frames placed on frames flown the other way): the offset is not measured
 LOSS_M = 3.0  # residuals beyond this (metres) are down-weighted (soft L1): a pair placed by one weak registration
 MAX_PAIRS = 400  # at most this many pairs are registered (the nearest first): a bounded cost at learn time
 
@@ -46,7 +46,7 @@ class TagOffset:
     along_m: float
     across_m: float
     sigma_m: float
-    pairs: int
+    registrations: int
     mount_deg: float = 0.0  # image "up" less the direction of flight (circular mean over the map's frames)
     speed_mps: float = float("nan")
     lag_s: float = float("nan")
@@ -59,7 +59,7 @@ class TagOffset:
     def from_json(cls, data: dict | None) -> TagOffset | None:
         if not data:
             return None
-        return cls(float(data["along_m"]), float(data["across_m"]), float(data["sigma_m"]), int(data["pairs"]),
+        return cls(float(data["along_m"]), float(data["across_m"]), float(data["sigma_m"]), int(data["registrations"]),
                    float(data.get("mount_deg", 0.0)), float(data.get("speed_mps", float("nan"))),
                    float(data.get("lag_s", float("nan"))))
 
@@ -77,7 +77,7 @@ class TagOffset:
         lag = f", {self.lag_s:+.2f} s of camera–GPS lag at {self.speed_mps:.1f} m/s" if np.isfinite(self.lag_s) else ""
         size = "" if self.significant else ": not significant"
         return (f"GPS tags off the images by {self.along_m:+.1f} m along the flight, {self.across_m:+.1f} m to its "
-                f"right (± {self.sigma_m:.1f} m, from {self.pairs} registrations between frames flown opposite ways"
+                f"right (± {self.sigma_m:.1f} m, from {self.registrations} registrations between frames flown opposite ways"
                 f"{lag}){size}")
 
 
@@ -89,7 +89,7 @@ def turn(heading_deg: float) -> np.ndarray:
 
 def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: float = float("nan")) -> TagOffset | None:
     """The tag offset from registrations between frames flown different ways (see the module docstring); None where
-    fewer than MIN_PAIRS such pairs place (one direction learnt: the offset is not observable)."""
+    fewer than MIN_PLACED such placements succeed (one direction learnt: the offset is not observable)."""
     frames = []  # (sub-map, frame, keypoints, factor, tag, heading, poses)
     mount = []  # per frame, image "up" less the GPS track (unit complex)
     for s in submaps:
@@ -121,7 +121,7 @@ def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: flo
             if r is not None:
                 rows.append(turn(heading[j]) - turn(heading[i]))
                 residuals.append(r)
-    if len(rows) < MIN_PAIRS:
+    if len(rows) < MIN_PLACED:
         return None
     A, r = np.concatenate(rows), np.concatenate(residuals)
     fit = least_squares(lambda b: A @ b - r, np.zeros(2), loss="soft_l1", f_scale=LOSS_M)

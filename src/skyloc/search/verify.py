@@ -11,7 +11,10 @@ camera instead (`registration.camera.locate`: position, height and heading): one
 candidates' matches (fusion "joint"), or a PnP per candidate and their inlier-weighted median ("median"); the
 similarity median stays where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller
 falls back to the plain search and its estimator, and says so. With `enough`, registering stops at the first
-candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up).
+candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up). On a map that
+measured its GPS tags' offset from the images (`registration.offset`), the query may be placed from the candidates
+flown its own way (direction "own") or with those flown the other way corrected by it (`correct`); both off by
+default.
 """
 
 from __future__ import annotations
@@ -208,9 +211,10 @@ class Verifier:
                 run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
         if not placed:
             return None
+        # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
         query_heading = heading_deg if np.isfinite(heading_deg) else max(placed, key=lambda cpr: cpr[1].inliers)[1] \
-            .heading_deg  # the aircraft's, else as the best-supported registration turns the query
-        placed = [(c, self._corrected(c, p, query_heading), r) for c, p, r in self._own_direction(placed, heading_deg)]
+            .heading_deg
+        placed = [(c, self._corrected(c, p, query_heading), r) for c, p, r in self._own_direction(placed, query_heading)]
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
@@ -264,8 +268,8 @@ class Verifier:
             placement = register.place(registration, query, reference, frames.factors[c.frame], frames.track[c.frame])
             if placement is not None:
                 placed.append((c, placement, registration))
-                if self.enough and placement.inliers >= self.enough and (
-                        not self._directed or self._own_way(c, placement, heading_deg)):
+                if self.enough and placement.inliers >= self.enough and (not self._directed or self._own_way(
+                        c, heading_deg if np.isfinite(heading_deg) else placement.heading_deg)):
                     return
 
     @property
@@ -274,26 +278,23 @@ class Verifier:
         flown the other way place the query as well, and leaving them out only loses their evidence)."""
         return self.direction == "own" and self.offset is not None and self.offset.significant
 
-    def _own_way(self, c: Candidate, placement: register.Placement, heading_deg: float) -> bool:
+    def _own_way(self, c: Candidate, query_heading: float) -> bool:
         """Whether candidate frame c was flown the query's way: its image "up" within OWN_DIRECTION_DEG of the
-        query's (`heading_deg`, the aircraft's, where known; else as this registration turns the frame's)."""
-        query = heading_deg if np.isfinite(heading_deg) else placement.heading_deg
-        gap = abs((self.frames[c.submap].heading_deg(c.frame) - query + 180.0) % 360.0 - 180.0)
+        query's (compass degrees)."""
+        gap = abs((self.frames[c.submap].heading_deg(c.frame) - query_heading + 180.0) % 360.0 - 180.0)
         return bool(gap <= OWN_DIRECTION_DEG)
 
     def _own_direction(self, placed: list[tuple[Candidate, register.Placement, register.Registration]],
-                       heading_deg: float) -> list[tuple[Candidate, register.Placement, register.Registration]]:
+                       query_heading: float) -> list[tuple[Candidate, register.Placement, register.Registration]]:
         """Direction "own": where the registered candidates include frames flown the query's way and frames flown
         otherwise, those of its own way alone (else all). A GPS tag offset from the image in the aircraft's frame (a
         camera–GPS time lag, a pitched camera) is the same on every frame flown one way, so a query placed from
         frames flown its way is placed in its own tags' convention; from frames flown the other way it is off by
-        twice the offset (Seneca: +12 m along the track; docs/registration.md, "Direction of flight"). The query's
-        heading: the aircraft's where known, else the best-supported registration's. Only where the map measured an
-        offset (`_directed`)."""
+        twice the offset (docs/registration.md, "Direction of flight"). Only where the map measured an offset
+        (`_directed`)."""
         if not self._directed:
             return placed
-        best = max(placed, key=lambda cpr: cpr[1].inliers)[1]
-        own = [cpr for cpr in placed if self._own_way(cpr[0], best, heading_deg)]
+        own = [cpr for cpr in placed if self._own_way(cpr[0], query_heading)]
         return own if own else placed
 
     def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
