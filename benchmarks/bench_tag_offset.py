@@ -10,7 +10,7 @@ test frames placed from frames flown the other way (−2·b in the test frames' 
 error of the one-way map's estimates projected on the test frames' direction); and the split evaluated with that
 b applied (`estimator.tag_offset`) — b measured with the test frames' own tags, so this says what fixing the
 geotagging would give, not a result of the split. Then Seneca's own split (train.csv / test.csv, both ways in
-training) evaluated with `estimator.direction` and `tag_offset` each way, median / p90, by direction of flight.
+training) evaluated with `estimator.tag_offset` off and on, median / p90, by direction of flight.
 """
 
 from __future__ import annotations
@@ -60,10 +60,9 @@ def _frames(result: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return truth, np.array([f["estimate"][:2] for f in result["frames"]]) - truth, heading
 
 
-def _run(map_dir: Path, test: Flight, describer, direction: str = "all", correct: bool = False,
-         tags: offset.TagOffset | None = None) -> dict:
+def _run(map_dir: Path, test: Flight, describer, correct: bool = False, tags: offset.TagOffset | None = None) -> dict:
     localiser = Localiser(map_dir, describer)
-    localiser.verifier.direction, localiser.verifier.correct = direction, correct
+    localiser.verifier.correct = correct
     if tags is not None:
         localiser.verifier.offset = tags
     return evaluate(localiser, test, progress=False)
@@ -109,18 +108,17 @@ def seneca_split(work: Path, describer) -> None:
     map_dir = work / "seneca-split"
     report = learn(read_manifest(folder / "train.csv"), map_dir, Config(), describer, progress=False)
     print(f"\nSeneca's split (train.csv both ways; {report.tag_offset.summary() if report.tag_offset else 'no offset'})")
-    print(f"{'direction, tag_offset':24} {'all: median / p90':>18} | {'~60°: along, median':>20} | "
-          f"{'~240°: along, median':>20}")
+    print(f"{'tag_offset':12} {'median / p90':>18} | {'~60°: along, median':>20} | {'~240°: along, median':>20}")
     test = read_manifest(folder / "test.csv")
-    for direction, correct in (("all", False), ("own", False), ("all", True), ("own", True)):
-        _, error, heading = _frames(_run(map_dir, test, describer, direction, correct))
+    for correct in (False, True):
+        _, error, heading = _frames(_run(map_dir, test, describer, correct))
         heading = heading % 360.0
         parts = []
         for forward in (heading < 180.0, heading >= 180.0):
             e = error[forward]
             along = _along_across(heading[forward], e)[:, 0]
             parts.append(f"{np.median(along):+6.1f} {np.median(np.linalg.norm(e, axis=1)):5.1f} ({forward.sum():2d})")
-        print(f"{direction + ', ' + str(correct).lower():24} {_figures(error):>18} | {parts[0]:>20} | {parts[1]:>20}")
+        print(f"{str(correct).lower():12} {_figures(error):>18} | {parts[0]:>20} | {parts[1]:>20}")
 
 
 def main() -> None:

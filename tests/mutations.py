@@ -115,8 +115,8 @@ BREAKS = {
                                ["tests/test_prior.py::test_opening_by_area_gives_the_same_estimates_inside_the_radius"]),
     "fusion-joint": Break("fusion \"median\" makes one joint PnP, as \"joint\" does",
                           ["tests/test_placement_fit.py"]),
-    "direction-all": Break("direction \"own\" places the query from every candidate, as \"all\" does",
-                           ["tests/test_direction.py"]),
+    "tag-offset-uncorrected": Break("tag_offset on, the candidates flown the other way are not moved by the measured "
+                                    "offset", ["tests/test_direction.py"]),
     "tag-offset-never": Break("the map never measures its tags' offset (one direction learnt or two)",
                               ["tests/test_direction.py"]),
     "fit-unchecked": Break("a sub-map's fit is never judged degenerate (factors always explain the GPS, every pose "
@@ -355,10 +355,10 @@ def _fusion_joint() -> None:
     Verifier._pose = lambda self, size, chosen, *args, **kwargs: self._locate(size, chosen, *args, **kwargs)
 
 
-def _direction_all() -> None:
+def _tag_offset_uncorrected() -> None:
     from skyloc.search.verify import Verifier
 
-    Verifier._own_direction = lambda self, placed, *args, **kwargs: placed
+    Verifier._shift = lambda self, *args, **kwargs: np.zeros(2)
 
 
 def _tag_offset_never() -> None:
@@ -467,8 +467,9 @@ def apply(name: str) -> None:
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
-         "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path, "direction-all": _direction_all,
-         "tag-offset-never": _tag_offset_never}[name]()
+         "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
+         "tag-offset-never": _tag_offset_never,
+         "tag-offset-uncorrected": _tag_offset_uncorrected}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

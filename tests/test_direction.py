@@ -1,6 +1,6 @@
 """A GPS tag offset from the image in the aircraft's frame (a camera–GPS lag): measured by the map where it holds
-ground flown both ways, unobservable (not measured) where it holds one way; placement from the frames flown the
-query's own way (`estimator.direction = "own"`) or corrected by the measured offset (`estimator.tag_offset`)."""
+ground flown both ways, unobservable (not measured) where it holds one way; candidates flown the other way
+corrected by the measured offset (`estimator.tag_offset`)."""
 
 import csv
 import json
@@ -62,10 +62,10 @@ def read_manifest_json(map_dir: Path) -> dict:
     return json.loads((map_dir / "manifest.json").read_text())
 
 
-def _errors(map_dir: Path, test: Path, describer, direction: str, tag_offset: bool) -> np.ndarray:
-    """Per test frame, the horizontal error (m) against its tag, with the verifier set this way."""
+def _errors(map_dir: Path, test: Path, describer, tag_offset: bool) -> np.ndarray:
+    """Per test frame, the horizontal error (m) against its tag, with the correction on or off."""
     localiser = Localiser(map_dir, describer)
-    localiser.verifier.direction, localiser.verifier.correct = direction, tag_offset
+    localiser.verifier.correct = tag_offset
     result = evaluate(localiser, read_manifest(test), progress=False)
     return np.array([np.linalg.norm(np.subtract(f["estimate"][:2], f["truth"][:2])) for f in result["frames"]])
 
@@ -89,23 +89,21 @@ def test_a_line_flown_one_way_measures_no_offset(tmp_path, describer):
     assert "tag_offset" not in read_manifest_json(tmp_path / "map")["flights"][-1]
 
 
-def test_frames_flown_the_querys_way_place_it_in_its_tags_convention(both_ways, describer):
-    """Placed from every candidate, some test frames take the westbound frames' tags (2 × 6 m off); from those
-    flown its own way, or corrected by the measured offset, each is placed near its own (lagging) tag, and better
-    than the trivial answers."""
+def test_the_measured_offset_places_a_query_in_its_tags_convention(both_ways, describer):
+    """Placed from every candidate uncorrected, some test frames take the westbound frames' tags (2 × 6 m off);
+    with the candidates flown the other way corrected by the measured offset, each is placed near its own (lagging)
+    tag, and better than the trivial answers."""
     map_dir, test, _ = both_ways
-    every = _errors(map_dir, test, describer, "all", False)
-    own = _errors(map_dir, test, describer, "own", False)
-    corrected = _errors(map_dir, test, describer, "all", True)
+    every = _errors(map_dir, test, describer, False)
+    corrected = _errors(map_dir, test, describer, True)
     assert np.max(every) > 1.5 * LAG_M  # the other way's tags: twice the offset
-    assert np.median(own) < 1.5 and np.max(own) < 0.5 * LAG_M
     assert np.median(corrected) < 2.5 and np.max(corrected) < LAG_M
     truth = np.array([[10.0 * i + 5 - LAG_M, 0.0] for i in range(3, 56, 4)])
     track = np.array([[10.0 * i - LAG_M, 0.0] for i in range(60)] + [[10.0 * i + LAG_M, 0.0] for i in range(60)])
     for name, trivial in trivial_errors(truth, track).items():
-        assert np.median(own) < 0.3 * np.median(trivial), name
+        assert np.median(corrected) < 0.3 * np.median(trivial), name
     nearest = np.min(np.linalg.norm(truth[:, None] - track[None], axis=2), axis=1)  # 3 m: a westbound tag
-    assert np.median(own) < 0.5 * np.median(nearest)
+    assert np.median(corrected) < 0.5 * np.median(nearest) and np.median(corrected) < 0.5 * np.median(every)
 
 
 @pytest.mark.slow

@@ -139,12 +139,6 @@ class EstimatorConfig:
     # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
     # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
     pose_fusion: str = "joint"
-    # Which registered candidates place the query (`skyloc.search.verify.Verifier._own_direction`): "all", every one
-    # (the default); "own", those flown the query's way (image "up" within 45° of its heading) where there are some,
-    # on a map that measured a tag offset (`tag_offset` below; without one, leaving candidates out only loses
-    # evidence). A GPS tag offset in the aircraft's frame (a camera-GPS lag) cancels within one direction of flight
-    # and doubles across two. "own" loses Seneca's split (5.9 -> 6.1 m; docs/registration.md, "Direction of flight").
-    direction: str = "all"
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
     # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
@@ -244,8 +238,6 @@ class Config:
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")
-        if e.direction not in ("own", "all"):
-            raise SkylocError(f"config: estimator.direction must be 'own' or 'all' (got {e.direction!r})")
         if e.verify_k < 1 or e.verify_submaps < 1 or e.verify_enough < 0 or e.refine_query_features < 0:
             raise SkylocError("config: estimator.verify_k and verify_submaps must be >= 1, verify_enough and "
                               "refine_query_features >= 0")

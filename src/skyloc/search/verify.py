@@ -12,9 +12,8 @@ candidates' matches (fusion "joint"), or a PnP per candidate and their inlier-we
 similarity median stays where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller
 falls back to the plain search and its estimator, and says so. With `enough`, registering stops at the first
 candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up). On a map that
-measured its GPS tags' offset from the images (`registration.offset`), the query may be placed from the candidates
-flown its own way (direction "own") or with those flown the other way corrected by it (`correct`); both off by
-default.
+measured its GPS tags' offset from the images (`registration.offset`), the candidates flown the other way may be
+corrected by it (`correct`; off by default).
 """
 
 from __future__ import annotations
@@ -35,9 +34,6 @@ if TYPE_CHECKING:
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
 POSE_AGREE_M = 20.0  # fusion "median": per-candidate poses within this of the best-supported one's are fused
-# Direction of flight (`Verifier._own_direction`): a candidate frame whose image "up" lies within this of the
-# query's was flown the query's way (a camera fixed to the airframe, or a gimbal following its yaw)
-OWN_DIRECTION_DEG = 45.0
 ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
 PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the query enlarged by these (it flew
 # higher, lower than learnt or than the height held from the last GPS fix)
@@ -103,8 +99,7 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint", direction: str = "all",
-                 correct: bool = False) -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -112,7 +107,6 @@ class Verifier:
         self.placement = placement
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
-        self.direction = direction  # "own": placed from the candidates flown the query's way where there are some
         self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
@@ -124,8 +118,7 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.direction,
-                   estimator.tag_offset)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -185,7 +178,7 @@ class Verifier:
         candidates = self.candidates(feature)
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
-            self._register(candidates, lambda c: query, self.registrar, False, placed, heading_deg)
+            self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
             stages = self._stages(not np.isfinite(up) or up_assumed)
             prepared: list[_Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
@@ -202,8 +195,7 @@ class Verifier:
                     for scale in scales:
                         if placed:
                             return
-                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed,
-                                       heading_deg)
+                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed)
 
             run(candidates, range(len(stages)))
             if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
@@ -214,7 +206,7 @@ class Verifier:
         # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
         query_heading = heading_deg if np.isfinite(heading_deg) else max(placed, key=lambda cpr: cpr[1].inliers)[1] \
             .heading_deg
-        placed = [(c, self._corrected(c, p, query_heading), r) for c, p, r in self._own_direction(placed, query_heading)]
+        placed = [(c, self._corrected(c, p, query_heading), r) for c, p, r in placed]
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
@@ -251,11 +243,10 @@ class Verifier:
         return stages
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
-                  placed: list[tuple[Candidate, register.Placement, register.Registration]],
-                  heading_deg: float = float("nan")) -> None:
+                  placed: list[tuple[Candidate, register.Placement, register.Registration]]) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
         `second`: against the training frames' second (cascade) keypoints. With `enough`, stop at a registration with
-        that many inliers (direction "own": to a frame flown the query's way, `heading_deg` or as registered)."""
+        that many inliers."""
         for c in candidates:
             frames = self.frames[c.submap]
             reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
@@ -268,34 +259,8 @@ class Verifier:
             placement = register.place(registration, query, reference, frames.factors[c.frame], frames.track[c.frame])
             if placement is not None:
                 placed.append((c, placement, registration))
-                if self.enough and placement.inliers >= self.enough and (not self._directed or self._own_way(
-                        c, heading_deg if np.isfinite(heading_deg) else placement.heading_deg)):
+                if self.enough and placement.inliers >= self.enough:
                     return
-
-    @property
-    def _directed(self) -> bool:
-        """Direction "own" applies: the map measured a tag offset larger than twice its 1-σ (without one, frames
-        flown the other way place the query as well, and leaving them out only loses their evidence)."""
-        return self.direction == "own" and self.offset is not None and self.offset.significant
-
-    def _own_way(self, c: Candidate, query_heading: float) -> bool:
-        """Whether candidate frame c was flown the query's way: its image "up" within OWN_DIRECTION_DEG of the
-        query's (compass degrees)."""
-        gap = abs((self.frames[c.submap].heading_deg(c.frame) - query_heading + 180.0) % 360.0 - 180.0)
-        return bool(gap <= OWN_DIRECTION_DEG)
-
-    def _own_direction(self, placed: list[tuple[Candidate, register.Placement, register.Registration]],
-                       query_heading: float) -> list[tuple[Candidate, register.Placement, register.Registration]]:
-        """Direction "own": where the registered candidates include frames flown the query's way and frames flown
-        otherwise, those of its own way alone (else all). A GPS tag offset from the image in the aircraft's frame (a
-        camera–GPS time lag, a pitched camera) is the same on every frame flown one way, so a query placed from
-        frames flown its way is placed in its own tags' convention; from frames flown the other way it is off by
-        twice the offset (docs/registration.md, "Direction of flight"). Only where the map measured an offset
-        (`_directed`)."""
-        if not self._directed:
-            return placed
-        own = [cpr for cpr in placed if self._own_way(cpr[0], query_heading)]
-        return own if own else placed
 
     def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
         """East/north metres that move a placement from candidate c into the query's tag convention: the map's
