@@ -59,7 +59,8 @@ class Keypoints:
     prepared to a candidate's ground resolution; positions are always in the frame's own pixels). `second`: the
     same frame's keypoints by the cascade's second method (`register.Registrar`), when detected. `turn_deg`: the
     clockwise turn the image was given before detection where the aircraft's heading and height predicted the
-    registration (turned and scaled to the candidate; NaN otherwise): see `MIN_INLIERS_PREDICTED`."""
+    registration (turned and scaled to the candidate; NaN otherwise): see `MIN_INLIERS_PREDICTED`. `warp`: the 2×3
+    map from the frame's pixels to the image detected on, where it was warped (LighterGlue sees positions there)."""
 
     xy: np.ndarray
     descriptors: np.ndarray
@@ -67,6 +68,7 @@ class Keypoints:
     scale: float = 1.0
     second: Keypoints | None = None
     turn_deg: float = float("nan")
+    warp: np.ndarray | None = None
 
 
 class Features(Protocol):

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from skyloc.errors import SkylocError
-from skyloc.registration import features
+from skyloc.registration import features, lighterglue
 from skyloc.registration.features import Keypoints
 
 if TYPE_CHECKING:
@@ -47,7 +47,7 @@ PREDICTED_SCALE = 1.25
 # "a+b" is a cascade: a (cheap) first, b (learned) where a registers nowhere (`skyloc.search.verify`) or, between
 # training frames, where a pair does not register with a
 METHODS = ("orb", "sift", "xfeat", "orb+xfeat", "sift+xfeat")  # AKAZE is not in opencv-python-headless 5.x
-MATCHING = ("nearest", "cross", "ratio")
+MATCHING = ("nearest", "cross", "ratio", "lighterglue")  # lighterglue: XFeat's (`registration.lighterglue`)
 NEAREST_MAX = features.NEAREST_MAX
 MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
@@ -85,6 +85,8 @@ class Registrar:
         if self.method not in METHODS or self.matching not in MATCHING or self.model not in MODELS:
             raise SkylocError(f"registration: method must be one of {METHODS}, matching one of {MATCHING}, model "
                               f"one of {MODELS} (got {self.method!r}, {self.matching!r}, {self.model!r})")
+        if self.matching == "lighterglue" and "xfeat" not in self.methods:
+            raise SkylocError(f"registration: matching lighterglue is for xfeat keypoints (method {self.method!r})")
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -114,13 +116,19 @@ class Registrar:
             xy, descriptors = features.get(name).detect(grey, self.n_features)
             if warp is not None and len(xy):
                 xy, descriptors = _unwarp(xy, descriptors, warp, size)
-            sets.append(Keypoints(xy, descriptors, size, scale))
+            sets.append(Keypoints(xy, descriptors, size, scale, warp=warp))
         for later, earlier in zip(sets[:0:-1], sets[-2::-1]):
             earlier.second = later
         return sets[0]
 
     def _matches(self, a: Keypoints, b: Keypoints, method: str) -> tuple[np.ndarray, np.ndarray]:
-        pairs = features.get(method).match(a.descriptors, b.descriptors, self.matching)
+        """Matched pixels of a and b. LighterGlue matches XFeat keypoints (a cascade's ORB stage matches "nearest"),
+        at the positions they were detected at: the query's turned and scaled like the candidate's."""
+        if self.matching == "lighterglue" and method == "xfeat":
+            pairs = lighterglue.match(_detected_xy(a), a.descriptors, a.size, _detected_xy(b), b.descriptors, b.size)
+        else:
+            matching = "nearest" if self.matching == "lighterglue" else self.matching
+            pairs = features.get(method).match(a.descriptors, b.descriptors, matching)
         if not len(pairs):
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
         return a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
@@ -171,6 +179,11 @@ def _as_predicted(linear: np.ndarray, scale: float, turn_deg: float) -> bool:
     turn = np.degrees(np.arctan2(linear[1, 0], linear[0, 0]))  # clockwise in image pixels (y down)
     off = abs((turn - turn_deg + 180.0) % 360.0 - 180.0)
     return off <= PREDICTED_TURN_DEG and 1 / PREDICTED_SCALE <= scale <= PREDICTED_SCALE
+
+
+def _detected_xy(k: Keypoints) -> np.ndarray:
+    """k's keypoint positions in the image they were detected on (its frame's pixels where it was not warped)."""
+    return k.xy if k.warp is None else (k.xy @ k.warp[:, :2].T + k.warp[:, 2]).astype(np.float32)
 
 
 def _unwarp(xy: np.ndarray, descriptors: np.ndarray, warp: np.ndarray,
