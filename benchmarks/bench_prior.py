@@ -1,7 +1,8 @@
 """A prior map from orthophotos (`skyloc prior`): flights localised with GPS lost from take-off, and its cost.
 
     nice .venv/bin/python benchmarks/bench_prior.py [--parts callas,naip,learn,scale,area] [--out DIR]
-                                                    [--method orb|xfeat] [--area KM2] [--height M]
+                                                    [--method orb|xfeat] [--matching lighterglue]
+                                                    [--area KM2] [--height M]
                                                     [--raster FILE] [--workers N] [--ray ADDRESS] [--reuse]
                                                     [--radius M] [--copies K] [--quick] [--maps A,B]
 
@@ -28,6 +29,7 @@
 - opens: `--maps A,B,...` opened in fresh processes, whole and by area (`--radius`), `--repeat` times in turn.
 - naip `--hint-error ATT,HEADING`: each flight also with gaussian errors of these σ degrees on its roll/pitch
   and heading hints (`--naip-priors 2012` for one prior).
+- naip `--matching lighterglue` (with `--method xfeat`): the prior maps match XFeat keypoints by LighterGlue.
 Errors are 3-D (what `evaluate` reports) and horizontal ("h"). Timing figures on shared cores are noisy.
 """
 
@@ -133,11 +135,13 @@ def callas(root: Path, method: str, fly_radius: float = 0.0) -> list[str]:
     return lines
 
 
-def base_config_cells(method: str, altitude: float) -> Config:
+def base_config_cells(method: str, altitude: float, matching: str | None = None) -> Config:
     from skyloc.sim.prior import _default_config
 
     config = _default_config(PriorConfig(altitude_m=altitude))
     config.estimator.refine_method = method
+    if matching:
+        config.estimator.refine_matching = matching
     return config
 
 
@@ -145,7 +149,7 @@ NAIP_PRIORS = {"2012": (2012,), "2009-2016": (2009, 2010, 2012, 2014, 2015, 2016
 
 
 def naip(root: Path, method: str, priors: str = "2012,2009-2016", attitude_error: tuple[float, float] = (0.0, 0.0),
-         ) -> list[str]:
+         matching: str | None = None) -> list[str]:
     """`attitude_error`: (roll/pitch σ, heading σ) degrees of gaussian error on the attitude and heading hints
     the flights' manifests give (`noisy_hints`); where not zero, each flight is localised with the exact hints
     and again with these errors (the frames are rendered at the true attitude)."""
@@ -166,7 +170,7 @@ def naip(root: Path, method: str, priors: str = "2012,2009-2016", attitude_error
         t0 = time.perf_counter()
         for year in years:
             build_prior(rasters[year], map_dir, PriorConfig(altitude_m=height),
-                        base_config_cells(method, height), progress=False)
+                        base_config_cells(method, height, matching), progress=False)
         built = time.perf_counter() - t0
         localiser = Localiser(map_dir)
         for year, flight in flights.items():
@@ -527,6 +531,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="area part: processes building cells (default 1)")
     parser.add_argument("--ray", metavar="ADDRESS", help="area part: build cells on this Ray cluster")
     parser.add_argument("--queries", type=int, default=30, help="area part: frames localised (default 30)")
+    parser.add_argument("--matching", help="naip part: estimator.refine_matching of the prior maps (e.g. lighterglue "
+                        "with --method xfeat; default the config's)")
     parser.add_argument("--naip-priors", default="2012,2009-2016", help="naip part: which priors (2012, 2009-2016)")
     parser.add_argument("--hint-error", default="0,0", metavar="ATT,HEADING",
                         help="naip part: σ degrees of gaussian error on the roll/pitch and heading hints "
@@ -545,7 +551,7 @@ def main() -> None:
     args = parser.parse_args()
     hint_error = tuple(float(v) for v in args.hint_error.split(","))
     parts = {"callas": lambda root, method: callas(root, method, args.fly_radius),
-             "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error),
+             "naip": lambda root, method: naip(root, method, args.naip_priors, hint_error, args.matching),
              "learn": learn_part, "scale": scale,
              "area": lambda root, method: area_part(root, method, args), "opens": lambda root, method: opens(args)}
     with tempfile.TemporaryDirectory() as tmp:

@@ -29,6 +29,12 @@ CONF = {"input_dim": 64, "descriptor_dim": 96, "add_scale_ori": False, "add_laf"
         "n_layers": 6, "num_heads": 1, "flash": False, "mp": False, "depth_confidence": -1,
         "width_confidence": 0.95, "filter_threshold": MIN_CONFIDENCE}
 
+# RANSAC inliers a registration as the hints predicted needs (`registration.register._as_predicted`; mutual
+# nearest neighbours need `features.MIN_INLIERS_PREDICTED`, 12). LighterGlue matches more of every pair: on NAIP
+# 2012 → 2018 (`bench_acceptance.py`, every CNN candidate of 47 frames) those as predicted and right have a median
+# 69 inliers (mutual: 41), those as predicted and wrong (> 300 m) up to 18 (mutual: 9). The blind threshold
+# (`features.MIN_INLIERS`, 50) holds: registrations not as predicted and wrong reach 41.
+MIN_INLIERS_PREDICTED = 20
 _LOCK = threading.Lock()
 
 
@@ -60,8 +66,9 @@ def match(xy_a: np.ndarray, descriptors_a: np.ndarray, size_a: tuple[int, int],
         return np.zeros((0, 2), np.int64)
     import torch
 
-    def image(xy, descriptors, size):
-        return {"keypoints": torch.from_numpy(np.asarray(xy, np.float32))[None],
+    def image(xy, descriptors, size):  # positions clipped: a warp there and back leaves a few at −1e-6
+        xy = np.clip(np.asarray(xy, np.float32), 0, np.array(size, np.float32) - 1)
+        return {"keypoints": torch.from_numpy(xy)[None],
                 "descriptors": torch.from_numpy(np.asarray(descriptors, np.float32))[None],
                 "image_size": torch.tensor([size], dtype=torch.float32)}
 

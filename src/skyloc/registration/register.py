@@ -121,10 +121,14 @@ class Registrar:
             earlier.second = later
         return sets[0]
 
+    def _glued(self, method: str) -> bool:
+        """Whether keypoints of this method are matched by LighterGlue."""
+        return self.matching == "lighterglue" and method == "xfeat"
+
     def _matches(self, a: Keypoints, b: Keypoints, method: str) -> tuple[np.ndarray, np.ndarray]:
         """Matched pixels of a and b. LighterGlue matches XFeat keypoints (a cascade's ORB stage matches "nearest"),
         at the positions they were detected at: the query's turned and scaled like the candidate's."""
-        if self.matching == "lighterglue" and method == "xfeat":
+        if self._glued(method):
             pairs = lighterglue.match(_detected_xy(a), a.descriptors, a.size, _detected_xy(b), b.descriptors, b.size)
         else:
             matching = "nearest" if self.matching == "lighterglue" else self.matching
@@ -147,9 +151,11 @@ class Registrar:
 
     def _register(self, a: Keypoints, b: Keypoints, method: str) -> Registration | None:
         """a to b by one method. Where a's preparation predicted the registration (`Keypoints.turn_deg`), fewer
-        inliers do if its rotation and scale are the predicted ones (`features.MIN_INLIERS_PREDICTED`)."""
+        inliers do if its rotation and scale are the predicted ones (`features.MIN_INLIERS_PREDICTED`; LighterGlue's
+        own, `lighterglue.MIN_INLIERS_PREDICTED`)."""
         f = features.get(method)
-        need = f.min_predicted if np.isfinite(a.turn_deg) else f.min_inliers
+        predicted = lighterglue.MIN_INLIERS_PREDICTED if self._glued(method) else f.min_predicted
+        need = predicted if np.isfinite(a.turn_deg) else f.min_inliers
         if len(a.xy) < need or len(b.xy) < need:
             return None
         if a.descriptors.shape[1] != f.width or b.descriptors.shape[1] != a.descriptors.shape[1]:
