@@ -116,7 +116,7 @@ def test_a_registration_as_the_hints_predicted_needs_fewer_inliers():
         assert error < 5.0 and error < 0.2 * np.hypot(dx, dy)  # measured 2.5, 2.0, 4.4 px; no shift: 22–36 px
 
 
-@pytest.mark.parametrize("matching", register.MATCHING)
+@pytest.mark.parametrize("matching", [m for m in register.MATCHING if m != "lighterglue"])  # lighterglue: xfeat's
 def test_orb_matching_by_faiss_gives_opencvs_pairs(matching, monkeypatch):
     """ORB's exact Hamming matcher (faiss, 4× faster) pairs the keypoints of two views as OpenCV's brute force
     does, in every matching mode, and enough of them for a registration (a shifted view)."""
@@ -129,3 +129,37 @@ def test_orb_matching_by_faiss_gives_opencvs_pairs(matching, monkeypatch):
     monkeypatch.setattr(features, "_faiss", lambda: None)
     assert len(fast) >= register.MIN_INLIERS
     np.testing.assert_array_equal(fast, orb.match(a, b, matching))
+
+
+NAIP_2020 = [(150, 238, 45, -9), (374, 492, 41, 5), (356, 249, -6, 35)]  # as NAIP_WEAK
+
+
+@needs_xfeat
+@pytest.mark.skipif(not NAIP, reason="no NAIP data")
+def test_lighterglue_registers_across_years_truer_than_mutual_nearest_neighbours():
+    """NAIP 2012 against 2020 (eight years, another month), 240 px crops, 400 keypoints, the query's turn predicted:
+    LighterGlue (`refine_matching = "lighterglue"`) places each crop within 1.5 px (measured 0.2–0.6 px; no shift,
+    the trivial answer: 36–46 px), its errors summing to under half of mutual nearest neighbours' on the same
+    keypoints (measured 1.1 against 6.7 px); a crop of other ground does not register."""
+    old, new = (np.ascontiguousarray(cv2.imread(str(next(p for p in NAIP if f"_{y}" in p.name)),
+                                                cv2.IMREAD_UNCHANGED)[:, :, [2, 1, 0]]) for y in ("2012", "2020"))
+    glue, mutual = (register.Registrar("xfeat", n_features=400, matching=m) for m in ("lighterglue", "nearest"))
+    size = 240
+    centre = np.array([size - 1, size - 1]) / 2.0
+    errors = {"lighterglue": [], "nearest": []}
+    for y, x, dy, dx in NAIP_2020:
+        train = glue.detect(old[y:y + size, x:x + size])
+        query = replace(glue.detect(new[y + dy:y + dy + size, x + dx:x + dx + size]), turn_deg=0.0)
+        for r in (glue, mutual):
+            reg = r.register(query, train)
+            assert reg is not None
+            errors[r.matching].append(np.linalg.norm(reg.M[:, :2] @ centre + reg.M[:, 2] - (centre + [dx, dy])))
+        assert errors["lighterglue"][-1] < min(1.5, 0.1 * np.hypot(dx, dy))
+    assert sum(errors["lighterglue"]) < 0.5 * sum(errors["nearest"])
+    elsewhere = replace(glue.detect(new[450:450 + size, 650:650 + size]), turn_deg=0.0)
+    assert glue.register(elsewhere, glue.detect(old[100:100 + size, 100:100 + size])) is None
+
+
+def test_lighterglue_is_for_xfeat_keypoints():
+    with pytest.raises(SkylocError, match="lighterglue is for xfeat"):
+        register.Registrar("orb", matching="lighterglue")
