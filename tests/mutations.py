@@ -103,6 +103,9 @@ BREAKS = {
                                    ["tests/test_verify.py::test_a_query_turned_to_its_candidates_never_detects_unturned"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
+    "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
+                                ["tests/test_features.py::test_lighterglue_registers_across_years_truer_than_mutual_"
+                                 "nearest_neighbours"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
                                ["tests/test_features.py::test_a_registration_as_the_hints_predicted_needs_fewer_inliers"]),
     "estimators-every-turn": Break("the estimators learn every learnt turn of a frame, quarter turns too",
@@ -323,6 +326,12 @@ def _faiss_cross_always() -> None:
     features._hamming_match = lambda faiss, a, b, matching, *args, **kwargs: real(faiss, a, b, "cross")
 
 
+def _lighterglue_mutual() -> None:
+    from skyloc.registration import features, lighterglue
+
+    lighterglue.match = lambda xy_a, a, size_a, xy_b, b, *args, **kwargs: features.get("xfeat").match(a, b, "nearest")
+
+
 def _predicted_ignored() -> None:
     from skyloc.registration import features
 
@@ -460,6 +469,7 @@ def apply(name: str) -> None:
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
          "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
+         "lighterglue-mutual": _lighterglue_mutual,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
