@@ -116,6 +116,7 @@ class EstimatorConfig:
     # for XFeat, turned by quarter turns) before giving up (`skyloc.search.verify`); costs only such frames.
     refine_search: bool = True
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
+    # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")
     refine_model: str = "similarity"  # "similarity" | "homography"
     # Pixel → ground: "camera" fits each training frame's pinhole pose (attitude, ground height) when its sub-map
     # closes and places a query by PnP on the ground points of its matches (`registration.camera`), falling back to

@@ -38,6 +38,9 @@ def validate(config: Config, where: str = "config") -> Config:
         raise SkylocError(f"{where}: estimator.refine_method must be one of {', '.join(register.METHODS)}, "
                           f"refine_matching one of {', '.join(register.MATCHING)}, "
                           f"refine_model one of {', '.join(register.MODELS)}")
+    if e.refine_matching == "lighterglue" and "xfeat" not in e.refine_method.split("+"):
+        raise SkylocError(f"{where}: estimator.refine_matching lighterglue matches xfeat keypoints: it needs "
+                          f"refine_method xfeat or a cascade with xfeat (got {e.refine_method})")
     return config
 
 
