@@ -30,10 +30,10 @@ CONF = {"input_dim": 64, "descriptor_dim": 96, "add_scale_ori": False, "add_laf"
         "width_confidence": 0.95, "filter_threshold": MIN_CONFIDENCE}
 
 # RANSAC inliers a registration as the hints predicted needs (`registration.register._as_predicted`; mutual
-# nearest neighbours need `features.MIN_INLIERS_PREDICTED`, 12). LighterGlue matches more of every pair: on NAIP
-# 2012 → 2018 (`bench_acceptance.py`, every CNN candidate of 47 frames) those as predicted and right have a median
-# 69 inliers (mutual: 41), those as predicted and wrong (> 300 m) up to 18 (mutual: 9). The blind threshold
-# (`features.MIN_INLIERS`, 50) holds: registrations not as predicted and wrong reach 41.
+# nearest neighbours need `features.MIN_INLIERS_PREDICTED`, 12). LighterGlue's registrations, right or wrong, have
+# more inliers: on NAIP 2012 → 2018 (`bench_acceptance.py`, every CNN candidate of 47 frames) those as predicted
+# and right a median 69 (mutual: 41), those as predicted and wrong (> 300 m) up to 18 (mutual: 9). The blind
+# threshold (`features.MIN_INLIERS`, 50) holds: registrations not as predicted and wrong reach 41.
 MIN_INLIERS_PREDICTED = 20
 _LOCK = threading.Lock()
 
