@@ -1,11 +1,13 @@
 """Fit `sigma_m`'s constants on the robustness benchmark's frames, leave one flight out, and re-check `--max-sigma`.
 
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
-    .venv/bin/python benchmarks/fit_confidence.py results.json [--formal-k 4] [--georef-k 2,3,…] [--floor-px 1]
+    .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
+        [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
-`sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method) over a grid of the constants. A flight is the set of
-scenarios localised on one map (Callas's base, height and heading variants are one flight: one map); the loss
+`sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method) over a grid of the constants. `--evaluate NAME=FILE`
+adds a flight from `skyloc evaluate MAP TEST --json FILE` (the real default splits: Seneca's and Brighton's
+`train.csv` / `test.csv`). A flight is the set of scenarios localised on one map (Callas's base, height and heading variants are one flight: one map); the loss
 per flight is how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the 60–80 % and 90 % targets
 weighing 4×), summed over flights. Prints each scenario's coverage under the old σ ("tilt") and the default, the
 fit on every flight, then for each flight the constants fitted on
@@ -27,16 +29,20 @@ from skyloc.config import ConfidenceConfig
 from skyloc.confidence import sigma_m
 
 
-def load(path: Path) -> dict[str, list[tuple[float, dict]]]:
-    """{scenario: [(horizontal error, frame)]} of the default configuration's rows."""
-    results = json.loads(path.read_text())
-    out = {}
-    for key, value in results.items():
-        name, config = key.split("|")
-        if config == "default":
-            out[name] = [(float(np.hypot(f["estimate"][0] - f["truth"][0], f["estimate"][1] - f["truth"][1])), f)
-                         for f in value["result"]["frames"] if np.isfinite(f["estimate"]).all()]
-    return out, {key.split("|")[0]: value["result"]["map"] for key, value in results.items()}
+def load(path: Path, evaluated: list[str]) -> tuple[dict[str, list[tuple[float, dict]]], dict[str, str]]:
+    """{scenario: [(horizontal error, frame)]} of the default configuration's rows, and {scenario: its map}; each
+    of `evaluated` ("NAME=FILE", `skyloc evaluate --json`) a scenario of its own."""
+    results = {key: value["result"] for key, value in json.loads(path.read_text()).items()
+               if key.split("|")[1] == "default"}
+    for item in evaluated:
+        name, file = item.split("=", 1)
+        results[name] = json.loads(Path(file).read_text(), object_hook=lambda d: {  # its JSON writes NaN as null
+            k: float("nan") if v is None else [float("nan") if x is None else x for x in v] if isinstance(v, list)
+            else v for k, v in d.items()})
+    out = {key.split("|")[0]: [(float(np.hypot(f["estimate"][0] - f["truth"][0], f["estimate"][1] - f["truth"][1])), f)
+                               for f in value["frames"] if np.isfinite(f["estimate"]).all()]
+           for key, value in results.items()}
+    return out, {key.split("|")[0]: value["map"] for key, value in results.items()}
 
 
 def coverage(rows: list[tuple[float, dict]], config: ConfidenceConfig) -> tuple[float, float, float]:
@@ -57,18 +63,22 @@ def loss(c1: float, c2: float) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", type=Path, help="bench_robustness.py --json output")
-    parser.add_argument("--formal-k", default="4", help="comma-separated grid (default: 4, the value the height "
-                                                        "rule shares)")
-    parser.add_argument("--georef-k", default="2,3,4,5,6,7,8,9,10,11,12,14,16")
+    parser.add_argument("--evaluate", action="append", default=[], metavar="NAME=FILE",
+                        help="a flight from `skyloc evaluate --json` (repeatable)")
+    parser.add_argument("--formal-k", default="1,1.25,1.5,1.75,2,2.5,3,4", help="comma-separated grid")
+    parser.add_argument("--misfit-k", default="0,0.5,0.75,1,1.25")
+    parser.add_argument("--georef-k", default="4,5,6,7,8,9,10,12")
+    parser.add_argument("--resolution-px", default="0,1")
     parser.add_argument("--floor-px", default="1")
     args = parser.parse_args()
-    rows, maps = load(args.results)
+    rows, maps = load(args.results, args.evaluate)
     flights: dict[str, list[str]] = {}
     for name in rows:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
-    grid = [ConfidenceConfig(formal_k=a, georef_k=b, georef_floor_px=c) for a, b, c in itertools.product(
-        *[[float(v) for v in g.split(",")] for g in (args.formal_k, args.georef_k, args.floor_px)])]
+    grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c)
+            for a, m, b, r, c in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -76,25 +86,33 @@ def main() -> None:
             cache[k, name] = coverage(rows[name], grid[k])
         return cache[k, name]
 
-    def flight_loss(k: int, flight: str) -> float:
+    def flight_coverage(k: int, flight: str) -> tuple[float, float]:
         c = [cov(k, n) for n in flights[flight]]
-        return loss(float(np.mean([x[0] for x in c])), float(np.mean([x[1] for x in c])))
+        return float(np.mean([x[0] for x in c])), float(np.mean([x[1] for x in c]))
 
     def best(chosen: list[str]) -> int:
-        return min(range(len(grid)), key=lambda k: (sum(flight_loss(k, f) for f in chosen),
-                                                    grid[k].formal_k + grid[k].georef_k))
+        """The most flights on both targets, then the least loss, then the smallest constants."""
+        def key(k: int) -> tuple[int, float, float]:
+            c = [flight_coverage(k, f) for f in chosen]
+            return (-sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in c), sum(loss(*x) for x in c),
+                    grid[k].formal_k + grid[k].misfit_k + grid[k].georef_k)
+        return min(range(len(grid)), key=key)
 
     def constants(k: int) -> str:
-        return f"formal_k {grid[k].formal_k:g}, georef_k {grid[k].georef_k:g}, georef_floor_px {grid[k].georef_floor_px:g}"
+        c = grid[k]
+        return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
+                f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
                          for n in flights[flight])
 
-    print("per scenario, 1σ / 2σ coverage and median σ (m): the old σ (method \"tilt\") | the default (\"georef\")")
+    print("per scenario, 1σ / 2σ coverage and median σ (m): method \"tilt\" | \"georef\" before (formal_k 4, georef_k 8, "
+          "misfit_k 0, resolution_px 0) | the default")
+    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0)
     for name in rows:
-        old, new = (coverage(rows[name], c) for c in (ConfidenceConfig(method="tilt"), ConfidenceConfig()))
-        print(f"  {name:<24}{old[0]:>5.0%} {old[1]:>5.0%} {old[2]:>7.2f} | {new[0]:>5.0%} {new[1]:>5.0%} {new[2]:>7.2f}")
+        print(f"  {name:<24}" + " | ".join(f"{c1:>5.0%} {c2:>5.0%} {s:>7.2f}" for c1, c2, s in (
+            coverage(rows[name], c) for c in (ConfidenceConfig(method="tilt"), before, ConfidenceConfig()))))
     every = list(flights)
     k = best(every)
     print(f"fitted on every flight: {constants(k)}")

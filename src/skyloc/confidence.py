@@ -177,17 +177,28 @@ def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.nd
     return {"candidates_m": rms(points), "footprint_m": footprint, "map_spread_m": rms(np.asarray(everywhere)[:, :2])}
 
 
+def _resolved(disagreement: float, resolution: float) -> float:
+    """The part of a height disagreement (metres) beyond the fit's resolution, in quadrature: a camera height off by
+    one ground pixel moves the footprint's edge by under a pixel, which the keypoints cannot tell from their own
+    noise (an exact simulated map's heights sit at 0.3–0.5 of a ground pixel)."""
+    if not np.isfinite(resolution):
+        return disagreement
+    return math.sqrt(max(disagreement * disagreement - resolution * resolution, 0.0))
+
+
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
     if registered:
         if config.method == "tilt":
-            parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+            parts = [config.floor_px * terms["gsd_m"], config.tilt_formal_k * terms["formal_m"],
                      config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
         else:  # the map's error, measured two ways (the tags' white noise, radial; the height disagreement): the larger
-            georef = [g for g in (math.sqrt(2.0) * terms["tag_m"], config.georef_k * terms["georef_m"])
-                      if np.isfinite(g)]
-            parts = [config.georef_floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
-                     config.formal_k * terms["untilted_m"], terms["rival_m"], max(georef) if georef else float("nan")]
+            disagreement = _resolved(terms["georef_m"], config.georef_resolution_px * terms["gsd_m"])
+            georef = [g for g in (math.sqrt(2.0) * terms["tag_m"], config.georef_k * disagreement) if np.isfinite(g)]
+            misfit = disagreement / terms["gsd_m"]  # in ground pixels: the camera model's misfit where the map lies
+            k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
+            parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
+                     terms["rival_m"], max(georef) if georef else float("nan")]
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]

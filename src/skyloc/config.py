@@ -160,10 +160,13 @@ class ConfidenceConfig:
     common to both. `formal_k` also sets the height rule's margin (`estimator.height`)."""
 
     method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
-    formal_k: float = 4.0  # × the PnP centre's formal 1-σ (matches are neither independent nor free of bias)
+    formal_k: float = 1.5  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
+    misfit_k: float = 0.75  # georef: … and in quadrature this × the map's height disagreement in ground pixels
     georef_k: float = 8.0  # georef: × the map's RMS fitted-less-GPS camera height (its images' and tags' disagreement)
     georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
+    georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     floor_px: float = 4.0  # tilt: the floor, in ground pixels of the registered training frame
+    tilt_formal_k: float = 4.0  # tilt: × the PnP centre's formal 1-σ
     spread_k: float = 0.75  # tilt: × the agreeing candidates' RMS spread about the estimate
     map_k: float = 1.75  # tilt: × the sub-map's height × tan(its frames' fitted RMS tilt)
     unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate

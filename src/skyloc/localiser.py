@@ -21,6 +21,7 @@ from skyloc.search.verify import WIDEN, Verified, Verifier
 from skyloc.tiles import Tiles
 
 HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
+HEIGHT_FORMAL_K = 4.0  # … its σ: the PnP's formal vertical σ × this (real flights' errors are 3–10 × the formal σ)
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
 
@@ -258,8 +259,7 @@ class Localiser:
         """A registered frame's height (ENU up): the estimator's (`learnt`, from the flight's GPS heights) or the
         PnP pose's, as `estimator.height` says. "auto": the pose's where it is outside the heights the sub-map
         learnt (`registration.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical
-        σ × `confidence.formal_k`, the factor `sigma_m` puts on the same fit's horizontal σ): the query flies a
-        height the estimator never learnt and cannot place; else the learnt one (Brighton's PnP heights are ~1 m
+        σ × `HEIGHT_FORMAL_K`): the query flies a height the estimator never learnt and cannot place; else the learnt one (Brighton's PnP heights are ~1 m
         off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's
         height: there the pose's is taken whatever the setting."""
         pose, rule = verified.pose, self.config.estimator.height
@@ -268,7 +268,7 @@ class Localiser:
         frames = self.verifier.frames[verified.submap]
         if rule == "auto" and not self._rendered(verified) and frames.poses is not None:
             low, high = camera.learnt_heights(frames.poses, frames.track)
-            margin = HEIGHT_SIGMAS * self.config.confidence.formal_k * pose.sigma_up_m
+            margin = HEIGHT_SIGMAS * HEIGHT_FORMAL_K * pose.sigma_up_m
             if not np.isfinite(margin) or low - margin <= pose.centre[2] <= high + margin:
                 return learnt
         return float(pose.centre[2])
