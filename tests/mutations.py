@@ -121,6 +121,15 @@ BREAKS = {
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
     "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
+    "false-level-ignored": Break("outside_map's weak registrations are those under twice RANSAC's minimum, whatever "
+                                 "false registrations the map's own ground gives",
+                                 ["tests/test_sequence.py::test_outside_map_fires_on_another_place_not_on_the_mapped_ground",
+                                  "tests/test_confidence.py::test_footprints_overlap_and_the_flag",
+                                  "tests/test_confidence.py::test_a_frame_of_another_flight_is_outside_the_map"]),
+    "misfit-ignored": Break("sigma_m takes the map's height disagreement whole: none of it is the fit's resolution",
+                            ["tests/test_confidence.py::test_a_height_disagreement_beyond_a_ground_pixel_widens_the_"
+                             "registration",
+                             "tests/test_confidence.py::test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight"]),
     "georef-ignored": Break("sigma_m knows nothing of the map's own georeferencing error (its GPS tags' noise, its "
                             "images' disagreement with them)",
                             ["tests/test_confidence.py::test_the_maps_georeferencing_error_and_sigma_follow_its_gps",
@@ -258,6 +267,18 @@ def _camera_similarity() -> None:
         self.placement = "similarity"
 
     Verifier.__init__ = init
+
+
+def _false_level_ignored() -> None:
+    from skyloc.search import outside
+
+    outside.weak_inliers = lambda *args, **kwargs: outside.WEAK_INLIERS - 1
+
+
+def _misfit_ignored() -> None:
+    from skyloc import confidence
+
+    confidence._resolved = lambda disagreement, resolution: disagreement
 
 
 def _georef_ignored() -> None:
@@ -433,7 +454,8 @@ def apply(name: str) -> None:
     elif name in BREAKS:
         {"random-submap": _random_submap, "svr-nearest": _svr_nearest, "verify-offset": _verify_offset,
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
-         "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
+         "plausible-always": _plausible_always, "false-level-ignored": _false_level_ignored,
+         "misfit-ignored": _misfit_ignored, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,

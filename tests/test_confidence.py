@@ -16,6 +16,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
 from skyloc.registration import camera, register
+from skyloc.search import outside
 from skyloc.search.outside import Footprints, is_outside, Calibration
 from skyloc.search.sequence import FilterConfig, fix_sigma
 from skyloc.search.verify import FrameSet
@@ -54,6 +55,9 @@ def test_footprints_overlap_and_the_flag():
     assert is_outside(0.9, 0, 0.35, calibration) and not is_outside(0.9, 0, 0.2, calibration)  # unregistered: CNN
     assert is_outside(None, 100, 0.35, calibration) and not is_outside(None, 100, 0.2, calibration)  # no poses: CNN
     assert is_outside(0.9, 20, 0.35, calibration) and not is_outside(0.9, 20, 0.2, calibration)  # weak: CNN
+    assert not is_outside(0.9, 20, 0.35, calibration, weak=outside.weak_inliers(0.0))  # no false one on its ground
+    assert outside.weak_inliers(float("nan")) == outside.WEAK_INLIERS - 1  # unmeasured: twice RANSAC's minimum
+    assert outside.weak_inliers(0.0) == register.MIN_INLIERS and outside.weak_inliers(24.0) == 48
 
 
 def _lines(noise_m: float, rng: np.random.Generator) -> list[np.ndarray]:
@@ -165,6 +169,7 @@ def test_sigma_is_larger_on_few_inliers_than_on_many(m3t):
 
 @pytest.mark.slow
 def test_a_frame_of_another_flight_is_outside_the_map(m3t):
+    assert m3t._weak_inliers() == register.MIN_INLIERS  # m3t's frames 60 m apart never register: no false level
     other = read_manifest(DATA / "thermal" / "m2ea" / "test.csv").frames[0]  # thermal too, half a world away
     own = read_manifest(M3T / "test.csv").frames[5]
     away, home = m3t.localise_file(other.path), m3t.localise_file(own.path)

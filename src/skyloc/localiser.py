@@ -219,6 +219,19 @@ class Localiser:
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
         self.map_error = confidence.map_error(self.verifier)  # the map's own georeferencing error, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
+        self._weak: int | None = None  # `_weak_inliers`, measured when first needed
+
+    def _weak_inliers(self) -> int:
+        """`outside.weak_inliers` of the sub-maps held, from their own false registrations (measured once, ~0.2 s)."""
+        if self._weak is None:
+            level = float("nan")
+            if self.footprints is not None:
+                frames = [self.verifier.frames.get(s.id) for s in self.submaps]
+                keypoints = [f.keypoints[i] if f is not None else None
+                             for s, f in zip(self.submaps, frames) for i in range(len(s.track))]
+                level = outside.false_inliers(self.footprints, keypoints, self.registrar)
+            self._weak = outside.weak_inliers(level)
+        return self._weak
 
     def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap, rows: dict[int, np.ndarray]) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining), its keypoints read
@@ -333,7 +346,8 @@ class Localiser:
             up = verified.pose.centre[2] if verified is not None and verified.pose is not None else enu[2]
             overlap = self.footprints.overlap(enu[:2], float(up))
         inliers = 0 if verified is None else verified.inliers
-        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration)
+        weak = self._weak_inliers() if inliers and nearest > self.calibration.worst else outside.WEAK_INLIERS - 1
+        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, weak)
         if verified is None:
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
             terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)

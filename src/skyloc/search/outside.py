@@ -179,7 +179,9 @@ def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
 
 OVERLAP = 0.25  # a footprint less than a quarter of which training frames saw is outside the map (registration
 # needs about that much ground in common)
-WEAK_INLIERS = 2 * MIN_INLIERS  # a registration this close to RANSAC's minimum is the likeliest to be false
+WEAK_INLIERS = 2 * MIN_INLIERS  # a registration this close to RANSAC's minimum is the likeliest to be false, where
+# the map cannot say what a false one reaches on its ground (`weak_inliers`)
+FALSE_PAIRS = 200  # pairs of the map's own frames that see different ground, registered to measure that
 
 
 @dataclass
@@ -230,12 +232,37 @@ def _unit_disc(samples: int) -> np.ndarray:
     return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
 
 
-def is_outside(overlap: float | None, inliers: int, nearest: float, calibration: Calibration) -> bool:
+def false_inliers(footprints: Footprints, keypoints: list, registrar, pairs: int = FALSE_PAIRS) -> float:
+    """The most inliers of a registration between two of the map's training frames whose footprints lie apart
+    (`keypoints[i]`: frame i of `footprints`, None where it has none): what a false registration reaches on this
+    map's ground, from up to `pairs` such pairs drawn at random (seeded); 0 when none registers, NaN without pairs.
+    A synthetic texture of colour blobs and grain gives up to 24 inliers; the benchmark's real and simulated maps
+    0–15 (m2ea, m3t, Seneca, the demo world: none in up to 400 pairs)."""
+    apart = np.linalg.norm(footprints.centres[:, None] - footprints.centres[None], axis=2) \
+        > footprints.radii[:, None] + footprints.radii[None]
+    known = np.array([k is not None for k in keypoints])
+    a, b = np.nonzero(np.triu(apart & known[:, None] & known[None], 1))
+    if not len(a):
+        return float("nan")
+    chosen = np.random.default_rng(0).permutation(len(a))[:pairs]
+    found = [registrar.register(keypoints[a[i]], keypoints[b[i]]) for i in chosen]
+    return float(max((r.inliers for r in found if r is not None), default=0))
+
+
+def weak_inliers(false_level: float) -> int:
+    """A registration with at most this many inliers is weak (`is_outside`): twice the most a false one reached
+    between the map's own frames (the pairs drawn are not all there are), and no less than RANSAC's minimum;
+    `WEAK_INLIERS` − 1 where the map could not measure it."""
+    return WEAK_INLIERS - 1 if not np.isfinite(false_level) else max(MIN_INLIERS, int(2 * false_level))
+
+
+def is_outside(overlap: float | None, inliers: int, nearest: float, calibration: Calibration,
+               weak: int = WEAK_INLIERS - 1) -> bool:
     """The flag (module docstring): the footprint's overlap where a registration (`inliers` > 0) placed it, else
-    the CNN match; a registration of fewer than `WEAK_INLIERS` inliers whose CNN match is worse than the map's
-    worst is taken for a false one (the CNN rule decides)."""
+    the CNN match; a registration of at most `weak` inliers (`weak_inliers`) whose CNN match is worse than the
+    map's worst is taken for a false one (the CNN rule decides)."""
     cnn = nearest > calibration.worst
-    if inliers > 0 and overlap is not None and np.isfinite(overlap) and not (inliers < WEAK_INLIERS and cnn):
+    if inliers > 0 and overlap is not None and np.isfinite(overlap) and not (inliers <= weak and cnn):
         return overlap < OVERLAP
     return cnn
 
