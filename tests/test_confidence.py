@@ -75,6 +75,9 @@ def test_tag_noise_is_zero_on_exact_tags_and_the_noise_on_noisy_ones():
     turn = [np.concatenate(_lines(0.0, rng))]  # one track with its U-turn: the turn's frames are outliers
     assert confidence.tag_noise_m(turn) < 1e-9
     assert np.isnan(confidence.tag_noise_m([np.zeros((2, 3))]))
+    angle = np.delete(np.arange(40) * 0.1, np.arange(3, 40, 4))  # an arc of 300 m radius, every fourth frame left out
+    arc = np.column_stack([300 * np.sin(angle), 300 * np.cos(angle), np.full(len(angle), 200.0)])
+    assert confidence.tag_noise_m([arc]) < 0.05  # exact tags at an uneven pace on a curve (the even-pace cubic: 1.1 m)
 
 
 def _frames(noise_m: float, height_error_m: float, rng: np.random.Generator) -> dict[int, FrameSet]:

@@ -62,19 +62,24 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
 
 def _tag_residuals(track: np.ndarray) -> np.ndarray:
     """One tag's share of each frame's distance across the track from where its four neighbours put it (metres):
-    the cubic through them, (−p₋₂ + 4p₋₁ + 4p₊₁ − p₊₂) / 6, exact on a smooth curve flown at an even pace;
-    across the track (perpendicular to p₋₁ → p₊₁) it is exact on a straight line at any pace. The residual is the
-    noise of five tags, √(1 + 34/36) times one tag's."""
+    the cubic through them in the distance flown (Lagrange, the frame's own distance its projection on the chord
+    p₋₁ → p₊₁), exact on a smooth curve at any pace, and across the track (perpendicular to that chord) exact on a
+    straight line. A frame between neighbours twice as far apart as the others (a test frame left out of the
+    track) is predicted as well as any. The residual is the noise of five tags, √(1 + Σ wᵢ²) times one tag's."""
     en = np.asarray(track, float)[:, :2]
-    if len(en) < 5:
-        return np.zeros(0)
-    predicted = (-en[:-4] + 4 * en[1:-3] + 4 * en[3:-1] - en[4:]) / 6.0
-    d = en[3:-1] - en[1:-3]
-    length = np.linalg.norm(d, axis=1)
-    ok = length > 1e-3
-    off = (en[2:-2] - predicted)[ok]
-    d = d[ok] / length[ok, None]
-    return (d[:, 0] * off[:, 1] - d[:, 1] * off[:, 0]) / math.sqrt(1.0 + 34.0 / 36.0)
+    out = []
+    for k in range(2, len(en) - 2):
+        q = en[[k - 2, k - 1, k + 1, k + 2]]
+        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        if steps.min() <= 1e-3:
+            continue
+        u = (q[2] - q[1]) / steps[1]
+        s = np.array([-steps[0], 0.0, steps[1], steps[1] + steps[2]])
+        s0 = float(np.clip((en[k] - q[1]) @ u, 0.0, steps[1]))
+        w = np.array([np.prod([(s0 - s[j]) / (s[i] - s[j]) for j in range(4) if j != i]) for i in range(4)])
+        off = en[k] - w @ q
+        out.append((u[0] * off[1] - u[1] * off[0]) / math.sqrt(1.0 + float(w @ w)))
+    return np.array(out)
 
 
 def tag_noise_m(tracks: list[np.ndarray]) -> float:
