@@ -91,11 +91,12 @@ def main() -> None:
         return float(np.mean([x[0] for x in c])), float(np.mean([x[1] for x in c]))
 
     def best(chosen: list[str]) -> int:
-        """The most flights on both targets, then the least loss, then the smallest constants."""
-        def key(k: int) -> tuple[int, float, float]:
+        """The most flights on both targets, then the fewest under 90 % at 2σ (a wrong fix sent with a small σ),
+        then the least loss, then the smallest constants."""
+        def key(k: int) -> tuple[int, int, float, float]:
             c = [flight_coverage(k, f) for f in chosen]
-            return (-sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in c), sum(loss(*x) for x in c),
-                    grid[k].formal_k + grid[k].misfit_k + grid[k].georef_k)
+            return (-sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in c), sum(c2 < 0.9 for _, c2 in c),
+                    sum(loss(*x) for x in c), grid[k].formal_k + grid[k].misfit_k + grid[k].georef_k)
         return min(range(len(grid)), key=key)
 
     def constants(k: int) -> str:

@@ -1,0 +1,46 @@
+"""What a false registration reaches on a map's own ground: `outside.false_inliers` on each map given.
+
+    .venv/bin/python benchmarks/false_level.py MAP [MAP …] [--pairs 200]
+
+For each map (e.g. those `bench_robustness.py --out DIR` keeps under DIR/maps): how many pairs of its training
+frames have footprints that lie apart (they see different ground), how many of the first `--pairs` drawn
+register (falsely, then), the most inliers among them, the weak threshold `outside.weak_inliers` makes of it and
+the seconds the measurement took (`docs/confidence.md`, "outside_map").
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from skyloc.localiser import Localiser
+from skyloc.search import outside
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("maps", type=Path, nargs="+")
+    parser.add_argument("--pairs", type=int, default=outside.FALSE_PAIRS)
+    args = parser.parse_args()
+    for path in args.maps:
+        loc = Localiser(path)
+        if loc.footprints is None:
+            print(f"{path.name:<28} no camera poses: weak below {outside.WEAK_INLIERS}")
+            continue
+        keypoints = [loc.verifier.frames[s.id].keypoints[i] if s.id in loc.verifier.frames else None
+                     for s in loc.submaps for i in range(len(s.track))]
+        f = loc.footprints
+        apart = np.linalg.norm(f.centres[:, None] - f.centres[None], axis=2) > f.radii[:, None] + f.radii[None]
+        t0 = time.perf_counter()
+        level = outside.false_inliers(f, keypoints, loc.registrar, args.pairs)
+        seconds = time.perf_counter() - t0
+        print(f"{path.name:<28} frames {len(keypoints):4d}, pairs apart {int(np.triu(apart, 1).sum()):6d}, "
+              f"most inliers of a false registration {level:g} (of {min(args.pairs, int(np.triu(apart, 1).sum()))} "
+              f"drawn), weak at ≤ {outside.weak_inliers(level)}, {seconds:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
