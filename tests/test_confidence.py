@@ -221,5 +221,6 @@ def test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight(callas_maps):
              for name, r in results.items()}
     assert sigma["exact"] < 0.5 * sigma["noisy"]
     exact, noisy = results["exact"]["sigma_coverage"], results["noisy"]["sigma_coverage"]
-    assert exact["2"] >= 0.9 and sigma["exact"] < 2.5  # measured 1.7 m (errors 0.3 m)
-    assert noisy["1"] >= 0.6 and noisy["2"] >= 0.9 and sigma["noisy"] < 3 * error["noisy"]  # 95 %, 100 %; 10.3 m, 4.7 m
+    assert 0.6 <= exact["1"] <= 0.9 and exact["2"] >= 0.9 and sigma["exact"] < 1.0  # 79 %, 100 %; 0.49 m (errors
+    # 0.29 m); with the formal σ × 4 of before: 1.7 m, 100 %
+    assert noisy["1"] >= 0.6 and noisy["2"] >= 0.9 and sigma["noisy"] < 3 * error["noisy"]  # 95 %, 100 %; 10.4 m, 4.7 m
