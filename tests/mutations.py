@@ -115,8 +115,14 @@ BREAKS = {
                                ["tests/test_prior.py::test_opening_by_area_gives_the_same_estimates_inside_the_radius"]),
     "fusion-joint": Break("fusion \"median\" makes one joint PnP, as \"joint\" does",
                           ["tests/test_placement_fit.py"]),
+    "tag-offset-uncorrected": Break("tag_offset on, the candidates flown the other way are not moved by the measured "
+                                    "offset", ["tests/test_direction.py"]),
+    "tag-offset-never": Break("the map never measures its tags' offset (one direction learnt or two)",
+                              ["tests/test_direction.py"]),
     "fit-unchecked": Break("a sub-map's fit is never judged degenerate (factors always explain the GPS, every pose "
                            "is sane)", ["tests/test_placement_fit.py"]),
+    "prior-any-path": Break("a prior pose is yawed along its neighbours' direction whatever the path (across a gap or a "
+                            "turn)", ["tests/test_prior_poses.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -370,11 +376,30 @@ def _fusion_joint() -> None:
     Verifier._pose = lambda self, size, chosen, *args, **kwargs: self._locate(size, chosen, *args, **kwargs)
 
 
+def _tag_offset_uncorrected() -> None:
+    from skyloc.search.verify import Verifier
+
+    Verifier._shift = lambda self, *args, **kwargs: np.zeros(2)
+
+
+def _tag_offset_never() -> None:
+    from skyloc.registration import offset
+
+    offset.measure = lambda *args, **kwargs: None
+
+
 def _fit_unchecked() -> None:
     from skyloc.registration import camera, register
 
     register.explains_gps = lambda *args, **kwargs: True
     camera.sane = lambda poses, *args, **kwargs: np.ones(len(poses.angles), bool)
+
+
+def _prior_any_path() -> None:
+    from skyloc.registration import camera
+
+    real = camera.track_azimuth
+    camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
 def _sequence_raw() -> None:
@@ -464,7 +489,9 @@ def apply(name: str) -> None:
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
-         "fit-unchecked": _fit_unchecked}[name]()
+         "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
+         "tag-offset-never": _tag_offset_never,
+         "tag-offset-uncorrected": _tag_offset_uncorrected}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

@@ -11,7 +11,9 @@ camera instead (`registration.camera.locate`: position, height and heading): one
 candidates' matches (fusion "joint"), or a PnP per candidate and their inlier-weighted median ("median"); the
 similarity median stays where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller
 falls back to the plain search and its estimator, and says so. With `enough`, registering stops at the first
-candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up).
+candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up). On a map that
+measured its GPS tags' offset from the images (`registration.offset`), the candidates flown the other way may be
+corrected by it (`correct`; off by default).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import cv2
 import numpy as np
 
 from skyloc.descriptor import normalise
-from skyloc.registration import camera, register
+from skyloc.registration import camera, offset, register
 from skyloc.search.keyframe import Recogniser
 
 if TYPE_CHECKING:
@@ -97,7 +99,7 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint") -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -105,6 +107,8 @@ class Verifier:
         self.placement = placement
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
+        self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
+        self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
     @classmethod
@@ -114,7 +118,7 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search, estimator.pose_fusion)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -199,13 +203,17 @@ class Verifier:
                 run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
         if not placed:
             return None
+        # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
+        query_heading = heading_deg if np.isfinite(heading_deg) else max(placed, key=lambda cpr: cpr[1].inliers)[1] \
+            .heading_deg
+        placed = [(c, self._corrected(c, p, query_heading), r) for c, p, r in placed]
         best_c, best, _ = max(placed, key=lambda cpr: cpr[1].inliers)
         agree = [cpr for cpr in placed if np.linalg.norm(cpr[1].en - best.en) <= AGREE_M]
         fused = register.fuse([p for _, p, _ in agree])
         size = query.size if query is not None else (image.shape[1], image.shape[0])
         pose = None
         if self.placement == "camera":
-            pose = self._pose(size, placed if self.fusion == "median" else agree, attitude)
+            pose = self._pose(size, placed if self.fusion == "median" else agree, attitude, query_heading)
         en = fused.en if pose is None else pose.centre[:2].copy()
         heading = fused.heading_deg if pose is None else pose.heading_deg
         return Verified(best_c.submap, best_c.frame, en, heading, best.inliers, len(agree), pose,
@@ -237,7 +245,8 @@ class Verifier:
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
                   placed: list[tuple[Candidate, register.Placement, register.Registration]]) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
-        `second`: against the training frames' second (cascade) keypoints."""
+        `second`: against the training frames' second (cascade) keypoints. With `enough`, stop at a registration with
+        that many inliers."""
         for c in candidates:
             frames = self.frames[c.submap]
             reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
@@ -253,18 +262,35 @@ class Verifier:
                 if self.enough and placement.inliers >= self.enough:
                     return
 
+    def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
+        """East/north metres that move a placement from candidate c into the query's tag convention: the map's
+        measured tag offset (`registration.offset`) at the query's heading less that at the candidate frame's
+        (zero without a significant measured offset, or for a frame not flown the opposite way: within
+        180° − offset.MIN_GAP_DEG of the query's heading the offsets are taken as equal)."""
+        heading = self.frames[c.submap].heading_deg(c.frame)
+        gap = abs((heading - query_heading + 180.0) % 360.0 - 180.0)
+        if not self.correct or self.offset is None or not self.offset.significant or not gap >= offset.MIN_GAP_DEG:
+            return np.zeros(2)
+        return self.offset.vector(query_heading) - self.offset.vector(heading)
+
+    def _corrected(self, c: Candidate, p: register.Placement, query_heading: float) -> register.Placement:
+        """Placement p (from candidate c) moved by `_shift`."""
+        shift = self._shift(c, query_heading)
+        return replace(p, en=p.en + shift) if shift.any() else p
+
     def _pose(self, query_size: tuple[int, int],
               chosen: list[tuple[Candidate, register.Placement, register.Registration]],
-              attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
+              attitude: tuple[float, float] = (float("nan"), float("nan")),
+              query_heading: float = float("nan")) -> camera.QueryPose | None:
         """The query camera from the chosen candidates: fusion "joint", one PnP over all their inlier matches
         (`_locate`); "median", a PnP per candidate and the inlier-weighted median of those within POSE_AGREE_M of
         the best-supported one (each training frame's fitted pose errs on its own, and a joint RANSAC keeps the
         matches of one frame: the median averages the frames' errors instead). None where no pose is plausible."""
         if self.fusion != "median":
-            return self._locate(query_size, chosen, attitude)
+            return self._locate(query_size, chosen, attitude, query_heading)
         poses = []
         for cpr in chosen:
-            pose = self._locate(query_size, [cpr], attitude)
+            pose = self._locate(query_size, [cpr], attitude, query_heading)
             if pose is not None:
                 poses.append((pose, cpr[2].inliers))
         if len(poses) < 2:
@@ -276,16 +302,18 @@ class Verifier:
 
     def _locate(self, query_size: tuple[int, int],
                 agree: list[tuple[Candidate, register.Placement, register.Registration]],
-                attitude: tuple[float, float] = (float("nan"), float("nan"))) -> camera.QueryPose | None:
+                attitude: tuple[float, float] = (float("nan"), float("nan")),
+                query_heading: float = float("nan")) -> camera.QueryPose | None:
         """One PnP over the candidates' inlier matches (query pixels ↔ ground points through the candidate frame's
-        pose); None where no candidate has a pose or the pose is not plausible."""
+        pose, moved by `_shift`); None where no candidate has a pose or the pose is not plausible."""
         pixels, ground, heights, ground_z, focal, tilts = [], [], [], [], [], []
         for c, _, r in agree:
             frames = self.frames[c.submap]
             if frames.poses is None or not frames.poses.known(c.frame):
                 continue
             pixels.append(r.query_xy)
-            ground.append(frames.poses.ground(c.frame, r.train_xy, frames.keypoints[c.frame].size))
+            ground.append(frames.poses.ground(c.frame, r.train_xy, frames.keypoints[c.frame].size)
+                          + [*self._shift(c, query_heading), 0.0])
             heights.append(frames.poses.centres[c.frame, 2] - frames.poses.ground_z)
             ground_z.append(frames.poses.ground_z)
             focal.append(frames.poses.focal[c.frame])
