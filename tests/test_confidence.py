@@ -118,16 +118,16 @@ def test_the_maps_georeferencing_error_and_sigma_follow_its_gps():
 def test_a_height_disagreement_beyond_a_ground_pixel_widens_the_registration():
     """The map's camera heights within one ground pixel of its tags are the fit's resolution: σ is the
     registration's own (1.5 × formal, a pixel's floor); 0.8 m off at 0.2 m pixels (4 pixels, as on the real DJI
-    flights) is a camera model that misfits: the formal σ widens by 0.75 × √15 pixels and the map's term is
-    8 × √(0.8² − 0.2²) m. The σ before (formal 4, no misfit, no resolution) is one setting away."""
+    flights) is a camera model that misfits: the formal σ widens by √15 pixels and the map's term is
+    6 × √(0.8² − 0.2²) m. The σ before (formal 4, no misfit, no resolution, georef 8) is one setting away."""
     c = ConfidenceConfig()
     terms = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
              "tag_m": 0.0}
     assert confidence.sigma_m(terms | {"georef_m": 0.15}, c, True) == pytest.approx(math.hypot(0.2, 1.5 * 0.1))
     misfit = math.sqrt(0.8 ** 2 - 0.2 ** 2)
     assert confidence.sigma_m(terms | {"georef_m": 0.8}, c, True) == pytest.approx(
-        math.hypot(0.2, math.hypot(1.5, 0.75 * misfit / 0.2) * 0.1, 8 * misfit))
-    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_resolution_px=0.0)
+        math.hypot(0.2, math.hypot(1.5, misfit / 0.2) * 0.1, 6 * misfit))
+    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0)
     assert confidence.sigma_m(terms | {"georef_m": 0.15}, before, True) == pytest.approx(
         math.hypot(0.2, 4 * 0.1, 8 * 0.15))
     with pytest.raises(SkylocError, match="confidence.method"):
@@ -223,4 +223,4 @@ def test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight(callas_maps):
     exact, noisy = results["exact"]["sigma_coverage"], results["noisy"]["sigma_coverage"]
     assert 0.6 <= exact["1"] <= 0.9 and exact["2"] >= 0.9 and sigma["exact"] < 1.0  # 79 %, 100 %; 0.49 m (errors
     # 0.29 m); with the formal σ × 4 of before: 1.7 m, 100 %
-    assert noisy["1"] >= 0.6 and noisy["2"] >= 0.9 and sigma["noisy"] < 3 * error["noisy"]  # 95 %, 100 %; 10.4 m, 4.7 m
+    assert noisy["1"] >= 0.6 and noisy["2"] >= 0.9 and sigma["noisy"] < 3 * error["noisy"]  # 82 %, 100 %; 8.5 m, 4.7 m

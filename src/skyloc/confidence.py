@@ -9,20 +9,23 @@ registered (the verified registration placed it, `skyloc.search.verify`), `metho
 - a floor of `georef_floor_px` ground pixels of the best registration's frame (one pixel: the same number holds
   at 40 m and at 1,300 m);
 - the PnP centre's formal east/north 1-σ (`camera.QueryPose.cov_en`, from the fit's Jacobian and residuals:
-  fewer or bunched inliers and a larger reprojection error give more) × `formal_k`; for the similarity
-  placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
-  height × tan(tilt) (`MapError.tilt_m`) × `formal_k`: a similarity ignores the query's and the frame's tilt;
+  fewer or bunched inliers and a larger reprojection error give more) × k = √(`formal_k`² + (`misfit_k` × d / g)²),
+  d / g the map's misfit in ground pixels (below: where the map's own images and tags disagree beyond what its
+  fit resolves, the camera model is not exact, and the formal σ, which assumes it is, says too little); for the
+  similarity placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
+  height × tan(tilt) (`MapError.tilt_m`) × k: a similarity ignores the query's and the frame's tilt;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
   that look alike: the choice between them is that uncertain);
 and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
 measured two ways, the larger taken:
 - the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
   through its neighbours; 0 for a simulated exact GPS, ≈ 3 m for 3 m of noise), × √2 (radial);
-- `georef_k` × the median over its sub-maps of the RMS of the fitted camera heights less the GPS heights
-  (`height_residual_m`): how far the images and the tags disagree (0.06–0.12 m on exact simulated maps,
-  0.3–0.8 m on the real DJI and Seneca flights).
+- `georef_k` × d = √(h² − g²), h the median over its sub-maps of the RMS of the fitted camera heights less the GPS
+  heights (`height_residual_m`: how far the images and the tags disagree; 0.06–0.12 m on exact simulated maps,
+  0.3–0.9 m on the real DJI and Seneca flights), g `georef_resolution_px` ground pixels of the registered frame:
+  within a pixel the fit cannot tell the two apart (exact simulated maps: d = 0).
 Neither sees a constant camera–GPS lag or mounting tilt: in a pass flown one way they shift the whole map.
-`method = "tilt"` is the σ before: `floor_px` ground pixels, `formal_k` × the formal 1-σ, `spread_k` × the agreeing
+`method = "tilt"` is the σ before that: `floor_px` ground pixels, `tilt_formal_k` × the formal 1-σ, `spread_k` × the agreeing
 candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most

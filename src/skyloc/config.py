@@ -163,15 +163,16 @@ class EstimatorConfig:
 @dataclass
 class ConfidenceConfig:
     """The calibration of `sigma_m` (`skyloc.confidence`). `method = "georef"` (the default): the registration's
-    own σ and the map's georeferencing error (`formal_k`, `georef_k`, `georef_floor_px`: fitted on every benchmark
-    flight and checked leave-one-flight-out, docs/confidence.md); `"tilt"`: the σ before it (`floor_px`,
-    `formal_k`, `spread_k`, `map_k`: fitted on Seneca's lines flown the other way). The unregistered rule is
-    common to both. `formal_k` also sets the height rule's margin (`estimator.height`)."""
+    own σ and the map's georeferencing error (`formal_k`, `misfit_k`, `georef_k`, `georef_resolution_px`: fitted
+    jointly on every benchmark flight and checked leave-one-flight-out, docs/confidence.md; `georef_floor_px`);
+    `"tilt"`: the σ before it (`floor_px`, `tilt_formal_k`, `spread_k`, `map_k`: fitted on Seneca's lines flown the
+    other way). The unregistered rule is common to both. The σ of the previous version: `formal_k = 4`,
+    `misfit_k = 0`, `georef_k = 8`, `georef_resolution_px = 0`."""
 
     method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
     formal_k: float = 1.5  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
-    misfit_k: float = 0.75  # georef: … and in quadrature this × the map's height disagreement in ground pixels
-    georef_k: float = 8.0  # georef: × the map's RMS fitted-less-GPS camera height (its images' and tags' disagreement)
+    misfit_k: float = 1.0  # georef: … and in quadrature this × the map's height disagreement in ground pixels
+    georef_k: float = 6.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags' disagreement)
     georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
     georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     floor_px: float = 4.0  # tilt: the floor, in ground pixels of the registered training frame
