@@ -7,11 +7,13 @@
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
 `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method) over a grid of the constants. `--evaluate NAME=FILE`
 adds a flight from `skyloc evaluate MAP TEST --json FILE` (the real default splits: Seneca's and Brighton's
-`train.csv` / `test.csv`). A flight is the set of scenarios localised on one map (Callas's base, height and heading variants are one flight: one map); the loss
-per flight is how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the 60–80 % and 90 % targets
-weighing 4×), summed over flights. Prints each scenario's coverage under the old σ ("tilt") and the default, the
-fit on every flight, then for each flight the constants fitted on
-all the others and its coverage under them (figures on data the constants were not chosen on). Then, for the
+`train.csv` / `test.csv`). A flight is the set of scenarios localised on one map (Callas's base, height and
+heading variants are one flight: one map). The constants chosen put the most flights on both targets (60–80 % at
+1σ, ≥ 90 % at 2σ), then the fewest under 90 % at 2σ, then the least loss: per flight how far its 1σ / 2σ coverage
+lies from 68 % / 95 % (a miss of the targets weighing 4×), summed over flights. Prints each scenario's coverage
+under method "tilt", the "georef" σ before the misfit and the default, the fit on every flight, then for each
+flight the constants fitted on all the others and its coverage under them (figures on data the constants were
+not chosen on). Then, for the
 defaults, what `skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with
 `sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights.
 """
@@ -108,8 +110,8 @@ def main() -> None:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
                          for n in flights[flight])
 
-    print("per scenario, 1σ / 2σ coverage and median σ (m): method \"tilt\" | \"georef\" before (formal_k 4, georef_k 8, "
-          "misfit_k 0, resolution_px 0) | the default")
+    print("per scenario, 1σ / 2σ coverage and median σ (m): method \"tilt\" | \"georef\" before (formal_k 4, "
+          "georef_k 8, misfit_k 0, resolution_px 0) | the default")
     before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0)
     for name in rows:
         print(f"  {name:<24}" + " | ".join(f"{c1:>5.0%} {c2:>5.0%} {s:>7.2f}" for c1, c2, s in (

@@ -129,7 +129,8 @@ BREAKS = {
     "confidence-one": Break("every estimate's confidence is 1", ["tests/test_sequence.py"]),
     "false-level-ignored": Break("outside_map's weak registrations are those under twice RANSAC's minimum, whatever "
                                  "false registrations the map's own ground gives",
-                                 ["tests/test_sequence.py::test_outside_map_fires_on_another_place_not_on_the_mapped_ground",
+                                 ["tests/test_sequence.py::"
+                                  "test_outside_map_fires_on_another_place_not_on_the_mapped_ground",
                                   "tests/test_confidence.py::test_footprints_overlap_and_the_flag",
                                   "tests/test_confidence.py::test_a_frame_of_another_flight_is_outside_the_map"]),
     "misfit-ignored": Break("sigma_m takes the map's height disagreement whole: none of it is the fit's resolution",

@@ -149,7 +149,7 @@ def test_outside_map_fires_on_another_place_not_on_the_mapped_ground(tmp_path, l
     home = [line_map.localise(load_image(f.path)) for f in read_manifest(mapped).frames]
     away = [line_map.localise(load_image(f.path)) for f in read_manifest(other).frames]
     assert np.mean(flags) == 1.0 and all(e.outside_map for e in away)
-    assert line_map._weak_inliers() >= 2 * 15  # this texture's own distant frames register falsely (up to 24)
+    assert line_map._weak_inliers() >= 2 * 15  # this texture's own distant frames register falsely (21)
     assert not any(e.outside_map for e in home)
     assert np.mean([e.confidence for e in home]) > 0.9
     assert np.mean([e.confidence for e in away]) < 0.2  # another place: the match is worse than the map's own

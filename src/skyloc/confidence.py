@@ -25,8 +25,8 @@ measured two ways, the larger taken:
   0.3–0.9 m on the real DJI and Seneca flights), g `georef_resolution_px` ground pixels of the registered frame:
   within a pixel the fit cannot tell the two apart (exact simulated maps: d = 0).
 Neither sees a constant camera–GPS lag or mounting tilt: in a pass flown one way they shift the whole map.
-`method = "tilt"` is the σ before that: `floor_px` ground pixels, `tilt_formal_k` × the formal 1-σ, `spread_k` × the agreeing
-candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
+`method = "tilt"` is the σ before that: `floor_px` ground pixels, `tilt_formal_k` × the formal 1-σ, `spread_k` ×
+the agreeing candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least

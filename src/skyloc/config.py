@@ -172,7 +172,7 @@ class ConfidenceConfig:
     method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
     formal_k: float = 1.5  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
     misfit_k: float = 1.0  # georef: … and in quadrature this × the map's height disagreement in ground pixels
-    georef_k: float = 6.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags' disagreement)
+    georef_k: float = 6.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags')
     georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
     georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     floor_px: float = 4.0  # tilt: the floor, in ground pixels of the registered training frame

@@ -224,7 +224,8 @@ class Localiser:
         self._weak: int | None = None  # `_weak_inliers`, measured when first needed
 
     def _weak_inliers(self) -> int:
-        """`outside.weak_inliers` of the sub-maps held, from their own false registrations (measured once, ~0.2 s)."""
+        """`outside.weak_inliers` of the sub-maps held, from their own false registrations (measured once, 0.1–0.8 s
+        here)."""
         if self._weak is None:
             level = float("nan")
             if self.footprints is not None:
@@ -274,8 +275,8 @@ class Localiser:
         """A registered frame's height (ENU up): the estimator's (`learnt`, from the flight's GPS heights) or the
         PnP pose's, as `estimator.height` says. "auto": the pose's where it is outside the heights the sub-map
         learnt (`registration.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical
-        σ × `HEIGHT_FORMAL_K`): the query flies a height the estimator never learnt and cannot place; else the learnt one (Brighton's PnP heights are ~1 m
-        off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's
+        σ × `HEIGHT_FORMAL_K`): the query flies a height the estimator never learnt and cannot place; else the learnt
+        one (Brighton's PnP heights are ~1 m off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's
         height: there the pose's is taken whatever the setting."""
         pose, rule = verified.pose, self.config.estimator.height
         if pose is None or (rule == "learnt" and not self._rendered(verified)):

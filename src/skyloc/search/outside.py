@@ -4,9 +4,10 @@
 lies within the footprints of the training frames (`Footprints`: discs of each frame's ground area, from the
 fitted camera poses; `skyloc.evaluate` measures the truth the same way at the true position). A registered
 query's footprint is drawn at its estimated position and height, so where the registration is right the flag is
-the truth. A query that registers nowhere (or a map learnt without camera poses, or a registration near
-RANSAC's minimum whose CNN match disagrees: a false one, as a textured field of another place gives) is outside
-when its best CNN match is worse than any of the map's own frames' ever was (below). Measured on the robustness
+the truth. A query that registers nowhere (or a map learnt without camera poses, or a weak registration whose CNN
+match disagrees: a false one, as a textured field of another place gives; weak as the map's own distant frames
+measure it, `weak_inliers`) is outside when its best CNN match is worse than any of the map's own frames' ever was
+(below). Measured on the robustness
 benchmark: the CNN rule alone flagged registered frames over mapped ground (72 % of the thermal m2ea flight,
 all of a dusk return); at the map's typical own match instead of its worst, it flagged the unregistered frames
 of Seneca's and Brighton's mapped lines too (`docs/confidence.md`).
@@ -34,7 +35,7 @@ import numpy as np
 from skyloc import mapstore
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
-from skyloc.registration.register import MIN_INLIERS
+from skyloc.registration.register import MIN_INLIERS, Keypoints, Registrar
 
 CACHE = "outside.npz"  # in the map folder: each sample's best match, for the sub-maps it names
 CACHE_VERSION = 2  # 2: with the sub-map of each sample's best match
@@ -232,12 +233,14 @@ def _unit_disc(samples: int) -> np.ndarray:
     return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
 
 
-def false_inliers(footprints: Footprints, keypoints: list, registrar, pairs: int = FALSE_PAIRS) -> float:
+def false_inliers(footprints: Footprints, keypoints: list[Keypoints | None], registrar: Registrar,
+                  pairs: int = FALSE_PAIRS) -> float:
     """The most inliers of a registration between two of the map's training frames whose footprints lie apart
     (`keypoints[i]`: frame i of `footprints`, None where it has none): what a false registration reaches on this
     map's ground, from up to `pairs` such pairs drawn at random (seeded); 0 when none registers, NaN without pairs.
-    A synthetic texture of colour blobs and grain gives up to 24 inliers; the benchmark's real and simulated maps
-    0–15 (m2ea, m3t, Seneca, the demo world: none in up to 400 pairs)."""
+    The synthetic texture of `tests/test_sequence.py` gives 21 inliers; the benchmark's maps none (m2ea, m3t,
+    Brighton, Seneca, Callas, the world, NAIP), but 15 on the map Callas learnt with 3 m of GPS noise
+    (`benchmarks/false_level.py`)."""
     apart = np.linalg.norm(footprints.centres[:, None] - footprints.centres[None], axis=2) \
         > footprints.radii[:, None] + footprints.radii[None]
     known = np.array([k is not None for k in keypoints])
