@@ -113,8 +113,8 @@ class Localiser:
         measured = [f["tag_offset"] for f in self.manifest.flights if f.get("tag_offset")]  # as learn measured it
         self.verifier.offset = offset.TagOffset.from_json(measured[-1]) if measured else None
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
-        self._weak: int | None = None  # `_weak_inliers`, and the frames held when it was measured
-        self._weak_frames = 0
+        self._weak: int | None = None  # `_weak_inliers`, measured when first needed
+        self._grown = False  # a sub-map was taken in since opening (a map learnt in flight)
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²); a
         # window's are computed (O(its samples²): what it holds, not the map)
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps) \
@@ -213,6 +213,7 @@ class Localiser:
             frames.features = rows[submap]
         self._verify_with(record, s, rows)
         self._derive()
+        self._grown = True
         self.revision += 1
 
     def _derive(self) -> None:
@@ -225,12 +226,12 @@ class Localiser:
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
     def _weak_inliers(self) -> int:
-        """`outside.weak_inliers` of the sub-maps held, from their own false registrations: measured when first
-        needed (0.1–0.8 s here) and again only once the frames held have doubled (a map learnt in flight grows
-        sub-map by sub-map; its ground's false level does not change with each)."""
-        frames_held = len(self._everywhere)
-        if self._weak is None or frames_held >= 2 * self._weak_frames:
-            self._weak_frames = frames_held
+        """`outside.weak_inliers` of the sub-maps held, from their own false registrations, measured once when first
+        needed (0.1–0.8 s here). A map growing in flight keeps the rule before (`WEAK_INLIERS`): measured in the
+        live loop it stalled a frame for 0.8 s (`bench_live.py`, 270 frames)."""
+        if self._grown:
+            return outside.WEAK_INLIERS - 1
+        if self._weak is None:
             level = float("nan")
             if self.footprints is not None:
                 frames = [self.verifier.frames.get(s.id) for s in self.submaps]
