@@ -16,6 +16,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
 from skyloc.registration import camera, register
+from skyloc.search import outside
 from skyloc.search.outside import Footprints, is_outside, Calibration
 from skyloc.search.sequence import FilterConfig, fix_sigma
 from skyloc.search.verify import FrameSet
@@ -54,6 +55,9 @@ def test_footprints_overlap_and_the_flag():
     assert is_outside(0.9, 0, 0.35, calibration) and not is_outside(0.9, 0, 0.2, calibration)  # unregistered: CNN
     assert is_outside(None, 100, 0.35, calibration) and not is_outside(None, 100, 0.2, calibration)  # no poses: CNN
     assert is_outside(0.9, 20, 0.35, calibration) and not is_outside(0.9, 20, 0.2, calibration)  # weak: CNN
+    assert not is_outside(0.9, 20, 0.35, calibration, weak=outside.weak_inliers(0.0))  # no false one on its ground
+    assert outside.weak_inliers(float("nan")) == outside.WEAK_INLIERS - 1  # unmeasured: twice RANSAC's minimum
+    assert outside.weak_inliers(0.0) == register.MIN_INLIERS and outside.weak_inliers(24.0) == 48
 
 
 def _lines(noise_m: float, rng: np.random.Generator) -> list[np.ndarray]:
@@ -71,6 +75,9 @@ def test_tag_noise_is_zero_on_exact_tags_and_the_noise_on_noisy_ones():
     turn = [np.concatenate(_lines(0.0, rng))]  # one track with its U-turn: the turn's frames are outliers
     assert confidence.tag_noise_m(turn) < 1e-9
     assert np.isnan(confidence.tag_noise_m([np.zeros((2, 3))]))
+    angle = np.delete(np.arange(40) * 0.1, np.arange(3, 40, 4))  # an arc of 300 m radius, every fourth frame left out
+    arc = np.column_stack([300 * np.sin(angle), 300 * np.cos(angle), np.full(len(angle), 200.0)])
+    assert confidence.tag_noise_m([arc]) < 0.05  # exact tags at an uneven pace on a curve (the even-pace cubic: 1.1 m)
 
 
 def _frames(noise_m: float, height_error_m: float, rng: np.random.Generator) -> dict[int, FrameSet]:
@@ -106,6 +113,23 @@ def test_the_maps_georeferencing_error_and_sigma_follow_its_gps():
     assert sigma(noisy) > 4 * sigma(exact)
     old = ConfidenceConfig(method="tilt")
     assert sigma(exact, old) == sigma(noisy, old) == pytest.approx(math.hypot(4 * 0.2, 4 * 0.1, 0.75, 1.75))
+
+
+def test_a_height_disagreement_beyond_a_ground_pixel_widens_the_registration():
+    """The map's camera heights within one ground pixel of its tags are the fit's resolution: σ is the
+    registration's own (1.5 × formal, a pixel's floor); 0.8 m off at 0.2 m pixels (4 pixels, as on the real DJI
+    flights) is a camera model that misfits: the formal σ widens by √15 pixels and the map's term is
+    6 × √(0.8² − 0.2²) m. The σ before (formal 4, no misfit, no resolution, georef 8) is one setting away."""
+    c = ConfidenceConfig()
+    terms = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
+             "tag_m": 0.0}
+    assert confidence.sigma_m(terms | {"georef_m": 0.15}, c, True) == pytest.approx(math.hypot(0.2, 1.5 * 0.1))
+    misfit = math.sqrt(0.8 ** 2 - 0.2 ** 2)
+    assert confidence.sigma_m(terms | {"georef_m": 0.8}, c, True) == pytest.approx(
+        math.hypot(0.2, math.hypot(1.5, misfit / 0.2) * 0.1, 6 * misfit))
+    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0)
+    assert confidence.sigma_m(terms | {"georef_m": 0.15}, before, True) == pytest.approx(
+        math.hypot(0.2, 4 * 0.1, 8 * 0.15))
     with pytest.raises(SkylocError, match="confidence.method"):
         Config(confidence=ConfidenceConfig(method="other")).validate()
 
@@ -148,6 +172,7 @@ def test_sigma_is_larger_on_few_inliers_than_on_many(m3t):
 
 @pytest.mark.slow
 def test_a_frame_of_another_flight_is_outside_the_map(m3t):
+    assert m3t._weak_inliers() == register.MIN_INLIERS  # m3t's frames 60 m apart never register: no false level
     other = read_manifest(DATA / "thermal" / "m2ea" / "test.csv").frames[0]  # thermal too, half a world away
     own = read_manifest(M3T / "test.csv").frames[5]
     away, home = m3t.localise_file(other.path), m3t.localise_file(own.path)
@@ -196,5 +221,6 @@ def test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight(callas_maps):
              for name, r in results.items()}
     assert sigma["exact"] < 0.5 * sigma["noisy"]
     exact, noisy = results["exact"]["sigma_coverage"], results["noisy"]["sigma_coverage"]
-    assert exact["2"] >= 0.9 and sigma["exact"] < 2.5  # measured 1.7 m (errors 0.3 m)
-    assert noisy["1"] >= 0.6 and noisy["2"] >= 0.9 and sigma["noisy"] < 3 * error["noisy"]  # 95 %, 100 %; 10.3 m, 4.7 m
+    assert 0.6 <= exact["1"] <= 0.9 and exact["2"] >= 0.9 and sigma["exact"] < 1.0  # 79 %, 100 %; 0.49 m (errors
+    # 0.29 m); with the formal σ × 4 of before: 1.7 m, 100 %
+    assert noisy["1"] >= 0.6 and noisy["2"] >= 0.9 and sigma["noisy"] < 3 * error["noisy"]  # 82 %, 100 %; 8.5 m, 4.7 m

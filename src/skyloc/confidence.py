@@ -9,21 +9,24 @@ registered (the verified registration placed it, `skyloc.search.verify`), `metho
 - a floor of `georef_floor_px` ground pixels of the best registration's frame (one pixel: the same number holds
   at 40 m and at 1,300 m);
 - the PnP centre's formal east/north 1-σ (`camera.QueryPose.cov_en`, from the fit's Jacobian and residuals:
-  fewer or bunched inliers and a larger reprojection error give more) × `formal_k`; for the similarity
-  placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
-  height × tan(tilt) (`MapError.tilt_m`) × `formal_k`: a similarity ignores the query's and the frame's tilt;
+  fewer or bunched inliers and a larger reprojection error give more) × k = √(`formal_k`² + (`misfit_k` × d / g)²),
+  d / g the map's misfit in ground pixels (below: where the map's own images and tags disagree beyond what its
+  fit resolves, the camera model is not exact, and the formal σ, which assumes it is, says too little); for the
+  similarity placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
+  height × tan(tilt) (`MapError.tilt_m`) × k: a similarity ignores the query's and the frame's tilt;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
   that look alike: the choice between them is that uncertain);
 and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
 measured two ways, the larger taken:
 - the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
   through its neighbours; 0 for a simulated exact GPS, ≈ 3 m for 3 m of noise), × √2 (radial);
-- `georef_k` × the median over its sub-maps of the RMS of the fitted camera heights less the GPS heights
-  (`height_residual_m`): how far the images and the tags disagree (0.06–0.12 m on exact simulated maps,
-  0.3–0.8 m on the real DJI and Seneca flights).
+- `georef_k` × d = √(h² − g²), h the median over its sub-maps of the RMS of the fitted camera heights less the GPS
+  heights (`height_residual_m`: how far the images and the tags disagree; 0.06–0.12 m on exact simulated maps,
+  0.3–0.9 m on the real DJI and Seneca flights), g `georef_resolution_px` ground pixels of the registered frame:
+  within a pixel the fit cannot tell the two apart (exact simulated maps: d = 0).
 Neither sees a constant camera–GPS lag or mounting tilt: in a pass flown one way they shift the whole map.
-`method = "tilt"` is the σ before: `floor_px` ground pixels, `formal_k` × the formal 1-σ, `spread_k` × the agreeing
-candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
+`method = "tilt"` is the σ before that: `floor_px` ground pixels, `tilt_formal_k` × the formal 1-σ, `spread_k` ×
+the agreeing candidates' spread, the rival, and `map_k` × the sub-map's height × tan(its frames' fitted RMS tilt).
 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
@@ -62,19 +65,24 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
 
 def _tag_residuals(track: np.ndarray) -> np.ndarray:
     """One tag's share of each frame's distance across the track from where its four neighbours put it (metres):
-    the cubic through them, (−p₋₂ + 4p₋₁ + 4p₊₁ − p₊₂) / 6, exact on a smooth curve flown at an even pace;
-    across the track (perpendicular to p₋₁ → p₊₁) it is exact on a straight line at any pace. The residual is the
-    noise of five tags, √(1 + 34/36) times one tag's."""
+    the cubic through them in the distance flown (Lagrange, the frame's own distance its projection on the chord
+    p₋₁ → p₊₁), exact on a smooth curve at any pace, and across the track (perpendicular to that chord) exact on a
+    straight line. A frame between neighbours twice as far apart as the others (a test frame left out of the
+    track) is predicted as well as any. The residual is the noise of five tags, √(1 + Σ wᵢ²) times one tag's."""
     en = np.asarray(track, float)[:, :2]
-    if len(en) < 5:
-        return np.zeros(0)
-    predicted = (-en[:-4] + 4 * en[1:-3] + 4 * en[3:-1] - en[4:]) / 6.0
-    d = en[3:-1] - en[1:-3]
-    length = np.linalg.norm(d, axis=1)
-    ok = length > 1e-3
-    off = (en[2:-2] - predicted)[ok]
-    d = d[ok] / length[ok, None]
-    return (d[:, 0] * off[:, 1] - d[:, 1] * off[:, 0]) / math.sqrt(1.0 + 34.0 / 36.0)
+    out = []
+    for k in range(2, len(en) - 2):
+        q = en[[k - 2, k - 1, k + 1, k + 2]]
+        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        if steps.min() <= 1e-3:
+            continue
+        u = (q[2] - q[1]) / steps[1]
+        s = np.array([-steps[0], 0.0, steps[1], steps[1] + steps[2]])
+        s0 = float(np.clip((en[k] - q[1]) @ u, 0.0, steps[1]))
+        w = np.array([np.prod([(s0 - s[j]) / (s[i] - s[j]) for j in range(4) if j != i]) for i in range(4)])
+        off = en[k] - w @ q
+        out.append((u[0] * off[1] - u[1] * off[0]) / math.sqrt(1.0 + float(w @ w)))
+    return np.array(out)
 
 
 def tag_noise_m(tracks: list[np.ndarray]) -> float:
@@ -177,17 +185,28 @@ def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.nd
     return {"candidates_m": rms(points), "footprint_m": footprint, "map_spread_m": rms(np.asarray(everywhere)[:, :2])}
 
 
+def _resolved(disagreement: float, resolution: float) -> float:
+    """The part of a height disagreement (metres) beyond the fit's resolution, in quadrature: a camera height off by
+    one ground pixel moves the footprint's edge by under a pixel, which the keypoints cannot tell from their own
+    noise (an exact simulated map's heights sit at 0.3–0.5 of a ground pixel)."""
+    if not np.isfinite(resolution):
+        return disagreement
+    return math.sqrt(max(disagreement * disagreement - resolution * resolution, 0.0))
+
+
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
     if registered:
         if config.method == "tilt":
-            parts = [config.floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
+            parts = [config.floor_px * terms["gsd_m"], config.tilt_formal_k * terms["formal_m"],
                      config.spread_k * terms["spread_m"], terms["rival_m"], config.map_k * terms["map_m"]]
         else:  # the map's error, measured two ways (the tags' white noise, radial; the height disagreement): the larger
-            georef = [g for g in (math.sqrt(2.0) * terms["tag_m"], config.georef_k * terms["georef_m"])
-                      if np.isfinite(g)]
-            parts = [config.georef_floor_px * terms["gsd_m"], config.formal_k * terms["formal_m"],
-                     config.formal_k * terms["untilted_m"], terms["rival_m"], max(georef) if georef else float("nan")]
+            disagreement = _resolved(terms["georef_m"], config.georef_resolution_px * terms["gsd_m"])
+            georef = [g for g in (math.sqrt(2.0) * terms["tag_m"], config.georef_k * disagreement) if np.isfinite(g)]
+            misfit = disagreement / terms["gsd_m"]  # in ground pixels: the camera model's misfit where the map lies
+            k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
+            parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
+                     terms["rival_m"], max(georef) if georef else float("nan")]
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]

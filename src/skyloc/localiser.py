@@ -21,6 +21,7 @@ from skyloc.search.verify import WIDEN, Verified, Verifier
 from skyloc.tiles import Tiles
 
 HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
+HEIGHT_FORMAL_K = 4.0  # … its σ: the PnP's formal vertical σ × this (real flights' errors are 3–10 × the formal σ)
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
 
@@ -112,6 +113,8 @@ class Localiser:
         measured = [f["tag_offset"] for f in self.manifest.flights if f.get("tag_offset")]  # as learn measured it
         self.verifier.offset = offset.TagOffset.from_json(measured[-1]) if measured else None
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
+        self._weak: int | None = None  # `_weak_inliers`, measured when first needed
+        self._grown = False  # a sub-map was taken in since opening (a map learnt in flight)
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²); a
         # window's are computed (O(its samples²): what it holds, not the map)
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps) \
@@ -210,6 +213,7 @@ class Localiser:
             frames.features = rows[submap]
         self._verify_with(record, s, rows)
         self._derive()
+        self._grown = True
         self.revision += 1
 
     def _derive(self) -> None:
@@ -220,6 +224,22 @@ class Localiser:
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
         self.map_error = confidence.map_error(self.verifier)  # the map's own georeferencing error, for sigma_m
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
+
+    def _weak_inliers(self) -> int:
+        """`outside.weak_inliers` of the sub-maps held, from their own false registrations, measured once when first
+        needed (0.1–0.8 s here). A map growing in flight keeps the rule before (`WEAK_INLIERS`): measured in the
+        live loop it stalled a frame for 0.8 s (`bench_live.py`, 270 frames)."""
+        if self._grown:
+            return outside.WEAK_INLIERS - 1
+        if self._weak is None:
+            level = float("nan")
+            if self.footprints is not None:
+                frames = [self.verifier.frames.get(s.id) for s in self.submaps]
+                keypoints = [f.keypoints[i] if f is not None else None
+                             for s, f in zip(self.submaps, frames) for i in range(len(s.track))]
+                level = outside.false_inliers(self.footprints, keypoints, self.registrar)
+            self._weak = outside.weak_inliers(level)
+        return self._weak
 
     def _verify_with(self, record: mapstore.SubmapRecord, s: mapstore.Submap, rows: dict[int, np.ndarray]) -> None:
         """A sub-map's frames join the verifier (maps learnt with keypoints, when refining), its keypoints read
@@ -260,9 +280,8 @@ class Localiser:
         """A registered frame's height (ENU up): the estimator's (`learnt`, from the flight's GPS heights) or the
         PnP pose's, as `estimator.height` says. "auto": the pose's where it is outside the heights the sub-map
         learnt (`registration.camera.learnt_heights`) by more than its own 2-σ (`HEIGHT_SIGMAS` × its formal vertical
-        σ × `confidence.formal_k`, the factor `sigma_m` puts on the same fit's horizontal σ): the query flies a
-        height the estimator never learnt and cannot place; else the learnt one (Brighton's PnP heights are ~1 m
-        off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's
+        σ × `HEIGHT_FORMAL_K`): the query flies a height the estimator never learnt and cannot place; else the learnt
+        one (Brighton's PnP heights are ~1 m off where the SVRs' are 0.1 m). A prior map's rendered view (`skyloc.sim.prior`) learnt no flight's
         height: there the pose's is taken whatever the setting."""
         pose, rule = verified.pose, self.config.estimator.height
         if pose is None or (rule == "learnt" and not self._rendered(verified)):
@@ -270,7 +289,7 @@ class Localiser:
         frames = self.verifier.frames[verified.submap]
         if rule == "auto" and not self._rendered(verified) and frames.poses is not None:
             low, high = camera.learnt_heights(frames.poses, frames.track)
-            margin = HEIGHT_SIGMAS * self.config.confidence.formal_k * pose.sigma_up_m
+            margin = HEIGHT_SIGMAS * HEIGHT_FORMAL_K * pose.sigma_up_m
             if not np.isfinite(margin) or low - margin <= pose.centre[2] <= high + margin:
                 return learnt
         return float(pose.centre[2])
@@ -335,7 +354,8 @@ class Localiser:
             up = verified.pose.centre[2] if verified is not None and verified.pose is not None else enu[2]
             overlap = self.footprints.overlap(enu[:2], float(up))
         inliers = 0 if verified is None else verified.inliers
-        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration)
+        weak = self._weak_inliers() if inliers and nearest > self.calibration.worst else outside.WEAK_INLIERS - 1
+        outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, weak)
         if verified is None:
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
             terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)
