@@ -133,6 +133,10 @@ class EstimatorConfig:
     # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
     # docs/registration.md, "Large errors on the real flights".
     prior_straight_deg: float = 30.0
+    # Along the track, a closing sub-map's frame whose tag its own registrations contradict and the map's earlier
+    # passes flown the same way do not vouch for is left unposed, its registrations dropped
+    # (`registration.tagcheck`; false: every tag trusted, the way before). docs/registration.md, "Wrong GPS tags".
+    tag_check: bool = True
     # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
     # "joint", one PnP over the agreeing candidates' matches; "median", a PnP per candidate and their inlier-weighted
     # median (each training frame's fitted pose errs on its own: the median averages them). "joint" stays the

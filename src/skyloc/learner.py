@@ -29,7 +29,7 @@ from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, path_length
-from skyloc.registration import camera, register
+from skyloc.registration import camera, register, tagcheck
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
@@ -146,6 +146,9 @@ class Learner:
         self._heights: list[float] = []  # fitted heights above ground of this session's posed frames
         self._yaw_offsets: list[float] = []  # their yaw less the flight direction (radians)
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
+        # along the track, each closing sub-map's tags checked against the earlier passes (`registration.tagcheck`)
+        self._tags = tagcheck.TagCheck(self._registrar) \
+            if config.estimator.tag_check and config.estimator.refine and not self.cells else None
 
     def wants(self, frame: Frame) -> bool:
         """Whether `frame` is to be learnt: at least `submap.min_spacing_m` from the last learnt frame (asked
@@ -275,11 +278,23 @@ class Learner:
                                                    f"continual-{submap_id:06d}{revision}.npz")
         refine = {}
         if group.frames[0].keypoints is not None:
+            keypoints = [f.keypoints for f in group.frames]
+            courses = camera.track_azimuth(track, self.config.estimator.prior_straight_deg)
+            wrong = self._tags.flag(track, group.offsets, keypoints, courses) if self._tags else np.zeros(n, bool)
+            for key in [key for key in group.offsets if wrong[key[0]] or wrong[key[1]]]:
+                group.offsets.pop(key)
+                group.relations.pop(key, None)
+                group.pairs.pop(key, None)
             factors = register.factors_from_pairs(track, group.offsets, group.relations)
             if self.config.estimator.check_fit and not register.explains_gps(track, group.offsets, factors):
                 factors = register.factors_from_pairs(track, group.offsets)  # frame by frame, not tied together
             poses = self._poses(group, track, factors) if self._camera else None  # fills factors from prior poses
-            refine = register.pack([f.keypoints for f in group.frames], factors) | (camera.pack(poses) if poses else {})
+            factors[wrong] = np.nan  # a wrong tag places no query
+            if poses is not None:
+                poses.angles[wrong] = np.nan
+            if self._tags:
+                self._tags.remember(track, keypoints, factors, courses)
+            refine = register.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
             fixed = np.array([f.angles is not None for f in group.frames])
             if fixed.any():
                 refine["pose_fixed"] = fixed

@@ -1,0 +1,97 @@
+"""Wrong GPS tags inside a closing sub-map: told by its own registrations, and which frame is wrong by the earlier passes.
+
+A frame whose tag is off (Seneca's IMG_0554, 25 m) corrupts its sub-map's fit, and every query placed on that sub-map
+inherits it. Two pieces of evidence, both at hand when the sub-map closes (nothing retrained):
+
+1. *Inside the sub-map* (`contradicted`): every one of the frame's registrations (two or more) contradicts its tag by
+   more than `register.GPS_MISFIT` of the baseline, with the factors its partners fit without it. In a chain of
+   three where two tags are shifted alike this cannot say which tag is wrong (Seneca's right tag IMG_0553 misfits
+   by 0.48 against 0.5).
+2. *Against the map's earlier passes* (`TagCheck.residuals`): the frame registered to earlier sub-maps' frames
+   flown the same way (heading within `SAME_DEG`: a camera–GPS lag, t15i's 10–12 m on Seneca, cancels) within half
+   a footprint of its tag. The earlier frame's tag and factor place it; the residual is that less its own tag. The
+   earlier passes **vouch** for a tag when one residual is within the median of the residuals seen so far in the
+   flight (the tags' own disagreement between passes, measured as frames arrive: 10 m on Seneca, 1–3 m on the DJI
+   and simulated flights). Seneca: IMG_0553 3.1 m (vouched), IMG_0554 25.4 m, IMG_0555 15.4 m.
+
+A frame with both (1) and not vouched by (2), with residuals to judge by, is flagged: the learner drops its
+registrations and leaves it unposed (it places no query). Without earlier frames flown the same way nothing is
+flagged. `benchmarks/bench_tagcheck.py` prints (2)'s distribution per flight; docs/registration.md, "Wrong GPS tags".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skyloc.registration import register
+
+SAME_DEG = 45.0  # earlier frames flown within this of the frame's heading
+NEAREST = 4  # at most this many earlier frames (the nearest) are registered per frame: a bounded cost at close
+REACH_FOOTPRINTS = 0.5  # ... within this share of the footprint's width of its tag (enough ground in common)
+MIN_HISTORY = 10  # residuals needed in the flight before the median vouches for anything
+
+
+def contradicted(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> bool:
+    """Whether every one of frame k's registrations in its sub-map (two or more, over baselines of at least
+    `register.PAIR_BASELINE_M`) contradicts its tag by over `register.GPS_MISFIT` of the baseline, with the
+    factors its partners fit without it."""
+    ground = track[:, 0] + 1j * track[:, 1]
+    partners = [i for (i, j) in offsets if j == k and i != k and abs(ground[k] - ground[i]) >= register.PAIR_BASELINE_M]
+    if len(partners) < 2:
+        return False
+    factors = register.factors_from_pairs(track, {key: z for key, z in offsets.items() if k not in key})
+    misfits = [abs(factors[i] * offsets[i, k] - (ground[k] - ground[i])) / abs(ground[k] - ground[i])
+               for i in partners if np.isfinite(factors[i])]
+    return len(misfits) >= 2 and min(misfits) > register.GPS_MISFIT
+
+
+class TagCheck:
+    """What a learner keeps of the frames it wrote this flight, to check the next sub-maps' tags against."""
+
+    def __init__(self, registrar: register.Registrar) -> None:
+        self.registrar = registrar
+        self.ground = np.zeros((0, 2))
+        self.keypoints: list[register.Keypoints] = []
+        self.factors = np.zeros(0, complex)
+        self.courses = np.zeros(0)
+        self.history: list[float] = []  # every residual measured so far in the flight (metres)
+
+    def residuals(self, enu: np.ndarray, keypoints: register.Keypoints, course: float) -> list[float]:
+        """The frame's residuals against earlier frames flown the same way nearby (metres)."""
+        if not np.isfinite(course) or not len(self.ground):
+            return []
+        widths = np.abs(self.factors) * np.array([k.size[0] for k in self.keypoints])
+        widths = widths[np.isfinite(widths)]
+        reach = REACH_FOOTPRINTS * float(np.median(widths)) if len(widths) else 0.0
+        gap = np.linalg.norm(self.ground - enu[:2], axis=1)
+        turn = np.abs(np.angle(np.exp(1j * (self.courses - course))))
+        near = np.flatnonzero((gap <= reach) & (turn <= np.radians(SAME_DEG)) & np.isfinite(self.factors))
+        out = []
+        for i in near[np.argsort(gap[near], kind="stable")][:NEAREST]:
+            r = self.registrar.register(keypoints, self.keypoints[i])
+            if r is None or r.inliers < 2 * register.MIN_INLIERS:
+                continue
+            offset = register.relation(r, keypoints, self.keypoints[i])[0]  # the frame's centre in the earlier one
+            out.append(float(abs(complex(*self.ground[i]) + self.factors[i] * offset - complex(*enu[:2]))))
+        return out
+
+    def flag(self, track: np.ndarray, offsets: dict[tuple[int, int], complex], keypoints: list[register.Keypoints],
+             courses: np.ndarray) -> np.ndarray:
+        """Which of a closing sub-map's frames have a wrong tag (module docstring); their residuals join the history."""
+        bad = np.zeros(len(track), bool)
+        vouch = float(np.median(self.history)) if len(self.history) >= MIN_HISTORY else float("nan")
+        measured: list[float] = []
+        for k in range(len(track)):
+            residuals = self.residuals(track[k], keypoints[k], float(courses[k]))
+            measured += residuals
+            bad[k] = bool(residuals) and np.isfinite(vouch) and min(residuals) > vouch and contradicted(track, offsets, k)
+        self.history += measured
+        return bad
+
+    def remember(self, track: np.ndarray, keypoints: list[register.Keypoints], factors: np.ndarray,
+                 courses: np.ndarray) -> None:
+        """Keep a written sub-map's frames (their tags, keypoints, fitted factors and headings)."""
+        self.ground = np.vstack([self.ground, track[:, :2]])
+        self.keypoints += keypoints
+        self.factors = np.concatenate([self.factors, factors])
+        self.courses = np.concatenate([self.courses, courses])
