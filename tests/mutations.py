@@ -119,6 +119,8 @@ BREAKS = {
                            "is sane)", ["tests/test_placement_fit.py"]),
     "prior-any-path": Break("a prior pose is yawed along its neighbours' direction whatever the path (across a gap or a "
                             "turn)", ["tests/test_prior_poses.py"]),
+    "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
+                         ["tests/test_prior_poses.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
     "sequence-noweigh": Break("Localiser.localise ignores the filter's `weigh`", ["tests/test_sequence.py"]),
     "outside-never": Break("outside_map is always false", ["tests/test_sequence.py"]),
@@ -365,6 +367,14 @@ def _prior_any_path() -> None:
     camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
+def _tag_trusted() -> None:
+    import numpy as np
+
+    from skyloc.registration import tagcheck
+
+    tagcheck.TagCheck.flag = lambda self, track, offsets, keypoints, courses: np.zeros(len(track), bool)
+
+
 def _sequence_raw() -> None:
     from skyloc.search.sequence import SequenceFilter
 
@@ -451,7 +461,8 @@ def apply(name: str) -> None:
          "estimators-every-turn": _estimators_every_turn, "ranges-every-turn": _ranges_every_turn,
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
-         "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path}[name]()
+         "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
+         "tag-trusted": _tag_trusted}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

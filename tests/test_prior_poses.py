@@ -15,7 +15,7 @@ from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera
+from skyloc.registration import camera, register, tagcheck
 
 from conftest import DATA, need_data, results_arrays, trivial_errors
 
@@ -39,20 +39,28 @@ def test_the_flight_direction_is_known_only_on_a_straight_run():
     assert not prior.any() and not np.isfinite(poses.angles).any()
 
 
+@pytest.fixture(scope="module")
+def seneca_split(tmp_path_factory):
+    """Seneca's train.csv learnt with the defaults, and test.csv evaluated on it (once for this module)."""
+    need_data(DATA / "seneca" / "train.csv")
+    folder = tmp_path_factory.mktemp("seneca") / "map"
+    describer = make_describer(Config().descriptor)
+    learn(read_manifest(DATA / "seneca" / "train.csv"), folder, Config(), describer, progress=False)
+    return folder, evaluate(Localiser(folder, describer), read_manifest(DATA / "seneca" / "test.csv"), progress=False)
+
+
 @pytest.mark.slow
-def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_better(tmp_path):
+def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_better(seneca_split):
     """Seneca's split (learn train.csv, evaluate test.csv): every prior pose is yawed within 45° of the aircraft's
     course (gps.csv's track) where the old rule yawed 12 of its 125 frames 45–180° off; measured with the rule
     median 5.3 m, p90 25.6 m (the old rule: 5.9 / 28.8 m), against the nearest training frame's 8.5 m."""
-    need_data(DATA / "seneca" / "train.csv")
+    folder, results = seneca_split
     course = {r["file"]: math.radians(float(r["gps_track_deg"]))
               for r in csv.DictReader((DATA / "seneca" / "gps.csv").read_text().splitlines())}
-    describer = make_describer(Config().descriptor)
-    learn(read_manifest(DATA / "seneca" / "train.csv"), tmp_path / "map", Config(), describer, progress=False)
-    manifest = mapstore.read_manifest(tmp_path / "map")
+    manifest = mapstore.read_manifest(folder)
     offsets, old_offsets = [], []
     for record in manifest.submaps:
-        submap = mapstore.load_submap(tmp_path / "map", record)
+        submap = mapstore.load_submap(folder, record)
         poses = camera.unpack(submap.refine)
         unfitted = ~np.isfinite(poses.angles).all(axis=1) | (poses.angles[:, :2] == 0).all(axis=1)  # level: a prior
         old = camera.track_azimuth(submap.track)  # the old rule's direction for the same frames
@@ -65,13 +73,62 @@ def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_bette
     assert np.degrees(max(offsets)) < 45.0  # (a prior's yaw is the direction plus the yaw offset fitted earlier)
     assert np.sum(np.degrees(old_offsets) > 45.0) >= 3  # the same frames by the old rule: this can fail
 
-    results = evaluate(Localiser(tmp_path / "map", describer), read_manifest(DATA / "seneca" / "test.csv"),
-                       progress=False)
     truth, estimate = results_arrays(results)
     error = np.linalg.norm((estimate - truth)[:, :2], axis=1)
-    track = np.concatenate([mapstore.load_submap(tmp_path / "map", r).track for r in manifest.submaps])
+    track = np.concatenate([mapstore.load_submap(folder, r).track for r in manifest.submaps])
     nearest = np.min(np.linalg.norm(truth[:, None, :2] - track[None, :, :2], axis=2), axis=1)
     trivial = trivial_errors(truth[:, :2], track[:, :2])
     assert np.median(error) < 0.8 * np.median(nearest)
     assert np.median(error) < 0.1 * min(np.median(trivial["centre"]), np.median(trivial["first"]))
     assert np.percentile(error, 90) < 27.5  # the old rule: 28.8 m
+
+
+def test_a_tag_the_sub_map_contradicts_is_flagged_only_where_the_earlier_pass_does_not_vouch_for_it(monkeypatch):
+    """Four frames 20 m apart on a line, 0.1 m per pixel; frame 2's tag is 50 m ahead of where its image is. Inside the
+    sub-map its registrations contradict its tag, and frame 0's too (its partners' factors rest on frame 2's tag); an
+    earlier pass whose tags agree with the images says which is wrong.
+    With no earlier pass, or one that agrees with the tag, nothing is flagged."""
+    true = np.array([[0, 0, 80], [0, 20, 80], [0, 40, 80], [0, 60, 80]], float)
+    tags = true.copy()
+    tags[2, 1] += 50.0
+    pixels = lambda d: complex(d[0], d[1]) / 0.1  # noqa: E731 (a pixel step is 0.1 m east / north)
+    offsets = {(i, j): pixels(true[j] - true[i]) for i in range(4) for j in range(4) if i != j and abs(i - j) <= 2}
+    assert tagcheck.contradicted(tags, offsets, 2) and not tagcheck.contradicted(true, offsets, 2)
+    assert tagcheck.contradicted(tags, offsets, 0)  # its partners' factors are fitted on frame 2's tag: ambiguous
+
+    class Registrar:  # every pair registers; `relation` below gives the offset the true positions make
+        def register(self, a, b):
+            return b
+
+    frames = [type("Frame", (), {"size": (800, 600), "inliers": 100, "i": i})() for i in range(4)]
+    earlier = true + [3.0, 0.0, 0.0]  # flown the same way 3 m aside, its tags right
+    monkeypatch.setattr(tagcheck.register, "relation", lambda r, a, b: (pixels(true[a.i] - earlier[b.i]), 0j, 1 + 0j))
+    check = tagcheck.TagCheck(Registrar())
+    courses = np.zeros(4)
+    assert not check.flag(tags, offsets, frames, courses).any()  # nothing earlier: nothing flagged
+    check.remember(earlier, frames, np.full(4, 0.1 + 0j), courses)
+    check.history = [2.0] * tagcheck.MIN_HISTORY
+    assert check.flag(tags, offsets, frames, courses).tolist() == [False, False, True, False]
+    check.history = [60.0] * tagcheck.MIN_HISTORY  # passes whose tags disagree by 60 m vouch for 50 m
+    assert not check.flag(tags, offsets, frames, courses).any()
+    check.history = [2.0] * tagcheck.MIN_HISTORY
+    assert not check.flag(tags, offsets, frames, courses + np.pi).any()  # the earlier pass flown the other way
+
+
+@pytest.mark.slow
+def test_seneca_wrong_tags_are_left_unposed_and_the_frame_they_misplaced_is_placed(seneca_split):
+    """Seneca's IMG_0554 and IMG_0555 are tagged 25 and 15 m off (against the first pass over the same ground) and
+    their sub-map registers them to IMG_0553; the tag check leaves them unposed and IMG_0553 (3 m from the first
+    pass) posed. IMG_0480, which they placed 26 m off, is placed 3.8 m off; the split's p90 is 20.4 m (25.6 m
+    without the check), median 5.0 m against the nearest training frame's 8.5 m."""
+    folder, results = seneca_split
+    factor = {}
+    for record in mapstore.read_manifest(folder).submaps:
+        factors = register.unpack(mapstore.load_submap(folder, record).refine)[1]
+        factor.update(zip(record.frames, factors))
+    assert not np.isfinite(factor["IMG_0554.jpg"]) and not np.isfinite(factor["IMG_0555.jpg"])
+    assert np.isfinite(factor["IMG_0553.jpg"])
+    truth, estimate = results_arrays(results)
+    error = dict(zip([r["file"] for r in results["frames"]], np.linalg.norm((estimate - truth)[:, :2], axis=1)))
+    assert error["IMG_0480.jpg"] < 10.0  # 26.1 m without the check
+    assert np.percentile(list(error.values()), 90) < 23.0  # 25.6 m without the check
