@@ -1,0 +1,69 @@
+"""Where the unregistered frames are placed, against what the search knows: is there a better fallback?
+
+    python benchmarks/bench_fallback.py [--flights seneca-split,seneca-lines,brighton-line2]
+
+Each flight's learnt part is learnt with the defaults and its test part localised as `skyloc evaluate` does (the
+manifest's altitude as a hint). For every frame no candidate registers: the error of today's fallback (the searched
+sub-map's own model on the CNN feature), of the CNN's top candidate frame's tag, of the candidates' median, and of
+the best of the candidates (which nothing can pick without a registration), and the fallback's `sigma_m` (metres).
+Flights: `<name>-split` (../shared/data/<name>/train.csv, test.csv) or a `bench_robustness.py` scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_robustness as robustness  # noqa: E402
+
+from skyloc.config import Config  # noqa: E402
+from skyloc.describe import make_describer  # noqa: E402
+from skyloc.hint import Hint  # noqa: E402
+from skyloc.io.sources import read_manifest  # noqa: E402
+from skyloc.learner import learn  # noqa: E402
+from skyloc.localiser import Localiser  # noqa: E402
+
+
+def flights(name: str, work: Path):
+    if name.endswith("-split"):
+        folder = robustness.DATA / name[: -len("-split")]
+        return read_manifest(folder / "train.csv"), read_manifest(folder / "test.csv")
+    scenario = robustness.build(name, work)
+    return scenario.train, scenario.test
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--flights", default="seneca-split,seneca-lines,brighton-line2")
+    args = parser.parse_args()
+    describer = make_describer(Config().descriptor)
+    print(f"{'flight':<16}{'frame':<34}{'fallback':>9}{'top':>7}{'median':>8}{'best':>7}{'sigma_m':>9}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.flights.split(","):
+            train, test = flights(name, Path(tmp))
+            folder = Path(tmp) / f"map-{name.replace(':', '-')}"
+            learn(train, folder, Config(), describer, progress=False)
+            localiser = Localiser(folder, describer)
+            anchor = localiser.manifest.anchor
+            for frame in test.frames:
+                estimate = localiser.localise_file(frame.path, Hint(frame.alt))
+                if estimate.refined:
+                    continue
+                truth = anchor.to_enu(frame.lat, frame.lon, frame.alt)[:2]
+                feature = describer.describe(describer.load(frame.path)).feature
+                frames = localiser.verifier.frames
+                points = np.array([frames[c.submap].track[c.frame, :2] for c in localiser.verifier.candidates(feature)])
+                gaps = np.linalg.norm(points - truth, axis=1)
+                errors = (np.linalg.norm(estimate.enu[:2] - truth), gaps[0],
+                          np.linalg.norm(np.median(points, axis=0) - truth), gaps.min(), estimate.sigma_m)
+                print(f"{name:<16}{frame.path.name:<34}" + "".join(f"{e:{w}.1f}" for e, w in zip(errors, (9, 7, 8, 7, 9))),
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()
