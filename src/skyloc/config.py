@@ -137,6 +137,11 @@ class EstimatorConfig:
     # passes flown the same way do not vouch for is left unposed, its registrations dropped
     # (`registration.tagcheck`; false: every tag trusted, the way before). docs/registration.md, "Wrong GPS tags".
     tag_check: bool = True
+    # Where no candidate registers, the estimate is "candidates" (the median of the CNN's candidate frames' tags;
+    # outside_map is judged as before) or "model" (the searched sub-map's model on the CNN feature, the way before):
+    # the median wins brighton-line2's p90 15.3 → 4.2 m and seneca-lines' 57.1 → 28.5 m.
+    # docs/registration.md, "The unregistered frames' fallback".
+    fallback: str = "candidates"
     # How the registered candidates' matches place the query camera (`skyloc.search.verify.Verifier._pose`):
     # "joint", one PnP over the agreeing candidates' matches; "median", a PnP per candidate and their inlier-weighted
     # median (each training frame's fitted pose errs on its own: the median averages them). "joint" stays the
@@ -233,6 +238,8 @@ class Config:
                               f"and camera_fov_deg in [0, 180) (got {e.camera_fov_deg!r})")
         if e.height not in ("auto", "learnt", "pose"):
             raise SkylocError(f"config: estimator.height must be 'auto', 'learnt' or 'pose', not {e.height!r}")
+        if e.fallback not in ("model", "candidates"):
+            raise SkylocError(f"config: estimator.fallback must be 'model' or 'candidates' (got {e.fallback!r})")
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
         if not 0 <= e.prior_straight_deg <= 180:

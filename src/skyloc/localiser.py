@@ -335,6 +335,9 @@ class Localiser:
         inliers = 0 if verified is None else verified.inliers
         outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration)
         if verified is None:
+            if self.config.estimator.fallback == "candidates" and self.refine and self.verifier.frames:
+                enu = self._candidates_median(description.feature, enu)
+                lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
             terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)
             terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
@@ -346,6 +349,12 @@ class Localiser:
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, klass,
                         confidence.sigma_m(terms, self.config.confidence, True), terms)
+
+    def _candidates_median(self, feature: np.ndarray, enu: np.ndarray) -> np.ndarray:
+        """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept)."""
+        frames = self.verifier.frames
+        points = np.array([frames[c.submap].track[c.frame, :2] for c in self.verifier.candidates(feature)])
+        return np.array([*np.median(points, axis=0), enu[2]]) if len(points) else enu
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""

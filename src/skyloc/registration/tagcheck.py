@@ -31,18 +31,24 @@ REACH_FOOTPRINTS = 0.5  # ... within this share of the footprint's width of its 
 MIN_HISTORY = 10  # residuals needed in the flight before the median vouches for anything
 
 
-def contradicted(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> bool:
-    """Whether every one of frame k's registrations in its sub-map (two or more, over baselines of at least
-    `register.PAIR_BASELINE_M`) contradicts its tag by over `register.GPS_MISFIT` of the baseline, with the
-    factors its partners fit without it."""
+def misfits(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> list[float]:
+    """How far each of frame k's registrations in its sub-map (over baselines of at least
+    `register.PAIR_BASELINE_M`) contradicts its tag, as a share of the baseline, with the factors its partners fit
+    without it."""
     ground = track[:, 0] + 1j * track[:, 1]
     partners = [i for (i, j) in offsets if j == k and i != k and abs(ground[k] - ground[i]) >= register.PAIR_BASELINE_M]
     if len(partners) < 2:
-        return False
+        return []
     factors = register.factors_from_pairs(track, {key: z for key, z in offsets.items() if k not in key})
-    misfits = [abs(factors[i] * offsets[i, k] - (ground[k] - ground[i])) / abs(ground[k] - ground[i])
-               for i in partners if np.isfinite(factors[i])]
-    return len(misfits) >= 2 and min(misfits) > register.GPS_MISFIT
+    return [float(abs(factors[i] * offsets[i, k] - (ground[k] - ground[i])) / abs(ground[k] - ground[i]))
+            for i in partners if np.isfinite(factors[i])]
+
+
+def contradicted(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> bool:
+    """Whether every one of frame k's registrations in its sub-map (two or more) contradicts its tag by over
+    `register.GPS_MISFIT` of the baseline (`misfits`)."""
+    m = misfits(track, offsets, k)
+    return len(m) >= 2 and min(m) > register.GPS_MISFIT
 
 
 class TagCheck:
