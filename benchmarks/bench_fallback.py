@@ -2,7 +2,7 @@
 
     python benchmarks/bench_fallback.py [--flights seneca-split,seneca-lines,brighton-line2]
 
-Each flight's learnt part is learnt with the defaults and its test part localised as `skyloc evaluate` does (the
+Each flight's learnt part is learnt with the defaults but `estimator.fallback = "model"`, and its test part localised as `skyloc evaluate` does (the
 manifest's altitude as a hint). For every frame no candidate registers: the error of today's fallback (the searched
 sub-map's own model on the CNN feature), of the CNN's top candidate frame's tag, of the candidates' median, and of
 the best of the candidates (which nothing can pick without a registration), and the fallback's `sigma_m` (metres).
@@ -41,13 +41,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--flights", default="seneca-split,seneca-lines,brighton-line2")
     args = parser.parse_args()
-    describer = make_describer(Config().descriptor)
+    config = Config()
+    config.estimator.fallback = "model"  # the placement compared with the candidates
+    describer = make_describer(config.descriptor)
     print(f"{'flight':<16}{'frame':<34}{'fallback':>9}{'top':>7}{'median':>8}{'best':>7}{'sigma_m':>9}")
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.flights.split(","):
             train, test = flights(name, Path(tmp))
             folder = Path(tmp) / f"map-{name.replace(':', '-')}"
-            learn(train, folder, Config(), describer, progress=False)
+            learn(train, folder, config, describer, progress=False)
             localiser = Localiser(folder, describer)
             anchor = localiser.manifest.anchor
             for frame in test.frames:
@@ -55,7 +57,7 @@ def main() -> None:
                 if estimate.refined:
                     continue
                 truth = anchor.to_enu(frame.lat, frame.lon, frame.alt)[:2]
-                feature = describer.describe(describer.load(frame.path)).feature
+                feature = describer.describe(describer.load(frame.path, config.estimator.refine_image_px)).feature
                 frames = localiser.verifier.frames
                 points = np.array([frames[c.submap].track[c.frame, :2] for c in localiser.verifier.candidates(feature)])
                 gaps = np.linalg.norm(points - truth, axis=1)

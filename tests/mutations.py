@@ -119,6 +119,8 @@ BREAKS = {
                            "is sane)", ["tests/test_placement_fit.py"]),
     "prior-any-path": Break("a prior pose is yawed along its neighbours' direction whatever the path (across a gap or a "
                             "turn)", ["tests/test_prior_poses.py"]),
+    "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
+                            "median", ["tests/test_prior_poses.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
                          ["tests/test_prior_poses.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
@@ -367,6 +369,12 @@ def _prior_any_path() -> None:
     camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
+def _fallback_model() -> None:
+    from skyloc.localiser import Localiser
+
+    Localiser._candidates_median = lambda self, feature, enu: enu
+
+
 def _tag_trusted() -> None:
     import numpy as np
 
@@ -462,7 +470,7 @@ def apply(name: str) -> None:
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
-         "tag-trusted": _tag_trusted}[name]()
+         "tag-trusted": _tag_trusted, "fallback-model": _fallback_model}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

@@ -12,6 +12,7 @@ from skyloc import mapstore
 from skyloc.config import Config
 from skyloc.describe import make_describer
 from skyloc.evaluate import evaluate
+from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
@@ -132,3 +133,27 @@ def test_seneca_wrong_tags_are_left_unposed_and_the_frame_they_misplaced_is_plac
     error = dict(zip([r["file"] for r in results["frames"]], np.linalg.norm((estimate - truth)[:, :2], axis=1)))
     assert error["IMG_0480.jpg"] < 10.0  # 26.1 m without the check
     assert np.percentile(list(error.values()), 90) < 23.0  # 25.6 m without the check
+
+
+@pytest.mark.slow
+def test_seneca_unregistered_frames_are_placed_at_their_candidates_median(seneca_split):
+    """The frames of Seneca's split no candidate registers (IMG_0460, IMG_0496, IMG_0576) are placed at the median of
+    the CNN candidates' tags: 62–83 m off where the searched sub-map's model places them 65–115 m off (mean 73
+    against 97 m), and nearer than the track's centre and first frame."""
+    folder, results = seneca_split
+    truth, estimate = results_arrays(results)
+    unregistered = np.array([not r["refined"] for r in results["frames"]])
+    assert 1 <= unregistered.sum() <= 6
+    error = np.linalg.norm((estimate - truth)[unregistered, :2], axis=1)
+    localiser = Localiser(folder)
+    localiser.config.estimator.fallback = "model"
+    files = {r["file"]: r for r in results["frames"]}
+    model = []
+    for frame in read_manifest(DATA / "seneca" / "test.csv").frames:
+        if frame.path.name in files and not files[frame.path.name]["refined"]:
+            e = localiser.localise_file(frame.path, Hint(frame.alt))
+            model.append(np.linalg.norm(e.enu[:2] - np.array(files[frame.path.name]["truth"][:2])))
+    assert np.mean(error) < 0.85 * np.mean(model)
+    track = np.concatenate([mapstore.load_submap(folder, r).track for r in mapstore.read_manifest(folder).submaps])
+    trivial = trivial_errors(truth[unregistered, :2], track[:, :2])
+    assert np.mean(error) < 0.9 * min(np.mean(trivial["centre"]), np.mean(trivial["first"]))
