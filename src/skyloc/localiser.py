@@ -23,6 +23,7 @@ from skyloc.tiles import Tiles
 HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the learnt heights flies another (95 %)
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
+SAME_FRAME = 0.99  # fallback "candidates": a query this alike a training frame (cosine) is that frame: the model placed it
 
 
 @dataclass
@@ -351,10 +352,14 @@ class Localiser:
                         confidence.sigma_m(terms, self.config.confidence, True), terms)
 
     def _candidates_median(self, feature: np.ndarray, enu: np.ndarray) -> np.ndarray:
-        """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept)."""
+        """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
+        model's placement where the frame is one the map holds (a candidate's feature the same: the model fitted it)."""
         frames = self.verifier.frames
-        points = np.array([frames[c.submap].track[c.frame, :2] for c in self.verifier.candidates(feature)])
-        return np.array([*np.median(points, axis=0), enu[2]]) if len(points) else enu
+        candidates = self.verifier.candidates(feature)
+        if not candidates or candidates[0].similarity >= SAME_FRAME:
+            return enu
+        points = np.array([frames[c.submap].track[c.frame, :2] for c in candidates])
+        return np.array([*np.median(points, axis=0), enu[2]])
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""
