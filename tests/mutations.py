@@ -103,6 +103,9 @@ BREAKS = {
                                    ["tests/test_verify.py::test_a_query_turned_to_its_candidates_never_detects_unturned"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
+    "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
+                                ["tests/test_features.py::test_lighterglue_registers_across_years_truer_than_mutual_"
+                                 "nearest_neighbours"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
                                ["tests/test_features.py::test_a_registration_as_the_hints_predicted_needs_fewer_inliers"]),
     "estimators-every-turn": Break("the estimators learn every learnt turn of a frame, quarter turns too",
@@ -115,6 +118,10 @@ BREAKS = {
                                ["tests/test_prior.py::test_opening_by_area_gives_the_same_estimates_inside_the_radius"]),
     "fusion-joint": Break("fusion \"median\" makes one joint PnP, as \"joint\" does",
                           ["tests/test_placement_fit.py"]),
+    "tag-offset-uncorrected": Break("tag_offset on, the candidates flown the other way are not moved by the measured "
+                                    "offset", ["tests/test_direction.py"]),
+    "tag-offset-never": Break("the map never measures its tags' offset (one direction learnt or two)",
+                              ["tests/test_direction.py"]),
     "fit-unchecked": Break("a sub-map's fit is never judged degenerate (factors always explain the GPS, every pose "
                            "is sane)", ["tests/test_placement_fit.py"]),
     "prior-any-path": Break("a prior pose is yawed along its neighbours' direction whatever the path (across a gap or a "
@@ -323,6 +330,12 @@ def _faiss_cross_always() -> None:
     features._hamming_match = lambda faiss, a, b, matching, *args, **kwargs: real(faiss, a, b, "cross")
 
 
+def _lighterglue_mutual() -> None:
+    from skyloc.registration import features, lighterglue
+
+    lighterglue.match = lambda xy_a, a, size_a, xy_b, b, *args, **kwargs: features.get("xfeat").match(a, b, "nearest")
+
+
 def _predicted_ignored() -> None:
     from skyloc.registration import features
 
@@ -353,6 +366,18 @@ def _fusion_joint() -> None:
     from skyloc.search.verify import Verifier
 
     Verifier._pose = lambda self, size, chosen, *args, **kwargs: self._locate(size, chosen, *args, **kwargs)
+
+
+def _tag_offset_uncorrected() -> None:
+    from skyloc.search.verify import Verifier
+
+    Verifier._shift = lambda self, *args, **kwargs: np.zeros(2)
+
+
+def _tag_offset_never() -> None:
+    from skyloc.registration import offset
+
+    offset.measure = lambda *args, **kwargs: None
 
 
 def _fit_unchecked() -> None:
@@ -462,6 +487,7 @@ def apply(name: str) -> None:
          "verify-second": _verify_second, "camera-similarity": _camera_similarity,
          "plausible-always": _plausible_always, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
+         "lighterglue-mutual": _lighterglue_mutual,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
@@ -470,6 +496,7 @@ def apply(name: str) -> None:
          "height-learnt": _height_learnt, "georef-ignored": _georef_ignored,
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
+         "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")

@@ -116,6 +116,7 @@ class EstimatorConfig:
     # for XFeat, turned by quarter turns) before giving up (`skyloc.search.verify`); costs only such frames.
     refine_search: bool = True
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
+    # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")
     refine_model: str = "similarity"  # "similarity" | "homography"
     # Pixel → ground: "camera" fits each training frame's pinhole pose (attitude, ground height) when its sub-map
     # closes and places a query by PnP on the ground points of its matches (`registration.camera`), falling back to
@@ -148,6 +149,10 @@ class EstimatorConfig:
     # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
     # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
     pose_fusion: str = "joint"
+    # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
+    # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
+    # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
+    tag_offset: bool = False
     # The height (ENU up) of a registered frame: "learnt" the estimator's (the SVRs', trained on the flight's GPS
     # heights: exact where the query flies a learnt height, tens of metres off on a return at another height);
     # "pose" the PnP pose's; "auto" the pose's where it puts the query outside the heights its sub-map learnt by
