@@ -26,11 +26,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_robustness as robustness  # noqa: E402
 
-from skyloc import learner  # noqa: E402
+from skyloc import learner, mapstore  # noqa: E402
+from skyloc.describe import make_describer  # noqa: E402
 from skyloc.config import Config  # noqa: E402
 from skyloc.flight import Flight  # noqa: E402
 from skyloc.io.sources import read_manifest  # noqa: E402
-from skyloc.registration import tagcheck  # noqa: E402
+from skyloc.registration import camera, tagcheck  # noqa: E402
 
 NEAR_MISFIT = 0.3  # frames whose smallest misfit is over this are listed (contradicted: over register.GPS_MISFIT)
 FLIGHTS = ("seneca-split,brighton-split,thermal-m2ea,thermal-m3t,seneca-lines,brighton-line2,callas:base,"
@@ -49,7 +50,7 @@ class Recording(learner.Learner):
         if check is not None:
             track = np.array([f.enu for f in group.frames])
             before = float(np.median(check.history)) if len(check.history) >= tagcheck.MIN_HISTORY else float("nan")
-            courses = learner.camera.track_azimuth(track, self.config.estimator.prior_straight_deg)
+            courses = camera.track_azimuth(track, self.config.estimator.prior_straight_deg)
             for k, frame in enumerate(group.frames):
                 m = tagcheck.misfits(track, group.offsets, k)
                 if len(m) >= 2 and min(m) > NEAR_MISFIT:
@@ -72,8 +73,8 @@ def flight(name: str, work: Path) -> Flight:
 def run(train: Flight, map_dir: Path) -> Recording:
     """`skyloc.learner.learn`'s loop, with the recording learner."""
     config = Config()
-    describer = learner.make_describer(config.descriptor)
-    with learner.mapstore.locked(map_dir):
+    describer = make_describer(config.descriptor)
+    with mapstore.locked(map_dir):
         recording = Recording(map_dir, config, describer, train.frames[0], train.altitude_datum)
         for frame in train.frames:
             if recording.wants(frame):
