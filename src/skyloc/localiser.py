@@ -24,6 +24,7 @@ HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the 
 HEIGHT_FORMAL_K = 4.0  # … its σ: the PnP's formal vertical σ × this (real flights' errors are 3–10 × the formal σ)
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
+SAME_FRAME = 0.99  # fallback "candidates": a query this alike a training frame (cosine) is that frame: the model placed it
 
 
 @dataclass
@@ -357,6 +358,9 @@ class Localiser:
         weak = self._weak_inliers() if inliers and nearest > self.calibration.worst else outside.WEAK_INLIERS - 1
         outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, weak)
         if verified is None:
+            if self.config.estimator.fallback == "candidates" and self.refine and self.verifier.frames:
+                enu = self._candidates_median(description.feature, enu)
+                lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
             terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)
             terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
@@ -368,6 +372,16 @@ class Localiser:
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, klass,
                         confidence.sigma_m(terms, self.config.confidence, True), terms)
+
+    def _candidates_median(self, feature: np.ndarray, enu: np.ndarray) -> np.ndarray:
+        """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
+        model's placement where the frame is one the map holds (a candidate's feature the same: the model fitted it)."""
+        frames = self.verifier.frames
+        candidates = self.verifier.candidates(feature)
+        if not candidates or candidates[0].similarity >= SAME_FRAME:
+            return enu
+        points = np.array([frames[c.submap].track[c.frame, :2] for c in candidates])
+        return np.array([*np.median(points, axis=0), enu[2]])
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""
