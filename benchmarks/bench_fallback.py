@@ -1,6 +1,6 @@
 """Where the unregistered frames are placed, against what the search knows: is there a better fallback?
 
-    python benchmarks/bench_fallback.py [--flights seneca-split,seneca-lines,brighton-line2]
+    python benchmarks/bench_fallback.py [--flights brighton-split,seneca-split,seneca-lines,brighton-line2]
 
 Each flight's learnt part is learnt with the defaults but `estimator.fallback = "model"`, and its test part localised as `skyloc evaluate` does (the
 manifest's altitude as a hint). For every frame no candidate registers: the error of today's fallback (the searched
@@ -39,7 +39,7 @@ def flights(name: str, work: Path):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--flights", default="seneca-split,seneca-lines,brighton-line2")
+    parser.add_argument("--flights", default="brighton-split,seneca-split,seneca-lines,brighton-line2")
     args = parser.parse_args()
     config = Config()
     config.estimator.fallback = "model"  # the placement compared with the candidates
