@@ -126,6 +126,8 @@ BREAKS = {
                            "is sane)", ["tests/test_placement_fit.py"]),
     "prior-any-path": Break("a prior pose is yawed along its neighbours' direction whatever the path (across a gap or a "
                             "turn)", ["tests/test_prior_poses.py"]),
+    "fallback-spread-ignored": Break("an unregistered frame is placed at its candidates' median however far apart they "
+                                     "lie", ["tests/test_prior_poses.py"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
                             "median", ["tests/test_prior_poses.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
@@ -416,6 +418,12 @@ def _prior_any_path() -> None:
     camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
+def _fallback_spread_ignored() -> None:
+    from skyloc import localiser
+
+    localiser.SPREAD_FOOTPRINTS = float("inf")
+
+
 def _fallback_model() -> None:
     from skyloc.localiser import Localiser
 
@@ -520,7 +528,8 @@ def apply(name: str) -> None:
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
-         "tag-trusted": _tag_trusted, "fallback-model": _fallback_model}[name]()
+         "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
+         "fallback-spread-ignored": _fallback_spread_ignored}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

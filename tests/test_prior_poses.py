@@ -157,3 +157,24 @@ def test_seneca_unregistered_frames_are_placed_at_their_candidates_median(seneca
     track = np.concatenate([mapstore.load_submap(folder, r).track for r in mapstore.read_manifest(folder).submaps])
     trivial = trivial_errors(truth[unregistered, :2], track[:, :2])
     assert np.mean(error) < 0.9 * min(np.mean(trivial["centre"]), np.mean(trivial["first"]))
+
+
+def test_the_candidates_median_places_a_frame_only_where_the_candidates_agree_on_one_place():
+    """Candidates within a footprint of one another: their median; spread over far-apart parts of the map (their
+    median on no frame) or the frame itself in the map: the model's placement is kept."""
+    from types import SimpleNamespace
+
+    def fake(points, similarity=0.8):
+        frames = {0: SimpleNamespace(track=np.column_stack([points, np.zeros(len(points))]),
+                                     factors=np.full(len(points), 0.1 + 0j),
+                                     keypoints=[SimpleNamespace(size=(500, 400))] * len(points))}  # 50 m wide
+        candidates = [SimpleNamespace(submap=0, frame=i, similarity=similarity) for i in range(len(points))]
+        return SimpleNamespace(verifier=SimpleNamespace(frames=frames, candidates=lambda feature: candidates))
+
+    model = np.array([500.0, 500.0, 80.0])
+    near = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 5.0], [5.0, 30.0], [15.0, 10.0]])
+    placed = Localiser._candidates_median(fake(near), np.zeros(8), model)
+    assert np.allclose(placed, [10.0, 5.0, 80.0])
+    apart = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [400.0, 400.0], [800.0, 800.0]])
+    assert np.allclose(Localiser._candidates_median(fake(apart), np.zeros(8), model), model)
+    assert np.allclose(Localiser._candidates_median(fake(near, similarity=0.995), np.zeros(8), model), model)

@@ -25,6 +25,10 @@ HEIGHT_FORMAL_K = 4.0  # … its σ: the PnP's formal vertical σ × this (real 
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
 SAME_FRAME = 0.99  # fallback "candidates": a query this alike a training frame (cosine) is that frame: the model placed it
+# … and candidates whose median distance from their median is over this many footprints are about no one place: the
+# model places it (the demo's prior: 3.6, where the median was 292 m off; the simulated world 40 m aside: 1.6, where
+# it won; the real flights: 0.3–1.1. A choice between the two measured cases, not a fit)
+SPREAD_FOOTPRINTS = 2.0
 
 
 @dataclass
@@ -375,13 +379,23 @@ class Localiser:
 
     def _candidates_median(self, feature: np.ndarray, enu: np.ndarray) -> np.ndarray:
         """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
-        model's placement where the frame is one the map holds (a candidate's feature the same: the model fitted it)."""
+        model's placement where the frame is one the map holds (a candidate's feature the same: the model fitted it),
+        or where the candidates do not agree on one place (their median distance from their median over
+        `SPREAD_FOOTPRINTS` footprints: from far-apart parts of the map, their median lies between them, on no
+        frame; docs/registration.md, "The unregistered frames' fallback")."""
         frames = self.verifier.frames
         candidates = self.verifier.candidates(feature)
         if not candidates or candidates[0].similarity >= SAME_FRAME:
             return enu
         points = np.array([frames[c.submap].track[c.frame, :2] for c in candidates])
-        return np.array([*np.median(points, axis=0), enu[2]])
+        median = np.median(points, axis=0)
+        widths = np.array([abs(frames[c.submap].factors[c.frame]) * frames[c.submap].keypoints[c.frame].size[0]
+                           for c in candidates])
+        widths = widths[np.isfinite(widths) & (widths > 0)]
+        spread = float(np.median(np.linalg.norm(points - median, axis=1)))
+        if not len(widths) or spread > SPREAD_FOOTPRINTS * float(np.median(widths)):
+            return enu
+        return np.array([*median, enu[2]])
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""
