@@ -26,7 +26,7 @@ def test_unrelated_views_do_not_register():
     assert register.centre_offset(register.detect(a), register.detect(b)) is None
 
 
-@pytest.mark.parametrize("matching", register.MATCHING)
+@pytest.mark.parametrize("matching", [m for m in register.MATCHING if m != "lighterglue"])  # XFeat's: test_features
 def test_every_matching_finds_the_offset_and_refuses_unrelated_views(matching):
     texture, other = ground_texture(seed=3), ground_texture(seed=4)
     registrar = register.Registrar(matching=matching)
