@@ -163,6 +163,15 @@ def registered_terms(verified: Verified, verifier: Verifier,
             "untilted_m": math.sqrt(2.0) * georef.tilt_m if pose is None else 0.0}
 
 
+def candidate_places(verifier: Verifier, candidates: list) -> tuple[np.ndarray, float]:
+    """The candidate frames' tags (k, 2) and their median footprint width (metres; NaN where none is known)."""
+    frames = verifier.frames
+    points = np.array([frames[c.submap].track[c.frame, :2] for c in candidates]).reshape(-1, 2)
+    widths = [abs(frames[c.submap].factors[c.frame]) * frames[c.submap].keypoints[c.frame].size[0] for c in candidates]
+    widths = [w for w in widths if np.isfinite(w) and w > 0]
+    return points, float(np.median(widths)) if widths else float("nan")
+
+
 def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.ndarray,
                        track: np.ndarray, everywhere: np.ndarray) -> dict[str, float]:
     """The terms of an estimate the search placed: its distance from the CNN's candidate frames and their
@@ -170,12 +179,7 @@ def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.nd
     the candidates), and from all the map's frames (`everywhere`, (m, 2+)), the σ of a frame outside the map."""
     en = np.asarray(en)[:2]
     if verifier is not None and verifier.frames:
-        candidates = verifier.candidates(feature)
-        points = np.array([verifier.frames[c.submap].track[c.frame, :2] for c in candidates]).reshape(-1, 2)
-        widths = [abs(verifier.frames[c.submap].factors[c.frame]) * verifier.frames[c.submap].keypoints[c.frame].size[0]
-                  for c in candidates]
-        widths = [w for w in widths if np.isfinite(w) and w > 0]
-        footprint = float(np.median(widths)) if widths else float("nan")
+        points, footprint = candidate_places(verifier, verifier.candidates(feature))
     else:
         points, footprint = np.asarray(track)[:, :2], float("nan")
 

@@ -383,17 +383,13 @@ class Localiser:
         or where the candidates do not agree on one place (their median distance from their median over
         `SPREAD_FOOTPRINTS` footprints: from far-apart parts of the map, their median lies between them, on no
         frame; docs/registration.md, "The unregistered frames' fallback")."""
-        frames = self.verifier.frames
         candidates = self.verifier.candidates(feature)
         if not candidates or candidates[0].similarity >= SAME_FRAME:
             return enu
-        points = np.array([frames[c.submap].track[c.frame, :2] for c in candidates])
+        points, footprint = confidence.candidate_places(self.verifier, candidates)
         median = np.median(points, axis=0)
-        widths = np.array([abs(frames[c.submap].factors[c.frame]) * frames[c.submap].keypoints[c.frame].size[0]
-                           for c in candidates])
-        widths = widths[np.isfinite(widths) & (widths > 0)]
         spread = float(np.median(np.linalg.norm(points - median, axis=1)))
-        if not len(widths) or spread > SPREAD_FOOTPRINTS * float(np.median(widths)):
+        if not np.isfinite(footprint) or spread > SPREAD_FOOTPRINTS * footprint:
             return enu
         return np.array([*median, enu[2]])
 
