@@ -59,6 +59,7 @@ class TagCheck:
         self.ground = np.zeros((0, 2))
         self.keypoints: list[register.Keypoints] = []
         self.factors = np.zeros(0, complex)
+        self.widths = np.zeros(0)  # each frame's footprint width (metres): |factor| × image width
         self.courses = np.zeros(0)
         self.history: list[float] = []  # every residual measured so far in the flight (metres)
 
@@ -66,8 +67,7 @@ class TagCheck:
         """The frame's residuals against earlier frames flown the same way nearby (metres)."""
         if not np.isfinite(course) or not len(self.ground):
             return []
-        widths = np.abs(self.factors) * np.array([k.size[0] for k in self.keypoints])
-        widths = widths[np.isfinite(widths)]
+        widths = self.widths[np.isfinite(self.widths)]
         reach = REACH_FOOTPRINTS * float(np.median(widths)) if len(widths) else 0.0
         gap = np.linalg.norm(self.ground - enu[:2], axis=1)
         turn = np.abs(np.angle(np.exp(1j * (self.courses - course))))
@@ -100,4 +100,5 @@ class TagCheck:
         self.ground = np.vstack([self.ground, track[:, :2]])
         self.keypoints += keypoints
         self.factors = np.concatenate([self.factors, factors])
+        self.widths = np.concatenate([self.widths, np.abs(factors) * np.array([k.size[0] for k in keypoints])])
         self.courses = np.concatenate([self.courses, courses])
