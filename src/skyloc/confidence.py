@@ -173,13 +173,15 @@ def candidate_places(verifier: Verifier, candidates: list) -> tuple[np.ndarray, 
 
 
 def unregistered_terms(verifier: Verifier | None, feature: np.ndarray, en: np.ndarray,
-                       track: np.ndarray, everywhere: np.ndarray) -> dict[str, float]:
-    """The terms of an estimate the search placed: its distance from the CNN's candidate frames and their
-    footprint (without a verifier, for maps learnt without keypoints, the chosen sub-map's track stands in for
-    the candidates), and from all the map's frames (`everywhere`, (m, 2+)), the σ of a frame outside the map."""
+                       track: np.ndarray, everywhere: np.ndarray, candidates: list | None = None) -> dict[str, float]:
+    """The terms of an estimate the search placed: its distance from the CNN's candidate frames (`candidates`, where
+    the caller searched them already) and their footprint (without a verifier, for maps learnt without keypoints,
+    the chosen sub-map's track stands in for the candidates), and from all the map's frames (`everywhere`,
+    (m, 2+)), the σ of a frame outside the map."""
     en = np.asarray(en)[:2]
     if verifier is not None and verifier.frames:
-        points, footprint = candidate_places(verifier, verifier.candidates(feature))
+        chosen = verifier.candidates(feature) if candidates is None else candidates
+        points, footprint = candidate_places(verifier, chosen)
     else:
         points, footprint = np.asarray(track)[:, :2], float("nan")
 

@@ -325,12 +325,13 @@ class Localiser:
             match = self.recogniser.search(description.histogram, description.feature, weigh)
             submap, score = match.submap, match.distance
         t2 = time.perf_counter()
-        verified = None
+        verified, candidates = None, None
         if self.refine and self.verifier.frames:  # the sub-map the image geometrically agrees with
             hint = hint or Hint()
             up = hint.alt - self.manifest.anchor.alt if hint.has_alt else float("nan")  # ENU up, near the anchor
+            candidates = self.verifier.candidates(description.feature)  # (searched once: the fallback reads them too)
             verified = self.verifier.verify(None, description.feature, image,  # the query detected as needed
-                                            up, hint.heading_deg, hint.alt_assumed, hint.attitude_rad)
+                                            up, hint.heading_deg, hint.alt_assumed, hint.attitude_rad, candidates)
             if verified is not None and self.scope == "submap":
                 submap = verified.submap
         t3 = time.perf_counter()
@@ -363,10 +364,11 @@ class Localiser:
         outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, weak)
         if verified is None:
             if self.config.estimator.fallback == "candidates" and self.refine and self.verifier.frames:
-                enu = self._candidates_median(description.feature, enu)
+                enu = self._candidates_median(description.feature, enu, candidates)
                 lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
             track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
-            terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere)
+            terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere,
+                                                  candidates)
             terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
             sigma = confidence.sigma_m(terms, self.config.confidence, False, outside_map)
             return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
@@ -377,13 +379,14 @@ class Localiser:
                         verified.heading_deg, verified.inliers, klass,
                         confidence.sigma_m(terms, self.config.confidence, True), terms)
 
-    def _candidates_median(self, feature: np.ndarray, enu: np.ndarray) -> np.ndarray:
+    def _candidates_median(self, feature: np.ndarray, enu: np.ndarray, candidates: list | None = None) -> np.ndarray:
         """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
         model's placement where the frame is one the map holds (a candidate's feature the same: the model fitted it),
         or where the candidates do not agree on one place (their median distance from their median over
         `SPREAD_FOOTPRINTS` footprints: from far-apart parts of the map, their median lies between them, on no
-        frame; docs/registration.md, "The unregistered frames' fallback")."""
-        candidates = self.verifier.candidates(feature)
+        frame; docs/registration.md, "The unregistered frames' fallback"). `candidates`: the verifier's, where
+        already searched."""
+        candidates = self.verifier.candidates(feature) if candidates is None else candidates
         if not candidates or candidates[0].similarity >= SAME_FRAME:
             return enu
         points, footprint = confidence.candidate_places(self.verifier, candidates)

@@ -19,7 +19,7 @@ corrected by it (`correct`; off by default).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
@@ -42,10 +42,12 @@ SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
 # one detection serves every candidate; XFeat has no pyramid)
 SCALE_TOLERANCE = {"orb": 1.25, "sift": 1.25, "xfeat": 1.1}
 TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
-# Where nothing registers (and `search`): the hinted stages once more on the candidates of this many times k from
-# this many times the sub-maps (NAIP 2012 → 2018 at 1,350 m: 81 % of the frames register on the CNN's best 8
-# candidates, 100 % on the best 24 of 16 sub-maps; `docs/registration.md`)
+# Where nothing registers (and `search`): the hinted stages once more on the candidates' neighbours along their
+# tracks and on the candidates of this many times k from this many times the sub-maps (NAIP 2012 → 2018 at 1,350 m:
+# 81 % of the frames register on the CNN's best 8 candidates, 100 % on the best 24 of 16 sub-maps;
+# `docs/registration.md`)
 WIDEN = 3
+STRETCH_PERCENTILES = (1.0, 99.0)  # the dense retry's query: these grey percentiles stretched to 0 and 255
 
 
 @dataclass
@@ -54,6 +56,16 @@ class Candidate:
     frame: int  # index in the sub-map's track (flight order)
     similarity: float  # cosine of CNN features (at the frame's best learnt rotation)
     turn_deg: float = 0.0  # that rotation as the clockwise turn that brings the query to the frame's orientation
+
+
+class Stage(NamedTuple):
+    """One way of detecting the query, tried only where the stages before it registered nowhere (`_stages`)."""
+
+    registrar: register.Registrar
+    second: bool  # against the training frames' second (cascade) keypoints
+    scales: list[float]  # further enlargements tried in turn (the pyramid's)
+    inverted: bool  # the query's intensities inverted
+    dense: bool = False  # the query's contrast stretched, detected with a training frame's keypoint count
 
 
 @dataclass
@@ -99,7 +111,8 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False) -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False,
+                 dense_features: int = 0) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -108,6 +121,8 @@ class Verifier:
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
+        # the dense retry's keypoint count (a training frame's; 0: the query's own)
+        self.dense_features = dense_features or registrar.n_features
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -118,7 +133,8 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset,
+                   estimator.refine_features)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -150,19 +166,29 @@ class Verifier:
             frames = self.frames.get(match.submap)
             if frames is None:
                 continue
-            n = len(frames.track)
-            by_turn = (frames.features @ q).reshape(-1, n)  # samples are rotation-major
-            best, similarity = by_turn.argmax(0), by_turn.max(0)
-            turns = frames.rotations if frames.rotations is not None else np.zeros(len(by_turn))
-            # the query looks like the frame turned clockwise by r: turning the query by −r brings it to the frame
-            found.extend(Candidate(match.submap, int(i), float(similarity[i]), float(-turns[best[i]] % 360))
-                         for i in range(n))
+            found.extend(_alike(match.submap, frames, q))
         found.sort(key=lambda c: -c.similarity)
         return found[:widen * self.k]
 
+    def neighbours(self, candidates: list[Candidate], feature: np.ndarray) -> list[Candidate]:
+        """The frames just before and after each candidate along its sub-map's track (flight order), in the
+        candidates' order, none of them a candidate: the ground beside what the CNN found. A query that overlaps its
+        most alike frames too little to register (flown aside of them, or between) may overlap these more."""
+        q = normalise(feature)
+        seen = {(c.submap, c.frame) for c in candidates}
+        found: list[Candidate] = []
+        for c in candidates:
+            frames = self.frames[c.submap]
+            for j in (c.frame - 1, c.frame + 1):
+                if 0 <= j < len(frames.track) and (c.submap, j) not in seen:
+                    seen.add((c.submap, j))
+                    found.append(_alike(c.submap, frames, q, j)[0])
+        return found
+
     def verify(self, query: register.Keypoints | None, feature: np.ndarray, image: np.ndarray | None = None,
                up: float = float("nan"), heading_deg: float = float("nan"), up_assumed: bool = False,
-               attitude: tuple[float, float] = (float("nan"), float("nan"))) -> Verified | None:
+               attitude: tuple[float, float] = (float("nan"), float("nan")),
+               candidates: list[Candidate] | None = None) -> Verified | None:
         """Register the query to each candidate frame; None when none registers with a known pixel → ground map.
 
         With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
@@ -170,12 +196,14 @@ class Verifier:
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
         first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
         then, where no height is known (or `up_assumed`: a height held from the last GPS fix, not measured), a
-        small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the candidates.
+        small pyramid of scales, then the dense query (its contrast stretched, a training frame's keypoint count;
+        `_stages`); still nowhere, the hinted and dense stages on the candidates' track neighbours (`neighbours`) and
+        WIDEN times the candidates. `candidates`: the CNN's (`candidates`), where the caller has them already.
         `attitude`: the query camera's roll and pitch (radians) where known, for its pose
         (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
         turned to every candidate's heading never does)."""
-        candidates = self.candidates(feature)
+        candidates = self.candidates(feature) if candidates is None else candidates
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
@@ -187,20 +215,28 @@ class Verifier:
                 for k in which:
                     if placed:  # before the stage's detection: a later stage runs only where nothing registered
                         return
-                    registrar, second, scales, inverted = stages[k]
+                    stage = stages[k]
                     if prepared[k] is None:
-                        source = 255 - image if inverted else image
-                        prepared[k] = _Prepared(self, registrar, source, None if inverted else query, second, up,
+                        source = 255 - image if stage.inverted else _stretched(image) if stage.dense else image
+                        prepared[k] = _Prepared(self, stage.registrar, source,
+                                                None if stage.inverted or stage.dense else query, stage.second, up,
                                                 heading_deg)
-                    for scale in scales:
+                    for scale in stage.scales:
                         if placed:
                             return
-                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed)
+                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), stage.registrar,
+                                       stage.second, placed, heading_deg if stage.dense else float("nan"))
 
-            run(candidates, range(len(stages)))
+            dense = [k for k, stage in enumerate(stages) if stage.dense]
+            run(candidates, [k for k in range(len(stages)) if k not in dense])
             if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
                 wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
-                run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
+                run(wider, [k for k, stage in enumerate(stages) if stage.scales == [1.0] and not stage.inverted
+                            and not stage.dense])
+                if not placed:  # the dense query, on the candidates, the ground beside them and the wider ones
+                    beside = self.neighbours(candidates, feature)
+                    tried = {(c.submap, c.frame) for c in candidates + beside}
+                    run(candidates + beside + [c for c in wider if (c.submap, c.frame) not in tried], dense)
         if not placed:
             return None
         # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
@@ -220,33 +256,40 @@ class Verifier:
                         *_agreement(placed, agree, en, best.inliers),
                         abs(self.frames[best_c.submap].factors[best_c.frame]))
 
-    def _stages(self, scales: bool) -> list[tuple[register.Registrar, bool, list[float], bool]]:
-        """(registrar, use the second keypoints, scales, query inverted) in the order tried, each only where the
-        ones before registered nowhere: the first method as hinted; a cascade's second method as hinted; with
-        `search`, the first method on the query with its intensities inverted (a thermal palette can show bright
-        what the learnt imagery shows dark, and neither ORB's nor XFeat's descriptors survive that: one
-        detection), then, with `scales` (no height measured), a small pyramid of scales about the hinted one (a
-        height held from the last GPS fix is wrong once the UAV climbs). (Without a heading, a method that is not
-        rotation-invariant turns the query by the quarter turn the CNN search matched best: every training frame
-        is learnt at every quarter turn, so that search costs the query nothing.)"""
+    def _stages(self, scales: bool) -> list[Stage]:
+        """The query's detections in the order tried, each only where the ones before registered nowhere: the first
+        method as hinted; a cascade's second method as hinted; with `search`, the first method on the query with its
+        intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
+        ORB's nor XFeat's descriptors survive that: one detection), then, with `scales` (no height measured), a
+        small pyramid of scales about the hinted one (a height held from the last GPS fix is wrong once the UAV
+        climbs), last the dense query (`_stretched`, detected with `dense_features`, one detection): a training
+        frame holds that many keypoints, a query fewer (`refine_query_features`, as good where the two overlap
+        well), and where it overlaps a training frame by half (flown 40 m aside at 80 m) its strongest corners lie
+        mostly on ground the frame never saw; dusk light leaves a field too few corners for ORB's threshold at all.
+        (Without a heading, a method that is not rotation-invariant turns the query by the quarter turn the CNN
+        search matched best: every training frame is learnt at every quarter turn, so that search costs the query
+        nothing.)"""
         first = self.registrar.methods[0]
-        stages = [(self.registrar, False, [1.0], False)]
+        stages = [Stage(self.registrar, False, [1.0], False)]
         if self.registrar.cascade:
-            stages.append((self.registrar.second_stage(), True, [1.0], False))
+            stages.append(Stage(self.registrar.second_stage(), True, [1.0], False))
         if not self.search:
             return stages
-        last, second = stages[-1][0], stages[-1][1]
-        stages.append((self.registrar, False, [1.0], True))
+        last, second = stages[-1].registrar, stages[-1].second
+        stages.append(Stage(self.registrar, False, [1.0], True))
         if scales:
-            stages.append((self.registrar if first in ROTATION_INVARIANT else last,
-                           False if first in ROTATION_INVARIANT else second, list(PYRAMID), False))
+            stages.append(Stage(self.registrar if first in ROTATION_INVARIANT else last,
+                                False if first in ROTATION_INVARIANT else second, list(PYRAMID), False))
+        stages.append(Stage(replace(self.registrar, n_features=self.dense_features), False, [1.0], False, True))
         return stages
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
-                  placed: list[tuple[Candidate, register.Placement, register.Registration]]) -> None:
+                  placed: list[tuple[Candidate, register.Placement, register.Registration]],
+                  heading_deg: float = float("nan")) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
         `second`: against the training frames' second (cascade) keypoints. With `enough`, stop at a registration with
-        that many inliers."""
+        that many inliers. `heading_deg` (the query's, where known and checked): a registration must turn the query
+        onto the candidate as the two headings do (`_turns_as_headed`)."""
         for c in candidates:
             frames = self.frames[c.submap]
             reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
@@ -254,13 +297,25 @@ class Verifier:
             if query is None:
                 continue
             registration = registrar.register(query, reference)
-            if registration is None:
+            if registration is None or not self._turns_as_headed(registration, c, heading_deg):
                 continue
             placement = register.place(registration, query, reference, frames.factors[c.frame], frames.track[c.frame])
             if placement is not None:
                 placed.append((c, placement, registration))
                 if self.enough and placement.inliers >= self.enough:
                     return
+
+    def _turns_as_headed(self, registration: register.Registration, c: Candidate, heading_deg: float) -> bool:
+        """Whether a registration turns the query onto candidate c by the difference of their headings (the query's
+        `heading_deg`, the frame's from its factor), within `register.PREDICTED_TURN_DEG`; true where either is
+        unknown. The dense query's chance registrations over ground the map never saw (the demo world's leg 220 m
+        aside: 16 and 18 inliers) turned it 34° and 68° off that; its true ones on the world, at most 2.4°."""
+        predicted = heading_deg - self.frames[c.submap].heading_deg(c.frame)
+        if not np.isfinite(predicted):
+            return True
+        linear = registration.M[:2, :2] / (registration.M[2, 2] if registration.M.shape[0] == 3 else 1.0)
+        turn = np.degrees(np.arctan2(linear[1, 0], linear[0, 0]))  # clockwise in image pixels (y down)
+        return abs((turn - predicted + 180.0) % 360.0 - 180.0) <= register.PREDICTED_TURN_DEG
 
     def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
         """East/north metres that move a placement from candidate c into the query's tag convention: the map's
@@ -370,6 +425,29 @@ class _Prepared:
         if scaled and turned:  # the hints predict the registration's turn and scale (`register._as_predicted`)
             return replace(self.cache[key], turn_deg=key[1] * TURN_STEP_DEG)
         return self.cache[key]
+
+
+def _alike(submap: int, frames: FrameSet, q: np.ndarray, frame: int | None = None) -> list[Candidate]:
+    """Every frame of a sub-map (or the one `frame`) as a candidate for the normalised query feature q: its cosine
+    at its best learnt rotation, and that rotation as the query's turn."""
+    n = len(frames.track)
+    by_turn = (frames.features @ q).reshape(-1, n) if frame is None else (frames.features[frame::n] @ q)[:, None]
+    best, similarity = by_turn.argmax(0), by_turn.max(0)
+    turns = frames.rotations if frames.rotations is not None else np.zeros(len(by_turn))
+    indices = range(n) if frame is None else [frame]
+    # the query looks like the frame turned clockwise by r: turning the query by −r brings it to the frame
+    return [Candidate(submap, int(i), float(similarity[k]), float(-turns[best[k]] % 360)) for k, i in enumerate(indices)]
+
+
+def _stretched(image: np.ndarray) -> np.ndarray:
+    """The image in grey with its STRETCH_PERCENTILES stretched to 0 and 255 (the dense retry's query): dusk light
+    (gain 0.5, gamma 1.4) leaves a field's grey in 8–57 of 255, where even after contrast equalisation ORB's
+    corner threshold finds 6–28 corners; stretched first, 800–1,000."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    low, high = np.percentile(grey, STRETCH_PERCENTILES)
+    if high <= low:
+        return grey
+    return np.clip((grey.astype(np.float32) - low) * (255.0 / (high - low)), 0, 255).astype(np.uint8)
 
 
 def _agreement(placed: list, agree: list, en: np.ndarray, best_inliers: int) -> tuple[float, float, float]:
