@@ -97,6 +97,15 @@ BREAKS = {
                               ["tests/test_camera.py::test_the_attitude_hint_places_a_high_tilted_query_where_the_images_cannot"]),
     "no-inverted-retry": Break("the verifier never tries the query with its intensities inverted",
                                ["tests/test_verify.py::test_a_contrast_inverted_query_registers_by_its_inverted_retry"]),
+    "no-dense-retry": Break("the verifier never tries the dense query (contrast stretched, a training frame's keypoints)",
+                            ["tests/test_verify.py::test_a_query_in_dusk_light_registers_by_the_dense_retry"]),
+    "no-neighbours": Break("the verifier never tries its candidates' neighbours along their tracks",
+                           ["tests/test_verify.py::test_the_dense_retry_reaches_the_track_neighbour_of_a_candidate_the_"
+                            "cnn_ranked_last", "tests/test_prior_poses.py::test_seneca_img_0460_registers_to_the_track_"
+                            "neighbour_of_its_candidate"]),
+    "dense-turn-unchecked": Break("the dense retry's registrations are kept however they turn the query against its "
+                                  "heading", ["tests/test_verify.py::test_the_dense_retry_keeps_only_registrations_that_"
+                                              "turn_the_query_as_the_headings_do"]),
     "eager-retry-detection": Break("every query pays the inverted retry's detection, registered or not",
                                    ["tests/test_verify.py::test_a_query_registered_at_once_costs_no_retry_detection"]),
     "eager-plain-detection": Break("the verifier detects the query's unprepared keypoints, needed or not",
@@ -323,6 +332,25 @@ def _no_inverted_retry() -> None:
     Verifier._stages = lambda self, *args, **kwargs: [s for s in real(self, *args, **kwargs) if not s[3]]
 
 
+def _no_dense_retry() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier._stages
+    Verifier._stages = lambda self, *args, **kwargs: [s for s in real(self, *args, **kwargs) if not s.dense]
+
+
+def _no_neighbours() -> None:
+    from skyloc.search.verify import Verifier
+
+    Verifier.neighbours = lambda self, *args, **kwargs: []
+
+
+def _dense_turn_unchecked() -> None:
+    from skyloc.search.verify import Verifier
+
+    Verifier._turns_as_headed = lambda self, *args, **kwargs: True
+
+
 def _eager_retry_detection() -> None:
     from skyloc.search.verify import Verifier
 
@@ -518,6 +546,8 @@ def apply(name: str) -> None:
          "plausible-always": _plausible_always, "false-level-ignored": _false_level_ignored,
          "misfit-ignored": _misfit_ignored, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
+         "no-dense-retry": _no_dense_retry, "no-neighbours": _no_neighbours,
+         "dense-turn-unchecked": _dense_turn_unchecked,
          "lighterglue-mutual": _lighterglue_mutual,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,

@@ -178,3 +178,20 @@ def test_the_candidates_median_places_a_frame_only_where_the_candidates_agree_on
     apart = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [400.0, 400.0], [800.0, 800.0]])
     assert np.allclose(Localiser._candidates_median(fake(apart), np.zeros(8), model), model)
     assert np.allclose(Localiser._candidates_median(fake(near, similarity=0.995), np.zeros(8), model), model)
+
+
+@pytest.mark.slow
+def test_seneca_img_0460_registers_to_the_track_neighbour_of_its_candidate(seneca_split):
+    """IMG_0460's best CNN candidates lie 68–110 m off and none registers; the training frame beside one of them
+    along its track, 29 m from it, does (26 inliers with the dense query: 13 with the query's own 500 keypoints):
+    it is placed within 10 m, where the candidates' median put it 83 m off, and at half the trivial answers' error or
+    less (the track's centre, its first frame, the nearest training frame)."""
+    folder, results = seneca_split
+    frame = next(r for r in results["frames"] if r["file"] == "IMG_0460.jpg")
+    truth, estimate = np.array(frame["truth"][:2]), np.array(frame["estimate"][:2])
+    assert frame["refined"]
+    assert np.linalg.norm(estimate - truth) < 10.0
+    track = np.concatenate([mapstore.load_submap(folder, r).track for r in mapstore.read_manifest(folder).submaps])
+    trivial = trivial_errors(truth[None], track[:, :2])
+    nearest = np.linalg.norm(track[:, :2] - truth, axis=1).min()  # the nearest training frame's tag: 29 m off
+    assert np.linalg.norm(estimate - truth) < 0.5 * min(trivial["centre"][0], trivial["first"][0], nearest)

@@ -230,3 +230,58 @@ def test_a_query_turned_to_its_candidates_never_detects_unturned(monkeypatch):
     assert verified is not None and verified.heading_deg == pytest.approx(90.0, abs=3.0)
     np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)
     assert len(detections) == 1 and detections[0].get("warp") is not None
+
+
+def _dusk(image: np.ndarray) -> np.ndarray:
+    """The image in dusk light: gain 0.2, gamma 2 (grey values 0–51 of 255)."""
+    return (np.clip(0.2 * (image / 255.0) ** 2.0, 0, 1) * 255).astype(np.uint8)
+
+
+def test_a_query_in_dusk_light_registers_by_the_dense_retry():
+    """Darkened, the query keeps too few corners for ORB (31 of 500) to register anywhere, inverted or not; the dense
+    retry (its contrast stretched, a training frame's keypoint count) registers it, and only with the search on."""
+    texture = ground_texture(seed=3)
+    kp, f, track = _submap(texture, [300, 340, 380, 420])
+    image = _dusk(np.ascontiguousarray(texture[80:208, 296:424]))  # around column 360, 6 px north
+    for search in (False, True):
+        verifier = Verifier(R, k=4, submaps=1, search=search)
+        verifier.add(0, np.eye(4, 8)[[0, 3]], np.eye(4, 8), kp, f, track)
+        verified = verifier.verify(None, np.eye(4, 8)[1], image)
+        if not search:
+            assert verified is None
+            continue
+        assert verified is not None and verified.inliers >= 3 * register.MIN_INLIERS
+        np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)
+
+
+def test_the_dense_retry_reaches_the_track_neighbour_of_a_candidate_the_cnn_ranked_last():
+    """The CNN's candidates (the best 1, and the wider 3) lie 100 m and more from the query; the frame beside the
+    best one along its track, which the CNN ranks last, holds the query's ground: the retry on the candidates'
+    neighbours places it there."""
+    texture = ground_texture(seed=3)
+    xs = [200, 330, 460, 590, 720, 850]
+    kp, f, track = _submap(texture, xs)
+    features = np.eye(6, 8)
+    query_feature = np.array([1.0, 0.0, 0.0, 0.6, 0.5, 0.4, 0.0, 0.0])  # like frame 0, then 3, 4, 5; not 1
+    image = _dusk(np.ascontiguousarray(texture[80:208, 236:364]))  # around column 300, 6 px north
+    verifier = Verifier(R, k=1, submaps=1)
+    verifier.add(0, features[[0, 5]], features, kp, f, track)
+    assert [c.frame for c in verifier.candidates(query_feature, 3)] == [0, 3, 4]
+    assert [c.frame for c in verifier.neighbours(verifier.candidates(query_feature), query_feature)] == [1]
+    verified = verifier.verify(None, query_feature, image)
+    assert verified is not None and verified.frame == 1
+    np.testing.assert_allclose(verified.en, [300.0, 6.0], atol=1.0)
+
+
+def test_the_dense_retry_keeps_only_registrations_that_turn_the_query_as_the_headings_do():
+    """The query, flown nose east (image turned 90°), registers by the dense retry with its heading given; told it
+    flew north, that registration turns it 90° from what the headings predict and is dropped."""
+    texture = ground_texture(seed=3)
+    kp, f, track = _submap(texture, [300, 340, 380, 420])
+    image = _dusk(np.ascontiguousarray(np.rot90(texture[80:208, 296:424])))  # around column 360; nose east
+    verifier = Verifier(R, k=4, submaps=1)
+    verifier.add(0, np.eye(4, 8)[[0, 3]], np.eye(4, 8), kp, f, track)
+    verified = verifier.verify(None, np.eye(4, 8)[1], image, heading_deg=90.0)
+    assert verified is not None and verified.heading_deg == pytest.approx(90.0, abs=3.0)
+    np.testing.assert_allclose(verified.en, [360.0, 6.0], atol=1.0)
+    assert verifier.verify(None, np.eye(4, 8)[1], image, heading_deg=0.0) is None
