@@ -25,7 +25,7 @@ from skyloc.evaluate import flight_enu
 from skyloc.io.sources import read_manifest
 from skyloc.localiser import Localiser
 from skyloc.registration import register
-from skyloc.search.verify import _Prepared
+from skyloc.search.prepare import Prepared
 
 
 def outcomes(localiser: Localiser, test_csv: Path, step: int) -> np.ndarray:
@@ -39,8 +39,9 @@ def outcomes(localiser: Localiser, test_csv: Path, step: int) -> np.ndarray:
         frame = test.frames[i]
         image = localiser.describer.load(frame.path, localiser.config.estimator.refine_image_px)
         feature = localiser.describer.describe(image).feature
-        prepared = _Prepared(verifier, registrar.second_stage(), image, registrar.detect(image, first_only=True),
-                             registrar.cascade, frame.alt - localiser.manifest.anchor.alt, yaw[i])
+        prepared = Prepared(verifier.frames, registrar.second_stage(), image,
+                            registrar.detect(image, first_only=True), registrar.cascade,
+                            frame.alt - localiser.manifest.anchor.alt, yaw[i])
         for c in verifier.candidates(feature):
             frames = verifier.frames[c.submap]
             reference = frames.keypoints[c.frame].second or frames.keypoints[c.frame]

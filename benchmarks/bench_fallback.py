@@ -46,7 +46,7 @@ from skyloc.io.sources import read_manifest  # noqa: E402
 from skyloc.learner import learn  # noqa: E402
 from skyloc.localiser import Localiser  # noqa: E402
 from skyloc.registration import register  # noqa: E402
-from skyloc.search import verify  # noqa: E402
+from skyloc.search import prepare, verify  # noqa: E402
 
 
 def flights(name: str, work: Path):
@@ -130,7 +130,7 @@ def diagnose(localiser: Localiser, image: np.ndarray, feature: np.ndarray, truth
     rank = np.argsort(np.argsort(-similarity))
     _, footprint = candidate_places(v, [verify.Candidate(s, i, 0.0) for s, i in frames])
     dense = register.Registrar(v.registrar.method, v.dense_features, v.registrar.matching, v.registrar.model)
-    query_dense = dense.detect(verify._stretched(image), first_only=True)
+    query_dense = dense.detect(prepare.stretched(image), first_only=True)
     query_own = v.registrar.detect(image, first_only=True)
     best_rank, most, own = -1, 0, (0, "-")
     for k in np.flatnonzero(gaps <= footprint):

@@ -10,10 +10,12 @@ median of the candidates that agree with it, the heading their inlier-weighted c
 camera instead (`registration.camera.locate`: position, height and heading): one PnP over the agreeing
 candidates' matches (fusion "joint"), or a PnP per candidate and their inlier-weighted median ("median"); the
 similarity median stays where no pose is plausible or the sub-maps have no poses. When nothing verifies the caller
-falls back to the plain search and its estimator, and says so. With `enough`, registering stops at the first
-candidate with that many inliers (cheaper; the fusion of several registrations is what it gives up). On a map that
-measured its GPS tags' offset from the images (`registration.offset`), the candidates flown the other way may be
-corrected by it (`correct`; off by default).
+falls back to the plain search and its estimator, and says so; before that, a query that registers nowhere is
+tried once more as a dense query (contrast stretched, a training frame's keypoint count) on the candidates, their
+neighbours along their tracks and wider candidates (`docs/registration.md`, "Frames that register nowhere"). With
+`enough`, registering stops at the first candidate with that many inliers (cheaper; the fusion of several
+registrations is what it gives up). On a map that measured its GPS tags' offset from the images
+(`registration.offset`), the candidates flown the other way may be corrected by it (`correct`; off by default).
 """
 
 from __future__ import annotations
@@ -21,12 +23,12 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, NamedTuple
 
-import cv2
 import numpy as np
 
 from skyloc.descriptor import normalise
 from skyloc.registration import camera, offset, register
 from skyloc.search.keyframe import Recogniser
+from skyloc.search.prepare import ROTATION_INVARIANT, Candidate, FrameSet, Prepared, stretched
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
@@ -34,28 +36,13 @@ if TYPE_CHECKING:
 
 AGREE_M = 10.0  # candidates placing the query within this of the best one's placement are fused with it
 POSE_AGREE_M = 20.0  # fusion "median": per-candidate poses within this of the best-supported one's are fused
-ROTATION_INVARIANT = ("orb", "sift")  # methods that need no turn to the candidate's heading (XFeat does)
 PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the query enlarged by these (it flew
 # higher, lower than learnt or than the height held from the last GPS fix)
-SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
-# ... and a query needing less than this change of scale is not rescaled (ORB's and SIFT's pyramids cover it:
-# one detection serves every candidate; XFeat has no pyramid)
-SCALE_TOLERANCE = {"orb": 1.25, "sift": 1.25, "xfeat": 1.1}
-TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
-# Where nothing registers (and `search`): the hinted stages once more on the candidates' neighbours along their
-# tracks and on the candidates of this many times k from this many times the sub-maps (NAIP 2012 → 2018 at 1,350 m:
-# 81 % of the frames register on the CNN's best 8 candidates, 100 % on the best 24 of 16 sub-maps;
-# `docs/registration.md`)
+# Where nothing registers (and `search`): the hinted stages once more on the candidates of this many times k from
+# this many times the sub-maps (NAIP 2012 → 2018 at 1,350 m: 81 % of the frames register on the CNN's best 8
+# candidates, 100 % on the best 24 of 16 sub-maps; `docs/registration.md`); then the dense query on the candidates,
+# their neighbours along their tracks and these
 WIDEN = 3
-STRETCH_PERCENTILES = (1.0, 99.0)  # the dense retry's query: these grey percentiles stretched to 0 and 255
-
-
-@dataclass
-class Candidate:
-    submap: int
-    frame: int  # index in the sub-map's track (flight order)
-    similarity: float  # cosine of CNN features (at the frame's best learnt rotation)
-    turn_deg: float = 0.0  # that rotation as the clockwise turn that brings the query to the frame's orientation
 
 
 class Stage(NamedTuple):
@@ -81,30 +68,6 @@ class Verified:
     rival_m: float = 0.0  # distance from `en` of the best-supported candidate that does not agree (0: none)
     rival_share: float = 0.0  # its inliers over the best registration's (0: none)
     m_per_px: float = float("nan")  # ground metres per query pixel of the best registration (its frame's factor)
-
-
-@dataclass
-class FrameSet:
-    """One sub-map's registration data: the frames' normalised features (rotation-major samples), keypoints,
-    pixel → ground factors and track."""
-
-    features: np.ndarray
-    keypoints: list[register.Keypoints]
-    factors: np.ndarray
-    track: np.ndarray
-    poses: camera.Poses | None = None  # the frames' fitted cameras (maps learnt with placement "camera")
-    rotations: np.ndarray | None = None  # (r,) degrees of the learnt rotations, in the features' sample order
-
-    def heading_deg(self, i: int) -> float:
-        """Compass azimuth of frame i's image "up" (from its pixel → ground factor; NaN where unknown)."""
-        up = self.factors[i] * 1j  # image up is +north in east/north-positive pixels
-        return float(np.degrees(np.arctan2(up.real, up.imag))) if np.isfinite(up) else float("nan")
-
-    def height(self, i: int) -> float:
-        """Frame i's camera height above the sub-map's fitted ground (NaN without a fitted pose)."""
-        if self.poses is None or not self.poses.known(i):
-            return float("nan")
-        return float(self.poses.centres[i, 2] - self.poses.ground_z)
 
 
 class Verifier:
@@ -196,9 +159,10 @@ class Verifier:
         resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
         first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
         then, where no height is known (or `up_assumed`: a height held from the last GPS fix, not measured), a
-        small pyramid of scales, then the dense query (its contrast stretched, a training frame's keypoint count;
-        `_stages`); still nowhere, the hinted and dense stages on the candidates' track neighbours (`neighbours`) and
-        WIDEN times the candidates. `candidates`: the CNN's (`candidates`), where the caller has them already.
+        small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the candidates; still
+        nowhere, the dense query (its contrast stretched, a training frame's keypoint count) on the candidates, their
+        neighbours along their tracks (`neighbours`) and the wider ones, each of its registrations checked against
+        the heading (`_turns_as_headed`). `candidates`: the CNN's (`candidates`), where the caller has them already.
         `attitude`: the query camera's roll and pitch (radians) where known, for its pose
         (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
@@ -209,7 +173,7 @@ class Verifier:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
             stages = self._stages(not np.isfinite(up) or up_assumed)
-            prepared: list[_Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
+            prepared: list[Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
 
             def run(chosen: list[Candidate], which) -> None:
                 for k in which:
@@ -217,8 +181,8 @@ class Verifier:
                         return
                     stage = stages[k]
                     if prepared[k] is None:
-                        source = 255 - image if stage.inverted else _stretched(image) if stage.dense else image
-                        prepared[k] = _Prepared(self, stage.registrar, source,
+                        source = 255 - image if stage.inverted else stretched(image) if stage.dense else image
+                        prepared[k] = Prepared(self.frames, stage.registrar, source,
                                                 None if stage.inverted or stage.dense else query, stage.second, up,
                                                 heading_deg)
                     for scale in stage.scales:
@@ -262,10 +226,11 @@ class Verifier:
         intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
         ORB's nor XFeat's descriptors survive that: one detection), then, with `scales` (no height measured), a
         small pyramid of scales about the hinted one (a height held from the last GPS fix is wrong once the UAV
-        climbs), last the dense query (`_stretched`, detected with `dense_features`, one detection): a training
-        frame holds that many keypoints, a query fewer (`refine_query_features`, as good where the two overlap
-        well), and where it overlaps a training frame by half (flown 40 m aside at 80 m) its strongest corners lie
-        mostly on ground the frame never saw; dusk light leaves a field too few corners for ORB's threshold at all.
+        climbs), last (after the wider retry, `verify`) the dense query (`prepare.stretched`, detected with `dense_features`,
+        one detection): a training frame holds that many keypoints, a query fewer (`refine_query_features`, as good
+        where the two overlap well), and where it overlaps a training frame by half (flown 40 m aside at 80 m) its
+        strongest corners lie mostly on ground the frame never saw; dusk light leaves a field too few corners for
+        ORB's threshold at all.
         (Without a heading, a method that is not rotation-invariant turns the query by the quarter turn the CNN
         search matched best: every training frame is learnt at every quarter turn, so that search costs the query
         nothing.)"""
@@ -385,48 +350,6 @@ class Verifier:
 
 
 
-class _Prepared:
-    """One stage's query keypoints per preparation: the image turned to a candidate's heading and scaled to its
-    ground resolution, each preparation detected once (rounded to SCALE_STEP and TURN_STEP_DEG), the unprepared
-    one too (`query`, where already detected)."""
-
-    def __init__(self, verifier: Verifier, registrar: register.Registrar, image: np.ndarray,
-                 query: register.Keypoints | None, second: bool, up: float, heading_deg: float) -> None:
-        self.verifier, self.registrar, self.image = verifier, registrar, image
-        self.up, self.heading_deg = up, heading_deg
-        self.turns = registrar.methods[0] not in ROTATION_INVARIANT
-        self.tolerance = SCALE_TOLERANCE.get(registrar.methods[0], SCALE_STEP)
-        self.cache: dict[tuple[int, int], register.Keypoints] = {}
-        if not second and query is not None:  # the first method's unprepared keypoints: already detected
-            self.cache[0, 0] = query
-
-    def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints:
-        """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's)."""
-        frames = self.verifier.frames[c.submap]
-        turn, scaled, turned = 0.0, False, False
-        size = frames.keypoints[c.frame].size
-        if np.isfinite(self.up) and frames.poses is not None:
-            height, above = frames.height(c.frame), self.up - frames.poses.ground_z
-            if height > 0 and above > 0:  # ground per pixel ∝ height / image width (one camera, one focal length)
-                scale *= above / height * size[0] / self.image.shape[1]
-                scaled = True
-        if self.turns and np.isfinite(self.heading_deg) and np.isfinite(frames.heading_deg(c.frame)):
-            turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
-            turned = True
-        elif self.turns:
-            turn += c.turn_deg  # the quarter turn the CNN matched best
-        steps = 0 if abs(np.log(scale)) < np.log(self.tolerance) else int(round(np.log(scale) / np.log(SCALE_STEP)))
-        key = (steps, int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
-        if key not in self.cache:
-            s, angle = SCALE_STEP ** key[0], key[1] * TURN_STEP_DEG
-            h, w = self.image.shape[:2]
-            warp = None if key == (0, 0) else cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -angle, s)
-            self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
-        if scaled and turned:  # the hints predict the registration's turn and scale (`register._as_predicted`)
-            return replace(self.cache[key], turn_deg=key[1] * TURN_STEP_DEG)
-        return self.cache[key]
-
-
 def _alike(submap: int, frames: FrameSet, q: np.ndarray, frame: int | None = None) -> list[Candidate]:
     """Every frame of a sub-map (or the one `frame`) as a candidate for the normalised query feature q: its cosine
     at its best learnt rotation, and that rotation as the query's turn."""
@@ -437,17 +360,6 @@ def _alike(submap: int, frames: FrameSet, q: np.ndarray, frame: int | None = Non
     indices = range(n) if frame is None else [frame]
     # the query looks like the frame turned clockwise by r: turning the query by −r brings it to the frame
     return [Candidate(submap, int(i), float(similarity[k]), float(-turns[best[k]] % 360)) for k, i in enumerate(indices)]
-
-
-def _stretched(image: np.ndarray) -> np.ndarray:
-    """The image in grey with its STRETCH_PERCENTILES stretched to 0 and 255 (the dense retry's query): dusk light
-    (gain 0.5, gamma 1.4) leaves a field's grey in 8–57 of 255, where even after contrast equalisation ORB's
-    corner threshold finds 6–28 corners; stretched first, 800–1,000."""
-    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-    low, high = np.percentile(grey, STRETCH_PERCENTILES)
-    if high <= low:
-        return grey
-    return np.clip((grey.astype(np.float32) - low) * (255.0 / (high - low)), 0, 255).astype(np.uint8)
 
 
 def _agreement(placed: list, agree: list, en: np.ndarray, best_inliers: int) -> tuple[float, float, float]:
