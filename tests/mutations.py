@@ -455,7 +455,7 @@ def _fallback_spread_ignored() -> None:
 def _fallback_model() -> None:
     from skyloc.localiser import Localiser
 
-    Localiser._candidates_median = lambda self, feature, enu: enu
+    Localiser._candidates_median = lambda self, feature, enu, *args, **kwargs: enu
 
 
 def _tag_trusted() -> None:
