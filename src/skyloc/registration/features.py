@@ -60,7 +60,9 @@ class Keypoints:
     same frame's keypoints by the cascade's second method (`register.Registrar`), when detected. `turn_deg`: the
     clockwise turn the image was given before detection where the aircraft's heading and height predicted the
     registration (turned and scaled to the candidate; NaN otherwise): see `MIN_INLIERS_PREDICTED`. `warp`: the 2×3
-    map from the frame's pixels to the image detected on, where it was warped (LighterGlue sees positions there)."""
+    map from the frame's pixels to the image detected on, where it was warped (LighterGlue sees positions there).
+    `upright`: a training frame's ORB keypoints described in the frame's own axes (`OpenCVFeatures.detect_upright`),
+    for a query described turned to it."""
 
     xy: np.ndarray
     descriptors: np.ndarray
@@ -69,6 +71,7 @@ class Keypoints:
     second: Keypoints | None = None
     turn_deg: float = float("nan")
     warp: np.ndarray | None = None
+    upright: Keypoints | None = None
 
 
 class Features(Protocol):
@@ -100,9 +103,40 @@ class OpenCVFeatures:
         self.min_inliers = MIN_INLIERS[name]
         self.min_predicted = MIN_INLIERS_PREDICTED[name]
 
-    def detect(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-        detector = cv2.ORB_create(n, nlevels=ORB_LEVELS) if self.binary else cv2.SIFT_create(n)
-        points, descriptors = detector.detectAndCompute(grey, None)
+    def detect(self, grey: np.ndarray, n: int, angle: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """`angle` (ORB only): every keypoint described at this orientation (OpenCV's keypoint angle, degrees)
+        instead of its own, as if the image were turned by it (`detect_upright`)."""
+        if angle is None:
+            return self._points(*self._detector(n).detectAndCompute(grey, None))
+        detector = self._detector(n)
+        points = detector.detect(grey, None)
+        for p in points:
+            p.angle = float(angle % 360.0)
+        return self._points(*detector.compute(grey, points))
+
+    def detect_upright(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """ORB keypoints with two descriptors each: at their own orientation (rotation-invariant, as `detect`) and
+        in the image's own axes (angle 0). A query whose turn to this frame is known (the aircraft's heading and the
+        frame's fitted one) is described at that turn (`detect(angle=...)`) and matched to the second: across years
+        the intensity centroid that orients each keypoint moves with the ground's changed look, so the two frames'
+        descriptors are steered differently; with the turn known instead, the naip-years scenario's frames find a
+        median 53 true matches in their best training frame against 8 (`benchmarks/bench_registration.py --naip`)."""
+        detector = self._detector(n)
+        points, steered = detector.detectAndCompute(grey, None)
+        xy, steered = self._points(points, steered)
+        if not len(xy):
+            return xy, steered, steered.copy()
+        for p in points:
+            p.angle = 0.0
+        kept, upright = detector.compute(grey, points)
+        if upright is None or len(kept) != len(xy):  # (compute keeps every keypoint detectAndCompute gave)
+            return xy, steered, None
+        return xy, steered, np.ascontiguousarray(upright).astype(np.uint8)
+
+    def _detector(self, n: int):
+        return cv2.ORB_create(n, nlevels=ORB_LEVELS) if self.binary else cv2.SIFT_create(n)
+
+    def _points(self, points, descriptors) -> tuple[np.ndarray, np.ndarray]:
         if descriptors is None:
             descriptors = np.zeros((0, self.width), np.uint8)
         xy = np.array([p.pt for p in points], np.float32).reshape(-1, 2)

@@ -80,6 +80,7 @@ class Registrar:
     matching: str = "nearest"
     model: str = "similarity"
     clahe: bool = True  # equalise contrast first (the ORB relocalisation baseline keeps its plain keypoints)
+    upright: bool = False  # training frames: ORB keypoints also described in the frame's own axes (`Keypoints.upright`)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS or self.matching not in MATCHING or self.model not in MODELS:
@@ -103,20 +104,29 @@ class Registrar:
         return equalise(grey) if self.clahe else grey  # local contrast: corners in flat fields too
 
     def detect(self, image: np.ndarray, first_only: bool = False, warp: np.ndarray | None = None,
-               scale: float = 1.0) -> Keypoints:
+               scale: float = 1.0, steer: float | None = None) -> Keypoints:
         """Keypoints of an RGB uint8 frame (or a grey one), by every method of the cascade unless `first_only`.
         `warp` (2×3, frame → detection image of the same size, enlarging by `scale`): detect on the warped image
-        (the query turned and scaled to a candidate, `skyloc.search.verify`); positions stay the frame's pixels."""
+        (the query turned and scaled to a candidate, `skyloc.search.verify`); positions stay the frame's pixels.
+        `steer` (ORB): every keypoint described turned by this many degrees clockwise, to match a training frame's
+        `upright` descriptors (as if the image were turned, with nothing of it cut off)."""
         grey = self.grey(image)
         size = (grey.shape[1], grey.shape[0])
         if warp is not None:
             grey = cv2.warpAffine(grey, warp, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         sets = []
         for name in self.methods[:1] if first_only else self.methods:
-            xy, descriptors = features.get(name).detect(grey, self.n_features)
+            upright = None
+            if steer is not None and name == "orb":
+                xy, descriptors = features.get(name).detect(grey, self.n_features, angle=-steer)
+            elif self.upright and name == "orb" and warp is None:
+                xy, descriptors, upright = features.get(name).detect_upright(grey, self.n_features)
+            else:
+                xy, descriptors = features.get(name).detect(grey, self.n_features)
             if warp is not None and len(xy):
                 xy, descriptors = _unwarp(xy, descriptors, warp, size)
-            sets.append(Keypoints(xy, descriptors, size, scale, warp=warp))
+            sets.append(Keypoints(xy, descriptors, size, scale, warp=warp,
+                                  upright=None if upright is None else Keypoints(xy, upright, size, scale)))
         for later, earlier in zip(sets[:0:-1], sets[-2::-1]):
             earlier.second = later
         return sets[0]
@@ -147,7 +157,7 @@ class Registrar:
 
     def second_stage(self) -> Registrar:
         """The cascade's second method alone (it registers the `second` keypoints of frames)."""
-        return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe)
+        return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe, self.upright)
 
     def _register(self, a: Keypoints, b: Keypoints, method: str) -> Registration | None:
         """a to b by one method. Where a's preparation predicted the registration (`Keypoints.turn_deg`), fewer
@@ -209,9 +219,11 @@ def equalise(grey: np.ndarray) -> np.ndarray:
 
 
 def make_registrar(estimator: EstimatorConfig, clahe: bool = True, query: bool = False) -> Registrar:
-    """The registrar a map's `[estimator]` settings name (`query`: with the query's keypoint count)."""
+    """The registrar a map's `[estimator]` settings name (`query`: with the query's keypoint count; training
+    frames' ORB keypoints also upright where `refine_upright`)."""
     n = estimator.refine_query_features if query and estimator.refine_query_features else estimator.refine_features
-    return Registrar(estimator.refine_method, n, estimator.refine_matching, estimator.refine_model, clahe)
+    return Registrar(estimator.refine_method, n, estimator.refine_matching, estimator.refine_model, clahe,
+                     estimator.refine_upright and not query)
 
 
 def detect(image: np.ndarray, n_features: int = 500) -> Keypoints:
@@ -414,6 +426,8 @@ def pack(keypoints: list[Keypoints], factors: np.ndarray) -> dict[str, np.ndarra
                                       "factors": np.stack([factors.real, factors.imag], axis=1)}
     if keypoints and all(k.second is not None for k in keypoints):
         arrays |= {f"second_{k}": v for k, v in _pack_sets([k.second for k in keypoints]).items()}
+    if keypoints and all(k.upright is not None for k in keypoints):  # the same keypoints: their xy not repeated
+        arrays["upright_descriptors"] = np.concatenate([k.upright.descriptors.reshape(-1, 32) for k in keypoints])
     return arrays
 
 
@@ -450,11 +464,16 @@ def unpack_pairs(arrays: dict[str, np.ndarray]) -> tuple[Pairs, Pairs]:
 
 
 def unpack(arrays: dict[str, np.ndarray]) -> tuple[list[Keypoints], np.ndarray]:
-    """(keypoints, factors) as `pack` stored them; maps from before the cascade have no "second_*" arrays."""
+    """(keypoints, factors) as `pack` stored them; maps from before the cascade have no "second_*" arrays, those
+    from before upright ORB descriptors no "upright_descriptors"."""
     keypoints = _unpack_sets(arrays, "")
     if "second_offsets" in arrays:
         for k, second in zip(keypoints, _unpack_sets(arrays, "second_")):
             k.second = second
+    if "upright_descriptors" in arrays:
+        o, upright = arrays["offsets"], arrays["upright_descriptors"]
+        for k, a, b in zip(keypoints, o[:-1], o[1:]):
+            k.upright = Keypoints(k.xy, upright[a:b], k.size)
     return keypoints, arrays["factors"][:, 0] + 1j * arrays["factors"][:, 1]
 
 

@@ -42,6 +42,7 @@ SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
 # one detection serves every candidate; XFeat has no pyramid)
 SCALE_TOLERANCE = {"orb": 1.25, "sift": 1.25, "xfeat": 1.1}
 TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
+STEER_STEP_DEG = 5.0  # ... and ORB queries steered to a candidate's heading (upright descriptors match within ±8°)
 # Where nothing registers (and `search`): the hinted stages once more on the candidates of this many times k from
 # this many times the sub-maps (NAIP 2012 → 2018 at 1,350 m: 81 % of the frames register on the CNN's best 8
 # candidates, 100 % on the best 24 of 16 sub-maps; `docs/registration.md`)
@@ -99,7 +100,8 @@ class Verifier:
     """Candidate frames by CNN across sub-maps, registered to the query, re-ranked by inliers."""
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
-                 placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False) -> None:
+                 placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False,
+                 upright: bool = False) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -108,6 +110,7 @@ class Verifier:
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
+        self.upright = upright  # ORB: a query with a heading first steered to each candidate's (`Keypoints.upright`)
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -118,7 +121,8 @@ class Verifier:
         estimators that read keypoints themselves)."""
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
-                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset)
+                   estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset,
+                   estimator.refine_upright)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -180,27 +184,28 @@ class Verifier:
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            stages = self._stages(not np.isfinite(up) or up_assumed)
+            stages = self._stages(not np.isfinite(up) or up_assumed, bool(np.isfinite(heading_deg)))
             prepared: list[_Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
 
             def run(chosen: list[Candidate], which) -> None:
                 for k in which:
                     if placed:  # before the stage's detection: a later stage runs only where nothing registered
                         return
-                    registrar, second, scales, inverted = stages[k]
+                    registrar, second, scales, inverted, upright = stages[k]
                     if prepared[k] is None:
                         source = 255 - image if inverted else image
-                        prepared[k] = _Prepared(self, registrar, source, None if inverted else query, second, up,
-                                                heading_deg)
+                        prepared[k] = _Prepared(self, registrar, source, None if inverted or upright else query,
+                                                second, up, heading_deg, upright)
                     for scale in scales:
                         if placed:
                             return
-                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed)
+                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), registrar, second, placed,
+                                       upright)
 
             run(candidates, range(len(stages)))
             if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
                 wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
-                run(wider, [k for k, (_, _, scales, inverted) in enumerate(stages) if scales == [1.0] and not inverted])
+                run(wider, [k for k, (_, _, scales, inverted, _) in enumerate(stages) if scales == [1.0] and not inverted])
         if not placed:
             return None
         # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
@@ -220,9 +225,10 @@ class Verifier:
                         *_agreement(placed, agree, en, best.inliers),
                         abs(self.frames[best_c.submap].factors[best_c.frame]))
 
-    def _stages(self, scales: bool) -> list[tuple[register.Registrar, bool, list[float], bool]]:
-        """(registrar, use the second keypoints, scales, query inverted) in the order tried, each only where the
-        ones before registered nowhere: the first method as hinted; a cascade's second method as hinted; with
+    def _stages(self, scales: bool, heading: bool) -> list[tuple[register.Registrar, bool, list[float], bool, bool]]:
+        """(registrar, use the second keypoints, scales, query inverted, upright) in the order tried, each only where
+        the ones before registered nowhere: with `upright` and a `heading` known, ORB steered to each candidate's
+        heading against its upright descriptors; the first method as hinted; a cascade's second method as hinted; with
         `search`, the first method on the query with its intensities inverted (a thermal palette can show bright
         what the learnt imagery shows dark, and neither ORB's nor XFeat's descriptors survive that: one
         detection), then, with `scales` (no height measured), a small pyramid of scales about the hinted one (a
@@ -230,26 +236,29 @@ class Verifier:
         rotation-invariant turns the query by the quarter turn the CNN search matched best: every training frame
         is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
-        stages = [(self.registrar, False, [1.0], False)]
+        stages = [(self.registrar, False, [1.0], False, True)] if self.upright and heading and first == "orb" else []
+        stages.append((self.registrar, False, [1.0], False, False))
         if self.registrar.cascade:
-            stages.append((self.registrar.second_stage(), True, [1.0], False))
+            stages.append((self.registrar.second_stage(), True, [1.0], False, False))
         if not self.search:
             return stages
         last, second = stages[-1][0], stages[-1][1]
-        stages.append((self.registrar, False, [1.0], True))
+        stages.append((self.registrar, False, [1.0], True, False))
         if scales:
             stages.append((self.registrar if first in ROTATION_INVARIANT else last,
-                           False if first in ROTATION_INVARIANT else second, list(PYRAMID), False))
+                           False if first in ROTATION_INVARIANT else second, list(PYRAMID), False, False))
         return stages
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
-                  placed: list[tuple[Candidate, register.Placement, register.Registration]]) -> None:
+                  placed: list[tuple[Candidate, register.Placement, register.Registration]],
+                  upright: bool = False) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
-        `second`: against the training frames' second (cascade) keypoints. With `enough`, stop at a registration with
-        that many inliers."""
+        `second`: against the training frames' second (cascade) keypoints, `upright` their upright ones. With
+        `enough`, stop at a registration with that many inliers."""
         for c in candidates:
             frames = self.frames[c.submap]
-            reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
+            own = frames.keypoints[c.frame]
+            reference = own.second if second else own.upright if upright else own
             query = query_for(c) if reference is not None else None
             if query is None:
                 continue
@@ -333,20 +342,25 @@ class Verifier:
 class _Prepared:
     """One stage's query keypoints per preparation: the image turned to a candidate's heading and scaled to its
     ground resolution, each preparation detected once (rounded to SCALE_STEP and TURN_STEP_DEG), the unprepared
-    one too (`query`, where already detected)."""
+    one too (`query`, where already detected). `upright` (ORB): not turned but steered to the candidate's heading
+    (`Registrar.detect`'s `steer`, rounded to STEER_STEP_DEG), only where both headings are known."""
 
     def __init__(self, verifier: Verifier, registrar: register.Registrar, image: np.ndarray,
-                 query: register.Keypoints | None, second: bool, up: float, heading_deg: float) -> None:
+                 query: register.Keypoints | None, second: bool, up: float, heading_deg: float,
+                 upright: bool = False) -> None:
         self.verifier, self.registrar, self.image = verifier, registrar, image
         self.up, self.heading_deg = up, heading_deg
-        self.turns = registrar.methods[0] not in ROTATION_INVARIANT
+        self.upright = upright
+        self.turns = upright or registrar.methods[0] not in ROTATION_INVARIANT
+        self.step = STEER_STEP_DEG if upright else TURN_STEP_DEG
         self.tolerance = SCALE_TOLERANCE.get(registrar.methods[0], SCALE_STEP)
         self.cache: dict[tuple[int, int], register.Keypoints] = {}
         if not second and query is not None:  # the first method's unprepared keypoints: already detected
             self.cache[0, 0] = query
 
-    def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints:
-        """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's)."""
+    def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints | None:
+        """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's); None where it is to
+        be steered and a heading is unknown."""
         frames = self.verifier.frames[c.submap]
         turn, scaled, turned = 0.0, False, False
         size = frames.keypoints[c.frame].size
@@ -358,17 +372,24 @@ class _Prepared:
         if self.turns and np.isfinite(self.heading_deg) and np.isfinite(frames.heading_deg(c.frame)):
             turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
             turned = True
+        elif self.upright:
+            return None
         elif self.turns:
             turn += c.turn_deg  # the quarter turn the CNN matched best
         steps = 0 if abs(np.log(scale)) < np.log(self.tolerance) else int(round(np.log(scale) / np.log(SCALE_STEP)))
-        key = (steps, int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
+        key = (steps, int(round(turn / self.step)) % int(round(360 / self.step)))
         if key not in self.cache:
-            s, angle = SCALE_STEP ** key[0], key[1] * TURN_STEP_DEG
+            s, angle = SCALE_STEP ** key[0], key[1] * self.step
             h, w = self.image.shape[:2]
-            warp = None if key == (0, 0) else cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -angle, s)
-            self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
+            centre = ((w - 1) / 2, (h - 1) / 2)
+            if self.upright:  # scaled only; the turn is the descriptors'
+                warp = None if key[0] == 0 else cv2.getRotationMatrix2D(centre, 0.0, s)
+                self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s, steer=angle)
+            else:
+                warp = None if key == (0, 0) else cv2.getRotationMatrix2D(centre, -angle, s)
+                self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
         if scaled and turned:  # the hints predict the registration's turn and scale (`register._as_predicted`)
-            return replace(self.cache[key], turn_deg=key[1] * TURN_STEP_DEG)
+            return replace(self.cache[key], turn_deg=key[1] * self.step)
         return self.cache[key]
 
 
