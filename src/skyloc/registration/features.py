@@ -62,7 +62,7 @@ class Keypoints:
     registration (turned and scaled to the candidate; NaN otherwise): see `MIN_INLIERS_PREDICTED`. `warp`: the 2×3
     map from the frame's pixels to the image detected on, where it was warped (LighterGlue sees positions there).
     `upright`: a training frame's ORB keypoints described in the frame's own axes (`OpenCVFeatures.detect_upright`),
-    for a query described turned to it."""
+    for a query described turned to it by `steer_deg` (clockwise; NaN: each keypoint at its own orientation)."""
 
     xy: np.ndarray
     descriptors: np.ndarray
@@ -72,6 +72,7 @@ class Keypoints:
     turn_deg: float = float("nan")
     warp: np.ndarray | None = None
     upright: Keypoints | None = None
+    steer_deg: float = float("nan")
 
 
 class Features(Protocol):

@@ -126,7 +126,8 @@ class Registrar:
             if warp is not None and len(xy):
                 xy, descriptors = _unwarp(xy, descriptors, warp, size)
             sets.append(Keypoints(xy, descriptors, size, scale, warp=warp,
-                                  upright=None if upright is None else Keypoints(xy, upright, size, scale)))
+                                  upright=None if upright is None else Keypoints(xy, upright, size, scale),
+                                  steer_deg=float("nan") if steer is None or name != "orb" else steer))
         for later, earlier in zip(sets[:0:-1], sets[-2::-1]):
             earlier.second = later
         return sets[0]
@@ -184,6 +185,11 @@ class Registrar:
         if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1] or np.linalg.det(linear) <= 0:
             return None
         if int(inliers.sum()) < f.min_inliers and not _as_predicted(linear, scale, a.turn_deg):
+            return None
+        # descriptors steered by a known turn match only at that turn (and, the height known, at scale 1): any other
+        # registration is chance (naip-years: 17 inliers, turned 22° off the steer, scale 0.72, 860 m off)
+        if np.isfinite(a.steer_deg) and not _as_predicted(linear, scale if np.isfinite(a.turn_deg) else 1.0,
+                                                          a.steer_deg):
             return None
         keep = inliers.ravel().astype(bool)
         return Registration(M, int(keep.sum()), pa[keep], pb[keep])
