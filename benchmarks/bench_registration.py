@@ -15,7 +15,11 @@ then localise every test.csv frame, as is and stressed, with and without the hin
 The ground and heights are the map's fitted camera poses. Prints per (flight, stressor, method, hint): registered
 share, horizontal error median / p90 / max (m), ms per frame (median); the trivial answers (the track centre,
 the nearest training frame to the truth) for scale. `--naip N`: N crops (300 px at 5 m/px = 1.5 km) of NAIP 2012
-registered to the same place in 2018, shifted by up to 60 px: share registered to within 5 px by each method.
+registered to the same place in 2018, shifted by up to 60 px: share registered to within 5 px by each method, and by
+"orb-upright" (the 2012 crop's ORB keypoints described upright, the 2018 crop's steered by the known turn, 0°: what
+`estimator.refine_upright` does for a query with a heading). The imagery is read as the simulator renders it (the
+GeoTIFF's red, green and blue bands); OpenCV's own reader takes NAIP's fourth band, near infrared, for alpha and
+multiplies the colours by it (`--naip-opencv`: as this benchmark read it before, which gave ORB 17 of 20).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.registration import register
+from skyloc.sim.render import load_ortho
 
 DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared/data")  # ../shared/data
 FLIGHTS = {"seneca": "seneca", "brighton": "brighton", "m2ea": "thermal/m2ea", "m3t": "thermal/m3t"}
@@ -111,22 +116,29 @@ def run_flight(flight: str, methods: list[str], stressors: list[str], root: Path
                       f"  {np.median(ms):6.0f} ms/frame", flush=True)
 
 
-def naip(n: int, methods: list[str]) -> None:
+def naip(n: int, methods: list[str], opencv: bool = False) -> None:
     def read(year: str) -> np.ndarray:
         path = next((DATA / "naip").glob(f"*_{year}*.tif"))
-        return np.ascontiguousarray(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[:, :, [2, 1, 0]])
+        if opencv:  # BGRA, premultiplied by the near-infrared band
+            return np.ascontiguousarray(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[:, :, [2, 1, 0]])
+        return np.ascontiguousarray(load_ortho(path).image[:, :, :3])
 
     old, new = read("2012"), read("2018")
     rng = np.random.default_rng(1)
     size = 300
+    methods = methods + ["orb-upright"] if "orb" in methods else methods
     hits = {m: 0 for m in methods}
     for _ in range(n):
         y, x = rng.integers(60, old.shape[0] - size - 60), rng.integers(60, old.shape[1] - size - 60)
         dy, dx = rng.integers(-60, 61, 2)
         a, b = old[y:y + size, x:x + size], new[y + dy:y + dy + size, x + dx:x + dx + size]
         for m in methods:
-            r = register.Registrar(m)
-            reg = r.register(r.detect(a), r.detect(b))
+            if m == "orb-upright":
+                r = register.Registrar("orb")
+                reg = r.register(register.Registrar(upright=True).detect(a).upright, r.detect(b, steer=0.0))
+            else:
+                r = register.Registrar(m)
+                reg = r.register(r.detect(a), r.detect(b))
             if reg is not None:  # a's pixel p is b's p − (dx, dy)
                 centre = np.array([size / 2, size / 2])
                 hits[m] += bool(np.linalg.norm(reg.M[:, :2] @ centre + reg.M[:, 2] - (centre - [dx, dy])) < 5)
@@ -139,11 +151,12 @@ def main() -> None:
     p.add_argument("--methods", default="orb,xfeat,orb+xfeat")
     p.add_argument("--stressors", default="none,higher,lower,yaw,thermal")
     p.add_argument("--naip", type=int, default=20)
+    p.add_argument("--naip-opencv", action="store_true", help="read NAIP by OpenCV (colour × near infrared)")
     p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "skyloc-bench-reg")
     args = p.parse_args()
     methods = args.methods.split(",")
     if args.naip:
-        naip(args.naip, methods)
+        naip(args.naip, methods, args.naip_opencv)
     for flight in filter(None, args.flights.split(",")):
         run_flight(flight, methods, args.stressors.split(","), args.cache)
 
