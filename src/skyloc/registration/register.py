@@ -49,6 +49,12 @@ PREDICTED_SCALE = 1.25
 METHODS = ("orb", "sift", "xfeat", "orb+xfeat", "sift+xfeat")  # AKAZE is not in opencv-python-headless 5.x
 MATCHING = ("nearest", "cross", "ratio", "lighterglue")  # lighterglue: XFeat's (`registration.lighterglue`)
 NEAREST_MAX = features.NEAREST_MAX
+# A query steered to a known turn (`Keypoints.steer_deg`) is matched to upright descriptors by mutual nearest
+# neighbours: upright, a repeated texture's many copies look alike, and one-way nearest matches to them line up
+# into chance registrations (off the map, Callas' far leg: 11 of 39 frames with 16–34 inliers; NAIP crops of other
+# ground: 7 of 150), mutual ones do not (1 of 39, 15 inliers, as ORB's own; 0 of 150), and across years they keep
+# the true registrations (naip-years, best two training frames: 47 of 48 against 46)
+STEERED_MATCHING = "cross"
 MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
 # corners in a frame of smooth fields (8 of 23 such frames registered); with it 824 (23 of 23).
@@ -143,6 +149,8 @@ class Registrar:
             pairs = lighterglue.match(_detected_xy(a), a.descriptors, a.size, _detected_xy(b), b.descriptors, b.size)
         else:
             matching = "nearest" if self.matching == "lighterglue" else self.matching
+            if np.isfinite(a.steer_deg):  # upright descriptors: mutual only (STEERED_MATCHING)
+                matching = STEERED_MATCHING
             pairs = features.get(method).match(a.descriptors, b.descriptors, matching)
         if not len(pairs):
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
