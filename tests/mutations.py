@@ -106,6 +106,14 @@ BREAKS = {
     "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
                                 ["tests/test_features.py::test_lighterglue_registers_across_years_truer_than_mutual_"
                                  "nearest_neighbours"]),
+    "upright-unsteered": Break("a steered ORB query's descriptors at each keypoint's own orientation, not the turn",
+                               ["tests/test_features.py::test_orb_steered_to_a_known_turn_registers_naip_years_its_own_"
+                                "orientation_cannot",
+                                "tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
+                                "upright_descriptors"]),
+    "upright-stage-off": Break("the verifier never steers a query with a heading to its candidates' upright descriptors",
+                               ["tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
+                                "upright_descriptors"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",
                                ["tests/test_features.py::test_a_registration_as_the_hints_predicted_needs_fewer_inliers"]),
     "estimators-every-turn": Break("the estimators learn every learnt turn of a frame, quarter turns too",
@@ -360,6 +368,20 @@ def _lighterglue_mutual() -> None:
     lighterglue.match = lambda xy_a, a, size_a, xy_b, b, *args, **kwargs: features.get("xfeat").match(a, b, "nearest")
 
 
+def _upright_unsteered() -> None:
+    from skyloc.registration import features
+
+    real = features.OpenCVFeatures.detect
+    features.OpenCVFeatures.detect = lambda self, grey, n, angle=None, *args, **kwargs: real(self, grey, n)
+
+
+def _upright_stage_off() -> None:
+    from skyloc.search import verify
+
+    real = verify.Verifier._stages
+    verify.Verifier._stages = lambda self, scales, heading, *args, **kwargs: real(self, scales, False)
+
+
 def _predicted_ignored() -> None:
     from skyloc.registration import features
 
@@ -519,6 +541,7 @@ def apply(name: str) -> None:
          "misfit-ignored": _misfit_ignored, "attitude-ignored": _attitude_ignored,
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "lighterglue-mutual": _lighterglue_mutual,
+         "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,

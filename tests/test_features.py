@@ -163,3 +163,65 @@ def test_lighterglue_registers_across_years_truer_than_mutual_nearest_neighbours
 def test_lighterglue_is_for_xfeat_keypoints():
     with pytest.raises(SkylocError, match="lighterglue is for xfeat"):
         register.Registrar("orb", matching="lighterglue")
+
+
+# NAIP 2012 crop (y, x) and the 2018 crop's shift (dy, dx), 200 px: the 2018 crop turned a quarter turn clockwise
+NAIP_TURNED = [(440, 443, 15, 32), (389, 246, -13, -18), (349, 216, 40, -4), (342, 442, -13, 40)]
+
+
+@pytest.mark.skipif(not NAIP, reason="no NAIP data")
+def test_orb_steered_to_a_known_turn_registers_naip_years_its_own_orientation_cannot():
+    """NAIP 2012 against 2018 (the GeoTIFFs' colour bands, as the simulator renders them), the 2018 crop turned 90°
+    clockwise: ORB's rotation-invariant keypoints register none; described upright in the 2012 crop and steered by
+    the known turn (−90°, turning it back) in the 2018 one, each registers within 3 px (measured 0.6–1.5 px; no
+    shift, the trivial answer: 22–42 px); steered by the wrong turn (+90°) none does."""
+    from skyloc.sim.render import load_ortho
+
+    old, new = (load_ortho(next(p for p in NAIP if f"_{y}" in p.name)).image for y in ("2012", "2018"))
+    train_r, query_r, size = register.Registrar(upright=True), register.Registrar(n_features=500), 200
+    centre = np.array([size - 1, size - 1]) / 2.0
+    for y, x, dy, dx in NAIP_TURNED:
+        train = train_r.detect(old[y:y + size, x:x + size])
+        query = cv2.rotate(np.ascontiguousarray(new[y + dy:y + dy + size, x + dx:x + dx + size]), cv2.ROTATE_90_CLOCKWISE)
+        assert query_r.register(query_r.detect(query), train) is None
+        assert query_r.register(query_r.detect(query, steer=90.0), train.upright) is None
+        reg = query_r.register(query_r.detect(query, steer=-90.0), train.upright)
+        assert reg is not None
+        back = np.array([size - 1 - centre[1], centre[0]])  # the turned crop's pixel at the crop's centre
+        error = np.linalg.norm(reg.M[:, :2] @ back + reg.M[:, 2] - (centre + [dx, dy]))
+        assert error < 3.0 and error < 0.1 * np.hypot(dx, dy)
+
+
+def test_upright_descriptors_survive_the_map_file_and_older_maps_have_none():
+    r = register.Registrar(upright=True)
+    keypoints = [r.detect(crop(x)) for x in (300, 330)]
+    assert all(k.upright is not None and np.array_equal(k.upright.xy, k.xy) for k in keypoints)
+    assert not np.array_equal(keypoints[0].upright.descriptors, keypoints[0].descriptors)
+    packed = register.pack(keypoints, np.ones(2, complex))
+    for k, b in zip(keypoints, register.unpack(packed)[0]):
+        assert np.array_equal(k.upright.descriptors, b.upright.descriptors) and np.array_equal(k.xy, b.upright.xy)
+    older = {k: v for k, v in packed.items() if k != "upright_descriptors"}
+    assert all(k.upright is None for k in register.unpack(older)[0])
+    assert register.Registrar().detect(crop(300)).upright is None  # a query's keypoints: no upright set
+
+
+@pytest.mark.skipif(not NAIP, reason="no NAIP data")
+def test_a_query_with_a_heading_is_steered_to_the_candidates_upright_descriptors():
+    """The verifier's upright stage: a 2018 crop turned 90° clockwise (the nose heading 270° over a north-up 2012
+    training frame of 5 m pixels) is placed within 15 m (3 px; its training frame's tag, the trivial answer, lies
+    111–210 m off) with its heading given, and registers nowhere without it (ORB's own orientation)."""
+    from skyloc.search.verify import Verifier
+    from skyloc.sim.render import load_ortho
+
+    old, new = (load_ortho(next(p for p in NAIP if f"_{y}" in p.name)).image for y in ("2012", "2018"))
+    size = 200
+    for y, x, dy, dx in NAIP_TURNED:
+        verifier = Verifier(register.Registrar(n_features=500), k=1, submaps=1, placement="similarity", search=False,
+                            upright=True)
+        train = register.Registrar(upright=True).detect(old[y:y + size, x:x + size])
+        verifier.add(0, np.ones((1, 4)), np.ones((1, 4)), [train], np.array([5.0 + 0j]), np.zeros((1, 3)))
+        query = cv2.rotate(np.ascontiguousarray(new[y + dy:y + dy + size, x + dx:x + dx + size]), cv2.ROTATE_90_CLOCKWISE)
+        assert verifier.verify(None, np.ones(4), query) is None
+        found = verifier.verify(None, np.ones(4), query, heading_deg=270.0)
+        assert found is not None
+        assert np.linalg.norm(found.en - [5.0 * dx, -5.0 * dy]) < 15.0

@@ -118,7 +118,8 @@ class EstimatorConfig:
     # ORB: training frames' keypoints also described in their own axes, and a query whose heading is known described
     # turned to each candidate's fitted heading and matched to those (before ORB's own rotation-invariant matching,
     # which stays for queries without a heading): across years ORB's per-keypoint orientation moves with the ground's
-    # look (naip-years: 6 % -> 100 % registered). 32 bytes more per training keypoint. docs/registration.md, "Upright".
+    # look (naip-years: 6 % -> 100 % registered, median 419 -> 25 m). 32 bytes more per training keypoint; false:
+    # the way before. docs/registration.md, "ORB across years: upright descriptors".
     refine_upright: bool = True
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
     # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")
