@@ -41,6 +41,12 @@ class SubmapConfig:
     # drown in the camera's attitude jitter (1° at 80 m moves the view 1.4 m). Sparse flights (the demo's 10 m,
     # Seneca's ~50 m, Brighton's ~15 m) are untouched. `benchmarks/bench_live.py` measured 5 m (docs/method.md).
     min_spacing_m: float = 5.0
+    # Along the track, once the flight's height above the ground is fitted (its first sub-map), sub-maps span at
+    # least this many footprint widths (height / focal length): a sub-map's fit rests on its GPS baselines, which at
+    # 1,350 m and 100 m are no longer than half a degree of attitude jitter moves the view (12 m), so fitted scales
+    # and headings were off by 10–20 % and 9° (naip-years: median 24.9 m; 0.19 footprints: 14.6 m; 0.38: 10.7 m).
+    # Footprints up to 250 m wide (every real flight here, 60–110 m) keep `length_m`. 0: `length_m` only.
+    footprints: float = 0.4
 
 
 @dataclass
@@ -228,9 +234,10 @@ class Config:
         Only plain values: the names of searches, estimators and registration methods belong to the modules
         that define them and are checked by `skyloc.configure.validate`, which also calls this."""
         s, d = self.submap, self.descriptor
-        if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1 or not s.min_spacing_m >= 0:
+        if not s.length_m > 0 or s.min_frames < 1 or s.keyframes < 1 or not s.min_spacing_m >= 0 \
+                or not s.footprints >= 0:
             raise SkylocError(f"config: submap needs length_m > 0, min_frames >= 1, keyframes >= 1, "
-                              f"min_spacing_m >= 0 (got {s})")
+                              f"min_spacing_m >= 0, footprints >= 0 (got {s})")
         if s.kind not in ("track", "cells") or not s.cell_m > 0:
             raise SkylocError(f"config: submap.kind must be 'track' or 'cells' and cell_m > 0 "
                               f"(got {s.kind!r}, {s.cell_m})")

@@ -353,7 +353,17 @@ class Learner:
             factors[prior] = camera.factors(poses, sizes)[prior]
         self._heights.extend(poses.centres[fitted, 2] - poses.ground_z)
         self._yaw_offsets.extend(camera.yaw_offsets(poses, fitted, straight))
+        self._lengthen(np.array([f.focal for f in group.frames]))
         return poses
+
+    def _lengthen(self, focal: np.ndarray) -> None:
+        """Along the track, the next sub-maps span at least `submap.footprints` footprint widths (the fitted heights
+        over the focal length in image widths; `SubmapConfig`), and never less than `submap.length_m`."""
+        focal = focal[np.isfinite(focal) & (focal > 0)]
+        share = self.config.submap.footprints
+        if share > 0 and self._heights and len(focal):
+            width = float(np.median(self._heights)) / float(np.median(focal))
+            self.segmenter.length_m = max(self.config.submap.length_m, share * width)
 
     def close(self) -> list[mapstore.SubmapRecord]:
         """Write every sub-map with frames pending now, however few (live: GPS is lost and its frames are needed
@@ -361,7 +371,7 @@ class Learner:
         if not self.cells:
             if not self._open.frames:
                 return []
-            self.segmenter = Segmenter(self.config.submap.length_m, self.config.submap.min_frames)
+            self.segmenter = Segmenter(self.segmenter.length_m, self.config.submap.min_frames)
             return [self._write(self._open)]
         return [self._write(self._groups.pop(c.cell), c.cell) for c in self.cell_segmenter.flush()]
 
