@@ -111,6 +111,8 @@ BREAKS = {
                                 "orientation_cannot",
                                 "tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
                                 "upright_descriptors"]),
+    "submap-fixed-length": Break("sub-maps keep submap.length_m whatever the flight's footprint",
+                                 ["tests/test_learner.py::test_sub_maps_of_a_high_flight_span_a_share_of_its_footprint"]),
     "upright-stage-off": Break("the verifier never steers a query with a heading to its candidates' upright descriptors",
                                ["tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
                                 "upright_descriptors"]),
@@ -375,6 +377,12 @@ def _upright_unsteered() -> None:
     features.OpenCVFeatures.detect = lambda self, grey, n, angle=None, *args, **kwargs: real(self, grey, n)
 
 
+def _submap_fixed_length() -> None:
+    from skyloc import learner
+
+    learner.Learner._lengthen = lambda self, *args, **kwargs: None
+
+
 def _upright_stage_off() -> None:
     from skyloc.search import verify
 
@@ -542,6 +550,7 @@ def apply(name: str) -> None:
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "lighterglue-mutual": _lighterglue_mutual,
          "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
+         "submap-fixed-length": _submap_fixed_length,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,

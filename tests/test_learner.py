@@ -222,3 +222,21 @@ def test_min_spacing_learns_frames_apart_and_places_the_way_home(tmp_path, descr
     track = np.concatenate([s.track for s in Localiser(tmp_path / "m10", describer).submaps])
     assert np.linalg.norm(np.diff(track[:, :2], axis=0), axis=1).min() >= 10.0
     assert errors[10.0] < 2.5 and errors[0.0] > 2 * errors[10.0], errors
+
+
+@pytest.mark.parametrize("height, share, expected", [(1350.0, 0.4, 0.4 * 1350.0 / 0.866), (80.0, 0.4, 100.0),
+                                                     (1350.0, 0.0, 100.0)])
+def test_sub_maps_of_a_high_flight_span_a_share_of_its_footprint(height, share, expected):
+    """Once the height above the ground is fitted, the next sub-maps along the track span at least
+    `submap.footprints` footprint widths (height / focal length in image widths; 60° of view: 0.866): at 1,350 m
+    0.4 × 1,559 m; at 80 m (a 92 m footprint) and with the share 0, `length_m` (100 m)."""
+    from types import SimpleNamespace
+
+    from skyloc.learner import Learner
+    from skyloc.submap import Segmenter
+
+    config = Config()
+    config.submap.footprints = share
+    learner = SimpleNamespace(config=config, _heights=[height] * 5, segmenter=Segmenter(100.0, 5))
+    Learner._lengthen(learner, np.array([0.866, 0.866, np.nan]))
+    assert learner.segmenter.length_m == pytest.approx(expected)
