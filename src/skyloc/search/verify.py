@@ -110,7 +110,7 @@ class Verifier:
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
-        self.upright = upright  # ORB: a query with a heading first steered to each candidate's (`Keypoints.upright`)
+        self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate (`Keypoints.upright`)
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -227,8 +227,8 @@ class Verifier:
 
     def _stages(self, scales: bool, heading: bool) -> list[tuple[register.Registrar, bool, list[float], bool, bool]]:
         """(registrar, use the second keypoints, scales, query inverted, upright) in the order tried, each only where
-        the ones before registered nowhere: with `upright` and a `heading` known, ORB steered to each candidate's
-        heading against its upright descriptors; the first method as hinted; a cascade's second method as hinted; with
+        the ones before registered nowhere: the first method as hinted; with `upright` and a `heading` known, ORB
+        steered to each candidate's heading against its upright descriptors; a cascade's second method as hinted; with
         `search`, the first method on the query with its intensities inverted (a thermal palette can show bright
         what the learnt imagery shows dark, and neither ORB's nor XFeat's descriptors survive that: one
         detection), then, with `scales` (no height measured), a small pyramid of scales about the hinted one (a
@@ -236,8 +236,9 @@ class Verifier:
         rotation-invariant turns the query by the quarter turn the CNN search matched best: every training frame
         is learnt at every quarter turn, so that search costs the query nothing.)"""
         first = self.registrar.methods[0]
-        stages = [(self.registrar, False, [1.0], False, True)] if self.upright and heading and first == "orb" else []
-        stages.append((self.registrar, False, [1.0], False, False))
+        stages = [(self.registrar, False, [1.0], False, False)]
+        if self.upright and heading and first == "orb":  # after ORB's own: where that registers, nothing changes
+            stages.append((self.registrar, False, [1.0], False, True))
         if self.registrar.cascade:
             stages.append((self.registrar.second_stage(), True, [1.0], False, False))
         if not self.search:
