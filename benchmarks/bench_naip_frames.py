@@ -168,7 +168,7 @@ def main() -> None:
             register.STEERED_MATCHING = saved
             chance[label].append(0 if r is None else r.inliers)
     print("3. chance, 150 crop pairs of other ground: "
-          + "; ".join(f"{k} {sum(v > 0 for v in np.array(x))} registered (max {max(x)} inliers)" for k, x in chance.items()))
+          + "; ".join(f"{k} {sum(v > 0 for v in x)} registered (max {max(x)} inliers)" for k, x in chance.items()))
 
 
 if __name__ == "__main__":

@@ -112,8 +112,9 @@ BREAKS = {
                                 "tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
                                 "upright_descriptors"]),
     "submap-fixed-length": Break("sub-maps keep submap.length_m whatever the flight's footprint",
-                                 ["tests/test_learner.py::test_sub_maps_of_a_high_flight_span_a_share_of_its_footprint"]),
-    "upright-stage-off": Break("the verifier never steers a query with a heading to its candidates' upright descriptors",
+                                 ["tests/test_learner.py::test_sub_maps_of_a_high_flight_span_a_share_of_its_"
+                                  "footprint"]),
+    "upright-stage-off": Break("the verifier never steers a query with a heading to its candidates' upright ones",
                                ["tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
                                 "upright_descriptors"]),
     "predicted-ignored": Break("a registration as the hints predicted needs as many inliers as any other",

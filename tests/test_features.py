@@ -182,7 +182,8 @@ def test_orb_steered_to_a_known_turn_registers_naip_years_its_own_orientation_ca
     centre = np.array([size - 1, size - 1]) / 2.0
     for y, x, dy, dx in NAIP_TURNED:
         train = train_r.detect(old[y:y + size, x:x + size])
-        query = cv2.rotate(np.ascontiguousarray(new[y + dy:y + dy + size, x + dx:x + dx + size]), cv2.ROTATE_90_CLOCKWISE)
+        query = cv2.rotate(np.ascontiguousarray(
+            new[y + dy:y + dy + size, x + dx:x + dx + size]), cv2.ROTATE_90_CLOCKWISE)
         assert query_r.register(query_r.detect(query), train) is None
         assert query_r.register(query_r.detect(query, steer=90.0), train.upright) is None
         reg = query_r.register(query_r.detect(query, steer=-90.0), train.upright)
@@ -220,7 +221,8 @@ def test_a_query_with_a_heading_is_steered_to_the_candidates_upright_descriptors
                             upright=True)
         train = register.Registrar(upright=True).detect(old[y:y + size, x:x + size])
         verifier.add(0, np.ones((1, 4)), np.ones((1, 4)), [train], np.array([5.0 + 0j]), np.zeros((1, 3)))
-        query = cv2.rotate(np.ascontiguousarray(new[y + dy:y + dy + size, x + dx:x + dx + size]), cv2.ROTATE_90_CLOCKWISE)
+        query = cv2.rotate(np.ascontiguousarray(
+            new[y + dy:y + dy + size, x + dx:x + dx + size]), cv2.ROTATE_90_CLOCKWISE)
         assert verifier.verify(None, np.ones(4), query) is None
         found = verifier.verify(None, np.ones(4), query, heading_deg=270.0)
         assert found is not None

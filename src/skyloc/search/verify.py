@@ -110,7 +110,7 @@ class Verifier:
         self.fusion = fusion  # "joint": one PnP over the agreeing candidates; "median": one each, fused (`_pose`)
         self.search = search  # where nothing registers and no height is measured: try a small pyramid of scales
         self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
-        self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate (`Keypoints.upright`)
+        self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate's
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -205,7 +205,7 @@ class Verifier:
             run(candidates, range(len(stages)))
             if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
                 wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
-                run(wider, [k for k, (_, _, scales, inverted, _) in enumerate(stages) if scales == [1.0] and not inverted])
+                run(wider, [k for k, stage in enumerate(stages) if stage[2] == [1.0] and not stage[3]])
         if not placed:
             return None
         # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
