@@ -121,11 +121,11 @@ class EstimatorConfig:
     # Where nothing registers and no hint gives the query's height (heading): try it scaled by 1.5 and 0.7 (and,
     # for XFeat, turned by quarter turns) before giving up (`skyloc.search.verify`); costs only such frames.
     refine_search: bool = True
-    # ORB: training frames' keypoints also described in their own axes, and a query whose heading is known described
-    # turned to each candidate's fitted heading and matched to those (before ORB's own rotation-invariant matching,
-    # which stays for queries without a heading): across years ORB's per-keypoint orientation moves with the ground's
-    # look (naip-years: 6 % -> 100 % registered, median 419 -> 25 m). 32 bytes more per training keypoint; false:
-    # the way before. docs/registration.md, "ORB across years: upright descriptors".
+    # ORB: training frames' keypoints also described in their own axes, and a query whose heading is known and that
+    # ORB's own rotation-invariant matching registers nowhere described turned to each candidate's fitted heading and
+    # matched to those: across years ORB's per-keypoint orientation moves with the ground's look (naip-years: 6 % ->
+    # 100 % registered, median 419 -> 25 m; 9.6 m with sub-maps by footprint). 32 bytes more per training keypoint;
+    # false: the way before. docs/registration.md, "ORB across years: upright descriptors".
     refine_upright: bool = True
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
     # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")

@@ -121,7 +121,7 @@ class OpenCVFeatures:
         frame's fitted one) is described at that turn (`detect(angle=...)`) and matched to the second: across years
         the intensity centroid that orients each keypoint moves with the ground's changed look, so the two frames'
         descriptors are steered differently; with the turn known instead, the naip-years scenario's frames find a
-        median 53 true matches in their best training frame against 8 (`benchmarks/bench_registration.py --naip`)."""
+        median 53 true matches in their two best training frames against 8 (`benchmarks/bench_naip_frames.py`)."""
         detector = self._detector(n)
         points, steered = detector.detectAndCompute(grey, None)
         xy, steered = self._points(points, steered)

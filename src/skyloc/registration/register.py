@@ -52,8 +52,9 @@ NEAREST_MAX = features.NEAREST_MAX
 # A query steered to a known turn (`Keypoints.steer_deg`) is matched to upright descriptors by mutual nearest
 # neighbours: upright, a repeated texture's many copies look alike, and one-way nearest matches to them line up
 # into chance registrations (off the map, Callas' far leg: 11 of 39 frames with 16–34 inliers; NAIP crops of other
-# ground: 7 of 150), mutual ones do not (1 of 39, 15 inliers, as ORB's own; 0 of 150), and across years they keep
-# the true registrations (naip-years, best two training frames: 47 of 48 against 46)
+# ground: 13 of 150), mutual ones do not (1 of 39, 15 inliers, as ORB's own; 0 of 150), and across years they keep
+# the true registrations (naip-years, the two best training frames: 46 of 48, one-way 47;
+# `benchmarks/bench_naip_frames.py`)
 STEERED_MATCHING = "cross"
 MODELS = ("similarity", "homography")
 # Contrast-limited histogram equalisation before detection: on the demo's return leg ORB found a median of 51
