@@ -8,7 +8,7 @@ its flights and default map kept in DIR, made there if missing). With the simula
    wider retry, against the best of all training frames;
 2. ORB on each test frame (every `--step`) against its two best-overlapping training frames: pairs registered
    right (image centre within 5 px of the truth), median true matches (within 4 px) and the keypoints' repeatability
-   (3 px), for ORB's own orientation (matching as configured, more keypoints) and for upright descriptors with the
+   (3 px; `--enlarge`: the frames enlarged first), for ORB's own orientation (matching as configured, more keypoints) and for upright descriptors with the
    query steered by the true turn, off by 5–15°, matched one-way or mutually;
 3. chance: 150 pairs of NAIP 2012 / 2018 crops of other ground (240 px), registrations by each way.
 """
@@ -73,6 +73,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, help="the flights and map of `bench_robustness.py --out` (made if missing)")
     p.add_argument("--step", type=int, default=2, help="every step-th test frame in part 2")
+    p.add_argument("--enlarge", type=float, default=1.0, help="part 2: frames enlarged by this before detection "
+                                                                "(finer pixels than the imagery, as the prior maps')")
     args = p.parse_args()
     work = args.out or Path(tempfile.mkdtemp())
     scenario = naip(work)
@@ -113,19 +115,22 @@ def main() -> None:
           f"{np.mean(top24 >= 0.5):.0%} among the wider 24")
 
     # 2. ORB against the two best-overlapping training frames
-    grey = lambda img: register.equalise(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
+    grey = lambda img: cv2.resize(register.equalise(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)), None, fx=args.enlarge,
+                                  fy=args.enlarge, interpolation=cv2.INTER_LINEAR)
     pairs = []
     for img, Gq in list(zip(test_img, g_test))[::args.step]:
         Hs = [Gt @ np.linalg.inv(Gq) for Gt in g_train]
         for j in np.argsort([-overlap(H) for H in Hs])[:2]:
             pairs.append((grey(img), grey(train_img[j]), Hs[j]))
-    print(f"2. ORB, {len(pairs)} pairs (each test frame against its two best-overlapping training frames)")
+    print(f"2. ORB, {len(pairs)} pairs (each test frame against its two best-overlapping training frames), "
+          f"enlarged {args.enlarge:g}×")
 
     def run(label: str, nq: int, nt: int, off_deg: float | None, matching: str) -> None:
         right, good, repeat = 0, [], []
         for q, t, H in pairs:
             qa, da = orb(q, nq, None if off_deg is None else -(turn_of(H) + off_deg))
             tb, db = orb(t, nt, None if off_deg is None else 0.0)
+            qa, tb = qa / args.enlarge, tb / args.enlarge
             d = np.linalg.norm(project(H, qa)[:, None] - tb[None], axis=2)
             repeat.append(np.mean(d.min(1) < 3))
             m = features.get("orb").match(da, db, matching)
