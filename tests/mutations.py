@@ -111,6 +111,9 @@ BREAKS = {
                                 "orientation_cannot",
                                 "tests/test_features.py::test_a_query_with_a_heading_is_steered_to_the_candidates_"
                                 "upright_descriptors"]),
+    "steered-one-way": Break("a steered ORB query matched to upright descriptors one-way (nearest), not mutually",
+                             ["tests/test_features.py::test_a_steered_query_matches_upright_descriptors_mutually_so_"
+                              "other_ground_does_not_register"]),
     "submap-fixed-length": Break("sub-maps keep submap.length_m whatever the flight's footprint",
                                  ["tests/test_learner.py::test_sub_maps_of_a_high_flight_span_a_share_of_its_"
                                   "footprint"]),
@@ -378,6 +381,12 @@ def _upright_unsteered() -> None:
     features.OpenCVFeatures.detect = lambda self, grey, n, angle=None, *args, **kwargs: real(self, grey, n)
 
 
+def _steered_one_way() -> None:
+    from skyloc.registration import register
+
+    register.STEERED_MATCHING = "nearest"
+
+
 def _submap_fixed_length() -> None:
     from skyloc import learner
 
@@ -551,7 +560,7 @@ def apply(name: str) -> None:
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "lighterglue-mutual": _lighterglue_mutual,
          "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
-         "submap-fixed-length": _submap_fixed_length,
+         "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,

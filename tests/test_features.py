@@ -227,3 +227,25 @@ def test_a_query_with_a_heading_is_steered_to_the_candidates_upright_descriptors
         found = verifier.verify(None, np.ones(4), query, heading_deg=270.0)
         assert found is not None
         assert np.linalg.norm(found.en - [5.0 * dx, -5.0 * dy]) < 15.0
+
+
+NAIP_ELSEWHERE = [(258, 163, 345, 530), (378, 393, 79, 86), (102, 119, 450, 472)]  # 2012 (y, x), 2018 (y, x): apart
+
+
+@pytest.mark.skipif(not NAIP, reason="no NAIP data")
+def test_a_steered_query_matches_upright_descriptors_mutually_so_other_ground_does_not_register():
+    """NAIP 2012 against 2018 crops of other ground (240 px), the 2018 one steered by 0°: matched one-way to the
+    upright descriptors, repeated field patterns line up into a registration (measured 25, 20, 26 inliers; 13 of 150
+    such pairs, `benchmarks/bench_naip_frames.py`), mutually none does (`register.STEERED_MATCHING`)."""
+    from skyloc.sim.render import load_ortho
+
+    old, new = (load_ortho(next(p for p in NAIP if f"_{y}" in p.name)).image for y in ("2012", "2018"))
+    query_r, size = register.Registrar(n_features=500), 240
+    for y1, x1, y2, x2 in NAIP_ELSEWHERE:
+        train = register.Registrar(upright=True).detect(old[y1:y1 + size, x1:x1 + size])
+        query = query_r.detect(new[y2:y2 + size, x2:x2 + size], steer=0.0)
+        assert query_r.register(query, train.upright) is None
+        one_way = register.Registrar("orb", n_features=500, matching="nearest")
+        pa, pb = one_way._matches(replace(query, steer_deg=float("nan")), train.upright, "orb")
+        M, inliers = cv2.estimateAffinePartial2D(pa, pb, method=cv2.RANSAC, ransacReprojThreshold=3.0)
+        assert M is not None and inliers.sum() >= register.MIN_INLIERS  # the chance the mutual rule keeps out
