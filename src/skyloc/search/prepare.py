@@ -20,6 +20,7 @@ SCALE_STEP = 1.1  # preparations within this factor of scale share one detection
 # one detection serves every candidate; XFeat has no pyramid)
 SCALE_TOLERANCE = {"orb": 1.25, "sift": 1.25, "xfeat": 1.1}
 TURN_STEP_DEG = 15.0  # ... and within this of turn (XFeat matches within about ±20°)
+STEER_STEP_DEG = 5.0  # ... and ORB queries steered to a candidate's heading (upright descriptors match within ±8°)
 STRETCH_PERCENTILES = (1.0, 99.0)  # the dense retry's query: these grey percentiles stretched to 0 and 255
 
 
@@ -58,20 +59,25 @@ class FrameSet:
 class Prepared:
     """One stage's query keypoints per preparation: the image turned to a candidate's heading and scaled to its
     ground resolution, each preparation detected once (rounded to SCALE_STEP and TURN_STEP_DEG), the unprepared
-    one too (`query`, where already detected)."""
+    one too (`query`, where already detected). `upright` (ORB): not turned but steered to the candidate's heading
+    (`Registrar.detect`'s `steer`, rounded to STEER_STEP_DEG), only where both headings are known."""
 
     def __init__(self, frames: dict[int, FrameSet], registrar: register.Registrar, image: np.ndarray,
-                 query: register.Keypoints | None, second: bool, up: float, heading_deg: float) -> None:
+                 query: register.Keypoints | None, second: bool, up: float, heading_deg: float,
+                 upright: bool = False) -> None:
         self.frames, self.registrar, self.image = frames, registrar, image
         self.up, self.heading_deg = up, heading_deg
-        self.turns = registrar.methods[0] not in ROTATION_INVARIANT
+        self.upright = upright
+        self.turns = upright or registrar.methods[0] not in ROTATION_INVARIANT
+        self.step = STEER_STEP_DEG if upright else TURN_STEP_DEG
         self.tolerance = SCALE_TOLERANCE.get(registrar.methods[0], SCALE_STEP)
         self.cache: dict[tuple[int, int], register.Keypoints] = {}
         if not second and query is not None:  # the first method's unprepared keypoints: already detected
             self.cache[0, 0] = query
 
-    def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints:
-        """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's)."""
+    def keypoints(self, c: Candidate, scale: float = 1.0) -> register.Keypoints | None:
+        """The query prepared for candidate c (`scale`: a further enlargement, the pyramid's); None where it is to
+        be steered and a heading is unknown."""
         frames = self.frames[c.submap]
         turn, scaled, turned = 0.0, False, False
         size = frames.keypoints[c.frame].size
@@ -83,17 +89,24 @@ class Prepared:
         if self.turns and np.isfinite(self.heading_deg) and np.isfinite(frames.heading_deg(c.frame)):
             turn += self.heading_deg - frames.heading_deg(c.frame)  # clockwise, to bring the candidate's up up
             turned = True
+        elif self.upright:
+            return None
         elif self.turns:
             turn += c.turn_deg  # the quarter turn the CNN matched best
         steps = 0 if abs(np.log(scale)) < np.log(self.tolerance) else int(round(np.log(scale) / np.log(SCALE_STEP)))
-        key = (steps, int(round(turn / TURN_STEP_DEG)) % int(360 / TURN_STEP_DEG))
+        key = (steps, int(round(turn / self.step)) % int(round(360 / self.step)))
         if key not in self.cache:
-            s, angle = SCALE_STEP ** key[0], key[1] * TURN_STEP_DEG
+            s, angle = SCALE_STEP ** key[0], key[1] * self.step
             h, w = self.image.shape[:2]
-            warp = None if key == (0, 0) else cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -angle, s)
-            self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
+            centre = ((w - 1) / 2, (h - 1) / 2)
+            if self.upright:  # scaled only; the turn is the descriptors'
+                warp = None if key[0] == 0 else cv2.getRotationMatrix2D(centre, 0.0, s)
+                self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s, steer=angle)
+            else:
+                warp = None if key == (0, 0) else cv2.getRotationMatrix2D(centre, -angle, s)
+                self.cache[key] = self.registrar.detect(self.image, first_only=True, warp=warp, scale=s)
         if scaled and turned:  # the hints predict the registration's turn and scale (`register._as_predicted`)
-            return replace(self.cache[key], turn_deg=key[1] * TURN_STEP_DEG)
+            return replace(self.cache[key], turn_deg=key[1] * self.step)
         return self.cache[key]
 
 

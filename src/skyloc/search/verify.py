@@ -53,6 +53,7 @@ class Stage(NamedTuple):
     scales: list[float]  # further enlargements tried in turn (the pyramid's)
     inverted: bool  # the query's intensities inverted
     dense: bool = False  # the query's contrast stretched, detected with a training frame's keypoint count
+    upright: bool = False  # ORB steered to each candidate's heading, against its upright descriptors
 
 
 @dataclass
@@ -75,7 +76,7 @@ class Verifier:
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
                  placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False,
-                 dense_features: int = 0) -> None:
+                 dense_features: int = 0, upright: bool = False) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -86,6 +87,7 @@ class Verifier:
         self.correct = correct  # candidates flown the other way corrected by the map's measured tag offset
         # the dense retry's keypoint count (a training frame's; 0: the query's own)
         self.dense_features = dense_features or registrar.n_features
+        self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate's
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -97,7 +99,7 @@ class Verifier:
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
                    estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset,
-                   estimator.refine_features)
+                   estimator.refine_features, estimator.refine_upright)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -172,7 +174,7 @@ class Verifier:
         if image is None:
             self._register(candidates, lambda c: query, self.registrar, False, placed)
         else:
-            stages = self._stages(not np.isfinite(up) or up_assumed)
+            stages = self._stages(not np.isfinite(up) or up_assumed, bool(np.isfinite(heading_deg)))
             prepared: list[Prepared | None] = [None] * len(stages)  # each stage's query detections, kept
 
             def run(chosen: list[Candidate], which) -> None:
@@ -183,13 +185,14 @@ class Verifier:
                     if prepared[k] is None:
                         source = 255 - image if stage.inverted else stretched(image) if stage.dense else image
                         prepared[k] = Prepared(self.frames, stage.registrar, source,
-                                                None if stage.inverted or stage.dense else query, stage.second, up,
-                                                heading_deg)
+                                               None if stage.inverted or stage.dense or stage.upright else query,
+                                               stage.second, up, heading_deg, stage.upright)
                     for scale in stage.scales:
                         if placed:
                             return
                         self._register(chosen, lambda c: prepared[k].keypoints(c, scale), stage.registrar,
-                                       stage.second, placed, heading_deg if stage.dense else float("nan"))
+                                       stage.second, placed, heading_deg if stage.dense else float("nan"),
+                                       stage.upright)
 
             dense = [k for k, stage in enumerate(stages) if stage.dense]
             run(candidates, [k for k in range(len(stages)) if k not in dense])
@@ -220,9 +223,10 @@ class Verifier:
                         *_agreement(placed, agree, en, best.inliers),
                         abs(self.frames[best_c.submap].factors[best_c.frame]))
 
-    def _stages(self, scales: bool) -> list[Stage]:
+    def _stages(self, scales: bool, heading: bool) -> list[Stage]:
         """The query's detections in the order tried, each only where the ones before registered nowhere: the first
-        method as hinted; a cascade's second method as hinted; with `search`, the first method on the query with its
+        method as hinted; with `upright` and a `heading` known, ORB steered to each candidate's heading against its
+        upright descriptors; a cascade's second method as hinted; with `search`, the first method on the query with its
         intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
         ORB's nor XFeat's descriptors survive that: one detection), then, with `scales` (no height measured), a
         small pyramid of scales about the hinted one (a height held from the last GPS fix is wrong once the UAV
@@ -236,6 +240,8 @@ class Verifier:
         nothing.)"""
         first = self.registrar.methods[0]
         stages = [Stage(self.registrar, False, [1.0], False)]
+        if self.upright and heading and first == "orb":  # after ORB's own: where that registers, nothing changes
+            stages.append(Stage(self.registrar, False, [1.0], False, upright=True))
         if self.registrar.cascade:
             stages.append(Stage(self.registrar.second_stage(), True, [1.0], False))
         if not self.search:
@@ -250,14 +256,15 @@ class Verifier:
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
                   placed: list[tuple[Candidate, register.Placement, register.Registration]],
-                  heading_deg: float = float("nan")) -> None:
+                  heading_deg: float = float("nan"), upright: bool = False) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
-        `second`: against the training frames' second (cascade) keypoints. With `enough`, stop at a registration with
+        `second`: against the training frames' second (cascade) keypoints, `upright` their upright ones. With `enough`, stop at a registration with
         that many inliers. `heading_deg` (the query's, where known and checked): a registration must turn the query
         onto the candidate as the two headings do (`_turns_as_headed`)."""
         for c in candidates:
             frames = self.frames[c.submap]
-            reference = frames.keypoints[c.frame].second if second else frames.keypoints[c.frame]
+            own = frames.keypoints[c.frame]
+            reference = own.second if second else own.upright if upright else own
             query = query_for(c) if reference is not None else None
             if query is None:
                 continue
