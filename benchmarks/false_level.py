@@ -32,14 +32,25 @@ def main() -> None:
             continue
         keypoints = [loc.verifier.frames[s.id].keypoints[i] if s.id in loc.verifier.frames else None
                      for s in loc.submaps for i in range(len(s.track))]
-        f = loc.footprints
-        apart = np.linalg.norm(f.centres[:, None] - f.centres[None], axis=2) > f.radii[:, None] + f.radii[None]
+        known = np.array([k is not None for k in keypoints])
         t0 = time.perf_counter()
-        level = outside.false_inliers(f, keypoints, loc.registrar, args.pairs)
+        level = outside.false_inliers(loc.footprints, keypoints, loc.registrar, args.pairs)
         seconds = time.perf_counter() - t0
-        print(f"{path.name:<28} frames {len(keypoints):4d}, pairs apart {int(np.triu(apart, 1).sum()):6d}, "
-              f"most inliers of a false registration {level:g} (of {min(args.pairs, int(np.triu(apart, 1).sum()))} "
-              f"drawn), weak at ≤ {outside.weak_inliers(level)}, {seconds:.2f} s")
+        drawn = len(outside.apart_pairs(loc.footprints, known, args.pairs))
+        print(f"{path.name:<28} frames {len(keypoints):4d}, pairs apart {count_apart(loc.footprints, known):6d}, "
+              f"most inliers of a false registration {level:g} (of {drawn} drawn), "
+              f"weak at ≤ {outside.weak_inliers(level)}, {seconds:.2f} s")
+
+
+def count_apart(f: outside.Footprints, known: np.ndarray, rows: int = 256) -> int:
+    """Pairs i < j of known frames whose footprints lie apart, counted a block of rows at a time."""
+    c, r = f.centres[known], f.radii[known]
+    total = 0
+    for a in range(0, len(c), rows):
+        gap = np.linalg.norm(c[a:a + rows, None] - c[None], axis=2)
+        apart = np.triu(gap > r[a:a + rows, None] + r[None], a + 1)
+        total += int(apart.sum())
+    return total
 
 
 if __name__ == "__main__":

@@ -60,6 +60,23 @@ def test_footprints_overlap_and_the_flag():
     assert outside.weak_inliers(0.0) == register.MIN_INLIERS and outside.weak_inliers(24.0) == 48
 
 
+
+def test_apart_pairs_are_drawn_without_an_n_by_n_matrix():
+    """The false level's pairs: distinct, apart, of frames with keypoints; all of them on a map with few; seeded."""
+    x = np.arange(30) * 10.0
+    prints = Footprints(np.column_stack([x, np.zeros(30)]), np.full(30, 12.0), np.zeros(30), np.full(30, 0.5))
+    known = np.ones(30, bool)
+    known[[3, 17]] = False
+    gap = np.abs(x[:, None] - x[None])
+    every = {(i, j) for i in range(30) for j in range(i + 1, 30) if gap[i, j] > 24 and known[i] and known[j]}
+    few = outside.apart_pairs(prints, known, pairs=10_000)
+    assert {tuple(p) for p in few.tolist()} == every and len(few) == len(every)  # fewer than asked: every one
+    some = outside.apart_pairs(prints, known, pairs=50)
+    assert len(some) == 50 == len({tuple(p) for p in some.tolist()}) and {tuple(p) for p in some.tolist()} <= every
+    assert np.array_equal(some, outside.apart_pairs(prints, known, pairs=50))  # seeded: the same pairs each time
+    assert not {tuple(p) for p in some.tolist()} <= {(i, j) for i, j in every if j - i <= 10}  # drawn over the map
+    assert len(outside.apart_pairs(prints, np.zeros(30, bool))) == 0
+
 def _lines(noise_m: float, rng: np.random.Generator) -> list[np.ndarray]:
     """Two survey lines of 60 frames 8 m apart, flown in opposite directions, their tags with `noise_m` per axis."""
     x = np.arange(60) * 8.0

@@ -183,6 +183,9 @@ OVERLAP = 0.25  # a footprint less than a quarter of which training frames saw i
 WEAK_INLIERS = 2 * MIN_INLIERS  # a registration this close to RANSAC's minimum is the likeliest to be false, where
 # the map cannot say what a false one reaches on its ground (`weak_inliers`)
 FALSE_PAIRS = 200  # pairs of the map's own frames that see different ground, registered to measure that
+DRAW_BATCH = 65536  # … drawn at random this many at a time (`apart_pairs`)
+DRAW_ROUNDS = 20  # … at most this many × n² draws (each pair of n frames drawn ~40 times: none missed) …
+MAX_DRAWS = 1 << 24  # … and at most this many (~1 s; all pairs seen up to ~900 frames, larger maps have more apart)
 
 
 @dataclass
@@ -233,22 +236,42 @@ def _unit_disc(samples: int) -> np.ndarray:
     return np.array([(a, b) for a in u for b in u if a * a + b * b <= 1.0])
 
 
+def apart_pairs(footprints: Footprints, known: np.ndarray, pairs: int = FALSE_PAIRS, seed: int = 0) -> np.ndarray:
+    """Up to `pairs` distinct pairs (i, j), i < j, of the frames `known` (bool, one per footprint) whose footprints
+    lie apart, a uniform random choice (seeded): pairs of known frames drawn at random, those apart kept in the
+    order drawn. O(`DRAW_BATCH`) memory whatever the map's size (an n × n matrix was over 1 GB on a 13,000-view
+    prior); on a map with fewer than `pairs` such pairs the draws (`DRAW_ROUNDS`, `MAX_DRAWS`) find all of them
+    up to ~900 frames. (k, 2) ints."""
+    index = np.flatnonzero(known)
+    n = len(index)
+    rng = np.random.default_rng(seed)
+    chosen: dict[tuple[int, int], None] = {}  # insertion-ordered: the order drawn
+    draws = min(DRAW_ROUNDS * n * n, MAX_DRAWS)
+    while n >= 2 and len(chosen) < pairs and draws > 0:
+        a, b = rng.integers(n, size=(2, min(DRAW_BATCH, draws)))
+        draws -= DRAW_BATCH
+        i, j = index[np.minimum(a, b)], index[np.maximum(a, b)]
+        gap = np.linalg.norm(footprints.centres[i] - footprints.centres[j], axis=1)
+        keep = (i != j) & (gap > footprints.radii[i] + footprints.radii[j])
+        for pair in zip(i[keep].tolist(), j[keep].tolist()):
+            chosen.setdefault(pair)
+            if len(chosen) == pairs:
+                break
+    return np.array(list(chosen), np.int64).reshape(-1, 2)
+
+
 def false_inliers(footprints: Footprints, keypoints: list[Keypoints | None], registrar: Registrar,
                   pairs: int = FALSE_PAIRS) -> float:
     """The most inliers of a registration between two of the map's training frames whose footprints lie apart
     (`keypoints[i]`: frame i of `footprints`, None where it has none): what a false registration reaches on this
-    map's ground, from up to `pairs` such pairs drawn at random (seeded); 0 when none registers, NaN without pairs.
-    The synthetic texture of `tests/test_sequence.py` gives 21 inliers; the benchmark's maps none (m2ea, m3t,
-    Brighton, Seneca, Callas, the world, NAIP), but 15 on the map Callas learnt with 3 m of GPS noise
+    map's ground, from up to `pairs` such pairs drawn at random (`apart_pairs`); 0 when none registers, NaN without
+    pairs. The synthetic texture of `tests/test_sequence.py` gives 21 inliers; the benchmark's maps none (m2ea,
+    m3t, Brighton, Seneca, Callas, the world, NAIP), but 15 on the map Callas learnt with 3 m of GPS noise
     (`benchmarks/false_level.py`)."""
-    apart = np.linalg.norm(footprints.centres[:, None] - footprints.centres[None], axis=2) \
-        > footprints.radii[:, None] + footprints.radii[None]
-    known = np.array([k is not None for k in keypoints])
-    a, b = np.nonzero(np.triu(apart & known[:, None] & known[None], 1))
-    if not len(a):
+    chosen = apart_pairs(footprints, np.array([k is not None for k in keypoints]), pairs)
+    if not len(chosen):
         return float("nan")
-    chosen = np.random.default_rng(0).permutation(len(a))[:pairs]
-    found = [registrar.register(keypoints[a[i]], keypoints[b[i]]) for i in chosen]
+    found = [registrar.register(keypoints[a], keypoints[b]) for a, b in chosen.tolist()]
     return float(max((r.inliers for r in found if r is not None), default=0))
 
 
