@@ -90,7 +90,11 @@ def tag_noise_m(tracks: list[np.ndarray]) -> float:
     absolute `_tag_residuals` / 0.6745 (robust to the turns, a minority of frames). An exact (simulated) track
     gives 0, one learnt with 3 m of GPS noise about 3; a receiver's slow errors (a bias, a lag) are smooth and
     not seen. NaN with fewer than 3 residuals."""
-    r = np.concatenate([_tag_residuals(t) for t in tracks] or [np.zeros(0)])
+    return _noise([_tag_residuals(t) for t in tracks])
+
+
+def _noise(residuals: list[np.ndarray]) -> float:
+    r = np.concatenate(residuals or [np.zeros(0)])
     return float(np.median(np.abs(r)) / 0.6745) if len(r) >= 3 else float("nan")
 
 
@@ -116,19 +120,27 @@ class MapError:
     tilt_m: float
 
 
-def map_error(verifier: Verifier) -> MapError:
+def map_error(verifier: Verifier, parts: dict[int, tuple] | None = None) -> MapError:
     """The map's `MapError`, from the sub-maps' stored tracks and fitted poses (maps learnt before it was
-    measured hold both, so they open as they are)."""
-    frames = list(verifier.frames.values())
-    heights = [height_residual_m(f.poses, f.track) for f in frames]
-    tilts = [float(np.nanmedian(f.poses.centres[:, 2] - f.poses.ground_z) * math.tan(f.poses.tilt_rms))
-             for f in frames if f.poses is not None and np.isfinite(f.poses.tilt_rms)]
+    measured hold both, so they open as they are). `parts`, kept by the caller between calls: each sub-map's share
+    (its tags' residuals, height residual and tilt), computed only for a sub-map whose frames it lacks; a map
+    growing in flight then pays for the new sub-map, not the whole map (its tag residuals: 17 ms at 270 frames)."""
+    parts = {} if parts is None else parts
+    for gone in set(parts) - set(verifier.frames):
+        del parts[gone]
+    for submap, f in verifier.frames.items():
+        if submap not in parts or parts[submap][0] is not f:
+            tilt = float(np.nanmedian(f.poses.centres[:, 2] - f.poses.ground_z) * math.tan(f.poses.tilt_rms)) \
+                if f.poses is not None and np.isfinite(f.poses.tilt_rms) else float("nan")
+            parts[submap] = (f, _tag_residuals(f.track), height_residual_m(f.poses, f.track), tilt)
+    shares = [parts[submap][1:] for submap in verifier.frames]
 
     def median(values: list[float]) -> float:
         values = [v for v in values if np.isfinite(v) and v >= 0]
         return float(np.median(values)) if values else float("nan")
 
-    return MapError(tag_noise_m([f.track for f in frames]), median(heights), median(tilts))
+    return MapError(_noise([r for r, _, _ in shares]), median([h for _, h, _ in shares]),
+                    median([t for _, _, t in shares]))
 
 
 def _sane(value: float, typical: float) -> float:

@@ -120,6 +120,7 @@ class Localiser:
         self._fixed: dict[int, np.ndarray] = {}  # sub-maps holding rendered views: which frames (`skyloc.sim.prior`)
         self._weak: int | None = None  # `_weak_inliers`, measured when first needed
         self._grown = False  # a sub-map was taken in since opening (a map learnt in flight)
+        self._map_error_parts: dict[int, tuple] = {}  # `confidence.map_error`'s share of each sub-map
         # for confidence and outside_map; stored in the map, so opening a long flight's map is not O(samples²); a
         # window's are computed (O(its samples²): what it holds, not the map)
         self.own_matches = outside.open_own_matches(self.map_dir, self.manifest.submaps, self.submaps) \
@@ -227,7 +228,8 @@ class Localiser:
         self.calibration = self.own_matches.calibration()
         self.footprints = outside.Footprints.of(self.submaps)  # None for maps without camera poses
         self.typical = confidence.typical_scale(self.verifier)  # metres per keypoint pixel and height, for sigma_m
-        self.map_error = confidence.map_error(self.verifier)  # the map's own georeferencing error, for sigma_m
+        # the map's own georeferencing error, for sigma_m (each sub-map's share kept: a sub-map taken in adds its own)
+        self.map_error = confidence.map_error(self.verifier, self._map_error_parts)
         self._everywhere = np.concatenate([s.track for s in self.submaps])  # every training frame, for sigma_m
 
     def _weak_inliers(self) -> int:
