@@ -21,7 +21,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("skyloc.submap", "skyloc.registration"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
     ("skyloc.configure", "skyloc.confidence", "skyloc.learner", "skyloc.sim.prior"),  # checked configs; learning
-    ("skyloc.tiles", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
+    ("skyloc.tiles", "skyloc.held", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
     ("skyloc.cli",),
 ]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from skyloc import confidence, configure, mapstore
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
+from skyloc.held import Held, LazyKeypoints, Models
 from skyloc.hint import Hint
 from skyloc.registration import camera, offset, register
 from skyloc.search import add_submap, make_search, needs_histogram, outside
@@ -88,7 +88,7 @@ class Localiser:
                               f"not {self.describer.backbone.name}")
         # what the search needs of every sub-map, in memory (`mapstore.open_index`); models and keypoints are read
         # from a sub-map's file when it is first a candidate and kept for the `held` sub-maps used last
-        self._held = _Held(self.map_dir, estimator, self.scope == "submap", None if not lazy else held)
+        self._held = Held(self.map_dir, estimator, self.scope == "submap", None if not lazy else held)
         self.radius_m = self.config.search.radius_m if radius_m is None else float(radius_m)
         self.tiles = None  # opened by area: every sub-map's bounds, the window's arrays read on demand
         if self.radius_m > 0 and lazy and self.scope == "submap" and self.inputs != "keypoints":
@@ -108,7 +108,8 @@ class Localiser:
         self.recogniser = make_search(self.config.search.method)
         if isinstance(self.recogniser, Recogniser):
             self.recogniser.histogram_rotations = self.config.search.histogram_rotations
-        self.models = _Models(self._model)  # sub-map id → its estimator's model, loaded on demand
+        # sub-map id → its estimator's model, read from its file on demand
+        self.models = Models(lambda submap: self._held.model(self._record(submap)))
         for s in self.submaps:
             add_submap(self.recogniser, self.config.search.method, s)
         e = self.config.estimator
@@ -256,23 +257,11 @@ class Localiser:
         if self.refine and "factors" in s.refine:
             factors = s.refine["factors"][:, 0] + 1j * s.refine["factors"][:, 1]
             self.verifier.add(s.id, s.features[s.keyframes], rows[s.id],
-                              _Keypoints(self._held, record, s.refine["size"]), factors, s.track,
+                              LazyKeypoints(self._held, record, s.refine["size"]), factors, s.track,
                               camera.unpack(s.refine), s.rotations, normalised=True)
 
     def _record(self, submap: int) -> mapstore.SubmapRecord:
         return next(r for r in self.manifest.submaps if r.id == submap)
-
-    def _model(self, submap: int) -> Model:
-        """The sub-map's model; where its file was replaced since (a cell refitted by a learner writing while this
-        map is open, whose record has not been taken in yet), the model of the sub-map as the manifest now names it."""
-        try:
-            return self._held.get(self._record(submap))[1]
-        except SkylocError:
-            current = mapstore.read_manifest(self.map_dir)
-            newer = next((r for r in current.submaps if r.id == submap), None)
-            if newer is None or (self.map_dir / self._record(submap).file).exists():
-                raise
-            return self._held.get(newer)[1]
 
     def holds(self, record: mapstore.SubmapRecord) -> bool:
         """Whether the map in memory already has this sub-map at this revision or a later one."""
@@ -416,58 +405,3 @@ class Localiser:
         estimate.ms["load"] = load_ms
         estimate.ms["total"] += load_ms
         return estimate
-
-
-class _Held:
-    """The models and keypoints of sub-maps read from their files, for the `capacity` used last (None: all)."""
-
-    def __init__(self, map_dir: Path, estimator, models: bool, capacity: int | None) -> None:
-        self.map_dir, self.estimator, self.models, self.capacity = map_dir, estimator, models, capacity
-        self._by_file: OrderedDict[str, tuple[list[register.Keypoints] | None, Model | None]] = OrderedDict()
-
-    def keep(self, record: mapstore.SubmapRecord, s: mapstore.Submap) -> None:
-        keypoints = register.unpack(s.refine)[0] if "offsets" in s.refine else None
-        self._by_file[record.file] = (keypoints, self.estimator.load(s.model) if self.models else None)
-        while self.capacity is not None and len(self._by_file) > self.capacity:
-            self._by_file.popitem(last=False)
-
-    def get(self, record: mapstore.SubmapRecord) -> tuple[list[register.Keypoints] | None, Model | None]:
-        if record.file not in self._by_file:
-            self.keep(record, mapstore.load_submap(self.map_dir, record))
-        self._by_file.move_to_end(record.file)
-        return self._by_file[record.file]
-
-
-class _Models(dict):
-    """Sub-map id → model: what was set here, else the sub-map's model as `load(id)` gives it (not stored here)."""
-
-    def __init__(self, load) -> None:
-        super().__init__()
-        self._load = load
-
-    def __missing__(self, submap: int) -> Model:
-        return self._load(submap)
-
-
-class _Keypoints:
-    """A sub-map's keypoints for the verifier, frame by frame, read from its file on first use. Where the file was
-    replaced since (the cell refitted by a learner writing while the map is open), its frames have no keypoints
-    (nothing registers to them) until the new record is taken in (`Localiser.add_submap`)."""
-
-    def __init__(self, held: _Held, record: mapstore.SubmapRecord, sizes: np.ndarray) -> None:
-        self.held, self.record, self.sizes = held, record, sizes
-
-    def __len__(self) -> int:
-        return len(self.sizes)
-
-    def __getitem__(self, i: int) -> register.Keypoints:
-        try:
-            keypoints = self.held.get(self.record)[0]
-        except SkylocError:
-            if (self.held.map_dir / self.record.file).exists():
-                raise
-            keypoints = None
-        if keypoints is None:
-            return register.Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8),
-                                      (int(self.sizes[i][0]), int(self.sizes[i][1])))
-        return keypoints[i]
