@@ -60,7 +60,6 @@ def test_footprints_overlap_and_the_flag():
     assert outside.weak_inliers(0.0) == register.MIN_INLIERS and outside.weak_inliers(24.0) == 48
 
 
-
 def test_apart_pairs_are_drawn_without_an_n_by_n_matrix():
     """The false level's pairs: distinct, apart, of frames with keypoints; all of them on a map with few; seeded."""
     x = np.arange(30) * 10.0
@@ -76,6 +75,7 @@ def test_apart_pairs_are_drawn_without_an_n_by_n_matrix():
     assert np.array_equal(some, outside.apart_pairs(prints, known, pairs=50))  # seeded: the same pairs each time
     assert not {tuple(p) for p in some.tolist()} <= {(i, j) for i, j in every if j - i <= 10}  # drawn over the map
     assert len(outside.apart_pairs(prints, np.zeros(30, bool))) == 0
+
 
 def _lines(noise_m: float, rng: np.random.Generator) -> list[np.ndarray]:
     """Two survey lines of 60 frames 8 m apart, flown in opposite directions, their tags with `noise_m` per axis."""
