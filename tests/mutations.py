@@ -151,6 +151,9 @@ BREAKS = {
                             "turn)", ["tests/test_prior_poses.py"]),
     "fallback-spread-ignored": Break("an unregistered frame is placed at its candidates' median however far apart they "
                                      "lie", ["tests/test_prior_poses.py"]),
+    "outside-sigma-ignored": Break("a registration flagged outside the map keeps its registration's σ",
+                                   ["tests/test_confidence.py::test_a_registration_flagged_outside_the_map_is_as_"
+                                    "unsure_as_a_frame_off_the_map"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
                             "median", ["tests/test_prior_poses.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
@@ -492,6 +495,14 @@ def _fallback_spread_ignored() -> None:
     localiser.SPREAD_FOOTPRINTS = float("inf")
 
 
+def _outside_sigma_ignored() -> None:
+    from skyloc import confidence
+
+    real = confidence.sigma_m
+    confidence.sigma_m = lambda terms, config, registered, outside_map=False: real(
+        terms, config, registered, outside_map and not registered)
+
+
 def _fallback_model() -> None:
     from skyloc.localiser import Localiser
 
@@ -601,7 +612,7 @@ def apply(name: str) -> None:
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
-         "fallback-spread-ignored": _fallback_spread_ignored}[name]()
+         "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

@@ -151,6 +151,19 @@ def test_a_height_disagreement_beyond_a_ground_pixel_widens_the_registration():
         Config(confidence=ConfidenceConfig(method="other")).validate()
 
 
+def test_a_registration_flagged_outside_the_map_is_as_unsure_as_a_frame_off_the_map():
+    """A chance registration (flagged outside_map) keeps no registration's σ of a metre or two: at least the σ of an
+    unregistered frame outside the map (the RMS distance of the map's frames, with a footprint)."""
+    c = ConfidenceConfig()
+    terms = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
+             "tag_m": 0.0, "georef_m": 0.15}
+    registered = confidence.sigma_m(terms, c, True)
+    assert registered < 1.0 and confidence.sigma_m(terms, c, True, outside_map=True) == registered  # no map terms
+    off = terms | {"candidates_m": 20.0, "footprint_m": 60.0, "map_spread_m": 150.0}
+    assert confidence.sigma_m(off, c, True, outside_map=True) == pytest.approx(math.hypot(150.0, 60.0))
+    assert confidence.sigma_m(off, c, True) == registered  # not flagged: the registration's own
+
+
 def test_sequence_filter_weighs_a_fix_by_its_sigma():
     c = FilterConfig()
     fix = Estimate(np.zeros(3), 0.0, 0.0, 0.0, None, 0.0, refined=True, sigma_m=8.0)

@@ -213,7 +213,12 @@ def _resolved(disagreement: float, resolution: float) -> float:
 
 
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
-    """1-σ horizontal (metres) of an estimate from its terms (see the module docstring)."""
+    """1-σ horizontal (metres) of an estimate from its terms (see the module docstring). A registered frame flagged
+    `outside_map` (its registration placed it off the map's ground, or is weak where its CNN match is too: a chance
+    one) takes at least the σ of an unregistered frame outside the map, where its terms hold `map_spread_m` (two
+    chance registrations on callas:no-common's far leg, 15 inliers, read 1.4 and 2.0 m, 162 and 167 m off)."""
+    if registered and outside_map and np.isfinite(terms.get("map_spread_m", float("nan"))):
+        return max(sigma_m(terms, config, True), sigma_m(terms, config, False, True))
     if registered:
         if config.method == "tilt":
             parts = [config.floor_px * terms["gsd_m"], config.tilt_formal_k * terms["formal_m"],

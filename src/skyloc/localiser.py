@@ -366,9 +366,13 @@ class Localiser:
                             klass=klass, sigma_m=sigma, evidence=terms)
         terms = confidence.registered_terms(verified, self.verifier, self.typical, self.map_error)
         terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
+        if outside_map:  # a chance registration: its σ at least an unregistered frame's outside the map
+            track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
+            terms.update(confidence.unregistered_terms(self.verifier, description.feature, enu, track,
+                                                       self._everywhere, candidates))
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, klass,
-                        confidence.sigma_m(terms, self.config.confidence, True), terms)
+                        confidence.sigma_m(terms, self.config.confidence, True, outside_map), terms)
 
     def _candidates_median(self, feature: np.ndarray, enu: np.ndarray, candidates: list | None = None) -> np.ndarray:
         """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
