@@ -230,8 +230,8 @@ class Verifier:
         intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
         ORB's nor XFeat's descriptors survive that: one detection), then, with `scales` (no height measured), a
         small pyramid of scales about the hinted one (a height held from the last GPS fix is wrong once the UAV
-        climbs), last (after the wider retry, `verify`) the dense query (`prepare.stretched`, detected with `dense_features`,
-        one detection): a training frame holds that many keypoints, a query fewer (`refine_query_features`, as good
+        climbs), last (after the wider retry, `verify`) the dense query (`prepare.stretched`, detected with
+        `dense_features`, one detection): a training frame holds that many keypoints, a query fewer (`refine_query_features`, as good
         where the two overlap well), and where it overlaps a training frame by half (flown 40 m aside at 80 m) its
         strongest corners lie mostly on ground the frame never saw; dusk light leaves a field too few corners for
         ORB's threshold at all.
@@ -258,8 +258,8 @@ class Verifier:
                   placed: list[tuple[Candidate, register.Placement, register.Registration]],
                   heading_deg: float = float("nan"), upright: bool = False) -> None:
         """Register the query (`query_for(candidate)`: as prepared for it) to each candidate, appending to `placed`;
-        `second`: against the training frames' second (cascade) keypoints, `upright` their upright ones. With `enough`, stop at a registration with
-        that many inliers. `heading_deg` (the query's, where known and checked): a registration must turn the query
+        `second`: against the training frames' second (cascade) keypoints, `upright` their upright ones. With
+        `enough`, stop at a registration with that many inliers. `heading_deg` (the query's, where known and checked): a registration must turn the query
         onto the candidate as the two headings do (`_turns_as_headed`)."""
         for c in candidates:
             frames = self.frames[c.submap]
