@@ -176,6 +176,8 @@ BREAKS = {
                             "images' disagreement with them)",
                             ["tests/test_confidence.py::test_the_maps_georeferencing_error_and_sigma_follow_its_gps",
                              "tests/test_confidence.py::test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight"]),
+    "gc-unfrozen": Break("fly leaves what is loaded before the flight in the cyclic collector's way",
+                         ["tests/test_live.py::test_live_frame_sources_with_arrays"]),
     "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
     "fly-no-hints": Break("the live loop's hints never reach the localiser",
                           ["tests/test_live_hints.py::test_fly_hinted_by_the_autopilots_altitude_registers_a_higher_return"]),
@@ -495,6 +497,12 @@ def _fallback_spread_ignored() -> None:
     localiser.SPREAD_FOOTPRINTS = float("inf")
 
 
+def _gc_unfrozen() -> None:
+    import gc
+
+    gc.freeze = lambda: None
+
+
 def _outside_sigma_ignored() -> None:
     from skyloc import confidence
 
@@ -612,7 +620,8 @@ def apply(name: str) -> None:
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
-         "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored}[name]()
+         "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
+         "gc-unfrozen": _gc_unfrozen}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

@@ -1,6 +1,7 @@
 """`skyloc fly` on a replayed out-and-back flight: learn out with GPS, lose it at the turn, fly home on vision."""
 
 import csv
+import gc
 import json
 import threading
 import time
@@ -149,16 +150,21 @@ def test_live_frame_sources_with_arrays(tmp_path, describer):
 
     rows = list(ManifestSource(out_and_back(tmp_path)).frames())
 
+    frozen = []
+
     class Arrays:
         description, altitude_datum = "arrays", "unknown"
 
         def frames(self):
+            frozen.append(gc.get_freeze_count())
             for f in rows:
                 fix = Fix(f.fix.lat, f.fix.lon, f.fix.alt, f.time)
                 yield LiveFrame(f.time, f.name, fix if f.time < 1040 else None, image=load_image(f.path), truth=fix)
 
     report = fly(Arrays(), tmp_path / "map", tmp_path / "out", small_config(), FlyOptions(status=False), describer)
     assert report.localised == 40 and np.median(report.errors_m) < 10.0
+    # what was loaded before the flight is out of the cyclic collector's way while it flies, and back after it
+    assert frozen[0] > 0 and gc.get_freeze_count() == 0
 
 
 def test_a_learning_failure_stops_the_flight_with_its_error(tmp_path, flight, describer):

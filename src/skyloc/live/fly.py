@@ -151,11 +151,16 @@ class _Flight:
     def run(self) -> FlyReport:
         self.out.mkdir(parents=True, exist_ok=True)
         self._gc_started = clock.perf_counter()
+        # what is loaded by now (the libraries, the backbone, the map) lives as long as the flight: frozen out of the
+        # cyclic collector, whose full collections over it (~240,000 objects) stopped every thread for 150-250 ms
+        gc.collect()
+        gc.freeze()
         # BLAS single-threaded too: a gemv over the map's features took 10 ms with threads spinning, 1.4 ms without
         gc.callbacks.append(self._gc_timer)
         try:
             return self._run()
         finally:
+            gc.unfreeze()
             gc.callbacks.remove(self._gc_timer)
 
     def _gc_timer(self, phase: str, info: dict) -> None:
