@@ -189,7 +189,7 @@ class Registrar:
             M, inliers = cv2.findHomography(pa, pb, cv2.RANSAC, 3.0)
         if M is None or int(inliers.sum()) < need:
             return None
-        linear = M[:2, :2] / (M[2, 2] if M.shape[0] == 3 else 1.0)
+        linear = _linear(M)
         scale = float(np.sqrt(abs(np.linalg.det(linear)))) * b.scale / a.scale  # at the prepared resolution
         if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1] or np.linalg.det(linear) <= 0:
             return None
@@ -204,12 +204,27 @@ class Registrar:
         return Registration(M, int(keep.sum()), pa[keep], pb[keep])
 
 
+def _linear(M: np.ndarray) -> np.ndarray:
+    """The 2×2 linear part of a registration's map (a similarity's, or a homography's normalised)."""
+    return M[:2, :2] / (M[2, 2] if M.shape[0] == 3 else 1.0)
+
+
+def _turned_by(linear: np.ndarray, turn_deg: float) -> bool:
+    """Whether a registration's linear part turns by `turn_deg` (clockwise in image pixels, y down), within
+    PREDICTED_TURN_DEG."""
+    turn = np.degrees(np.arctan2(linear[1, 0], linear[0, 0]))
+    return abs((turn - turn_deg + 180.0) % 360.0 - 180.0) <= PREDICTED_TURN_DEG
+
+
+def turns_by(registration: Registration, turn_deg: float) -> bool:
+    """Whether a registration turns its query by `turn_deg` degrees clockwise, within PREDICTED_TURN_DEG."""
+    return _turned_by(_linear(registration.M), turn_deg)
+
+
 def _as_predicted(linear: np.ndarray, scale: float, turn_deg: float) -> bool:
     """Whether a registration's scale (at the prepared resolution) and rotation are those its query's preparation
     predicted: scale 1 and the turn the query was given, within PREDICTED_SCALE and PREDICTED_TURN_DEG."""
-    turn = np.degrees(np.arctan2(linear[1, 0], linear[0, 0]))  # clockwise in image pixels (y down)
-    off = abs((turn - turn_deg + 180.0) % 360.0 - 180.0)
-    return off <= PREDICTED_TURN_DEG and 1 / PREDICTED_SCALE <= scale <= PREDICTED_SCALE
+    return _turned_by(linear, turn_deg) and 1 / PREDICTED_SCALE <= scale <= PREDICTED_SCALE
 
 
 def _detected_xy(k: Keypoints) -> np.ndarray:

@@ -283,11 +283,7 @@ class Verifier:
         unknown. The dense query's chance registrations over ground the map never saw (the demo world's leg 220 m
         aside: 16 and 18 inliers) turned it 34° and 68° off that; its true ones on the world, at most 2.4°."""
         predicted = heading_deg - self.frames[c.submap].heading_deg(c.frame)
-        if not np.isfinite(predicted):
-            return True
-        linear = registration.M[:2, :2] / (registration.M[2, 2] if registration.M.shape[0] == 3 else 1.0)
-        turn = np.degrees(np.arctan2(linear[1, 0], linear[0, 0]))  # clockwise in image pixels (y down)
-        return abs((turn - predicted + 180.0) % 360.0 - 180.0) <= register.PREDICTED_TURN_DEG
+        return not np.isfinite(predicted) or register.turns_by(registration, predicted)
 
     def _shift(self, c: Candidate, query_heading: float) -> np.ndarray:
         """East/north metres that move a placement from candidate c into the query's tag convention: the map's
