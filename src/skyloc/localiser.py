@@ -357,9 +357,7 @@ class Localiser:
             if self.config.estimator.fallback == "candidates" and self.refine and self.verifier.frames:
                 enu = self._candidates_median(description.feature, enu, candidates)
                 lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
-            track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
-            terms = confidence.unregistered_terms(self.verifier, description.feature, enu, track, self._everywhere,
-                                                  candidates)
+            terms = self._search_terms(description.feature, enu, submap, candidates)
             terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
             sigma = confidence.sigma_m(terms, self.config.confidence, False, outside_map)
             return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, False, match, outside_map,
@@ -367,12 +365,16 @@ class Localiser:
         terms = confidence.registered_terms(verified, self.verifier, self.typical, self.map_error)
         terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
         if outside_map:  # a chance registration: its σ at least an unregistered frame's outside the map
-            track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
-            terms.update(confidence.unregistered_terms(self.verifier, description.feature, enu, track,
-                                                       self._everywhere, candidates))
+            terms.update(self._search_terms(description.feature, enu, submap, candidates))
         return Estimate(enu, float(lat), float(lon), float(alt), submap, score, ms, True, match, outside_map,
                         verified.heading_deg, verified.inliers, klass,
                         confidence.sigma_m(terms, self.config.confidence, True, outside_map), terms)
+
+    def _search_terms(self, feature: np.ndarray, enu: np.ndarray, submap: int, candidates: list | None) -> dict:
+        """`confidence.unregistered_terms` of an estimate at `enu` (the searched sub-map's track where the map holds
+        no keypoints)."""
+        track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
+        return confidence.unregistered_terms(self.verifier, feature, enu, track, self._everywhere, candidates)
 
     def _candidates_median(self, feature: np.ndarray, enu: np.ndarray, candidates: list | None = None) -> np.ndarray:
         """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
