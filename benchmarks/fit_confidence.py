@@ -48,13 +48,21 @@ def load(path: Path, evaluated: list[str]) -> tuple[dict[str, list[tuple[float, 
 
 
 def coverage(rows: list[tuple[float, dict]], config: ConfidenceConfig) -> tuple[float, float, float]:
-    """1σ and 2σ coverage and the median σ of a scenario's frames under `config` (unregistered frames keep theirs:
-    both methods share that rule)."""
-    sigma = np.array([sigma_m(f["evidence"], config, True) if f["refined"] else f["sigma_m"] for _, f in rows],
-                     float)
+    """1σ and 2σ coverage and the median σ of a scenario's frames under `config`, every frame's σ recomputed from
+    its evidence (registered or not, flagged `outside_map` or not)."""
+    sigma = np.array([frame_sigma(f, config) for _, f in rows], float)
     error = np.array([e for e, _ in rows])
     ok = np.isfinite(sigma)
     return float(np.mean(error[ok] <= sigma[ok])), float(np.mean(error[ok] <= 2 * sigma[ok])), float(np.median(sigma))
+
+
+def frame_sigma(frame: dict, config: ConfidenceConfig) -> float:
+    """A frame's `sigma_m` under `config`, from its evidence (its own where the evidence is too old to hold the
+    terms)."""
+    try:
+        return sigma_m(frame["evidence"], config, bool(frame["refined"]), bool(frame["outside_map"]))
+    except KeyError:
+        return frame["sigma_m"]
 
 
 def loss(c1: float, c2: float) -> float:
@@ -72,15 +80,18 @@ def main() -> None:
     parser.add_argument("--georef-k", default="4,5,6,7,8,9,10,12")
     parser.add_argument("--resolution-px", default="0,1")
     parser.add_argument("--floor-px", default="1")
+    parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate)
     flights: dict[str, list[str]] = {}
     for name in rows:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
-    grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c)
-            for a, m, b, r, c in itertools.product(*[[float(v) for v in g.split(",")] for g in (
-                args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px)])]
+    grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c,
+                             outside_footprints=o)
+            for a, m, b, r, c, o in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px,
+                args.outside_footprints)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -88,15 +99,11 @@ def main() -> None:
             cache[k, name] = coverage(rows[name], grid[k])
         return cache[k, name]
 
-    def flight_coverage(k: int, flight: str) -> tuple[float, float]:
-        c = [cov(k, n) for n in flights[flight]]
-        return float(np.mean([x[0] for x in c])), float(np.mean([x[1] for x in c]))
-
     def best(chosen: list[str]) -> int:
-        """The most flights on both targets, then the fewest under 90 % at 2σ (a wrong fix sent with a small σ),
-        then the least loss, then the smallest constants."""
+        """The most scenarios of the `chosen` flights on both targets, then the fewest under 90 % at 2σ (a wrong
+        fix sent with a small σ), then the least loss, then the smallest constants."""
         def key(k: int) -> tuple[int, int, float, float]:
-            c = [flight_coverage(k, f) for f in chosen]
+            c = [cov(k, n)[:2] for f in chosen for n in flights[f]]
             return (-sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in c), sum(c2 < 0.9 for _, c2 in c),
                     sum(loss(*x) for x in c), grid[k].formal_k + grid[k].misfit_k + grid[k].georef_k)
         return min(range(len(grid)), key=key)
@@ -104,7 +111,8 @@ def main() -> None:
     def constants(k: int) -> str:
         c = grid[k]
         return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
-                f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}")
+                f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}, "
+                f"outside_footprints {c.outside_footprints:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
@@ -129,7 +137,7 @@ def main() -> None:
     default = ConfidenceConfig()
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
-        frames = [(e, sigma_m(f["evidence"], default, True) if f["refined"] else f["sigma_m"], f["outside_map"])
+        frames = [(e, frame_sigma(f, default), f["outside_map"])
                   for n in names for e, f in rows[n]]
         line = []
         for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, float("inf")):

@@ -154,6 +154,12 @@ BREAKS = {
     "outside-sigma-ignored": Break("a registration flagged outside the map keeps its registration's σ",
                                    ["tests/test_confidence.py::test_a_registration_flagged_outside_the_map_is_as_"
                                     "unsure_as_a_frame_off_the_map"]),
+    "outside-one-footprint": Break("a frame off the map has σ the map frames' RMS distance with one footprint width, "
+                                   "not outside_footprints",
+                                   ["tests/test_confidence.py::test_a_frame_off_the_map_is_a_few_footprints_beyond_it"]),
+    "offset-unturned": Break("sigma_m ignores the map's measured tag offset for a query flown the other way",
+                             ["tests/test_confidence.py::test_a_query_flown_the_other_way_carries_the_maps_measured_"
+                              "tag_offset"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
                             "median", ["tests/test_prior_poses.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
@@ -511,6 +517,22 @@ def _outside_sigma_ignored() -> None:
         terms, config, registered, outside_map and not registered)
 
 
+def _outside_one_footprint() -> None:
+    from dataclasses import replace
+
+    from skyloc import confidence
+
+    real = confidence.sigma_m
+    confidence.sigma_m = lambda terms, config, registered, outside_map=False: real(
+        terms, replace(config, outside_footprints=1.0), registered, outside_map)
+
+
+def _offset_unturned() -> None:
+    from skyloc import confidence
+
+    confidence.turned_offset = lambda verified, verifier: (float("nan"), float("nan"))
+
+
 def _fallback_model() -> None:
     from skyloc.localiser import Localiser
 
@@ -621,6 +643,7 @@ def apply(name: str) -> None:
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
+         "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "gc-unfrozen": _gc_unfrozen}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")

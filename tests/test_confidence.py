@@ -8,18 +8,18 @@ import numpy as np
 import pytest
 
 from skyloc import confidence
-from skyloc.config import Config, ConfidenceConfig
+from skyloc.config import Config, ConfidenceConfig, EstimatorConfig
 from skyloc.describe import make_describer
 from skyloc.errors import SkylocError
 from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
-from skyloc.registration import camera, register
+from skyloc.registration import camera, offset, register
 from skyloc.search import outside
 from skyloc.search.outside import Footprints, is_outside, Calibration
 from skyloc.search.sequence import FilterConfig, fix_sigma
-from skyloc.search.verify import FrameSet
+from skyloc.search.verify import FrameSet, Verified, Verifier
 
 from conftest import DATA
 
@@ -153,15 +153,62 @@ def test_a_height_disagreement_beyond_a_ground_pixel_widens_the_registration():
 
 def test_a_registration_flagged_outside_the_map_is_as_unsure_as_a_frame_off_the_map():
     """A chance registration (flagged outside_map) keeps no registration's σ of a metre or two: at least the σ of an
-    unregistered frame outside the map (the RMS distance of the map's frames, with a footprint)."""
+    unregistered frame outside the map (the RMS distance of the map's frames, with `outside_footprints` (2.5)
+    footprint widths)."""
     c = ConfidenceConfig()
     terms = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
              "tag_m": 0.0, "georef_m": 0.15}
     registered = confidence.sigma_m(terms, c, True)
     assert registered < 1.0 and confidence.sigma_m(terms, c, True, outside_map=True) == registered  # no map terms
     off = terms | {"candidates_m": 20.0, "footprint_m": 60.0, "map_spread_m": 150.0}
-    assert confidence.sigma_m(off, c, True, outside_map=True) == pytest.approx(math.hypot(150.0, 60.0))
+    assert confidence.sigma_m(off, c, True, outside_map=True) == pytest.approx(math.hypot(150.0, 2.5 * 60.0))
     assert confidence.sigma_m(off, c, True) == registered  # not flagged: the registration's own
+
+
+def test_a_frame_off_the_map_is_a_few_footprints_beyond_it():
+    """Off the map the truth lies beyond the map's ground, not on it: an unregistered frame flagged outside_map has
+    σ √(the map frames' RMS distance² + (2.5 footprint widths)²), where one footprint (the σ before) put the
+    no-common legs' far frames at 18 % (Callas) and 37 % (world) within 1σ (docs/confidence.md); `outside_footprints`
+    sets it, and a frame over the map keeps the candidates' rule."""
+    off = {"candidates_m": 20.0, "footprint_m": 60.0, "map_spread_m": 100.0}
+    assert confidence.sigma_m(off, ConfidenceConfig(), False, True) == pytest.approx(math.hypot(100.0, 150.0))
+    assert confidence.sigma_m(off, ConfidenceConfig(outside_footprints=1.0), False, True) == pytest.approx(
+        math.hypot(100.0, 60.0))
+    assert confidence.sigma_m(off, ConfidenceConfig(), False) == pytest.approx(30.0)  # half a footprint
+
+
+def _turned_verifier(heading_deg: float, tag_offset: offset.TagOffset | None) -> tuple:
+    """A verifier holding one sub-map of one frame whose image "up" points north, with the map's measured
+    `tag_offset`, and a registration of a query at `heading_deg` on that frame."""
+    verifier = Verifier(register.make_registrar(EstimatorConfig()))
+    verifier.frames[0] = FrameSet(np.zeros((1, 1)), [None], np.array([0.2 + 0j]), np.zeros((1, 3)))
+    verifier.offset = tag_offset
+    return Verified(0, 0, np.zeros(2), heading_deg, 100, 1), verifier
+
+
+def test_a_query_flown_the_other_way_carries_the_maps_measured_tag_offset():
+    """Where the map measured its tags' offset from the images (a camera–GPS lag; Seneca's split: 4.1 m back along
+    the flight, 3.4 m to its right), a query registered on a frame flown the other way is placed off by
+    |R(ψ_q) b − R(ψ_t) b| = 2 |b| (the estimator does not correct it by default), one flown the same way by
+    nothing, one turned 90° by √2 |b|; σ carries it. No measured offset, or one within its noise: no term."""
+    b = offset.TagOffset(-4.1, 3.4, 1.0, 28)
+    size = math.hypot(-4.1, 3.4)
+    for heading, expected in ((180.0, 2 * size), (0.0, 0.0), (90.0, math.sqrt(2) * size)):
+        verified, verifier = _turned_verifier(heading, b)
+        turn, shift = confidence.turned_offset(verified, verifier)
+        assert turn == pytest.approx(heading) and shift == pytest.approx(expected, abs=1e-9)
+    c = ConfidenceConfig()
+    terms = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
+             "tag_m": 0.0, "georef_m": 0.15}
+    assert confidence.sigma_m(terms | {"offset_m": 2 * size}, c, True) == pytest.approx(
+        math.hypot(confidence.sigma_m(terms, c, True), 2 * size))
+    verified, verifier = _turned_verifier(180.0, offset.TagOffset(-0.5, 0.0, 1.0, 28))  # not significant
+    assert math.isnan(confidence.turned_offset(verified, verifier)[1])
+    verified, verifier = _turned_verifier(180.0, None)
+    assert math.isnan(confidence.turned_offset(verified, verifier)[1])
+    verified, verifier = _turned_verifier(180.0, b)
+    verifier.correct = True  # corrected by it: what is left is the correction's own σ, doubled
+    assert confidence.turned_offset(verified, verifier)[1] == pytest.approx(2.0)
 
 
 def test_sequence_filter_weighs_a_fix_by_its_sigma():

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from skyloc.config import ConfidenceConfig
-from skyloc.registration import camera
+from skyloc.registration import camera, offset
 from skyloc.search.verify import Verified, Verifier
 
 
@@ -150,6 +150,25 @@ def _sane(value: float, typical: float) -> float:
     return value if np.isfinite(value) and typical / 3 <= value <= 3 * typical else typical
 
 
+def turned_offset(verified: Verified, verifier: Verifier) -> tuple[float, float]:
+    """How far (degrees, 0–180) the query is turned from the frame it registered on, and what the map's measured tag
+    offset (`registration.offset`: the tags off the images by b in the aircraft's frame, a camera–GPS lag) moves the
+    estimate by there: |R(ψ_q) b − R(ψ_t) b| = 2 |b| sin(turn / 2), 0 flown the same way, 2 |b| the other way (metres;
+    NaN where the map measured no significant offset). Where the verifier corrects its candidates flown the other
+    way by it (`estimator.tag_offset`), what is left is the correction's own σ, in the same proportion."""
+    frames = verifier.frames.get(verified.submap)
+    if frames is None:
+        return float("nan"), float("nan")
+    trained = frames.heading_deg(verified.frame)
+    turn = abs((float(verified.heading_deg) - trained + 180.0) % 360.0 - 180.0)
+    measured = verifier.offset
+    if measured is None or not measured.significant or not np.isfinite(turn):
+        return turn, float("nan")
+    if verifier.correct and turn >= offset.MIN_GAP_DEG:
+        return turn, 2.0 * measured.sigma_m * math.sin(math.radians(turn) / 2.0)
+    return turn, float(np.linalg.norm(measured.vector(verified.heading_deg) - measured.vector(trained)))
+
+
 def registered_terms(verified: Verified, verifier: Verifier,
                      typical: tuple[float, float] = (float("nan"), float("nan")),
                      georef: MapError | None = None) -> dict[str, float]:
@@ -167,7 +186,9 @@ def registered_terms(verified: Verified, verifier: Verifier,
     if poses is not None and np.isfinite(poses.tilt_rms):
         height = _sane(float(poses.centres[verified.frame, 2] - poses.ground_z), typical[1])
         map_m = float(height * math.tan(poses.tilt_rms))
-    return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
+    turn, shift = turned_offset(verified, verifier)
+    return {"turn_deg": turn, "offset_m": shift, "gsd_m": gsd, "formal_m": float(formal),
+            "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
             "inliers": float(verified.inliers), "registered": float(verified.registered),
             "rms_px": float(pose.rms_px) if pose is not None else float("nan"),
@@ -229,12 +250,12 @@ def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool,
             misfit = disagreement / terms["gsd_m"]  # in ground pixels: the camera model's misfit where the map lies
             k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
             parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
-                     terms["rival_m"], max(georef) if georef else float("nan")]
+                     terms["rival_m"], max(georef) if georef else float("nan"), terms.get("offset_m", float("nan"))]
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]
     if outside_map:  # off the map, the search says nothing: anywhere around it
         footprint = terms["footprint_m"] if np.isfinite(terms["footprint_m"]) else 0.0
-        values.append(math.hypot(terms["map_spread_m"], footprint))
+        values.append(math.hypot(terms["map_spread_m"], config.outside_footprints * footprint))
     values = [v for v in values if np.isfinite(v)]
     return float(max(values)) if values else float("nan")

@@ -203,6 +203,7 @@ class ConfidenceConfig:
     map_k: float = 1.75  # tilt: × the sub-map's height × tan(its frames' fitted RMS tilt)
     unregistered_k: float = 1.0  # × RMS distance of the CNN's candidate frames from an unregistered estimate
     unregistered_footprints: float = 0.5  # an unregistered estimate's σ is at least this many footprint widths
+    outside_footprints: float = 2.5  # off the map: √(the map frames' RMS distance² + (this × a footprint width)²)
 
 
 @dataclass
