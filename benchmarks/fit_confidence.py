@@ -81,6 +81,7 @@ def main() -> None:
     parser.add_argument("--resolution-px", default="0,1")
     parser.add_argument("--floor-px", default="1")
     parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
+    parser.add_argument("--rival-sigmas", default="3")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate)
     flights: dict[str, list[str]] = {}
@@ -88,10 +89,10 @@ def main() -> None:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
     grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c,
-                             outside_footprints=o)
-            for a, m, b, r, c, o in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                             outside_footprints=o, rival_sigmas=rp)
+            for a, m, b, r, c, o, rp in itertools.product(*[[float(v) for v in g.split(",")] for g in (
                 args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px,
-                args.outside_footprints)])]
+                args.outside_footprints, args.rival_sigmas)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -112,7 +113,7 @@ def main() -> None:
         c = grid[k]
         return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
                 f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}, "
-                f"outside_footprints {c.outside_footprints:g}")
+                f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"

@@ -160,6 +160,8 @@ BREAKS = {
     "offset-unturned": Break("sigma_m ignores the map's measured tag offset for a query flown the other way",
                              ["tests/test_confidence.py::test_a_query_flown_the_other_way_carries_the_maps_measured_"
                               "tag_offset"]),
+    "rival-unexplained": Break("sigma_m counts every rival, however well the registration's own σ explains it",
+                               ["tests/test_confidence.py::test_a_rival_the_registration_explains_is_no_rival"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
                             "median", ["tests/test_prior_poses.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
@@ -533,6 +535,12 @@ def _offset_unturned() -> None:
     confidence.turned_offset = lambda verified, verifier: (float("nan"), float("nan"))
 
 
+def _rival_unexplained() -> None:
+    from skyloc import confidence
+
+    confidence._rival = lambda terms, config, own: terms["rival_m"]
+
+
 def _fallback_model() -> None:
     from skyloc.localiser import Localiser
 
@@ -644,6 +652,7 @@ def apply(name: str) -> None:
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
+         "rival-unexplained": _rival_unexplained,
          "gc-unfrozen": _gc_unfrozen}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")

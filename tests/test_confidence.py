@@ -177,6 +177,23 @@ def test_a_frame_off_the_map_is_a_few_footprints_beyond_it():
     assert confidence.sigma_m(off, ConfidenceConfig(), False) == pytest.approx(30.0)  # half a footprint
 
 
+def test_a_rival_the_registration_explains_is_no_rival():
+    """A candidate placing the query more than `verify.AGREE_M` (10 m) from the best is a rival: r × its distance
+    joins σ, unless it lies within 3 × the registration's own σ (every other term). At 0.2 m pixels, own σ 0.25 m,
+    a rival 12 m away is another place; on NAIP from 1,350 m (4.5 m pixels, own σ 15.7 m) one 40 m away is the same
+    ground placed by a weak neighbour, one 55 m away is not (a frame 63 m off: its rival kept it from `fly`)."""
+    c = ConfidenceConfig()
+    terms = {"formal_m": 0.1, "spread_m": 1.0, "map_m": 1.0, "untilted_m": 0.0, "tag_m": 0.0, "georef_m": 0.0}
+    low = terms | {"gsd_m": 0.2, "rival_m": 0.8 * 12.0, "rival_distance_m": 12.0}
+    assert confidence.sigma_m(low, c, True) == pytest.approx(math.hypot(0.2, 0.15, 9.6))
+    own = math.hypot(4.5, 15.0)
+    high = terms | {"gsd_m": 4.5, "formal_m": 10.0, "rival_m": 0.8 * 40.0, "rival_distance_m": 40.0}
+    assert confidence.sigma_m(high, c, True) == pytest.approx(own)
+    assert confidence.sigma_m(high, ConfidenceConfig(rival_sigmas=0.0), True) == pytest.approx(math.hypot(own, 32.0))
+    far = high | {"rival_m": 0.8 * 55.0, "rival_distance_m": 55.0}
+    assert confidence.sigma_m(far, c, True) == pytest.approx(math.hypot(own, 44.0))
+
+
 def _turned_verifier(heading_deg: float, tag_offset: offset.TagOffset | None) -> tuple:
     """A verifier holding one sub-map of one frame whose image "up" points north, with the map's measured
     `tag_offset`, and a registration of a query at `heading_deg` on that frame."""

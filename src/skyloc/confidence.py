@@ -189,7 +189,8 @@ def registered_terms(verified: Verified, verifier: Verifier,
     turn, shift = turned_offset(verified, verifier)
     return {"turn_deg": turn, "offset_m": shift, "gsd_m": gsd, "formal_m": float(formal),
             "spread_m": float(verified.spread_m),
-            "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
+            "rival_m": float(verified.rival_m * verified.rival_share), "rival_distance_m": float(verified.rival_m),
+            "map_m": map_m, "pose": float(pose is not None),
             "inliers": float(verified.inliers), "registered": float(verified.registered),
             "rms_px": float(pose.rms_px) if pose is not None else float("nan"),
             "tag_m": georef.tag_m, "georef_m": georef.height_m,
@@ -233,6 +234,16 @@ def _resolved(disagreement: float, resolution: float) -> float:
     return math.sqrt(max(disagreement * disagreement - resolution * resolution, 0.0))
 
 
+def _rival(terms: dict[str, float], config: ConfidenceConfig, own: float) -> float:
+    """The rival's term, where it lies more than `rival_sigmas` × the registration's `own` σ (every other term) from
+    the estimate: nearer, the registration's own uncertainty explains it, and it is the same ground placed by a weaker
+    registration. The verifier's agreement (`verify.AGREE_M`, 10 m) is 45–100 ground pixels on the flights it was
+    chosen on and 2 on 5 m NAIP flown at 1,350 m, where every weak registration of a neighbour frame "rivals" the
+    best 10–90 m away (σ 33 m for 9.6 m errors)."""
+    near = terms.get("rival_distance_m", float("inf")) <= config.rival_sigmas * own
+    return 0.0 if near else terms["rival_m"]
+
+
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring). A registered frame flagged
     `outside_map` (its registration placed it off the map's ground, or is weak where its CNN match is too: a chance
@@ -250,7 +261,9 @@ def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool,
             misfit = disagreement / terms["gsd_m"]  # in ground pixels: the camera model's misfit where the map lies
             k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
             parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
-                     terms["rival_m"], max(georef) if georef else float("nan"), terms.get("offset_m", float("nan"))]
+                     max(georef) if georef else float("nan"), terms.get("offset_m", float("nan"))]
+            own = math.sqrt(sum(p * p for p in parts if np.isfinite(p)))
+            parts.append(_rival(terms, config, own))
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]
