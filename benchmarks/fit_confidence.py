@@ -2,20 +2,23 @@
 
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
-        [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1]
+        [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
+        [--rival-sigmas 3,…]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
-`sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method) over a grid of the constants. `--evaluate NAME=FILE`
-adds a flight from `skyloc evaluate MAP TEST --json FILE` (the real default splits: Seneca's and Brighton's
-`train.csv` / `test.csv`). A flight is the set of scenarios localised on one map (Callas's base, height and
-heading variants are one flight: one map). The constants chosen put the most flights on both targets (60–80 % at
-1σ, ≥ 90 % at 2σ), then the fewest under 90 % at 2σ, then the least loss: per flight how far its 1σ / 2σ coverage
-lies from 68 % / 95 % (a miss of the targets weighing 4×), summed over flights. Prints each scenario's coverage
-under method "tilt", the "georef" σ before the misfit and the default, the fit on every flight, then for each
-flight the constants fitted on all the others and its coverage under them (figures on data the constants were
-not chosen on). Then, for the
-defaults, what `skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with
-`sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights.
+every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
+`outside_map` or not) over a grid of the constants. `--evaluate NAME=FILE` adds a flight from
+`skyloc evaluate MAP TEST --json FILE` (the real default splits: Seneca's and Brighton's `train.csv` / `test.csv`).
+A flight is the set of scenarios localised on one map (Callas's base, height and heading variants are one flight:
+one map). First prints what each scenario's registered errors are made of (`diagnose`: the bias they share, the
+scatter about it, the error over the formal σ, flown the same way as the frame registered on or the other way).
+The constants chosen put the most scenarios on both targets (60–80 % at 1σ, ≥ 90 % at 2σ), then the fewest under
+90 % at 2σ, then the least loss: per scenario how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the
+targets weighing 4×), summed. Prints each scenario's coverage under method "tilt", the "georef" σ before the
+misfit and the default, the fit on every flight, then for each flight the constants fitted on all the others and
+its coverage under them (figures on data the constants were not chosen on). Then, for the defaults, what
+`skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with `sigma_m` ≤ T, and their
+p90 / max horizontal error, on the real and on the simulated flights.
 """
 
 from __future__ import annotations
@@ -70,6 +73,28 @@ def loss(c1: float, c2: float) -> float:
             + 0.5 * (c2 - 0.95) ** 2 + 4 * max(0.0, 0.90 - c2) ** 2)
 
 
+def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
+    """Per scenario, what its registered frames' errors are made of: the mean error vector (a bias shared by every
+    frame: an offset the map cannot see) and the RMS scatter about it, their median error over the formal PnP σ,
+    and the median error of the frames flown the same way as the frame they registered on (turned < 60°) and of
+    those flown the other way (> 120°): an offset fixed in the aircraft's frame cancels in the first and doubles in
+    the second."""
+    print("registered frames: n, bias m (mean error vector) / scatter m (RMS about it), median error / formal σ, "
+          "median error same way | other way (m)")
+    for name, frames in rows.items():
+        reg = [f for _, f in frames if f["refined"] and not f["outside_map"]]
+        if not reg:
+            continue
+        d = np.array([np.subtract(f["estimate"][:2], f["truth"][:2]) for f in reg])
+        e = np.linalg.norm(d, axis=1)
+        formal = np.array([f["evidence"]["formal_m"] for f in reg])
+        turn = np.array([f["evidence"].get("turn_deg", np.nan) for f in reg])
+        bias = d.mean(axis=0)
+        way = [f"{np.median(e[m]):.2f} ({m.sum()})" if m.any() else "-" for m in (turn < 60, turn > 120)]
+        print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {np.sqrt(np.mean(np.sum((d - bias) ** 2, 1))):5.2f}"
+              f"  {np.median(e / formal):5.2f}  {way[0]} | {way[1]}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", type=Path, help="bench_robustness.py --json output")
@@ -84,6 +109,7 @@ def main() -> None:
     parser.add_argument("--rival-sigmas", default="3")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate)
+    diagnose(rows)
     flights: dict[str, list[str]] = {}
     for name in rows:
         flights.setdefault(maps[name], []).append(name)

@@ -15,7 +15,10 @@ registered (the verified registration placed it, `skyloc.search.verify`), `metho
   similarity placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
   height × tan(tilt) (`MapError.tilt_m`) × k: a similarity ignores the query's and the frame's tilt;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
-  that look alike: the choice between them is that uncertain);
+  that look alike: the choice between them is that uncertain), where it lies beyond `rival_sigmas` × the other
+  terms (nearer, the registration's own uncertainty explains it: the same ground);
+- the map's measured tag offset b (`registration.offset`, where the map holds ground flown both ways), for a query
+  turned from its registered frame: 2 |b| sin(turn / 2), which the estimate is off by (`turned_offset`);
 and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
 measured two ways, the larger taken:
 - the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
@@ -31,8 +34,8 @@ the agreeing candidates' spread, the rival, and `map_k` × the sub-map's height 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
 `unregistered_footprints` × their footprint width: the search says no more than "somewhere near these frames".
-Flagged `outside_map` as well, at least the RMS distance of all the map's frames (with a footprint): it is
-anywhere around the map.
+Flagged `outside_map` as well, at least √(the RMS distance of all the map's frames² + (`outside_footprints` ×
+a footprint width)²): it is anywhere around the map, and beyond its ground.
 
 The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on the robustness benchmark's flights and
 checked leave-one-flight-out (`benchmarks/fit_confidence.py`): `docs/confidence.md` says how and what each flight
