@@ -91,8 +91,9 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
         turn = np.array([f["evidence"].get("turn_deg", np.nan) for f in reg])
         bias = d.mean(axis=0)
         way = [f"{np.median(e[m]):.2f} ({m.sum()})" if m.any() else "-" for m in (turn < 60, turn > 120)]
-        print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {np.sqrt(np.mean(np.sum((d - bias) ** 2, 1))):5.2f}"
-              f"  {np.median(e / formal):5.2f}  {way[0]} | {way[1]}")
+        scatter = np.sqrt(np.mean(np.sum((d - bias) ** 2, axis=1)))
+        print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {scatter:5.2f}  {np.median(e / formal):5.2f}"
+              f"  {way[0]} | {way[1]}")
 
 
 def main() -> None:

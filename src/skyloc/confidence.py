@@ -154,11 +154,12 @@ def _sane(value: float, typical: float) -> float:
 
 
 def turned_offset(verified: Verified, verifier: Verifier) -> tuple[float, float]:
-    """How far (degrees, 0–180) the query is turned from the frame it registered on, and what the map's measured tag
-    offset (`registration.offset`: the tags off the images by b in the aircraft's frame, a camera–GPS lag) moves the
-    estimate by there: |R(ψ_q) b − R(ψ_t) b| = 2 |b| sin(turn / 2), 0 flown the same way, 2 |b| the other way (metres;
-    NaN where the map measured no significant offset). Where the verifier corrects its candidates flown the other
-    way by it (`estimator.tag_offset`), what is left is the correction's own σ, in the same proportion."""
+    """How far (degrees, 0–180) the query is turned from the frame it registered on, and what the map's measured
+    tag offset (`registration.offset`: the tags off the images by b in the aircraft's frame, a camera–GPS lag)
+    moves the estimate by there: |R(ψ_q) b − R(ψ_t) b| = 2 |b| sin(turn / 2), 0 flown the same way, 2 |b| the
+    other way (metres; NaN where the map measured no significant offset). Where the verifier corrects its
+    candidates flown the other way by it (`estimator.tag_offset`), what is left is the correction's own σ, in the
+    same proportion."""
     frames = verifier.frames.get(verified.submap)
     if frames is None:
         return float("nan"), float("nan")
