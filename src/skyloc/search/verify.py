@@ -43,6 +43,10 @@ PYRAMID = (1.5, 0.7)  # without a measured height, where nothing registers: the 
 # candidates, 100 % on the best 24 of 16 sub-maps; `docs/registration.md`); then the dense query on the candidates,
 # their neighbours along their tracks and these
 WIDEN = 3
+# A cascade's learned stage without a heading: the query turned by the CNN's best quarter turn, then by these on top
+# (the CNN's turn is a guess where the ground looks alike turned: Brighton's DJI_0020 over forest canopy, ranked
+# turned 180° from its best candidate; XFeat matches within about ±20°)
+QUARTERS = (0.0, 90.0, 180.0, 270.0)
 
 
 class Stage(NamedTuple):
@@ -54,6 +58,7 @@ class Stage(NamedTuple):
     inverted: bool  # the query's intensities inverted
     dense: bool = False  # the query's contrast stretched, detected with a training frame's keypoint count
     upright: bool = False  # ORB steered to each candidate's heading, against its upright descriptors
+    turns: tuple[float, ...] = (0.0,)  # further turns of the query tried in turn, on top of each candidate's own
 
 
 @dataclass
@@ -187,12 +192,15 @@ class Verifier:
                         prepared[k] = Prepared(self.frames, stage.registrar, source,
                                                None if stage.inverted or stage.dense or stage.upright else query,
                                                stage.second, up, heading_deg, stage.upright)
-                    for scale in stage.scales:
-                        if placed:
-                            return
-                        self._register(chosen, lambda c: prepared[k].keypoints(c, scale), stage.registrar,
-                                       stage.second, placed, heading_deg if stage.dense else float("nan"),
-                                       stage.upright)
+                    for turn in stage.turns:
+                        turned = chosen if not turn else [replace(c, turn_deg=(c.turn_deg + turn) % 360)
+                                                          for c in chosen]
+                        for scale in stage.scales:
+                            if placed:
+                                return
+                            self._register(turned, lambda c: prepared[k].keypoints(c, scale), stage.registrar,
+                                           stage.second, placed, heading_deg if stage.dense else float("nan"),
+                                           stage.upright)
 
             dense = [k for k, stage in enumerate(stages) if stage.dense]
             run(candidates, [k for k in range(len(stages)) if k not in dense])
@@ -243,7 +251,11 @@ class Verifier:
         if self.upright and heading and first == "orb":  # after ORB's own: where that registers, nothing changes
             stages.append(Stage(self.registrar, False, [1.0], False, upright=True))
         if self.registrar.cascade:
-            stages.append(Stage(self.registrar.second_stage(), True, [1.0], False))
+            # detected with a training frame's keypoint count (XFeat's cost is its network, not its keypoints); without a
+            # heading, turned by the CNN's quarter turn and then by the other three (`QUARTERS`)
+            second_turns = QUARTERS if not heading and self.registrar.methods[1] not in ROTATION_INVARIANT else (0.0,)
+            stages.append(Stage(replace(self.registrar.second_stage(), n_features=self.dense_features), True,
+                                [1.0], False, turns=second_turns))
         if not self.search:
             return stages
         last, second = stages[-1].registrar, stages[-1].second
