@@ -11,7 +11,9 @@ metres); over the training frames within one footprint of its truth, those the d
 training frame's keypoint count) registers to: the best CNN rank among all the map's frames of one of them (`rank`; the
 verifier registers the best 8, the retries the best 24) and their most inliers (`dense`, 0: none registers), and the most
 RANSAC inliers the query's own keypoints reach on those frames with what rejects them (`own`: `<15` too few inliers,
-`scale` a scale outside 0.7–1.4; `ok` where one registers); then its error without the retry and with the defaults
+`scale` a scale outside 0.7–1.4; `ok` where one registers), the most RANSAC inliers XFeat reaches there (`xfeat`: a
+training frame's keypoint count on both, the query turned every 15°, mutual matches, 3 px; XFeat needs 50, 12 where the
+hints predict the turn and scale; `-` without `skyloc[learned]`); then its error without the retry and with the defaults
 (`now`; `-` still unregistered), and where the defaults found the registration (`found`: `candidates`,
 `neighbours`, `wider`).
 
@@ -45,7 +47,8 @@ from skyloc.hint import Hint  # noqa: E402
 from skyloc.io.sources import read_manifest  # noqa: E402
 from skyloc.learner import learn  # noqa: E402
 from skyloc.localiser import Localiser  # noqa: E402
-from skyloc.registration import register  # noqa: E402
+from skyloc.errors import SkylocError  # noqa: E402
+from skyloc.registration import features, register  # noqa: E402
 from skyloc.search import prepare, verify  # noqa: E402
 
 
@@ -118,9 +121,37 @@ def own_rejection(registrar: register.Registrar, query: register.Keypoints, refe
         register.SCALE_RANGE[0] <= scale <= register.SCALE_RANGE[1]) else "other"
 
 
+XFEAT_TURN_STEP_DEG = 15.0  # the query turned by every multiple of this (XFeat matches within about ±20°)
+
+
+def xfeat_most(image: np.ndarray, near: list[np.ndarray], n: int) -> int | None:
+    """The most RANSAC inliers (mutual XFeat matches, 3 px similarity) of the query, turned every XFEAT_TURN_STEP_DEG,
+    on any of the training images `near`; None where XFeat is not installed."""
+    try:
+        xfeat = features.get("xfeat")
+        registrar = register.Registrar("xfeat", n)
+        trained = [xfeat.detect(registrar.grey(t), n) for t in near]
+    except SkylocError:
+        return None
+    grey = registrar.grey(image)
+    h, w = grey.shape
+    most = 0
+    for turn in np.arange(0.0, 360.0, XFEAT_TURN_STEP_DEG):
+        warp = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -turn, 1.0)
+        xy, descriptors = xfeat.detect(cv2.warpAffine(grey, warp, (w, h)), n)
+        for train_xy, train_descriptors in trained:
+            pairs = xfeat.match(descriptors, train_descriptors, "mutual")
+            if len(pairs) < 4:
+                continue
+            M, inliers = cv2.estimateAffinePartial2D(xy[pairs[:, 0]], train_xy[pairs[:, 1]], method=cv2.RANSAC,
+                                                     ransacReprojThreshold=3.0)
+            most = max(most, 0 if M is None else int(inliers.sum()))
+    return most
+
+
 def diagnose(localiser: Localiser, image: np.ndarray, feature: np.ndarray, truth: np.ndarray) -> tuple:
     """(nearest m, CNN rank and dense inliers of the best frame the dense query registers to within a footprint, the
-    query's own most inliers there and what rejects them)."""
+    query's own most inliers there and what rejects them, and the footprint)."""
     v = localiser.verifier
     frames = [(s, i) for s, f in v.frames.items() for i in range(len(f.track))]
     tags = np.array([v.frames[s].track[i, :2] for s, i in frames])
@@ -142,7 +173,7 @@ def diagnose(localiser: Localiser, image: np.ndarray, feature: np.ndarray, truth
         n, why = own_rejection(v.registrar, query_own, reference)
         if why == "ok" or n > own[0] and own[1] != "ok":
             own = (n, why)
-    return gaps.min(), best_rank, most, own
+    return gaps.min(), best_rank, most, own, footprint
 
 
 def main() -> None:
@@ -174,8 +205,11 @@ def main() -> None:
                 retries.expect(localiser.verifier, feature)
                 now = localiser.localise(image, hint=hint)
                 if not before.refined:
-                    nearest, rank, dense, own = diagnose(localiser, image, feature, truth)
-                    diagnosed.append((name, frame.path.name, nearest, rank, dense, own,
+                    nearest, rank, dense, own, footprint = diagnose(localiser, image, feature, truth)
+                    near = [describer.load(f.path, config.estimator.refine_image_px) for f in train.frames
+                            if np.linalg.norm(anchor.to_enu(f.lat, f.lon, f.alt)[:2] - truth) <= footprint]
+                    learned = xfeat_most(image, near, config.estimator.refine_features)
+                    diagnosed.append((name, frame.path.name, nearest, rank, dense, own, learned,
                                       np.linalg.norm(before.enu[:2] - truth),
                                       np.linalg.norm(now.enu[:2] - truth) if now.refined else None, retries.found))
                 if now.refined:
@@ -191,10 +225,10 @@ def main() -> None:
                                np.median(np.linalg.norm(points - median, axis=1)) / footprint))
                 print(f"  {name} {frame.path.name}", flush=True)
     print(f"\nunregistered without the dense retry and the neighbours:\n{'flight':<18}{'frame':<16}{'nearest':>8}"
-          f"{'rank':>6}{'dense':>7}{'own':>11}{'before':>8}{'now':>7}  found")
-    for name, file, nearest, rank, dense, own, before, now, found in diagnosed:
+          f"{'rank':>6}{'dense':>7}{'own':>11}{'xfeat':>7}{'before':>8}{'now':>7}  found")
+    for name, file, nearest, rank, dense, own, learned, before, now, found in diagnosed:
         print(f"{name:<18}{file:<16}{nearest:8.1f}{rank if rank >= 0 else '-':>6}{dense:7d}{f'{own[0]} {own[1]}':>11}"
-              f"{before:8.1f}{'-' if now is None else f'{now:.1f}':>7}  {found or '-'}")
+              f"{'-' if learned is None else learned:>7}{before:8.1f}{'-' if now is None else f'{now:.1f}':>7}  {found or '-'}")
     print(f"\nunregistered with the defaults:\n{'flight':<18}{'frame':<16}{'model':>7}{'top':>7}{'median':>8}{'best':>7}"
           f"{'sigma_m':>9}{'spread':>8}")
     for name, file, *errors in fallen:

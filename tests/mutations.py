@@ -103,6 +103,16 @@ BREAKS = {
                            ["tests/test_verify.py::test_the_dense_retry_reaches_the_track_neighbour_of_a_candidate_the_"
                             "cnn_ranked_last", "tests/test_prior_poses.py::test_seneca_img_0460_registers_to_the_track_"
                             "neighbour_of_its_candidate"]),
+    "cascade-one-turn": Break("a cascade's learned stage, without a heading, tries only the CNN's quarter turn",
+                              ["tests/test_verify.py::test_a_cascade_without_a_heading_tries_xfeat_at_every_quarter_"
+                               "turn_with_a_training_frames_keypoints",
+                               "tests/test_verify.py::test_brighton_dji_0020_over_canopy_registers_by_the_"
+                               "cascade"]),
+    "cascade-query-keypoints": Break("a cascade's learned stage detects the query with the query's keypoint count",
+                                     ["tests/test_verify.py::test_a_cascade_without_a_heading_tries_xfeat_at_every_"
+                                      "quarter_turn_with_a_training_frames_keypoints",
+                                      "tests/test_verify.py::test_brighton_dji_0020_over_canopy_registers_by_"
+                                      "the_cascade"]),
     "dense-turn-unchecked": Break("the dense retry's registrations are kept however they turn the query against its "
                                   "heading", ["tests/test_verify.py::test_the_dense_retry_keeps_only_registrations_that_"
                                               "turn_the_query_as_the_headings_do"]),
@@ -358,6 +368,22 @@ def _no_dense_retry() -> None:
     Verifier._stages = lambda self, *args, **kwargs: [s for s in real(self, *args, **kwargs) if not s.dense]
 
 
+def _cascade_one_turn() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier._stages
+    Verifier._stages = lambda self, *args, **kwargs: [s._replace(turns=(0.0,)) for s in real(self, *args, **kwargs)]
+
+
+def _cascade_query_keypoints() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier._stages
+    Verifier._stages = lambda self, *args, **kwargs: [
+        s._replace(registrar=dataclasses.replace(s.registrar, n_features=self.registrar.n_features)) if s.second else s
+        for s in real(self, *args, **kwargs)]
+
+
 def _no_neighbours() -> None:
     from skyloc.search.verify import Verifier
 
@@ -607,6 +633,7 @@ def apply(name: str) -> None:
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "no-dense-retry": _no_dense_retry, "no-neighbours": _no_neighbours,
          "dense-turn-unchecked": _dense_turn_unchecked,
+         "cascade-one-turn": _cascade_one_turn, "cascade-query-keypoints": _cascade_query_keypoints,
          "lighterglue-mutual": _lighterglue_mutual,
          "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
          "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
