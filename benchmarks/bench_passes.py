@@ -5,8 +5,9 @@
 Each flight's learnt part is learnt (the defaults, or `--config`) and its test part localised as `skyloc evaluate`
 does (the manifest's altitude as a hint, its `yaw_deg` where it has one), recording the registrations the verifier
 found (`skyloc.search.verify`). A frame is placed **from its own pass** where its best-supported registration's
-training frame was taken within `--gap` seconds of it (the frames beside it on its line), else **from another
-pass** (another line, or the same line flown again). A registration's own error (`alone`) is where that one
+training frame was taken within `--gap` seconds of it and, where both courses are known, flown within 45° of it (the
+frames beside it on its line), else **from another pass** (another line, the next line flown back, or the same line
+flown again). A registration's own error (`alone`) is where that one
 registration places the frame, against the frame's tag: for a registration of many inliers to ground that overlaps
 well, it is what the two frames' tags disagree by (through the training frame's sub-map fit).
 
@@ -41,6 +42,7 @@ from skyloc.localiser import Localiser  # noqa: E402
 from skyloc.search import verify  # noqa: E402
 
 TARGET_M = 15.0  # issue 15's p90 target: the frames beyond it are listed
+SAME_COURSE_DEG = 45.0  # two frames within --gap seconds and this of course are on one pass
 
 
 class Found:
@@ -107,15 +109,19 @@ def main() -> None:
                     rows.append((trained.path.name, course.get(trained.path.name, float("nan")), gap,
                                  float(np.linalg.norm(tags[k] - truth)), p.inliers,
                                  float(np.linalg.norm(p.en - truth))))
+                here = course.get(frame.path.name, float("nan"))
+
+                def own(row) -> bool:
+                    turn = abs((row[1] - here + 180.0) % 360.0 - 180.0)
+                    return abs(row[2]) <= args.gap and not turn > SAME_COURSE_DEG
                 if not estimate.refined or not rows:
                     kind = "unregistered"
                 else:
-                    kind = "own pass" if abs(max(rows, key=lambda r: r[4])[2]) <= args.gap else "another pass"
+                    kind = "own pass" if own(max(rows, key=lambda r: r[4])) else "another pass"
                 classes.setdefault((name, kind), []).append(error)
-                disagreement.setdefault(name, []).extend(r[5] for r in rows if abs(r[2]) > args.gap
-                                                         and r[4] >= args.strong)
+                disagreement.setdefault(name, []).extend(r[5] for r in rows if not own(r) and r[4] >= args.strong)
                 if error > TARGET_M or not estimate.refined:
-                    listed.append((name, frame.path.name, course.get(frame.path.name, float("nan")), error,
+                    listed.append((name, frame.path.name, here, error,
                                    estimate.refined, rows))
             print(f"  {name}", flush=True)
     print(f"\nframes over {TARGET_M:.0f} m or unregistered, and the registrations that placed them:")
@@ -127,7 +133,7 @@ def main() -> None:
     print(f"\n{'flight':<16}{'placed from':<15}{'n':>4}{'median':>7}{'p90':>7}")
     for (name, kind), errors in classes.items():
         print(f"{name:<16}{kind:<15}{len(errors):4d}{quantiles(errors)}")
-    print(f"\nregistrations to another pass (> {args.gap:.0f} s) with ≥ {args.strong} inliers, their own error "
+    print(f"\nregistrations to another pass with ≥ {args.strong} inliers, their own error "
           f"(the tags' disagreement between passes):\n{'flight':<16}{'n':>4}{'median':>7}{'p90':>7}")
     for name, alone in disagreement.items():
         print(f"{name:<16}{len(alone):4d}{quantiles(alone)}")
