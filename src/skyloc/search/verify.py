@@ -163,13 +163,13 @@ class Verifier:
 
         With the query's `image`, its keypoints are re-detected on the image turned and scaled to each candidate
         (`prepare`): to the candidate's heading from `heading_deg` (the query's, compass degrees) and to its ground
-        resolution from `up` (the query camera's ENU height); a cascade's second method is detected only where the
-        first registers nowhere; where nothing registers (`search`), the query with its intensities inverted,
-        then, where no height is known (or `up_assumed`: a height held from the last GPS fix, not measured), a
-        small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the candidates; still
-        nowhere, the dense query (its contrast stretched, a training frame's keypoint count) on the candidates, their
-        neighbours along their tracks (`neighbours`) and the wider ones, each of its registrations checked against
-        the heading (`_turns_as_headed`). `candidates`: the CNN's (`candidates`), where the caller has them already.
+        resolution from `up` (the query camera's ENU height); where nothing registers (`search`), the query with its
+        intensities inverted, then, where no height is known (or `up_assumed`: a height held from the last GPS fix,
+        not measured), a small pyramid of scales (`_stages`); still nowhere, the hinted stages on WIDEN times the
+        candidates; still nowhere, the dense query (its contrast stretched, a training frame's keypoint count) on the
+        candidates, their neighbours along their tracks (`neighbours`) and the wider ones, each of its registrations
+        checked against the heading (`_turns_as_headed`); last, only where every try of the first method registered
+        nowhere, a cascade's second (learned) method on the candidates and the wider ones. `candidates`: the CNN's (`candidates`), where the caller has them already.
         `attitude`: the query camera's roll and pitch (radians) where known, for its pose
         (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
@@ -203,15 +203,18 @@ class Verifier:
                                            stage.upright)
 
             dense = [k for k, stage in enumerate(stages) if stage.dense]
-            run(candidates, [k for k in range(len(stages)) if k not in dense])
+            learned = [k for k, stage in enumerate(stages) if stage.second]  # a cascade's: after every first-method try
+            first = [k for k in range(len(stages)) if k not in dense and k not in learned]
+            run(candidates, first)
+            wider: list[Candidate] = []
             if not placed and self.search:  # the CNN's ranking can miss the place (NAIP across years: 19 % of frames)
                 wider = [c for c in self.candidates(feature, WIDEN) if c not in candidates]
-                run(wider, [k for k, stage in enumerate(stages) if stage.scales == [1.0] and not stage.inverted
-                            and not stage.dense])
+                run(wider, [k for k in first if stages[k].scales == [1.0] and not stages[k].inverted])
                 if not placed:  # the dense query, on the candidates, the ground beside them and the wider ones
                     beside = self.neighbours(candidates, feature)
                     tried = {(c.submap, c.frame) for c in candidates + beside}
                     run(candidates + beside + [c for c in wider if (c.submap, c.frame) not in tried], dense)
+            run(candidates + wider, learned)
         if not placed:
             return None
         # the query's heading: the aircraft's where known, else as the best-supported registration turns the query
@@ -234,15 +237,15 @@ class Verifier:
     def _stages(self, scales: bool, heading: bool) -> list[Stage]:
         """The query's detections in the order tried, each only where the ones before registered nowhere: the first
         method as hinted; with `upright` and a `heading` known, ORB steered to each candidate's heading against its
-        upright descriptors; a cascade's second method as hinted; with `search`, the first method on the query with its
-        intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
+        upright descriptors; with `search`, the first method on the query with its intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
         ORB's nor XFeat's descriptors survive that: one detection), then, with `scales` (no height measured), a
         small pyramid of scales about the hinted one (a height held from the last GPS fix is wrong once the UAV
         climbs), last (after the wider retry, `verify`) the dense query (`prepare.stretched`, detected with
         `dense_features`, one detection): a training frame holds that many keypoints, a query fewer (`refine_query_features`, as good
         where the two overlap well), and where it overlaps a training frame by half (flown 40 m aside at 80 m) its
         strongest corners lie mostly on ground the frame never saw; dusk light leaves a field too few corners for
-        ORB's threshold at all.
+        ORB's threshold at all; last, a cascade's second method as hinted: only a frame that every try of the cheap
+        first method registers nowhere pays for the learned one (XFeat: one network pass a turn).
         (Without a heading, a method that is not rotation-invariant turns the query by the quarter turn the CNN
         search matched best: every training frame is learnt at every quarter turn, so that search costs the query
         nothing.)"""
@@ -250,21 +253,22 @@ class Verifier:
         stages = [Stage(self.registrar, False, [1.0], False)]
         if self.upright and heading and first == "orb":  # after ORB's own: where that registers, nothing changes
             stages.append(Stage(self.registrar, False, [1.0], False, upright=True))
+        learned = []
         if self.registrar.cascade:
             # detected with a training frame's keypoint count (XFeat's cost is its network, not its keypoints); without a
             # heading, turned by the CNN's quarter turn and then by the other three (`QUARTERS`)
             second_turns = QUARTERS if not heading and self.registrar.methods[1] not in ROTATION_INVARIANT else (0.0,)
-            stages.append(Stage(replace(self.registrar.second_stage(), n_features=self.dense_features), True,
-                                [1.0], False, turns=second_turns))
+            learned.append(Stage(replace(self.registrar.second_stage(), n_features=self.dense_features), True,
+                                 [1.0], False, turns=second_turns))
         if not self.search:
-            return stages
-        last, second = stages[-1].registrar, stages[-1].second
+            return stages + learned
+        last, second = (learned or stages)[-1].registrar, (learned or stages)[-1].second
         stages.append(Stage(self.registrar, False, [1.0], True))
         if scales:
             stages.append(Stage(self.registrar if first in ROTATION_INVARIANT else last,
                                 False if first in ROTATION_INVARIANT else second, list(PYRAMID), False))
         stages.append(Stage(replace(self.registrar, n_features=self.dense_features), False, [1.0], False, True))
-        return stages
+        return stages + learned
 
     def _register(self, candidates: list[Candidate], query_for, registrar: register.Registrar, second: bool,
                   placed: list[tuple[Candidate, register.Placement, register.Registration]],
