@@ -255,11 +255,14 @@ class Verifier:
             stages.append(Stage(self.registrar, False, [1.0], False, upright=True))
         learned = []
         if self.registrar.cascade:
-            # detected with a training frame's keypoint count (XFeat's cost is its network, not its keypoints); without a
-            # heading, turned by the CNN's quarter turn and then by the other three (`QUARTERS`)
-            second_turns = QUARTERS if not heading and self.registrar.methods[1] not in ROTATION_INVARIANT else (0.0,)
-            learned.append(Stage(replace(self.registrar.second_stage(), n_features=self.dense_features), True,
-                                 [1.0], False, turns=second_turns))
+            # without a heading: turned by the CNN's quarter turn, then by the other three (`QUARTERS`), and detected
+            # with a training frame's keypoint count (XFeat's cost is its network, not its keypoints). With one, the
+            # query's count: a registration as the hints predict needs 12 inliers, chance's level at that count
+            # (`features.MIN_INLIERS_PREDICTED`); with 1,000, world:no-common's far leg registered twice by chance (12, 13)
+            guessed = not heading and self.registrar.methods[1] not in ROTATION_INVARIANT
+            learned.append(Stage(replace(self.registrar.second_stage(),
+                                         n_features=self.dense_features if guessed else self.registrar.n_features),
+                                 True, [1.0], False, turns=QUARTERS if guessed else (0.0,)))
         if not self.search:
             return stages + learned
         last, second = (learned or stages)[-1].registrar, (learned or stages)[-1].second
