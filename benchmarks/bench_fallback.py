@@ -228,7 +228,8 @@ def main() -> None:
           f"{'rank':>6}{'dense':>7}{'own':>11}{'xfeat':>7}{'before':>8}{'now':>7}  found")
     for name, file, nearest, rank, dense, own, learned, before, now, found in diagnosed:
         print(f"{name:<18}{file:<16}{nearest:8.1f}{rank if rank >= 0 else '-':>6}{dense:7d}{f'{own[0]} {own[1]}':>11}"
-              f"{'-' if learned is None else learned:>7}{before:8.1f}{'-' if now is None else f'{now:.1f}':>7}  {found or '-'}")
+              f"{'-' if learned is None else learned:>7}{before:8.1f}{'-' if now is None else f'{now:.1f}':>7}"
+              f"  {found or '-'}")
     print(f"\nunregistered with the defaults:\n{'flight':<18}{'frame':<16}{'model':>7}{'top':>7}{'median':>8}{'best':>7}"
           f"{'sigma_m':>9}{'spread':>8}")
     for name, file, *errors in fallen:

@@ -169,7 +169,8 @@ class Verifier:
         candidates; still nowhere, the dense query (its contrast stretched, a training frame's keypoint count) on the
         candidates, their neighbours along their tracks (`neighbours`) and the wider ones, each of its registrations
         checked against the heading (`_turns_as_headed`); last, only where every try of the first method registered
-        nowhere, a cascade's second (learned) method on the candidates and the wider ones. `candidates`: the CNN's (`candidates`), where the caller has them already.
+        nowhere, a cascade's second (learned) method on the candidates and the wider ones. `candidates`: the CNN's
+        (`candidates`), where the caller has them already.
         `attitude`: the query camera's roll and pitch (radians) where known, for its pose
         (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
@@ -237,8 +238,9 @@ class Verifier:
     def _stages(self, scales: bool, heading: bool) -> list[Stage]:
         """The query's detections in the order tried, each only where the ones before registered nowhere: the first
         method as hinted; with `upright` and a `heading` known, ORB steered to each candidate's heading against its
-        upright descriptors; with `search`, the first method on the query with its intensities inverted (a thermal palette can show bright what the learnt imagery shows dark, and neither
-        ORB's nor XFeat's descriptors survive that: one detection), then, with `scales` (no height measured), a
+        upright descriptors; with `search`, the first method on the query with its intensities inverted (a thermal
+        palette can show bright what the learnt imagery shows dark, and neither ORB's nor XFeat's descriptors survive
+        that: one detection), then, with `scales` (no height measured), a
         small pyramid of scales about the hinted one (a height held from the last GPS fix is wrong once the UAV
         climbs), last (after the wider retry, `verify`) the dense query (`prepare.stretched`, detected with
         `dense_features`, one detection): a training frame holds that many keypoints, a query fewer (`refine_query_features`, as good
@@ -258,7 +260,8 @@ class Verifier:
             # without a heading: turned by the CNN's quarter turn, then by the other three (`QUARTERS`), and detected
             # with a training frame's keypoint count (XFeat's cost is its network, not its keypoints). With one, the
             # query's count: a registration as the hints predict needs 12 inliers, chance's level at that count
-            # (`features.MIN_INLIERS_PREDICTED`); with 1,000, world:no-common's far leg registered twice by chance (12, 13)
+            # (`features.MIN_INLIERS_PREDICTED`); with 1,000 world:no-common's far leg registered twice by chance
+            # (12, 13 inliers)
             guessed = not heading and self.registrar.methods[1] not in ROTATION_INVARIANT
             learned.append(Stage(replace(self.registrar.second_stage(),
                                          n_features=self.dense_features if guessed else self.registrar.n_features),
