@@ -127,6 +127,8 @@ XFEAT_TURN_STEP_DEG = 15.0  # the query turned by every multiple of this (XFeat 
 def xfeat_most(image: np.ndarray, near: list[np.ndarray], n: int) -> int | None:
     """The most RANSAC inliers (mutual XFeat matches, 3 px similarity) of the query, turned every XFEAT_TURN_STEP_DEG,
     on any of the training images `near`; None where XFeat is not installed."""
+    if not near:
+        return 0
     try:
         xfeat = features.get("xfeat")
         registrar = register.Registrar("xfeat", n)
