@@ -12,7 +12,7 @@ import csv
 import numpy as np
 
 from skyloc.flight import Flight
-from skyloc.io.sources import DJI_YAWS, dji_yaws
+from skyloc.io.folder import DJI_YAWS, dji_yaws
 
 
 def true_headings(flight: Flight) -> dict[str, np.ndarray]:

@@ -13,7 +13,8 @@ from typing import Iterator
 
 from skyloc.errors import SkylocError
 from skyloc.io.frames import Fix, LiveFrame, Source, paced, with_gps_loss
-from skyloc.io.sources import dji_heading, manifest_rows, read_image_folder
+from skyloc.io.folder import dji_heading, read_image_folder
+from skyloc.io.manifest import manifest_rows
 
 __all__ = ["Fix", "FolderSource", "LiveFrame", "ManifestSource", "Source", "VIDEO_SUFFIXES", "open_source", "paced",
            "with_gps_loss"]

@@ -19,7 +19,7 @@ import cv2
 
 from skyloc.errors import SkylocError
 from skyloc.io.frames import Fix, LiveFrame
-from skyloc.io.sources import parse_time
+from skyloc.io.manifest import parse_time
 
 _TIMING = re.compile(r"(\d+):(\d+):(\d+)[,.](\d+)\s*-->\s*(\d+):(\d+):(\d+)[,.](\d+)")
 _FIELD = re.compile(r"\[?\s*(latitude|longitude|rel_alt|abs_alt|altitude)\s*[:=]\s*(-?[\d.]+)", re.I)
