@@ -31,7 +31,7 @@ from skyloc.flight import Flight
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera, offset
+from skyloc.registration import offset, posefit
 
 SPLITS = ["seneca-lines", "thermal-m2ea", "thermal-m3t", "callas:base"]
 
@@ -55,7 +55,7 @@ HEADINGS = _gps_headings()
 def _frames(result: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per test frame: truth, error (east, north) and direction of flight (gps.csv, else from the test track)."""
     truth = np.array([f["truth"][:2] for f in result["frames"]])
-    track = np.degrees(camera.track_azimuth(np.column_stack([truth, np.zeros(len(truth))])))
+    track = np.degrees(posefit.track_azimuth(np.column_stack([truth, np.zeros(len(truth))])))
     heading = np.array([HEADINGS.get(f["file"], h) for f, h in zip(result["frames"], track)])
     return truth, np.array([f["estimate"][:2] for f in result["frames"]]) - truth, heading
 

@@ -31,7 +31,7 @@ from skyloc.describe import make_describer  # noqa: E402
 from skyloc.config import Config  # noqa: E402
 from skyloc.flight import Flight  # noqa: E402
 from skyloc.io.sources import read_manifest  # noqa: E402
-from skyloc.registration import camera, tagcheck  # noqa: E402
+from skyloc.registration import posefit, tagcheck# noqa: E402
 
 NEAR_MISFIT = 0.3  # frames whose smallest misfit is over this are listed (contradicted: over register.GPS_MISFIT)
 FLIGHTS = ("seneca-split,brighton-split,thermal-m2ea,thermal-m3t,seneca-lines,brighton-line2,callas:base,"
@@ -50,7 +50,7 @@ class Recording(learner.Learner):
         if check is not None:
             track = np.array([f.enu for f in group.frames])
             before = float(np.median(check.history)) if len(check.history) >= tagcheck.MIN_HISTORY else float("nan")
-            courses = camera.track_azimuth(track, self.config.estimator.prior_straight_deg)
+            courses = posefit.track_azimuth(track, self.config.estimator.prior_straight_deg)
             for k, frame in enumerate(group.frames):
                 m = tagcheck.misfits(track, group.offsets, k)
                 if len(m) >= 2 and min(m) > NEAR_MISFIT:

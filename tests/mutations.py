@@ -485,10 +485,10 @@ def _fit_unchecked() -> None:
 
 
 def _prior_any_path() -> None:
-    from skyloc.registration import camera
+    from skyloc.registration import posefit
 
-    real = camera.track_azimuth
-    camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
+    real = posefit.track_azimuth
+    posefit.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
 def _fallback_spread_ignored() -> None:

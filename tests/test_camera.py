@@ -23,7 +23,7 @@ from skyloc.flight import Anchor
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera, register
+from skyloc.registration import camera, intrinsics, posefit, register
 from skyloc.sim.render import Camera, Ortho, Pose, camera_rotation, render_frame
 
 from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors
@@ -85,21 +85,21 @@ def test_focal_length_from_config_manifest_exif_or_default(tmp_path):
     exif[0x0110] = "Canon PowerShot ELPH 300 HS"  # Model
     exif.get_ifd(0x8769)[0x920A] = IFDRational(43, 10)  # FocalLength, mm
     Image.new("RGB", (64, 48)).save(canon, exif=exif)
-    assert camera.focal_from_exif(canon) == pytest.approx(4.3 / 6.17)
-    assert camera.focal_for(canon, None, 0.0) == pytest.approx(4.3 / 6.17)
-    assert camera.focal_for(canon, 90.0, 0.0) == pytest.approx(0.5)  # a manifest's fov_deg outranks EXIF
-    assert camera.focal_for(canon, 90.0, 60.0) == pytest.approx(CAMERA.focal_px / CAMERA.width)  # the config, all
+    assert intrinsics.focal_from_exif(canon) == pytest.approx(4.3 / 6.17)
+    assert intrinsics.focal_for(canon, None, 0.0) == pytest.approx(4.3 / 6.17)
+    assert intrinsics.focal_for(canon, 90.0, 0.0) == pytest.approx(0.5)  # a manifest's fov_deg outranks EXIF
+    assert intrinsics.focal_for(canon, 90.0, 60.0) == pytest.approx(CAMERA.focal_px / CAMERA.width)  # the config, all
     plain = tmp_path / "plain.jpg"
     Image.new("RGB", (64, 48)).save(plain)
-    assert camera.focal_for(plain, None, 0.0) == pytest.approx(camera.focal_from_fov(camera.DEFAULT_FOV_DEG))
+    assert intrinsics.focal_for(plain, None, 0.0) == pytest.approx(intrinsics.focal_from_fov(intrinsics.DEFAULT_FOV_DEG))
 
 
 def test_unregistered_frames_get_a_level_pose_along_the_track():
     """No registration in the sub-map: level cameras yawed along the flight (plus the fitted offset) at the typical
     height, and the pixel → ground factors that such a camera implies (the similarity placement's)."""
     centres = np.array([[0.0, 10.0 * i, 100.0] for i in range(4)])  # flying north at 100 m
-    empty = camera.fit_poses(centres, {}, np.full((4, 2), [512, 384]), np.full(4, 0.5), np.zeros(4), 0.0)
-    poses, prior = camera.with_priors(empty, 40.0, math.radians(5.0))
+    empty = posefit.fit_poses(centres, {}, np.full((4, 2), [512, 384]), np.full(4, 0.5), np.zeros(4), 0.0)
+    poses, prior = posefit.with_priors(empty, 40.0, math.radians(5.0))
     assert prior.all() and poses.ground_z == pytest.approx(60.0)
     np.testing.assert_allclose(np.degrees(poses.angles), [[0.0, 0.0, 5.0]] * 4, atol=1e-9)
     factors = camera.factors(poses, np.full((4, 2), [512, 384]))
@@ -133,7 +133,7 @@ def test_pose_fit_recovers_tilts_and_pnp_places_a_tilted_query(ortho):
     factors = register.factors_from_pairs(centres, offsets, relations)
     sizes = np.array([k.size for k in keypoints])
     focal = np.full(len(EASTS), CAMERA.focal_px / CAMERA.width)
-    poses = camera.fit_submap(centres, pairs, sizes, focal, factors)
+    poses = posefit.fit_submap(centres, pairs, sizes, focal, factors)
     assert poses.ground_z == pytest.approx(0.0, abs=1.0)
     np.testing.assert_allclose(np.degrees(poses.angles[:, :2]), attitudes, atol=1.0)
     np.testing.assert_allclose(np.degrees(poses.angles[:, 2]), 90.0, atol=1.0)
@@ -232,7 +232,7 @@ def test_the_attitude_hint_places_a_high_tilted_query_where_the_images_cannot():
     the aircraft's roll and pitch it lands within a few metres."""
     rng = np.random.default_rng(4)
     height, size = 1300.0, (512, 384)
-    K = camera.matrix(camera.focal_from_fov(60.0), size)
+    K = camera.matrix(intrinsics.focal_from_fov(60.0), size)
     roll, pitch = math.radians(1.2), math.radians(-0.8)
     R = camera.rotation(roll, pitch, math.radians(30.0))
     centre = np.array([0.0, 0.0, height])

@@ -15,7 +15,7 @@ from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Estimate, Localiser
-from skyloc.registration import camera, register
+from skyloc.registration import camera, intrinsics, register
 from skyloc.search import outside
 from skyloc.search.outside import Footprints, is_outside, Calibration
 from skyloc.search.sequence import FilterConfig, fix_sigma
@@ -28,7 +28,7 @@ M3T = DATA / "thermal" / "m3t"
 
 def _ground_view(n: int, noise_px: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """n ground points (flat, ENU) seen by a level camera 60 m up: pixels with noise, K."""
-    K = camera.matrix(camera.focal_from_fov(60.0), (640, 480))
+    K = camera.matrix(intrinsics.focal_from_fov(60.0), (640, 480))
     ground = np.column_stack([rng.uniform(-30, 30, n), rng.uniform(-22, 22, n), np.zeros(n)])
     R, centre = camera.rotation(0.0, 0.0, 0.0), np.array([0.0, 0.0, 60.0])
     p = (ground - centre) @ R @ K.T

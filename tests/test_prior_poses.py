@@ -16,7 +16,7 @@ from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera, register, tagcheck
+from skyloc.registration import camera, posefit, register, tagcheck
 
 from conftest import DATA, need_data, results_arrays, trivial_errors
 
@@ -25,18 +25,18 @@ def test_the_flight_direction_is_known_only_on_a_straight_run():
     """A lawnmower: north along x = 0, a U-turn, south along x = 200. The old rule (centred difference) points
     the lines' last and first frames across the turn; on a straight run they take their line's direction."""
     track = np.array([[0, 0, 0], [0, 30, 0], [0, 60, 0], [200, 60, 0], [200, 30, 0], [200, 0, 0]], float)
-    np.testing.assert_allclose(np.degrees(camera.track_azimuth(track, 30.0)), [0, 0, 0, 180, 180, 180], atol=1e-9)
-    assert abs(math.degrees(camera.track_azimuth(track)[2])) > 45  # the old rule, across the turn
+    np.testing.assert_allclose(np.degrees(posefit.track_azimuth(track, 30.0)), [0, 0, 0, 180, 180, 180], atol=1e-9)
+    assert abs(math.degrees(posefit.track_azimuth(track)[2])) > 45  # the old rule, across the turn
     # a line's last frame, then a straight return: the runs ending and starting at frame 1 disagree: unknown
     back = np.array([[0, 0, 0], [0, 30, 0], [0, 60, 0], [60, 0, 0], [120, -60, 0]], float)
-    azimuth = np.degrees(camera.track_azimuth(back, 30.0))
+    azimuth = np.degrees(posefit.track_azimuth(back, 30.0))
     assert np.isnan(azimuth[2]) and azimuth[0] == pytest.approx(0.0) and azimuth[3] == pytest.approx(135.0)
     # no straight run anywhere: no direction, so no prior pose
     zigzag = np.array([[0, 0, 0], [30, 30, 0], [60, 0, 0], [90, 30, 0]], float)
-    assert np.isnan(camera.track_azimuth(zigzag, 30.0)).all()
-    empty = camera.fit_poses(np.c_[zigzag[:, :2], np.full(4, 100.0)], {}, np.full((4, 2), [512, 384]),
+    assert np.isnan(posefit.track_azimuth(zigzag, 30.0)).all()
+    empty = posefit.fit_poses(np.c_[zigzag[:, :2], np.full(4, 100.0)], {}, np.full((4, 2), [512, 384]),
                              np.full(4, 0.5), np.zeros(4), 0.0)
-    poses, prior = camera.with_priors(empty, 40.0, 0.0, 30.0)
+    poses, prior = posefit.with_priors(empty, 40.0, 0.0, 30.0)
     assert not prior.any() and not np.isfinite(poses.angles).any()
 
 
@@ -64,7 +64,7 @@ def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_bette
         submap = mapstore.load_submap(folder, record)
         poses = camera.unpack(submap.refine)
         unfitted = ~np.isfinite(poses.angles).all(axis=1) | (poses.angles[:, :2] == 0).all(axis=1)  # level: a prior
-        old = camera.track_azimuth(submap.track)  # the old rule's direction for the same frames
+        old = posefit.track_azimuth(submap.track)  # the old rule's direction for the same frames
         for k in np.flatnonzero(unfitted):
             truth = course[record.frames[k]]
             old_offsets.append(abs(np.angle(np.exp(1j * (old[k] - truth)))))

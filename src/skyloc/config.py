@@ -138,11 +138,11 @@ class EstimatorConfig:
     # A sub-map's fit checked against its GPS (`skyloc.learner.Learner._write`; false: the fit before): similarity
     # factors that leave the GPS baselines unexplained are refitted frame by frame
     # (`registration.register.explains_gps`), and a frame's pose tilted past camera.MAX_TILT_DEG or off the earlier
-    # sub-maps' height (`registration.camera.sane`) is replaced by a prior pose (`registration.camera.with_priors`).
+    # sub-maps' height (`registration.camera.sane`) is replaced by a prior pose (`registration.posefit.with_priors`).
     # docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True
     # A frame without a fitted pose gets a prior one yawed along the flight direction only where it lies on a straight
-    # run of three frames (turning by at most this many degrees; `registration.camera.track_azimuth`): a sub-map's
+    # run of three frames (turning by at most this many degrees; `registration.posefit.track_azimuth`): a sub-map's
     # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
     # docs/registration.md, "Large errors on the real flights".
     prior_straight_deg: float = 30.0

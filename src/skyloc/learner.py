@@ -29,7 +29,7 @@ from skyloc.describe import Describer, Description, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, flight_enu, path_length
-from skyloc.registration import camera, offset, register, tagcheck
+from skyloc.registration import camera, intrinsics, offset, posefit, register, tagcheck
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
@@ -170,7 +170,7 @@ class Learner:
             self.path_length_m += float(np.linalg.norm(enu - self._previous))
         self._previous = self.last_learnt = enu
         keypoints = self._registrar.detect(image) if self.keep_keypoints else None
-        focal = camera.focal_for(frame.path, frame.fov_deg, self.config.estimator.camera_fov_deg) \
+        focal = intrinsics.focal_for(frame.path, frame.fov_deg, self.config.estimator.camera_fov_deg) \
             if self._camera else float("nan")
         learnt = LearntFrame(frame.path.name, enu, self.describer.describe_turned(image, self._rotations), keypoints,
                              focal)
@@ -280,7 +280,7 @@ class Learner:
         refine = {}
         if group.frames[0].keypoints is not None:
             keypoints = [f.keypoints for f in group.frames]
-            courses = camera.track_azimuth(track, self.config.estimator.prior_straight_deg)
+            courses = posefit.track_azimuth(track, self.config.estimator.prior_straight_deg)
             wrong = self._tags.flag(track, group.offsets, keypoints, courses) if self._tags else np.zeros(n, bool)
             for key in [key for key in group.offsets if wrong[key[0]] or wrong[key[1]]]:
                 group.offsets.pop(key)
@@ -327,10 +327,10 @@ class Learner:
 
     def _poses(self, group: Group, track: np.ndarray, factors: np.ndarray) -> camera.Poses:
         """The sub-map's fitted cameras; frames without a registration get a prior pose from what earlier
-        sub-maps fitted (`skyloc.registration.camera.with_priors`), and then a factor from it."""
+        sub-maps fitted (`skyloc.registration.posefit.with_priors`), and then a factor from it."""
         sizes = np.array([f.keypoints.size for f in group.frames])
         fixed = np.array([f.angles is not None for f in group.frames])
-        poses = camera.fit_submap(track, group.pairs, sizes, np.array([f.focal for f in group.frames]), factors)
+        poses = posefit.fit_submap(track, group.pairs, sizes, np.array([f.focal for f in group.frames]), factors)
         if fixed.any():  # rendered views: their exact poses, over the ground they were rendered on
             poses.angles[fixed] = np.array([f.angles for f in group.frames if f.angles is not None])
             poses.centres[fixed] = track[fixed]
@@ -340,19 +340,19 @@ class Learner:
                 poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fixed, :2] ** 2)))
         fitted = np.isfinite(poses.angles).all(axis=1) & ~fixed
         straight = self.config.estimator.prior_straight_deg
-        if self.config.estimator.check_fit and len(self._heights) >= camera.MIN_PRIOR_FRAMES:
+        if self.config.estimator.check_fit and len(self._heights) >= posefit.MIN_PRIOR_FRAMES:
             bad = fitted & ~camera.sane(poses, float(np.median(self._heights)))  # they get prior poses (below)
             poses.angles[bad] = np.nan
             poses.centres[bad, 2] = track[bad, 2]
             fitted &= ~bad  # (tilt_rms keeps their tilts: it says how far this sub-map's GPS and images disagree)
-        if len(self._heights) >= camera.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
+        if len(self._heights) >= posefit.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
             offsets = np.array(self._yaw_offsets)
             offsets = offsets[np.isfinite(offsets)]
             offset = float(np.angle(np.mean(np.exp(1j * offsets)))) if len(offsets) else 0.0
-            poses, prior = camera.with_priors(poses, float(np.median(self._heights)), offset, straight)
+            poses, prior = posefit.with_priors(poses, float(np.median(self._heights)), offset, straight)
             factors[prior] = camera.factors(poses, sizes)[prior]
         self._heights.extend(poses.centres[fitted, 2] - poses.ground_z)
-        self._yaw_offsets.extend(camera.yaw_offsets(poses, fitted, straight))
+        self._yaw_offsets.extend(posefit.yaw_offsets(poses, fitted, straight))
         self._lengthen(np.array([f.focal for f in group.frames]))
         return poses
 

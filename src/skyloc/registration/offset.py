@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
-from skyloc.registration import camera, register
+from skyloc.registration import camera, posefit, register
 
 if TYPE_CHECKING:
     from skyloc.mapstore import Submap
@@ -97,7 +97,7 @@ def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: flo
             continue
         keypoints, factors = register.unpack(s.refine)
         poses = camera.unpack(s.refine)
-        track = camera.track_azimuth(s.track)
+        track = posefit.track_azimuth(s.track)
         for i, (k, f) in enumerate(zip(keypoints, factors)):
             if np.isfinite(f) and poses.known(i):
                 up = f * 1j

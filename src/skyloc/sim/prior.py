@@ -50,7 +50,7 @@ from skyloc.describe import Describer
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, Frame
 from skyloc.learner import Learner, LearntFrame
-from skyloc.registration import camera, register
+from skyloc.registration import intrinsics, register
 from skyloc.sim.render import Camera, Ortho, Pose, load_ortho, render_frame
 from skyloc.submap import Cell, cell_of
 
@@ -243,7 +243,7 @@ def _views(task: tuple[Cell, list[np.ndarray], str]) -> tuple[Cell, list[LearntF
     rotations = tuple(config.descriptor.learn_rotations)
     headings = headings_for(prior, config)
     keep = config.estimator.refine
-    focal = camera.focal_from_fov(prior.fov_deg)
+    focal = intrinsics.focal_from_fov(prior.fov_deg)
     frames, grounds = [], []
     for e, n in places:
         lat, lon, _ = anchor.to_geodetic(np.array([e, n, 0.0]))

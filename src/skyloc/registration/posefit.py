@@ -1,0 +1,176 @@
+"""A closing sub-map's training cameras: fitted over its registrations, or given a prior pose where none fits.
+
+Each training frame is a pinhole camera at its GPS position whose attitude (roll, pitch, yaw) and the sub-map's
+ground height are fitted when the sub-map closes, so that every inlier pair of the registrations between its frames
+casts its two rays onto one ground point (`fit_poses`, started from the similarity fit by `fit_submap`). A training
+frame that registered with no neighbour (little overlap, a turn, water) gets a prior pose: level, yawed along the
+flight direction as the fitted frames are, at their typical height (`with_priors`, the direction by
+`track_azimuth`), so a query that registers to it is placed too. The poses themselves, and a query's pose from them,
+are `skyloc.registration.camera`'s.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from skyloc.registration.camera import Poses, matrix, pixel_rays, rotation
+
+PAIR_POINTS = 60  # inlier pairs per registration used by the pose fit (evenly subsampled)
+TILT_PRIOR_RAD = math.radians(5.0)  # roll and pitch are pulled towards level with this standard deviation
+HEIGHT_PRIOR_M = 3.0  # each frame's height may differ from its GPS altitude by about this much
+LOSS_SCALE_PX = 5.0  # pair residuals beyond this (pixels) are down-weighted (soft L1); a prior's σ weighs as much
+MIN_PRIOR_FRAMES = 5  # fitted frames (earlier sub-maps) needed before unregistered frames get a prior pose
+
+
+def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
+              sizes: np.ndarray, focal: np.ndarray, yaw0: np.ndarray, height0: float) -> Poses:
+    """Attitudes, heights and the ground height of a sub-map's frames from the inlier pixel pairs of its
+    registrations (`pairs[(i, j)] = (pixels in i, the same points' pixels in j)`).
+
+    Unknowns: per frame roll, pitch, yaw and a height correction; one ground height. Residuals: for every pair
+    point, the east/north distance between where frame i's and frame j's rays meet the ground, in pixels (metres
+    × focal length / height: in metres a lower ground would shrink every residual, and so the fit would pull
+    it up), soft L1; plus weak priors (level camera, height near the GPS altitude), `LOSS_SCALE_PX` per
+    standard deviation. `yaw0` (radians, from the similarity factors)
+    and `height0` (a typical height above ground) start the fit. Frames in no pair keep NaN angles.
+    """
+    n = len(centres)
+    used = sorted({i for pair in pairs for i in pair})
+    poses = Poses(np.full((n, 3), np.nan), np.array(centres, float), np.asarray(focal, float),
+                  float(np.median(centres[:, 2]) - height0))
+    if not used or not np.isfinite(yaw0[used]).all():
+        return poses
+    index = {i: k for k, i in enumerate(used)}
+    rng = np.random.default_rng(0)
+    data = []
+    for (i, j), (pi, pj) in pairs.items():
+        keep = np.sort(rng.choice(len(pi), PAIR_POINTS, replace=False)) if len(pi) > PAIR_POINTS else slice(None)
+        rays_i = pixel_rays(np.asarray(pi, float)[keep], matrix(focal[i], tuple(sizes[i])))
+        rays_j = pixel_rays(np.asarray(pj, float)[keep], matrix(focal[j], tuple(sizes[j])))
+        data.append((index[i], index[j], rays_i, rays_j, (focal[i] * sizes[i, 0] + focal[j] * sizes[j, 0]) / 2))
+    m = len(used)
+    base = np.array(centres, float)[used]
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        return x[:3 * m].reshape(m, 3), x[3 * m:4 * m], float(x[-1])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        att, dz, g = unpack(x)
+        rots = [rotation(*a) for a in att]
+        out = []
+        for a, b, ra, rb, f_px in data:
+            ga = _meet(base[a] + [0.0, 0.0, dz[a]], ra @ rots[a].T, g)
+            gb = _meet(base[b] + [0.0, 0.0, dz[b]], rb @ rots[b].T, g)
+            height = max((base[a, 2] + dz[a] + base[b, 2] + dz[b]) / 2 - g, 1e-3)
+            out.append((ga - gb).ravel() * (f_px / height))  # metres on the ground → pixels
+        out.append(att[:, :2].ravel() * (LOSS_SCALE_PX / TILT_PRIOR_RAD))
+        out.append(dz * (LOSS_SCALE_PX / HEIGHT_PRIOR_M))
+        return np.concatenate(out)
+
+    x0 = np.concatenate([np.column_stack([np.zeros(m), np.zeros(m), yaw0[used]]).ravel(), np.zeros(m),
+                         [poses.ground_z]])
+    fit = least_squares(residuals, x0, loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac", max_nfev=100,
+                        jac_sparsity=_sparsity(data, m))
+    att, dz, g = unpack(fit.x)
+    poses.angles[used] = att
+    poses.centres[used, 2] += dz
+    poses.ground_z = g
+    poses.tilt_rms = float(np.sqrt(np.mean(att[:, :2] ** 2)))
+    return poses
+
+
+def _sparsity(data: list[tuple[int, int, np.ndarray, np.ndarray, float]], m: int) -> np.ndarray:
+    """Which unknowns each residual of `fit_poses` depends on: a pair's rows on its two frames and the ground
+    height, a prior's row on its one unknown (finite differences then take a few evaluations, not 4m + 1)."""
+    rows = []
+    for a, b, ra, _, _ in data:
+        block = np.zeros((2 * len(ra), 4 * m + 1), bool)
+        for k in (a, b):
+            block[:, 3 * k:3 * k + 3] = True
+            block[:, 3 * m + k] = True
+        block[:, -1] = True
+        rows.append(block)
+    priors = np.zeros((3 * m, 4 * m + 1), bool)
+    for k in range(m):
+        priors[2 * k, 3 * k] = priors[2 * k + 1, 3 * k + 1] = True
+        priors[2 * m + k, 3 * m + k] = True
+    return np.concatenate(rows + [priors])
+
+
+def _meet(centre: np.ndarray, rays: np.ndarray, ground_z: float) -> np.ndarray:
+    """East/north (k, 2) where rays (k, 3, ENU) from `centre` meet the plane up = ground_z (rays pointing up are
+    clamped to just below the horizon, so the fit stays smooth)."""
+    down = np.minimum(rays[:, 2], -1e-3)
+    t = (ground_z - centre[2]) / down
+    return centre[:2] + t[:, None] * rays[:, :2]
+
+
+def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
+               sizes: np.ndarray, focal: np.ndarray, factors: np.ndarray) -> Poses:
+    """`fit_poses` started from the similarity fit: each frame's yaw from its pixel → ground factor (the compass
+    azimuth of its image "up"), the height from the factors' scale (metres per pixel × focal length in pixels)."""
+    up = factors * 1j  # image "up" (0, −1 px) is +1j in east/north-positive pixels
+    yaw0 = np.arctan2(up.real, up.imag)
+    known = np.isfinite(factors)
+    height0 = float(np.median(np.abs(factors[known]) * focal[known] * sizes[known, 0])) if known.any() else 0.0
+    usable = {(i, j): p for (i, j), p in pairs.items() if known[i] and known[j]}
+    if height0 <= 0:
+        usable = {}
+    return fit_poses(centres, usable, sizes, focal, yaw0, height0)
+
+
+def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
+    """Compass azimuth (radians) of the flight direction at each frame, from its neighbours (NaN for one frame).
+    With `straight_deg` > 0 (and three frames or more), only where the frame lies on a straight run of three
+    frames (the path turning by at most that between the run's two segments): centred on it (the direction from
+    the frame before to the one after), else ending or starting at it (the direction of its segment in the run);
+    NaN elsewhere, and where two such runs disagree (a line's last frame before a U-turn to a straight return).
+    A sub-map's frames are consecutive in what was learnt, not in the flight: where frames between them were left
+    out (a split, `submap.min_spacing_m`) or the flight turns onto its next line, a frame's neighbours can lie on
+    another line, and their direction is not its heading (Seneca: 12 of 125 prior poses yawed 45–180° off the
+    aircraft's course)."""
+    n = len(centres)
+    if n < 2:
+        return np.full(n, np.nan)
+    ahead = centres[np.minimum(np.arange(n) + 1, n - 1), :2] - centres[np.maximum(np.arange(n) - 1, 0), :2]
+    azimuth = np.arctan2(ahead[:, 0], ahead[:, 1])
+    if straight_deg <= 0 or n < 3:
+        return azimuth
+    step = np.diff(centres[:, :2], axis=0)
+    segment = np.arctan2(step[:, 0], step[:, 1])  # segment k: frame k → k + 1
+    limit = math.radians(straight_deg)
+    straight = np.abs(np.angle(np.exp(1j * np.diff(segment)))) <= limit  # the run of frames k, k + 1, k + 2
+    out = np.full(n, np.nan)
+    for k in range(n):  # the runs centred on k, ending at it, starting at it: the first, unless two disagree
+        runs = ((k - 1, azimuth[k]), (k - 2, segment[k - 1] if k >= 1 else np.nan),
+                (k, segment[k] if k < n - 1 else np.nan))
+        found = [value for run, value in runs if 0 <= run < n - 2 and straight[run]]
+        if found and all(abs(np.angle(np.exp(1j * (v - found[0])))) <= limit for v in found):
+            out[k] = found[0]
+    return out
+
+
+def yaw_offsets(poses: Poses, frames: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
+    """Yaw less the flight direction, wrapped to (−π, π], of the frames a boolean mask selects (NaN where the
+    direction is not known: `track_azimuth`)."""
+    return np.angle(np.exp(1j * (poses.angles[frames, 2] - track_azimuth(poses.centres, straight_deg)[frames])))
+
+
+def with_priors(poses: Poses, height: float, yaw_offset: float,
+                straight_deg: float = 0.0) -> tuple[Poses, np.ndarray]:
+    """Frames the fit left without a pose (no registration with a neighbour: little overlap, a turn, water) get
+    a level camera whose yaw is the flight direction plus `yaw_offset` (the camera's mounting and the crab
+    angle, as fitted on earlier frames), where that direction is known (`track_azimuth` with `straight_deg`:
+    not at a turn); the others stay unposed. The ground height is the sub-map's fitted one, or else the GPS
+    altitude less `height` (the typical height above ground fitted earlier). Returns the poses and which
+    frames got a prior."""
+    prior = ~np.isfinite(poses.angles).all(axis=1)
+    if prior.all():
+        poses.ground_z = float(np.median(poses.centres[:, 2]) - height)
+    azimuth = track_azimuth(poses.centres, straight_deg)
+    prior &= np.isfinite(azimuth)
+    poses.angles[prior] = np.column_stack([np.zeros(prior.sum()), np.zeros(prior.sum()), azimuth[prior] + yaw_offset])
+    return poses, prior
