@@ -20,7 +20,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("skyloc.descriptor", "skyloc.backbone", "skyloc.describe", "skyloc.heading"),  # a frame → its description
     ("skyloc.submap", "skyloc.registration"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
-    ("skyloc.configure", "skyloc.confidence", "skyloc.learner", "skyloc.sim.prior"),  # checked configs; learning
+    ("skyloc.configure", "skyloc.confidence", "skyloc.learnt", "skyloc.learner",
+     "skyloc.sim.prior"),  # checked configs; learning
     ("skyloc.tiles", "skyloc.held", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
     ("skyloc.cli",),

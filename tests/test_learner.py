@@ -237,6 +237,7 @@ def test_sub_maps_of_a_high_flight_span_a_share_of_its_footprint(height, share, 
 
     config = Config()
     config.submap.footprints = share
-    learner = SimpleNamespace(config=config, _heights=[height] * 5, segmenter=Segmenter(100.0, 5))
+    learner = SimpleNamespace(config=config, _posing=SimpleNamespace(heights=[height] * 5),
+                              segmenter=Segmenter(100.0, 5))
     Learner._lengthen(learner, np.array([0.866, 0.866, np.nan]))
     assert learner.segmenter.length_m == pytest.approx(expected)

@@ -25,12 +25,13 @@ from tqdm import tqdm
 
 from skyloc import mapstore
 from skyloc.config import Config
-from skyloc.describe import Describer, Description, make_describer
+from skyloc.describe import Describer, make_describer
 from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, flight_enu, path_length
+from skyloc.learnt import Group, LearntFrame, cell_keyframes, read_cell
 from skyloc.registration import camera, intrinsics, offset, posefit, register, tagcheck
-from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices, spread_keyframes
+from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
 # whose frames come from passes over the same ground, with the 2 × REFINE_REACH nearest frames of the cell.
@@ -66,35 +67,6 @@ def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path)
             settings.pop("height", None)
         if was != now:
             raise SkylocError(f"{map_dir}: map was learnt with {part} {was}, not {now}; learn into a new map instead")
-
-
-@dataclass
-class LearntFrame:
-    """A frame as held until its sub-map is written: one description per learnt rotation, keypoints to register."""
-
-    name: str
-    enu: np.ndarray
-    descriptions: list[Description]
-    keypoints: register.Keypoints | None
-    focal: float = float("nan")  # focal length in image widths (placement "camera")
-    angles: np.ndarray | None = None  # exact attitude (roll, pitch, yaw radians) of a rendered view, whose `enu` is
-    # the exact camera centre (a prior map, `skyloc.sim.prior`): its pose is stored as it is, never fitted
-
-
-@dataclass
-class Group:
-    """The frames on their way into one sub-map and the registrations between them (indices into `frames`).
-
-    Along the track: the open sub-map. In cells: one cell's frames, its sub-map's old frames first when it has
-    one (`record`), then the new ones."""
-
-    frames: list[LearntFrame] = field(default_factory=list)
-    offsets: dict[tuple[int, int], complex] = field(default_factory=dict)  # (i, j): frame j's centre in i, pixels
-    relations: dict[tuple[int, int], complex] = field(default_factory=dict)  # (i, j): factor_i = factor_j · m
-    pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # inlier pixels i, j
-    record: mapstore.SubmapRecord | None = None  # the cell's sub-map as on disk
-    old: int = 0  # frames that came from that sub-map
-    ground_z: float | None = None  # the ground's height (ENU up) where frames with exact poses say it
 
 
 class Learner:
@@ -144,8 +116,7 @@ class Learner:
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
         self._camera = config.estimator.refine and config.estimator.placement == "camera"
-        self._heights: list[float] = []  # fitted heights above ground of this session's posed frames
-        self._yaw_offsets: list[float] = []  # their yaw less the flight direction (radians)
+        self._posing = posefit.SessionPoses(config.estimator.check_fit, config.estimator.prior_straight_deg)
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
         # along the track, each closing sub-map's tags checked against the earlier passes (`registration.tagcheck`)
         self._tags = tagcheck.TagCheck(self._registrar) \
@@ -215,42 +186,14 @@ class Learner:
         del self._groups[cell]
         return self._write(group, cell)
 
-    def _keyframes(self, group: Group, track: np.ndarray) -> list[int]:
-        """A cell's keyframes spread over its ground, separately among the flown frames and among the rendered
-        views of each heading (a prior's views at several headings: each heading is then searched)."""
-        k = self.config.submap.keyframes
-        yaw = [None if f.angles is None else round(float(np.degrees(f.angles[2])) % 360.0, 1) for f in group.frames]
-        picks: list[int] = []
-        for heading in sorted(set(yaw), key=lambda h: -1.0 if h is None else h):
-            members = np.array([i for i, h in enumerate(yaw) if h == heading])
-            picks += members[spread_keyframes(track[members], k)].tolist()
-        return sorted(picks)
-
     def _cell_group(self, cell: Cell) -> Group:
         """The cell's group: pending frames, or on entering a cell that has a sub-map, its frames read back."""
-        if cell in self._groups:
-            return self._groups[cell]
-        group = Group()
-        if cell in self._cell_records:
-            record = next(r for r in self.manifest.submaps if r.id == self._cell_records[cell])
-            submap = mapstore.load_submap(self.map_dir, record)
-            n = len(submap.track)
-            keypoints = register.unpack(submap.refine)[0] if submap.refine else [None] * n
-            poses = camera.unpack(submap.refine) if submap.refine else None
-            focal = poses.focal if poses is not None else np.full(n, np.nan)
-            fixed = submap.refine.get("pose_fixed", np.zeros(n, bool))
-            for k in range(n):
-                samples = [r * n + k for r in range(len(self._rotations))]
-                descriptions = [Description(submap.features[i], None if submap.histograms is None
-                                            else submap.histograms[i], thumbnail=None if submap.thumbnails is None
-                                            else submap.thumbnails[i]) for i in samples]
-                group.frames.append(LearntFrame(record.frames[k], submap.track[k], descriptions, keypoints[k],
-                                                float(focal[k]), poses.angles[k].copy() if fixed[k] else None))
-            group.offsets, group.relations = register.unpack_pairs(submap.refine)
-            group.ground_z = poses.ground_z if fixed.any() else None
-            group.record, group.old = record, n
-        self._groups[cell] = group
-        return group
+        if cell not in self._groups:
+            self._groups[cell] = Group()
+            if cell in self._cell_records:
+                record = next(r for r in self.manifest.submaps if r.id == self._cell_records[cell])
+                self._groups[cell] = read_cell(self.map_dir, record, len(self._rotations))
+        return self._groups[cell]
 
     def _write(self, group: Group, cell: Cell | None = None) -> mapstore.SubmapRecord:
         """Fit a group's models and write its sub-map: a new one, or its cell's, refitted (same id, new file)."""
@@ -262,7 +205,8 @@ class Learner:
         positions = np.tile(track, (turns, 1))
         rotations = np.repeat(np.array(self._rotations), n)
         rows = learnt_rows(self.estimator, rotations)  # what the estimator learns; the search keeps every turn
-        picks = self._keyframes(group, track) if self.cells else keyframe_indices(n, self.config.submap.keyframes)
+        k = self.config.submap.keyframes
+        picks = cell_keyframes(group, track, k) if self.cells else keyframe_indices(n, k)
         keyframes = np.array([r * n + k for r in range(turns) for k in picks])
         keep_thumbnails = self.estimator.scope == "map" or self.cells
         thumbnails = np.array([d.thumbnail for d in samples]) if self.estimator.inputs == "thumbnails" else None
@@ -326,43 +270,21 @@ class Learner:
         return record
 
     def _poses(self, group: Group, track: np.ndarray, factors: np.ndarray) -> camera.Poses:
-        """The sub-map's fitted cameras; frames without a registration get a prior pose from what earlier
-        sub-maps fitted (`skyloc.registration.posefit.with_priors`), and then a factor from it."""
-        sizes = np.array([f.keypoints.size for f in group.frames])
-        fixed = np.array([f.angles is not None for f in group.frames])
-        poses = posefit.fit_submap(track, group.pairs, sizes, np.array([f.focal for f in group.frames]), factors)
-        if fixed.any():  # rendered views: their exact poses, over the ground they were rendered on
-            poses.angles[fixed] = np.array([f.angles for f in group.frames if f.angles is not None])
-            poses.centres[fixed] = track[fixed]
-            poses.ground_z = group.ground_z
-            factors[fixed] = camera.factors(poses, sizes)[fixed]
-            if not np.isfinite(poses.tilt_rms):
-                poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fixed, :2] ** 2)))
-        fitted = np.isfinite(poses.angles).all(axis=1) & ~fixed
-        straight = self.config.estimator.prior_straight_deg
-        if self.config.estimator.check_fit and len(self._heights) >= posefit.MIN_PRIOR_FRAMES:
-            bad = fitted & ~camera.sane(poses, float(np.median(self._heights)))  # they get prior poses (below)
-            poses.angles[bad] = np.nan
-            poses.centres[bad, 2] = track[bad, 2]
-            fitted &= ~bad  # (tilt_rms keeps their tilts: it says how far this sub-map's GPS and images disagree)
-        if len(self._heights) >= posefit.MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
-            offsets = np.array(self._yaw_offsets)
-            offsets = offsets[np.isfinite(offsets)]
-            offset = float(np.angle(np.mean(np.exp(1j * offsets)))) if len(offsets) else 0.0
-            poses, prior = posefit.with_priors(poses, float(np.median(self._heights)), offset, straight)
-            factors[prior] = camera.factors(poses, sizes)[prior]
-        self._heights.extend(poses.centres[fitted, 2] - poses.ground_z)
-        self._yaw_offsets.extend(posefit.yaw_offsets(poses, fitted, straight))
-        self._lengthen(np.array([f.focal for f in group.frames]))
+        """The sub-map's fitted cameras (`posefit.SessionPoses`; fills `factors` from prior poses), and the next
+        sub-maps lengthened to the fitted height's footprint."""
+        focal = np.array([f.focal for f in group.frames])
+        poses = self._posing.fit(track, group.pairs, np.array([f.keypoints.size for f in group.frames]), focal,
+                                 factors, [f.angles for f in group.frames], group.ground_z)
+        self._lengthen(focal)
         return poses
 
     def _lengthen(self, focal: np.ndarray) -> None:
         """Along the track, the next sub-maps span at least `submap.footprints` footprint widths (the fitted heights
         over the focal length in image widths; `SubmapConfig`), and never less than `submap.length_m`."""
         focal = focal[np.isfinite(focal) & (focal > 0)]
-        share = self.config.submap.footprints
-        if share > 0 and self._heights and len(focal):
-            width = float(np.median(self._heights)) / float(np.median(focal))
+        share, heights = self.config.submap.footprints, self._posing.heights
+        if share > 0 and heights and len(focal):
+            width = float(np.median(heights)) / float(np.median(focal))
             self.segmenter.length_m = max(self.config.submap.length_m, share * width)
 
     def close(self) -> list[mapstore.SubmapRecord]:

@@ -12,11 +12,12 @@ are `skyloc.registration.camera`'s.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from skyloc.registration.camera import Poses, matrix, pixel_rays, rotation
+from skyloc.registration import camera
 
 PAIR_POINTS = 60  # inlier pairs per registration used by the pose fit (evenly subsampled)
 TILT_PRIOR_RAD = math.radians(5.0)  # roll and pitch are pulled towards level with this standard deviation
@@ -26,7 +27,7 @@ MIN_PRIOR_FRAMES = 5  # fitted frames (earlier sub-maps) needed before unregiste
 
 
 def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
-              sizes: np.ndarray, focal: np.ndarray, yaw0: np.ndarray, height0: float) -> Poses:
+              sizes: np.ndarray, focal: np.ndarray, yaw0: np.ndarray, height0: float) -> camera.Poses:
     """Attitudes, heights and the ground height of a sub-map's frames from the inlier pixel pairs of its
     registrations (`pairs[(i, j)] = (pixels in i, the same points' pixels in j)`).
 
@@ -39,7 +40,7 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
     """
     n = len(centres)
     used = sorted({i for pair in pairs for i in pair})
-    poses = Poses(np.full((n, 3), np.nan), np.array(centres, float), np.asarray(focal, float),
+    poses = camera.Poses(np.full((n, 3), np.nan), np.array(centres, float), np.asarray(focal, float),
                   float(np.median(centres[:, 2]) - height0))
     if not used or not np.isfinite(yaw0[used]).all():
         return poses
@@ -48,8 +49,8 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
     data = []
     for (i, j), (pi, pj) in pairs.items():
         keep = np.sort(rng.choice(len(pi), PAIR_POINTS, replace=False)) if len(pi) > PAIR_POINTS else slice(None)
-        rays_i = pixel_rays(np.asarray(pi, float)[keep], matrix(focal[i], tuple(sizes[i])))
-        rays_j = pixel_rays(np.asarray(pj, float)[keep], matrix(focal[j], tuple(sizes[j])))
+        rays_i = camera.pixel_rays(np.asarray(pi, float)[keep], camera.matrix(focal[i], tuple(sizes[i])))
+        rays_j = camera.pixel_rays(np.asarray(pj, float)[keep], camera.matrix(focal[j], tuple(sizes[j])))
         data.append((index[i], index[j], rays_i, rays_j, (focal[i] * sizes[i, 0] + focal[j] * sizes[j, 0]) / 2))
     m = len(used)
     base = np.array(centres, float)[used]
@@ -59,7 +60,7 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
 
     def residuals(x: np.ndarray) -> np.ndarray:
         att, dz, g = unpack(x)
-        rots = [rotation(*a) for a in att]
+        rots = [camera.rotation(*a) for a in att]
         out = []
         for a, b, ra, rb, f_px in data:
             ga = _meet(base[a] + [0.0, 0.0, dz[a]], ra @ rots[a].T, g)
@@ -109,7 +110,7 @@ def _meet(centre: np.ndarray, rays: np.ndarray, ground_z: float) -> np.ndarray:
 
 
 def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
-               sizes: np.ndarray, focal: np.ndarray, factors: np.ndarray) -> Poses:
+               sizes: np.ndarray, focal: np.ndarray, factors: np.ndarray) -> camera.Poses:
     """`fit_poses` started from the similarity fit: each frame's yaw from its pixel → ground factor (the compass
     azimuth of its image "up"), the height from the factors' scale (metres per pixel × focal length in pixels)."""
     up = factors * 1j  # image "up" (0, −1 px) is +1j in east/north-positive pixels
@@ -153,14 +154,14 @@ def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
     return out
 
 
-def yaw_offsets(poses: Poses, frames: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
+def yaw_offsets(poses: camera.Poses, frames: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
     """Yaw less the flight direction, wrapped to (−π, π], of the frames a boolean mask selects (NaN where the
     direction is not known: `track_azimuth`)."""
     return np.angle(np.exp(1j * (poses.angles[frames, 2] - track_azimuth(poses.centres, straight_deg)[frames])))
 
 
-def with_priors(poses: Poses, height: float, yaw_offset: float,
-                straight_deg: float = 0.0) -> tuple[Poses, np.ndarray]:
+def with_priors(poses: camera.Poses, height: float, yaw_offset: float,
+                straight_deg: float = 0.0) -> tuple[camera.Poses, np.ndarray]:
     """Frames the fit left without a pose (no registration with a neighbour: little overlap, a turn, water) get
     a level camera whose yaw is the flight direction plus `yaw_offset` (the camera's mounting and the crab
     angle, as fitted on earlier frames), where that direction is known (`track_azimuth` with `straight_deg`:
@@ -174,3 +175,46 @@ def with_priors(poses: Poses, height: float, yaw_offset: float,
     prior &= np.isfinite(azimuth)
     poses.angles[prior] = np.column_stack([np.zeros(prior.sum()), np.zeros(prior.sum()), azimuth[prior] + yaw_offset])
     return poses, prior
+
+
+@dataclass
+class SessionPoses:
+    """A learning session's sub-map cameras, each sub-map's fitted as it closes: what the frames fitted so far say
+    (their heights above the ground and yaws less the flight direction) checks the next fits (`camera.sane`, with
+    `check_fit`) and gives their unregistered frames prior poses, once `MIN_PRIOR_FRAMES` are fitted."""
+
+    check_fit: bool
+    straight_deg: float  # `estimator.prior_straight_deg` (`track_azimuth`)
+    heights: list[float] = field(default_factory=list)  # fitted heights above ground of this session's posed frames
+    yaw_offsets: list[float] = field(default_factory=list)  # their yaw less the flight direction (radians)
+
+    def fit(self, track: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], sizes: np.ndarray,
+            focal: np.ndarray, factors: np.ndarray, exact: list[np.ndarray | None],
+            ground_z: float | None) -> camera.Poses:
+        """A closing sub-map's cameras (`fit_submap` from its similarity `factors`); frames with an `exact` attitude
+        (a prior map's rendered views, over the ground at `ground_z`) keep it; frames without a registration get a
+        prior pose from what earlier sub-maps fitted (`with_priors`), and then a factor from it (in `factors`)."""
+        fixed = np.array([a is not None for a in exact])
+        poses = fit_submap(track, pairs, sizes, focal, factors)
+        if fixed.any():  # rendered views: their exact poses, over the ground they were rendered on
+            poses.angles[fixed] = np.array([a for a in exact if a is not None])
+            poses.centres[fixed] = track[fixed]
+            poses.ground_z = ground_z
+            factors[fixed] = camera.factors(poses, sizes)[fixed]
+            if not np.isfinite(poses.tilt_rms):
+                poses.tilt_rms = float(np.sqrt(np.mean(poses.angles[fixed, :2] ** 2)))
+        fitted = np.isfinite(poses.angles).all(axis=1) & ~fixed
+        if self.check_fit and len(self.heights) >= MIN_PRIOR_FRAMES:
+            bad = fitted & ~camera.sane(poses, float(np.median(self.heights)))  # they get prior poses (below)
+            poses.angles[bad] = np.nan
+            poses.centres[bad, 2] = track[bad, 2]
+            fitted &= ~bad  # (tilt_rms keeps their tilts: it says how far this sub-map's GPS and images disagree)
+        if len(self.heights) >= MIN_PRIOR_FRAMES:  # enough fitted before to trust their height and yaw
+            offsets = np.array(self.yaw_offsets)
+            offsets = offsets[np.isfinite(offsets)]
+            offset = float(np.angle(np.mean(np.exp(1j * offsets)))) if len(offsets) else 0.0
+            poses, prior = with_priors(poses, float(np.median(self.heights)), offset, self.straight_deg)
+            factors[prior] = camera.factors(poses, sizes)[prior]
+        self.heights.extend(poses.centres[fitted, 2] - poses.ground_z)
+        self.yaw_offsets.extend(yaw_offsets(poses, fitted, self.straight_deg))
+        return poses

@@ -49,7 +49,8 @@ from skyloc.config import Config
 from skyloc.describe import Describer
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor, Frame
-from skyloc.learner import Learner, LearntFrame
+from skyloc.learner import Learner
+from skyloc.learnt import LearntFrame
 from skyloc.registration import intrinsics, register
 from skyloc.sim.render import Camera, Ortho, Pose, load_ortho, render_frame
 from skyloc.submap import Cell, cell_of
