@@ -24,7 +24,7 @@ LAYERS: list[tuple[str, ...]] = [
      "skyloc.sim.prior"),  # checked configs; learning
     ("skyloc.tiles", "skyloc.held", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
-    ("skyloc.cli",),
+    ("skyloc.commands", "skyloc.cli"),  # what each command does; the command line over them
 ]
 
 
@@ -86,7 +86,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_the_graph_sees_real_imports():
     graph = import_graph()
     assert "skyloc.config" in graph["skyloc.localiser"] or "skyloc.configure" in graph["skyloc.localiser"]
-    assert "skyloc.io.frames" in graph["skyloc.io.rosbag"] and "skyloc.localiser" in graph["skyloc.cli"]
+    assert "skyloc.io.frames" in graph["skyloc.io.rosbag"] and "skyloc.localiser" in graph["skyloc.commands"]
 
 
 def test_no_import_circle():
