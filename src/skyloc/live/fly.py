@@ -9,19 +9,15 @@
   closed sub-map the worker hands back joins the `Localiser` between two frames. Localisation never waits for
   training (with `speed = "max"` it does, to replay as if the computer kept up). When GPS is lost the open
   sub-map is closed at once, so the ground just flown is usable.
-- the outputs: positions.csv and track.geojson (`skyloc.live.outputs`) a row per frame; after each frame the
-  filter's state goes to the stream (`skyloc.live.stream`), whose thread predicts it to the moment of sending and
-  hands each fix, at `--mavlink-rate`, to the autopilot routes: GPS_INPUT (`skyloc.live.gps_input`), external
-  navigation (`skyloc.live.extnav`), NMEA (`skyloc.live.nmea`), over one MAVLink link (`skyloc.io.mavlink_gps`).
+- the outputs: positions.csv and track.geojson a row per frame (`skyloc.live.outputs`); after each frame the
+  filter's state goes to the stream and on to the autopilot routes (`skyloc.live.routes`).
 
 Restart after a crash: the map holds every sub-map that had closed (`mapstore` writes atomically), and the
 rows already in positions.csv are not redone (frames learnt into a sub-map, frames left out of a closed one as
 too close, and localised frames, are skipped; learning frames of the sub-map that was still open are learnt again).
 
 What the main thread spends besides localising is timed and kept small: a sub-map joining the localiser
-(`Localiser.add_submap`, incremental) and the GeoJSON, rebuilt from a few bytes a frame (`outputs.Track`) at most
-every `geojson_every_s` and rarely enough that it takes at most `geojson_share` of the time (its file is written
-and fsynced in a thread).
+(`Localiser.add_submap`, incremental) and the GeoJSON's rebuilding (`outputs.Written`).
 """
 
 from __future__ import annotations
@@ -53,10 +49,11 @@ from skyloc.live.hints import HintConfig, Hints
 from skyloc.live.learning import CLOSE, LearningWorker
 from skyloc.live.localise import localise
 from skyloc.live.mavlink import MavlinkConfig
-from skyloc.live.outputs import PositionsCsv, Track, write_geojson
+from skyloc.live.outputs import Written
 from skyloc.live.queues import FrameQueue, Queued
 from skyloc.live.report import FlyReport
-from skyloc.live.stream import Altitude, Snapshot, Stream
+from skyloc.live.routes import Autopilot, open_autopilot
+from skyloc.live.stream import Snapshot
 from skyloc.localiser import Localiser
 from skyloc.search.sequence import FilterConfig, SequenceFilter
 
@@ -115,8 +112,7 @@ class _Flight:
         self.worker = LearningWorker(map_dir, self.config, learn_describer, source, self.learning, self.closed,
                                      self.longer_side, self.report, self._fail)
         self.gps = GpsState(options.gps)
-        self.stream: Stream | None = None
-        self.link = None
+        self.autopilot = Autopilot()
         self.hints = Hints(options.hints)
 
     @staticmethod
@@ -170,65 +166,17 @@ class _Flight:
         elif info.get("generation", 0) >= 1:  # the young generation's are too many and too quick to count
             self._stage("gc", self._gc_started)
 
-    def _open_outputs(self) -> None:
-        """The autopilot routes on one link, and the stream that feeds them (none without --mavlink / --nmea); the
-        hints read the link (or the source's MAVLink GPS) and the stream's altitude datum."""
-        o = self.options
-        config = o.mavlink or MavlinkConfig("")
-        if o.mavlink is None and o.nmea is None:
-            self._start_hints(config)
-            return
-        from skyloc.live.extnav import ExtNav
-        from skyloc.live.gps_input import GpsInput
-        from skyloc.live.nmea import NmeaOut
-
-        routes = []
-        try:
-            if config.url:  # empty: NMEA only
-                from skyloc.io.mavlink_gps import MavlinkLink
-
-                self.link = MavlinkLink.open(config.url, system=config.system, component=config.component)
-                if config.gps_input:
-                    self.link.own_gps = config.gps_id  # its echo of skyloc's instance is not a fix
-                    routes.append(GpsInput(self.link, config))
-                if config.extnav != "none":
-                    routes.append(ExtNav(self.link, config))
-            if o.nmea is not None:
-                routes.append(NmeaOut(o.nmea, config.satellites, config.geoid_separation))
-        except BaseException:
-            for route in routes:
-                route.close()
-            if self.link is not None:
-                self.link.close()
-            raise
-        self._start_hints(config)
-        self.stream = Stream(config, routes, self.hints.altitude)
-
-    def _start_hints(self, config: MavlinkConfig) -> None:
-        link = self.link or getattr(self.source, "gps", None)
-        self.hints.link, self.hints.altitude = link, Altitude(self.source.altitude_datum, config, link)
-
-    def _close_outputs(self) -> None:
-        if self.stream is not None:
-            self.stream.close()
-            r = self.report
-            r.streamed, r.claimed = self.stream.sent, self.stream.claimed
-            r.message_latency_ms = list(self.stream.latency_ms)
-        if self.link is not None:
-            self.link.close()
-
     def _run(self) -> FlyReport:
         with mapstore.locked(self.map_dir), threadpoolctl.threadpool_limits(1):
             for folder in (self.map_dir, self.map_dir / "submaps", self.out):
                 remove_temporaries(folder)
-            self.csv = PositionsCsv(self.out / "positions.csv")
-            self.track = Track()
+            self.written = Written(self.out, self.options.geojson_every_s, self.options.geojson_share)
             self.done: set[str] = set()
             # frames of this output learnt into the map up to this time: a learning frame done before it and not
             # in the map was left out as too close (not to be learnt again)
             self.learnt_until = -math.inf
-            for row in self.csv.take_earlier():
-                self.track.add(row)
+            for row in self.written.csv.take_earlier():
+                self.written.track.add(row)
                 self.done.add(row["file"])
                 if row["state"] == "learn" and Path(row["file"]).name in self.learnt_names \
                         and float(row["time"]) > self.learnt_until:
@@ -239,11 +187,9 @@ class _Flight:
             reader = threading.Thread(target=self._read, name="skyloc-reader", daemon=True)
             worker = threading.Thread(target=self.worker.run, name="skyloc-learner", daemon=True)
             start = clock.monotonic()
-            self._last_status = self._last_geojson = 0.0
-            self._geojson_every = self.options.geojson_every_s
-            self._geojson: threading.Thread | None = None
+            self._last_status = 0.0
             try:
-                self._open_outputs()
+                self.autopilot = open_autopilot(self.options.mavlink, self.options.nmea, self.source, self.hints)
                 reader.start()
                 worker.start()
                 while True:
@@ -251,8 +197,9 @@ class _Flight:
                     q, ok = self.input.get(0.05)
                     if self.failure:
                         raise self.failure
-                    if self.stream is not None and self.stream.failure:
-                        raise self.stream.failure
+                    stream = self.autopilot.stream
+                    if stream is not None and stream.failure:
+                        raise stream.failure
                     if not ok:
                         if self.input.closed and not len(self.input):
                             break
@@ -269,11 +216,9 @@ class _Flight:
             finally:
                 self.learning.close()
                 self.input.close()
-                self.csv.close()
-                self._close_outputs()
-                if self._geojson:
-                    self._geojson.join()
-            write_geojson(self.out / "track.geojson", self.track.geojson())
+                self.written.close()
+                self.autopilot.close(self.report)
+            self.written.write_track()
         r = self.report
         r.wall_s = clock.monotonic() - start
         r.drops = {k: self.input.drops[k] + self.learning.drops[k] for k in ("learn", "localise")}
@@ -322,10 +267,10 @@ class _Flight:
 
     def _publish(self, source: str, read_at: float, **kwargs) -> None:
         """The filter after this frame, to the stream (the autopilot routes predict from it until the next)."""
-        if self.stream is None:
+        if self.autopilot.stream is None:
             return
         ready = self.filter.x is not None and self.anchor is not None
-        self.stream.update(Snapshot(copy.copy(self.filter) if ready else None, self.anchor,
+        self.autopilot.stream.update(Snapshot(copy.copy(self.filter) if ready else None, self.anchor,
                                     source if ready else "none", read_at, self.filter.t_accepted,
                                     resets=self.report.restarts, **kwargs))
 
@@ -410,19 +355,9 @@ class _Flight:
         self._stage("write", t2)
 
     def _write(self, row: dict[str, object]) -> None:
-        self.csv.write(row)
-        self.track.add(row)
-        now = clock.monotonic()
-        busy = self._geojson is not None and self._geojson.is_alive()
-        if now - self._last_geojson >= self._geojson_every and not busy:
-            t0 = clock.perf_counter()
-            data = self.track.geojson()
-            self._geojson = threading.Thread(target=write_geojson, args=(self.out / "track.geojson", data),
-                                             name="skyloc-geojson", daemon=True)  # its fsync is not the frame's
-            self._geojson.start()
-            took = self._stage("geojson", t0)
-            self._last_geojson = now
-            self._geojson_every = max(self.options.geojson_every_s, took / 1e3 / self.options.geojson_share)
+        took = self.written.write(row)
+        if took is not None:
+            self.report.stage_ms.setdefault("geojson", array.array("d")).append(took)
 
     def _stage(self, name: str, since: float) -> float:
         """Record the milliseconds of stage `name` since `since` (perf_counter) and return them."""
@@ -435,18 +370,10 @@ class _Flight:
         if not self.options.status or now - self._last_status < 0.5:
             return
         self._last_status = now
-        r = self.report
-        ms = np.mean(r.latency_ms[-20:]) if r.latency_ms else math.nan
         drops = sum(self.input.drops.values()) + sum(self.learning.drops.values())
-        submaps = len(self.localiser.submaps) if self.localiser else 0
-        gps = "good" if self.gps.good else "LOST"
-        sent = ""
-        if self.stream is not None:
-            fix = self.stream.navfix()
-            sent = f", autopilot: {'fix' if fix.claimed else 'NO FIX (' + fix.reason + ')'} ±{fix.sigma_h:.0f} m"
-        print(f"\rfly {now - start:6.1f} s: {r.frames} frames, {submaps} sub-maps, GPS {gps}, "
-              f"learning queue {len(self.learning)}, drops {drops}, {ms:.0f} ms/frame{sent}   ", end="",
-              file=sys.stderr)
+        fix = self.autopilot.stream.navfix() if self.autopilot.stream is not None else None
+        print("\r" + self.report.status(now - start, len(self.localiser.submaps) if self.localiser else 0,
+                                        self.gps.good, len(self.learning), drops, fix), end="", file=sys.stderr)
 
 
 def remove_temporaries(folder: Path) -> None:

@@ -1,5 +1,9 @@
 """What `skyloc fly` leaves on disk as it goes: positions.csv (a row per frame, flushed) and track.geojson.
 
+`Written` writes each row to both: the CSV at once, the GeoJSON rebuilt from a few bytes a frame (`Track`) at most
+every `every_s` and rarely enough that rebuilding takes at most `share` of the time (its file written and fsynced
+in a thread, so the frame does not wait for the disk).
+
 The CSV is opened for appending and each row goes out in one `write` call, so a killed process leaves whole
 lines (a torn last line, should the kernel ever leave one, is cut off when the file is reopened). The GeoJSON
 (RFC 7946: WGS-84 lon/lat/alt) is rewritten atomically, so it is always the old or the new file.
@@ -11,6 +15,8 @@ import csv
 import io
 import json
 import os
+import threading
+import time as clock
 from pathlib import Path
 
 from skyloc.mapstore import atomic_write
@@ -112,3 +118,43 @@ def _coordinate(lat: object, lon: object, alt: object) -> str | None:
 def write_geojson(path: Path, data: bytes) -> None:
     """Replace track.geojson atomically (readers see the old or the new file)."""
     atomic_write(Path(path), data)
+
+
+class Written:
+    """positions.csv and track.geojson in `out`, as a flight writes them (module docstring)."""
+
+    def __init__(self, out: Path, every_s: float, share: float) -> None:
+        self.csv = PositionsCsv(out / "positions.csv")
+        self.track = Track()
+        self.path = out / "track.geojson"
+        self.every_s, self.share = every_s, share
+        self._every, self._last = every_s, 0.0
+        self._thread: threading.Thread | None = None
+
+    def write(self, row: dict[str, object]) -> float | None:
+        """Write one row; the milliseconds this frame spent rebuilding the GeoJSON, where it did."""
+        self.csv.write(row)
+        self.track.add(row)
+        now = clock.monotonic()
+        busy = self._thread is not None and self._thread.is_alive()
+        if now - self._last < self._every or busy:
+            return None
+        t0 = clock.perf_counter()
+        data = self.track.geojson()
+        self._thread = threading.Thread(target=write_geojson, args=(self.path, data), name="skyloc-geojson",
+                                        daemon=True)  # its fsync is not the frame's
+        self._thread.start()
+        took = (clock.perf_counter() - t0) * 1e3
+        self._last = now
+        self._every = max(self.every_s, took / 1e3 / self.share)
+        return took
+
+    def close(self) -> None:
+        """Close the CSV and wait for a GeoJSON still being written."""
+        self.csv.close()
+        if self._thread:
+            self._thread.join()
+
+    def write_track(self) -> None:
+        """The whole track, written now (at the end of the flight)."""
+        write_geojson(self.path, self.track.geojson())

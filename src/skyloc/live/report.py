@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import array
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from skyloc.live.gps import Transition
+from skyloc.live.stream import NavFix
 
 
 @dataclass
@@ -42,6 +44,17 @@ class FlyReport:
     hints: dict[str, int] = field(default_factory=dict)  # localised frames by where their hint's altitude and
     # heading came from ("altitude GLOBAL_POSITION_INT", "altitude held", "heading track", "heading none", ...)
     wall_s: float = 0.0
+
+    def status(self, elapsed_s: float, submaps: int, gps_good: bool, learning: int, drops: int,
+               fix: NavFix | None) -> str:
+        """The one-line live status: frames, sub-maps, the GPS state, the learning queue, drops, the last 20
+        frames' latency and what the autopilot is told (`fix`: None without a stream)."""
+        ms = np.mean(self.latency_ms[-20:]) if self.latency_ms else math.nan
+        sent = "" if fix is None else \
+            f", autopilot: {'fix' if fix.claimed else 'NO FIX (' + fix.reason + ')'} ±{fix.sigma_h:.0f} m"
+        gps = "good" if gps_good else "LOST"
+        return (f"fly {elapsed_s:6.1f} s: {self.frames} frames, {submaps} sub-maps, GPS {gps}, "
+                f"learning queue {learning}, drops {drops}, {ms:.0f} ms/frame{sent}   ")
 
     def summary(self) -> str:
         lines = [f"{self.frames} frames in {self.wall_s:.1f} s ({self.frames / max(self.wall_s, 1e-9):.1f} frames/s): "
