@@ -64,6 +64,18 @@ def describer() -> Describer:
     return Describer(TinyBackbone())
 
 
+def naip_colour(year: str) -> np.ndarray:
+    """NAIP's tile of `year` (../shared/data/naip, 5 m/px) by its colour bands (the GeoTIFF's red, green and blue, as
+    the simulator renders it and `benchmarks/bench_registration.py --naip` reads it; OpenCV's own reader takes the
+    fourth band, near infrared, for alpha and multiplies the colours by it); skipped where the data is absent."""
+    from skyloc.sim.render import load_ortho
+
+    path = next((DATA / "naip").glob(f"m_*_{year}*.tif"), None)
+    if path is None:
+        pytest.skip("no NAIP data")
+    return np.ascontiguousarray(load_ortho(path).image[:, :, :3])
+
+
 def ground_texture(seed: int = 0, width: int = 1400, height: int = 300) -> np.ndarray:
     """Smooth random colour blobs plus fine grain, 1 px = 1 m: every place looks different and has corners."""
     rng = np.random.default_rng(seed)
