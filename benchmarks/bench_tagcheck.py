@@ -31,7 +31,7 @@ from skyloc.describe import make_describer  # noqa: E402
 from skyloc.config import Config  # noqa: E402
 from skyloc.flight import Flight  # noqa: E402
 from skyloc.io.sources import read_manifest  # noqa: E402
-from skyloc.registration import posefit, tagcheck# noqa: E402
+from skyloc.registration import posefit, tagcheck  # noqa: E402
 
 NEAR_MISFIT = 0.3  # frames whose smallest misfit is over this are listed (contradicted: over register.GPS_MISFIT)
 FLIGHTS = ("seneca-split,brighton-split,thermal-m2ea,thermal-m3t,seneca-lines,brighton-line2,callas:base,"

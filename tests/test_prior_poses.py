@@ -18,7 +18,7 @@ from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.registration import camera, posefit, register, tagcheck
 
-from conftest import DATA, need_data, results_arrays, trivial_errors
+from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors
 
 
 def test_the_flight_direction_is_known_only_on_a_straight_run():
@@ -114,6 +114,50 @@ def test_a_tag_the_sub_map_contradicts_is_flagged_only_where_the_earlier_pass_do
     assert not check.flag(tags, offsets, frames, courses).any()
     check.history = [2.0] * tagcheck.MIN_HISTORY
     assert not check.flag(tags, offsets, frames, courses + np.pi).any()  # the earlier pass flown the other way
+
+
+def test_the_tag_check_reads_back_what_it_no_longer_holds_and_measures_the_same():
+    """Five earlier sub-maps of two frames each (ORB keypoints with upright descriptors, 1 m a pixel along a line of
+    ground): a check that holds one sub-map's keypoints at a time, reading the others back through the map file's
+    packing, measures the same residuals as one that holds them all, and holds none of their upright descriptors."""
+    texture = ground_texture(seed=3)
+    registrar = register.Registrar(upright=True)
+    xs = [0, 60, 120, 180, 240, 300, 360, 420, 480, 540]
+    frames = [registrar.detect(texture[:, x:x + 300]) for x in xs]
+    track = np.array([[x + 150.0, 0.0, 100.0] for x in xs])
+    every, bounded = tagcheck.TagCheck(registrar, capacity=None), tagcheck.TagCheck(registrar, capacity=1)
+    for s in range(5):
+        part, factors = frames[2 * s:2 * s + 2], np.full(2, 1.0 + 0j)
+        packed = register.pack(part, factors)
+        every.remember(track[2 * s:2 * s + 2], part, factors, np.full(2, math.pi / 2))
+        bounded.remember(track[2 * s:2 * s + 2], part, factors, np.full(2, math.pi / 2),
+                         reload=lambda packed=packed: register.unpack(packed)[0])
+    queries = [(registrar.detect(texture[:, x:x + 300]), np.array([x + 150.0, 0.0, 100.0])) for x in (30, 270, 90)]
+    measured = [every.residuals(enu, k, math.pi / 2) for k, enu in queries]
+    assert all(len(r) >= 2 for r in measured)  # each registered to earlier frames of two or more sub-maps
+    assert [bounded.residuals(enu, k, math.pi / 2) for k, enu in queries] == measured
+    assert bounded.reads >= 3 and len(bounded._held) == 1 and every.reads == 0
+    assert all(k.upright is None for held in bounded._held.values() for k in held)
+
+
+def test_the_tag_residuals_at_once_are_the_frame_by_frame_ones():
+    """`tagcheck.tag_residuals` gives `confidence._tag_residuals`'s figures bit for bit: on Seneca's GPS log, on a
+    random walk with repeated fixes (frames beside a repeat give none), and on tracks too short for any."""
+    from skyloc import confidence
+    from skyloc.flight import Anchor, flight_enu
+
+    rng = np.random.default_rng(0)
+    walk = np.cumsum(rng.normal(size=(300, 3)) * [10.0, 10.0, 1.0], axis=0)
+    walk[50] = walk[49]
+    tracks = [walk, walk[:4], walk[:5], np.zeros((0, 3))]
+    log = DATA / "seneca" / "gps.csv"
+    if log.exists():
+        flight = read_manifest(log)
+        first = flight.frames[0]
+        tracks.append(flight_enu(flight, Anchor(first.lat, first.lon, first.alt)))
+    for track in tracks:
+        np.testing.assert_array_equal(tagcheck.tag_residuals(track), confidence._tag_residuals(track))
+    assert len(tagcheck.tag_residuals(walk)) < len(walk) - 4
 
 
 @pytest.mark.slow

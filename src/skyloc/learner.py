@@ -221,7 +221,7 @@ class Learner:
             model = self.estimator.snapshot(self._state)
             replaced = mapstore.stage_global_model(self.map_dir, self.manifest, self.estimator.kind, self._state,
                                                    f"continual-{submap_id:06d}{revision}.npz")
-        refine = {}
+        refine, remembered = {}, None
         if group.frames[0].keypoints is not None:
             keypoints = [f.keypoints for f in group.frames]
             courses = posefit.track_azimuth(track, self.config.estimator.prior_straight_deg)
@@ -238,7 +238,7 @@ class Learner:
             if poses is not None:
                 poses.angles[wrong] = np.nan
             if self._tags:
-                self._tags.remember(track, keypoints, factors, courses)
+                remembered = (track, keypoints, factors, courses)
             refine = register.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
             fixed = np.array([f.angles is not None for f in group.frames])
             if fixed.any():
@@ -264,6 +264,9 @@ class Learner:
             self.refits += 1
         if replaced is not None:
             (self.map_dir / replaced).unlink(missing_ok=True)
+        if remembered is not None:  # its keypoints read back from the file when the check no longer holds them
+            self._tags.remember(*remembered, reload=lambda: register.unpack(
+                mapstore.load_submap(self.map_dir, record).refine)[0])
         self.written.append(record)
         if group is self._open:
             self._open = Group()

@@ -17,9 +17,19 @@ inherits it. Two pieces of evidence, both at hand when the sub-map closes (nothi
 A frame with both (1) and not vouched by (2), with residuals to judge by, is flagged: the learner drops its
 registrations and leaves it unposed (it places no query). Without earlier frames flown the same way nothing is
 flagged. `benchmarks/bench_tagcheck.py` prints (2)'s distribution per flight; docs/registration.md, "Wrong GPS tags".
+
+Memory: the check registers a closing frame to earlier frames of the flight, so it needs their keypoints, but only
+of the few earlier frames nearby. It keeps the keypoints of the `CACHED_SUBMAPS` sub-maps it used last (without
+their upright descriptors, which a registration to them does not read) and reads the others back from their files
+when needed (`remember`'s `reload`): the same keypoints, so the same residuals, at a bounded memory
+(`benchmarks/bench_learnt_memory.py`).
 """
 
 from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import replace
+from typing import Callable
 
 import numpy as np
 
@@ -29,6 +39,7 @@ SAME_DEG = 45.0  # earlier frames flown within this of the frame's heading
 NEAREST = 4  # at most this many earlier frames (the nearest) are registered per frame: a bounded cost at close
 REACH_FOOTPRINTS = 0.5  # ... within this share of the footprint's width of its tag (enough ground in common)
 MIN_HISTORY = 10  # residuals needed in the flight before the median vouches for anything
+CACHED_SUBMAPS = 8  # earlier sub-maps whose keypoints stay in memory (those used last); others are read back
 
 
 def misfits(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> list[float]:
@@ -52,16 +63,41 @@ def contradicted(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: 
 
 
 class TagCheck:
-    """What a learner keeps of the frames it wrote this flight, to check the next sub-maps' tags against."""
+    """What a learner keeps of the frames it wrote this flight, to check the next sub-maps' tags against: every
+    frame's tag, factor, footprint width and heading, and the keypoints of the `capacity` sub-maps used last (None:
+    all), the others read back by their `reload` when needed (module docstring)."""
 
-    def __init__(self, registrar: register.Registrar) -> None:
+    def __init__(self, registrar: register.Registrar, capacity: int | None = CACHED_SUBMAPS) -> None:
         self.registrar = registrar
+        self.capacity = capacity
         self.ground = np.zeros((0, 2))
-        self.keypoints: list[register.Keypoints] = []
         self.factors = np.zeros(0, complex)
         self.widths = np.zeros(0)  # each frame's footprint width (metres): |factor| × image width
         self.courses = np.zeros(0)
         self.history: list[float] = []  # every residual measured so far in the flight (metres)
+        self.where = np.zeros((0, 2), int)  # per frame: its sub-map (an index into `_reload`), its index there
+        self._reload: list[Callable[[], list[register.Keypoints]] | None] = []  # per sub-map remembered
+        self._held: OrderedDict[int, list[register.Keypoints]] = OrderedDict()  # sub-map → keypoints, last used last
+        self.reads = 0  # sub-maps read back
+
+    def keypoints(self, i: int) -> register.Keypoints:
+        """Earlier frame i's keypoints (its sub-map's read back where they are not held)."""
+        s, k = (int(v) for v in self.where[i])
+        if s not in self._held:
+            self._held[s] = [_for_check(kp) for kp in self._reload[s]()]
+            self.reads += 1
+        self._held.move_to_end(s)
+        self._evict(s)
+        return self._held[s][k]
+
+    def _evict(self, using: int) -> None:
+        """Forget the keypoints of the sub-maps used longest ago beyond `capacity` (never `using`'s, nor any that
+        cannot be read back)."""
+        while self.capacity is not None and len(self._held) > self.capacity:
+            oldest = next((s for s in self._held if self._reload[s] is not None and s != using), None)
+            if oldest is None:
+                return
+            del self._held[oldest]
 
     def residuals(self, enu: np.ndarray, keypoints: register.Keypoints, course: float) -> list[float]:
         """The frame's residuals against earlier frames flown the same way nearby (metres)."""
@@ -74,10 +110,11 @@ class TagCheck:
         near = np.flatnonzero((gap <= reach) & (turn <= np.radians(SAME_DEG)) & np.isfinite(self.factors))
         out = []
         for i in near[np.argsort(gap[near], kind="stable")][:NEAREST]:
-            r = self.registrar.register(keypoints, self.keypoints[i])
+            earlier = self.keypoints(i)
+            r = self.registrar.register(keypoints, earlier)
             if r is None or r.inliers < 2 * register.MIN_INLIERS:
                 continue
-            offset = register.relation(r, keypoints, self.keypoints[i])[0]  # the frame's centre in the earlier one
+            offset = register.relation(r, keypoints, earlier)[0]  # the frame's centre in the earlier one
             out.append(float(abs(complex(*self.ground[i]) + self.factors[i] * offset - complex(*enu[:2]))))
         return out
 
@@ -95,10 +132,50 @@ class TagCheck:
         return bad
 
     def remember(self, track: np.ndarray, keypoints: list[register.Keypoints], factors: np.ndarray,
-                 courses: np.ndarray) -> None:
-        """Keep a written sub-map's frames (their tags, keypoints, fitted factors and headings)."""
+                 courses: np.ndarray, reload: Callable[[], list[register.Keypoints]] | None = None) -> None:
+        """Keep a written sub-map's frames (their tags, keypoints, fitted factors and headings); `reload` gives its
+        keypoints again (from its file), so that they need not stay in memory (None: they do)."""
+        s = len(self._reload)
+        self._reload.append(reload)
+        self._held[s] = [_for_check(k) for k in keypoints]
+        self.where = np.vstack([self.where, np.column_stack([np.full(len(track), s), np.arange(len(track))])])
         self.ground = np.vstack([self.ground, track[:, :2]])
-        self.keypoints += keypoints
         self.factors = np.concatenate([self.factors, factors])
         self.widths = np.concatenate([self.widths, np.abs(factors) * np.array([k.size[0] for k in keypoints])])
         self.courses = np.concatenate([self.courses, courses])
+        self._evict(s)
+
+
+def _for_check(k: register.Keypoints) -> register.Keypoints:
+    """Keypoints as a registration to them reads them: without the upright descriptors (a query's, not theirs)."""
+    return k if getattr(k, "upright", None) is None else replace(k, upright=None)
+
+
+def tag_residuals(track: np.ndarray) -> np.ndarray:
+    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres), as
+    `skyloc.confidence._tag_residuals` computes it frame by frame (the same figures, t15w's note), for all frames at
+    once: the cubic through the neighbours in the distance flown (Lagrange, at the frame's projection on the chord
+    p₋₁ → p₊₁), across the track (perpendicular to that chord), over √(1 + Σ wᵢ²). Frames whose neighbours lie
+    within a millimetre of each other give none. 13,000 frames: 1,065 ms → 4.8 ms (`benchmarks/bench_learnt_memory.py
+    --residuals 13000`)."""
+    en = np.asarray(track, float)[:, :2]
+    if len(en) < 5:
+        return np.zeros(0)
+    k = np.arange(2, len(en) - 2)
+    q = np.stack([en[k - 2], en[k - 1], en[k + 1], en[k + 2]], axis=1)  # (m, 4, 2)
+    steps = np.linalg.norm(np.diff(q, axis=1), axis=2)  # (m, 3)
+    keep = steps.min(axis=1) > 1e-3
+    q, steps, p = q[keep], steps[keep], en[k[keep]]
+    u = (q[:, 2] - q[:, 1]) / steps[:, 1:2]
+    s = np.column_stack([-steps[:, 0], np.zeros(len(q)), steps[:, 1], steps[:, 1] + steps[:, 2]])
+    along = p - q[:, 1]
+    # products as `@` takes them frame by frame (numpy's matmul, stacked): the same figures to the last bit
+    s0 = np.clip(np.matmul(along[:, None, :], u[:, :, None])[:, 0, 0], 0.0, steps[:, 1])
+    w = np.ones((len(q), 4))
+    for i in range(4):
+        for j in range(4):
+            if j != i:
+                w[:, i] = w[:, i] * ((s0 - s[:, j]) / (s[:, i] - s[:, j]))
+    off = p - np.matmul(w[:, None, :], q)[:, 0]
+    norm = np.matmul(w[:, None, :], w[:, :, None])[:, 0, 0]
+    return (u[:, 0] * off[:, 1] - u[:, 1] * off[:, 0]) / np.sqrt(1.0 + norm)
