@@ -205,8 +205,8 @@ class Learner:
         positions = np.tile(track, (turns, 1))
         rotations = np.repeat(np.array(self._rotations), n)
         rows = learnt_rows(self.estimator, rotations)  # what the estimator learns; the search keeps every turn
-        k = self.config.submap.keyframes
-        picks = cell_keyframes(group, track, k) if self.cells else keyframe_indices(n, k)
+        count = self.config.submap.keyframes
+        picks = cell_keyframes(group, track, count) if self.cells else keyframe_indices(n, count)
         keyframes = np.array([r * n + k for r in range(turns) for k in picks])
         keep_thumbnails = self.estimator.scope == "map" or self.cells
         thumbnails = np.array([d.thumbnail for d in samples]) if self.estimator.inputs == "thumbnails" else None

@@ -216,8 +216,8 @@ class _Flight:
             finally:
                 self.learning.close()
                 self.input.close()
-                self.written.close()
                 self.autopilot.close(self.report)
+                self.written.close()
             self.written.write_track()
         r = self.report
         r.wall_s = clock.monotonic() - start
