@@ -11,9 +11,9 @@ is the same for two runs that decide the same. Run it with `PYTHONPATH` on two t
 
     nice python benchmarks/bench_learnt_memory.py --residuals 13000
 
-The GPS tags' residuals across the track (`tag_noise_m`, computed once as a map opens): the frame-by-frame loop
-(`skyloc.confidence._tag_residuals`) against `tagcheck.tag_residuals` on a track of that many frames (Seneca's
-GPS log, 167 fixes, laid end to end with its tags' own noise), its time (best of 3) and whether the two agree.
+The GPS tags' residuals across the track (`tag_noise_m`, computed once as a map opens,
+`skyloc.confidence._tag_residuals`) on a track of that many frames (Seneca's GPS log, 167 fixes, laid end to end
+with its tags' own noise): their time (best of 3) and the tag noise they give.
 """
 
 from __future__ import annotations
@@ -107,7 +107,8 @@ def run(train: Flight, map_dir: Path) -> Measured:
 
 
 def residuals(frames: int) -> None:
-    """Time the loop and the vectorised tag residuals on one long track; say whether they agree."""
+    """Time the tag residuals on one long track (the frame-by-frame loop they replaced took 1,065 ms at 13,000
+    frames, main 14f30de with this command) and the tag noise they give."""
     from skyloc import confidence
     from skyloc.flight import Anchor, flight_enu
 
@@ -116,17 +117,10 @@ def residuals(frames: int) -> None:
     one = flight_enu(log, Anchor(first.lat, first.lon, first.alt))
     copies = -(-frames // len(one))
     track = np.concatenate([one + [0.0, 500.0 * c, 0.0] for c in range(copies)])[:frames]
-    for name, f in (("loop (confidence._tag_residuals)", confidence._tag_residuals),
-                    ("vectorised (tagcheck.tag_residuals)", getattr(tagcheck, "tag_residuals", None))):
-        if f is None:
-            continue
-        best = min(_timed(f, track) for _ in range(3))
-        print(f"{name:<38} {len(track)} frames: {best * 1e3:8.1f} ms", flush=True)
-    if hasattr(tagcheck, "tag_residuals"):
-        a, b = confidence._tag_residuals(track), tagcheck.tag_residuals(track)
-        print(f"residuals: {len(a)} and {len(b)}; identical: {a.shape == b.shape and bool(np.array_equal(a, b))}; "
-              f"max |difference| {np.max(np.abs(a - b)) if a.shape == b.shape and len(a) else float('nan'):.3g} m; "
-              f"tag noise {confidence._noise([a]):.6f} and {confidence._noise([b]):.6f} m")
+    best = min(_timed(confidence._tag_residuals, track) for _ in range(3))
+    r = confidence._tag_residuals(track)
+    print(f"confidence._tag_residuals, {len(track)} frames: {best * 1e3:.1f} ms, {len(r)} residuals, "
+          f"tag noise {confidence._noise([r]):.6f} m", flush=True)
 
 
 def _timed(f, track: np.ndarray) -> float:

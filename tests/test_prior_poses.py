@@ -140,8 +140,26 @@ def test_the_tag_check_reads_back_what_it_no_longer_holds_and_measures_the_same(
     assert all(k.upright is None for held in bounded._held.values() for k in held)
 
 
+def _frame_by_frame(track: np.ndarray) -> np.ndarray:
+    """The tag residuals by their definition, one frame at a time (`confidence._tag_residuals` up to main 14f30de)."""
+    en = np.asarray(track, float)[:, :2]
+    out = []
+    for k in range(2, len(en) - 2):
+        q = en[[k - 2, k - 1, k + 1, k + 2]]
+        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        if steps.min() <= 1e-3:
+            continue
+        u = (q[2] - q[1]) / steps[1]
+        s = np.array([-steps[0], 0.0, steps[1], steps[1] + steps[2]])
+        s0 = float(np.clip((en[k] - q[1]) @ u, 0.0, steps[1]))
+        w = np.array([np.prod([(s0 - s[j]) / (s[i] - s[j]) for j in range(4) if j != i]) for i in range(4)])
+        off = en[k] - w @ q
+        out.append((u[0] * off[1] - u[1] * off[0]) / math.sqrt(1.0 + float(w @ w)))
+    return np.array(out)
+
+
 def test_the_tag_residuals_at_once_are_the_frame_by_frame_ones():
-    """`tagcheck.tag_residuals` gives `confidence._tag_residuals`'s figures bit for bit: on Seneca's GPS log, on a
+    """`confidence._tag_residuals` gives the frame-by-frame definition's figures bit for bit: on Seneca's GPS log, on a
     random walk with repeated fixes (frames beside a repeat give none), and on tracks too short for any."""
     from skyloc import confidence
     from skyloc.flight import Anchor, flight_enu
@@ -156,8 +174,10 @@ def test_the_tag_residuals_at_once_are_the_frame_by_frame_ones():
         first = flight.frames[0]
         tracks.append(flight_enu(flight, Anchor(first.lat, first.lon, first.alt)))
     for track in tracks:
-        np.testing.assert_array_equal(tagcheck.tag_residuals(track), confidence._tag_residuals(track))
-    assert len(tagcheck.tag_residuals(walk)) < len(walk) - 4
+        got, want = confidence._tag_residuals(track), _frame_by_frame(track)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    assert len(confidence._tag_residuals(walk)) < len(walk) - 4
 
 
 @pytest.mark.slow

@@ -67,25 +67,33 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
 
 
 def _tag_residuals(track: np.ndarray) -> np.ndarray:
-    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres):
-    the cubic through them in the distance flown (Lagrange, the frame's own distance its projection on the chord
-    p₋₁ → p₊₁), exact on a smooth curve at any pace, and across the track (perpendicular to that chord) exact on a
-    straight line. A frame between neighbours twice as far apart as the others (a test frame left out of the
-    track) is predicted as well as any. The residual is the noise of five tags, √(1 + Σ wᵢ²) times one tag's."""
+    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres),
+    for all frames at once: the cubic through them in the distance flown (Lagrange, the frame's own distance its
+    projection on the chord p₋₁ → p₊₁), exact on a smooth curve at any pace, and across the track (perpendicular to
+    that chord) exact on a straight line. A frame between neighbours twice as far apart as the others (a test frame
+    left out of the track) is predicted as well as any. The residual is the noise of five tags, √(1 + Σ wᵢ²) times
+    one tag's. Frames whose neighbours lie within a millimetre of each other give none."""
     en = np.asarray(track, float)[:, :2]
-    out = []
-    for k in range(2, len(en) - 2):
-        q = en[[k - 2, k - 1, k + 1, k + 2]]
-        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
-        if steps.min() <= 1e-3:
-            continue
-        u = (q[2] - q[1]) / steps[1]
-        s = np.array([-steps[0], 0.0, steps[1], steps[1] + steps[2]])
-        s0 = float(np.clip((en[k] - q[1]) @ u, 0.0, steps[1]))
-        w = np.array([np.prod([(s0 - s[j]) / (s[i] - s[j]) for j in range(4) if j != i]) for i in range(4)])
-        off = en[k] - w @ q
-        out.append((u[0] * off[1] - u[1] * off[0]) / math.sqrt(1.0 + float(w @ w)))
-    return np.array(out)
+    if len(en) < 5:
+        return np.zeros(0)
+    k = np.arange(2, len(en) - 2)
+    q = np.stack([en[k - 2], en[k - 1], en[k + 1], en[k + 2]], axis=1)  # (m, 4, 2)
+    steps = np.linalg.norm(np.diff(q, axis=1), axis=2)  # (m, 3)
+    keep = steps.min(axis=1) > 1e-3
+    q, steps, p = q[keep], steps[keep], en[k[keep]]
+    u = (q[:, 2] - q[:, 1]) / steps[:, 1:2]
+    s = np.column_stack([-steps[:, 0], np.zeros(len(q)), steps[:, 1], steps[:, 1] + steps[:, 2]])
+    along = p - q[:, 1]
+    # products as `@` takes them frame by frame (numpy's matmul, stacked): the same figures to the last bit
+    s0 = np.clip(np.matmul(along[:, None, :], u[:, :, None])[:, 0, 0], 0.0, steps[:, 1])
+    w = np.ones((len(q), 4))
+    for i in range(4):
+        for j in range(4):
+            if j != i:
+                w[:, i] = w[:, i] * ((s0 - s[:, j]) / (s[:, i] - s[:, j]))
+    off = p - np.matmul(w[:, None, :], q)[:, 0]
+    norm = np.matmul(w[:, None, :], w[:, :, None])[:, 0, 0]
+    return (u[:, 0] * off[:, 1] - u[:, 1] * off[:, 0]) / np.sqrt(1.0 + norm)
 
 
 def tag_noise_m(tracks: list[np.ndarray]) -> float:

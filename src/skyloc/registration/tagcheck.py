@@ -150,32 +150,3 @@ def _for_check(k: register.Keypoints) -> register.Keypoints:
     """Keypoints as a registration to them reads them: without the upright descriptors (a query's, not theirs)."""
     return k if getattr(k, "upright", None) is None else replace(k, upright=None)
 
-
-def tag_residuals(track: np.ndarray) -> np.ndarray:
-    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres), as
-    `skyloc.confidence._tag_residuals` computes it frame by frame (the same figures, t15w's note), for all frames at
-    once: the cubic through the neighbours in the distance flown (Lagrange, at the frame's projection on the chord
-    p₋₁ → p₊₁), across the track (perpendicular to that chord), over √(1 + Σ wᵢ²). Frames whose neighbours lie
-    within a millimetre of each other give none. 13,000 frames: 1,065 ms → 4.8 ms (`benchmarks/bench_learnt_memory.py
-    --residuals 13000`)."""
-    en = np.asarray(track, float)[:, :2]
-    if len(en) < 5:
-        return np.zeros(0)
-    k = np.arange(2, len(en) - 2)
-    q = np.stack([en[k - 2], en[k - 1], en[k + 1], en[k + 2]], axis=1)  # (m, 4, 2)
-    steps = np.linalg.norm(np.diff(q, axis=1), axis=2)  # (m, 3)
-    keep = steps.min(axis=1) > 1e-3
-    q, steps, p = q[keep], steps[keep], en[k[keep]]
-    u = (q[:, 2] - q[:, 1]) / steps[:, 1:2]
-    s = np.column_stack([-steps[:, 0], np.zeros(len(q)), steps[:, 1], steps[:, 1] + steps[:, 2]])
-    along = p - q[:, 1]
-    # products as `@` takes them frame by frame (numpy's matmul, stacked): the same figures to the last bit
-    s0 = np.clip(np.matmul(along[:, None, :], u[:, :, None])[:, 0, 0], 0.0, steps[:, 1])
-    w = np.ones((len(q), 4))
-    for i in range(4):
-        for j in range(4):
-            if j != i:
-                w[:, i] = w[:, i] * ((s0 - s[:, j]) / (s[:, i] - s[:, j]))
-    off = p - np.matmul(w[:, None, :], q)[:, 0]
-    norm = np.matmul(w[:, None, :], w[:, :, None])[:, 0, 0]
-    return (u[:, 0] * off[:, 1] - u[:, 1] * off[:, 0]) / np.sqrt(1.0 + norm)
