@@ -61,3 +61,27 @@ def test_registration_knobs_are_checked_and_papers_preset_is_one_setting_away():
             validate(c)
     papers = load_config(Path(__file__).resolve().parents[1] / "configs" / "papers.toml")
     assert papers == Config.papers() and not papers.estimator.refine and Config().estimator.refine
+
+
+def test_the_docs_list_every_setting_with_its_default(tmp_path: Path):
+    """docs/config.md's defaults block names every key of every stage and loads into exactly `Config()`: the page a
+    user sets skyloc up from cannot drift from the code."""
+    import dataclasses
+    import tomllib
+
+    text = (Path(__file__).parents[1] / "docs" / "config.md").read_text()
+    block = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    listed = tomllib.loads(block)
+    stages = {f.name: f.type for f in dataclasses.fields(Config)}
+    assert set(listed) == set(stages)
+    for name, stage in listed.items():
+        fields = {f.name for f in dataclasses.fields(getattr(Config(), name))}
+        assert set(stage) <= fields, f"[{name}] lists keys the code does not have: {set(stage) - fields}"
+        unlisted = fields - set(stage) - _COMMENTED.get(name, set())
+        assert not unlisted, f"[{name}] does not list {unlisted}"
+    p = tmp_path / "docs.toml"
+    p.write_text(block)
+    assert load_config(p) == Config()
+
+
+_COMMENTED = {"descriptor": {"weights"}}  # listed as a comment: a path to the user's own weights, none by default
