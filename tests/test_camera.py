@@ -247,3 +247,36 @@ def test_the_attitude_hint_places_a_high_tilted_query_where_the_images_cannot():
     assert blind_m > 0.5 * level  # measured 25.7 m
     assert hinted_m < 0.15 * min(blind_m, level) and hinted_m < 4.0  # measured 1.3 m
     np.testing.assert_allclose(np.degrees(hinted.angles[:2]), np.degrees([roll, pitch]), atol=0.3)
+
+
+def test_the_query_pose_fit_is_scipys_own_finite_differences_to_the_bit():
+    """`_level_prior` hands least_squares its own 2-point Jacobian (cheaper: what a column leaves unchanged is
+    computed once): the pose and covariance are those of scipy's default (`approx_derivative`) to the bit, blind and
+    hinted."""
+    from scipy.optimize import least_squares
+    rng = np.random.default_rng(7)
+    size = (512, 384)
+    K = camera.matrix(camera.focal_from_fov(60.0), size)
+    R = camera.rotation(math.radians(2.0), math.radians(-1.5), math.radians(40.0))
+    centre = np.array([3.0, -2.0, 80.0])
+    pixels = np.column_stack([rng.uniform(0, size[0], 60), rng.uniform(0, size[1], 60)])
+    points = camera._cast(centre, R, K, pixels, 0.0)
+    noisy = pixels + rng.normal(0.0, 1.0, pixels.shape)
+    start_R = camera.rotation(0.0, 0.0, math.radians(38.0))
+    for sigma, level in ((math.radians(5.0), np.zeros(2)), (camera.ATTITUDE_HINT_RAD, np.radians([2.0, -1.5]))):
+        def residuals(x):
+            r = camera._project(points, K, camera.rotation(*x[:3]), x[3:]) - noisy
+            return np.concatenate([r.ravel(), (x[:2] - level) / sigma])
+
+        start = camera.angles(start_R)
+        if level.any():
+            start[:2] = level
+        fit = least_squares(residuals, np.concatenate([start, centre + [2.0, 1.0, 3.0]]), loss="soft_l1",
+                            f_scale=1.0, max_nfev=100)
+        R_fit, c_fit, cov = camera._level_prior(points, noisy, K, start_R, centre + [2.0, 1.0, 3.0], sigma, level)
+        np.testing.assert_array_equal(c_fit, fit.x[3:])
+        np.testing.assert_array_equal(R_fit, camera.rotation(*fit.x[:3]))
+        m = 2 * len(points)
+        expected = np.linalg.inv(fit.jac.T @ fit.jac)[3:, 3:] * max(float(np.sum(fit.fun[:m] ** 2)) / (m - 6), 1e-6)
+        np.testing.assert_array_equal(cov, expected)
+        assert np.linalg.norm(c_fit[:2] - centre[:2]) < 2.0

@@ -50,6 +50,7 @@ MAX_RMS_PX = 2.0  # a pose whose inliers reproject worse than this is not truste
 MAX_TILT_DEG = 20.0  # a query pose tilted more is not trusted (Seneca's fitted training frames: |tilt| p90 ~10°)
 MIN_PRIOR_FRAMES = 5  # fitted frames (earlier sub-maps) needed before unregistered frames get a prior pose
 HEIGHT_RANGE = (0.6, 1.6)  # the query's height over the training frames' (the same flight, about the same height)
+FD_STEP = np.finfo(np.float64).eps ** 0.5  # scipy's relative step for 2-point differences (`_level_prior`)
 _BODY_TO_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 _NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
@@ -325,14 +326,36 @@ def _level_prior(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.nd
     and pitch off `level` over `sigma` (radians): a prior of a level (or the known) attitude, one pixel per
     standard deviation (soft L1).
     Also the centre's (east, north, up) covariance: (JᵀJ)⁻¹ of the fit scaled by its residual variance per pixel."""
+    def seen(R: np.ndarray, offsets: np.ndarray, x: np.ndarray) -> np.ndarray:  # `offsets`: points − x[3:]
+        p = offsets @ R @ K.T  # as `_project`
+        return np.concatenate([(p[:, :2] / p[:, 2:3] - pixels).ravel(), (x[:2] - level) / sigma])
+
+    last: list[np.ndarray] = []  # the point scipy evaluated last and its residuals: the Jacobian's f0
+
     def residuals(x: np.ndarray) -> np.ndarray:
-        r = _project(points, K, rotation(*x[:3]), x[3:]) - pixels
-        return np.concatenate([r.ravel(), (x[:2] - level) / sigma])
+        last[:] = [x.copy(), seen(rotation(*x[:3]), points - x[3:], x)]
+        return last[1]
+
+    def jacobian(x: np.ndarray) -> np.ndarray:
+        """scipy's own 2-point finite differences (`approx_derivative`, to the bit), without its overhead and with
+        what a column leaves unchanged computed once: the rotation for the centre's columns, the offsets for the
+        angles'."""
+        f0 = last[1] if last and np.array_equal(last[0], x) else residuals(x)
+        h = FD_STEP * ((x >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(x))
+        R, offsets = rotation(*x[:3]), points - x[3:]
+        J = np.empty((len(x), len(f0)))
+        for i in range(len(x)):
+            x1 = np.copy(x)
+            x1[i] = x[i] + h[i]
+            f = seen(rotation(*x1[:3]), offsets, x1) if i < 3 else seen(R, points - x1[3:], x1)
+            J[i] = (f - f0) / ((x[i] + h[i]) - x[i])
+        return J.T
 
     start = angles(R)
     if level.any():  # start from the known attitude: the homography's tilt is what is poorly determined
         start[:2] = level
-    fit = least_squares(residuals, np.concatenate([start, centre]), loss="soft_l1", f_scale=1.0, max_nfev=100)
+    fit = least_squares(residuals, np.concatenate([start, centre]), jacobian, loss="soft_l1", f_scale=1.0,
+                        max_nfev=100)
     m = 2 * len(points)
     variance = float(np.sum(fit.fun[:m] ** 2)) / max(m - 6, 1)
     try:
