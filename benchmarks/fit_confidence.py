@@ -2,20 +2,23 @@
 
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
-        [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1]
+        [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
+        [--rival-sigmas 3,…]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
-`sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method) over a grid of the constants. `--evaluate NAME=FILE`
-adds a flight from `skyloc evaluate MAP TEST --json FILE` (the real default splits: Seneca's and Brighton's
-`train.csv` / `test.csv`). A flight is the set of scenarios localised on one map (Callas's base, height and
-heading variants are one flight: one map). The constants chosen put the most flights on both targets (60–80 % at
-1σ, ≥ 90 % at 2σ), then the fewest under 90 % at 2σ, then the least loss: per flight how far its 1σ / 2σ coverage
-lies from 68 % / 95 % (a miss of the targets weighing 4×), summed over flights. Prints each scenario's coverage
-under method "tilt", the "georef" σ before the misfit and the default, the fit on every flight, then for each
-flight the constants fitted on all the others and its coverage under them (figures on data the constants were
-not chosen on). Then, for the
-defaults, what `skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with
-`sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights.
+every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
+`outside_map` or not) over a grid of the constants. `--evaluate NAME=FILE` adds a flight from
+`skyloc evaluate MAP TEST --json FILE` (the real default splits: Seneca's and Brighton's `train.csv` / `test.csv`).
+A flight is the set of scenarios localised on one map (Callas's base, height and heading variants are one flight:
+one map). First prints what each scenario's registered errors are made of (`diagnose`: the bias they share, the
+scatter about it, the error over the formal σ, flown the same way as the frame registered on or the other way).
+The constants chosen put the most scenarios on both targets (60–80 % at 1σ, ≥ 90 % at 2σ), then the fewest under
+90 % at 2σ, then the least loss: per scenario how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the
+targets weighing 4×), summed. Prints each scenario's coverage under method "tilt", the "georef" σ before the
+misfit and the default, the fit on every flight, then for each flight the constants fitted on all the others and
+its coverage under them (figures on data the constants were not chosen on). Then, for the defaults, what
+`skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with `sigma_m` ≤ T, and their
+p90 / max horizontal error, on the real and on the simulated flights.
 """
 
 from __future__ import annotations
@@ -48,18 +51,49 @@ def load(path: Path, evaluated: list[str]) -> tuple[dict[str, list[tuple[float, 
 
 
 def coverage(rows: list[tuple[float, dict]], config: ConfidenceConfig) -> tuple[float, float, float]:
-    """1σ and 2σ coverage and the median σ of a scenario's frames under `config` (unregistered frames keep theirs:
-    both methods share that rule)."""
-    sigma = np.array([sigma_m(f["evidence"], config, True) if f["refined"] else f["sigma_m"] for _, f in rows],
-                     float)
+    """1σ and 2σ coverage and the median σ of a scenario's frames under `config`, every frame's σ recomputed from
+    its evidence (registered or not, flagged `outside_map` or not)."""
+    sigma = np.array([frame_sigma(f, config) for _, f in rows], float)
     error = np.array([e for e, _ in rows])
     ok = np.isfinite(sigma)
     return float(np.mean(error[ok] <= sigma[ok])), float(np.mean(error[ok] <= 2 * sigma[ok])), float(np.median(sigma))
 
 
+def frame_sigma(frame: dict, config: ConfidenceConfig) -> float:
+    """A frame's `sigma_m` under `config`, from its evidence (its own where the evidence is too old to hold the
+    terms)."""
+    try:
+        return sigma_m(frame["evidence"], config, bool(frame["refined"]), bool(frame["outside_map"]))
+    except KeyError:
+        return frame["sigma_m"]
+
+
 def loss(c1: float, c2: float) -> float:
     return ((c1 - 0.68) ** 2 + 4 * max(0.0, 0.60 - c1) ** 2 + 4 * max(0.0, c1 - 0.80) ** 2
             + 0.5 * (c2 - 0.95) ** 2 + 4 * max(0.0, 0.90 - c2) ** 2)
+
+
+def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
+    """Per scenario, what its registered frames' errors are made of: the mean error vector (a bias shared by every
+    frame: an offset the map cannot see) and the RMS scatter about it, their median error over the formal PnP σ,
+    and the median error of the frames flown the same way as the frame they registered on (turned < 60°) and of
+    those flown the other way (> 120°): an offset fixed in the aircraft's frame cancels in the first and doubles in
+    the second."""
+    print("registered frames: n, bias m (mean error vector) / scatter m (RMS about it), median error / formal σ, "
+          "median error same way | other way (m)")
+    for name, frames in rows.items():
+        reg = [f for _, f in frames if f["refined"] and not f["outside_map"]]
+        if not reg:
+            continue
+        d = np.array([np.subtract(f["estimate"][:2], f["truth"][:2]) for f in reg])
+        e = np.linalg.norm(d, axis=1)
+        formal = np.array([f["evidence"]["formal_m"] for f in reg])
+        turn = np.array([f["evidence"].get("turn_deg", np.nan) for f in reg])
+        bias = d.mean(axis=0)
+        way = [f"{np.median(e[m]):.2f} ({m.sum()})" if m.any() else "-" for m in (turn < 60, turn > 120)]
+        scatter = np.sqrt(np.mean(np.sum((d - bias) ** 2, axis=1)))
+        print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {scatter:5.2f}  {np.median(e / formal):5.2f}"
+              f"  {way[0]} | {way[1]}")
 
 
 def main() -> None:
@@ -72,15 +106,20 @@ def main() -> None:
     parser.add_argument("--georef-k", default="4,5,6,7,8,9,10,12")
     parser.add_argument("--resolution-px", default="0,1")
     parser.add_argument("--floor-px", default="1")
+    parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
+    parser.add_argument("--rival-sigmas", default="3")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate)
+    diagnose(rows)
     flights: dict[str, list[str]] = {}
     for name in rows:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
-    grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c)
-            for a, m, b, r, c in itertools.product(*[[float(v) for v in g.split(",")] for g in (
-                args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px)])]
+    grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c,
+                             outside_footprints=o, rival_sigmas=rp)
+            for a, m, b, r, c, o, rp in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px,
+                args.outside_footprints, args.rival_sigmas)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -88,15 +127,11 @@ def main() -> None:
             cache[k, name] = coverage(rows[name], grid[k])
         return cache[k, name]
 
-    def flight_coverage(k: int, flight: str) -> tuple[float, float]:
-        c = [cov(k, n) for n in flights[flight]]
-        return float(np.mean([x[0] for x in c])), float(np.mean([x[1] for x in c]))
-
     def best(chosen: list[str]) -> int:
-        """The most flights on both targets, then the fewest under 90 % at 2σ (a wrong fix sent with a small σ),
-        then the least loss, then the smallest constants."""
+        """The most scenarios of the `chosen` flights on both targets, then the fewest under 90 % at 2σ (a wrong
+        fix sent with a small σ), then the least loss, then the smallest constants."""
         def key(k: int) -> tuple[int, int, float, float]:
-            c = [flight_coverage(k, f) for f in chosen]
+            c = [cov(k, n)[:2] for f in chosen for n in flights[f]]
             return (-sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in c), sum(c2 < 0.9 for _, c2 in c),
                     sum(loss(*x) for x in c), grid[k].formal_k + grid[k].misfit_k + grid[k].georef_k)
         return min(range(len(grid)), key=key)
@@ -104,7 +139,8 @@ def main() -> None:
     def constants(k: int) -> str:
         c = grid[k]
         return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
-                f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}")
+                f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}, "
+                f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
@@ -129,7 +165,7 @@ def main() -> None:
     default = ConfidenceConfig()
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
-        frames = [(e, sigma_m(f["evidence"], default, True) if f["refined"] else f["sigma_m"], f["outside_map"])
+        frames = [(e, frame_sigma(f, default), f["outside_map"])
                   for n in names for e, f in rows[n]]
         line = []
         for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, float("inf")):

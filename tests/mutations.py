@@ -103,6 +103,16 @@ BREAKS = {
                            ["tests/test_verify.py::test_the_dense_retry_reaches_the_track_neighbour_of_a_candidate_the_"
                             "cnn_ranked_last", "tests/test_prior_poses.py::test_seneca_img_0460_registers_to_the_track_"
                             "neighbour_of_its_candidate"]),
+    "cascade-one-turn": Break("a cascade's learned stage, without a heading, tries only the CNN's quarter turn",
+                              ["tests/test_verify.py::test_a_cascade_without_a_heading_tries_xfeat_at_every_quarter_"
+                               "turn_with_a_training_frames_keypoints",
+                               "tests/test_verify.py::test_brighton_dji_0020_over_canopy_registers_by_the_"
+                               "cascade"]),
+    "cascade-query-keypoints": Break("a cascade's learned stage detects the query with the query's keypoint count",
+                                     ["tests/test_verify.py::test_a_cascade_without_a_heading_tries_xfeat_at_every_"
+                                      "quarter_turn_with_a_training_frames_keypoints",
+                                      "tests/test_verify.py::test_brighton_dji_0020_over_canopy_registers_by_"
+                                      "the_cascade"]),
     "dense-turn-unchecked": Break("the dense retry's registrations are kept however they turn the query against its "
                                   "heading", ["tests/test_verify.py::test_the_dense_retry_keeps_only_registrations_that_"
                                               "turn_the_query_as_the_headings_do"]),
@@ -154,6 +164,14 @@ BREAKS = {
     "outside-sigma-ignored": Break("a registration flagged outside the map keeps its registration's σ",
                                    ["tests/test_confidence.py::test_a_registration_flagged_outside_the_map_is_as_"
                                     "unsure_as_a_frame_off_the_map"]),
+    "outside-one-footprint": Break("a frame off the map has σ the map frames' RMS distance with one footprint width, "
+                                   "not outside_footprints",
+                                   ["tests/test_confidence.py::test_a_frame_off_the_map_is_a_few_footprints_beyond_it"]),
+    "offset-unturned": Break("sigma_m ignores the map's measured tag offset for a query flown the other way",
+                             ["tests/test_confidence.py::test_a_query_flown_the_other_way_carries_the_maps_measured_"
+                              "tag_offset"]),
+    "rival-unexplained": Break("sigma_m counts every rival, however well the registration's own σ explains it",
+                               ["tests/test_confidence.py::test_a_rival_the_registration_explains_is_no_rival"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
                             "median", ["tests/test_prior_poses.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
@@ -358,6 +376,22 @@ def _no_dense_retry() -> None:
     Verifier._stages = lambda self, *args, **kwargs: [s for s in real(self, *args, **kwargs) if not s.dense]
 
 
+def _cascade_one_turn() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier._stages
+    Verifier._stages = lambda self, *args, **kwargs: [s._replace(turns=(0.0,)) for s in real(self, *args, **kwargs)]
+
+
+def _cascade_query_keypoints() -> None:
+    from skyloc.search.verify import Verifier
+
+    real = Verifier._stages
+    Verifier._stages = lambda self, *args, **kwargs: [
+        s._replace(registrar=dataclasses.replace(s.registrar, n_features=self.registrar.n_features)) if s.second else s
+        for s in real(self, *args, **kwargs)]
+
+
 def _no_neighbours() -> None:
     from skyloc.search.verify import Verifier
 
@@ -485,10 +519,10 @@ def _fit_unchecked() -> None:
 
 
 def _prior_any_path() -> None:
-    from skyloc.registration import camera
+    from skyloc.registration import posefit
 
-    real = camera.track_azimuth
-    camera.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
+    real = posefit.track_azimuth
+    posefit.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
 def _fallback_spread_ignored() -> None:
@@ -509,6 +543,28 @@ def _outside_sigma_ignored() -> None:
     real = confidence.sigma_m
     confidence.sigma_m = lambda terms, config, registered, outside_map=False: real(
         terms, config, registered, outside_map and not registered)
+
+
+def _outside_one_footprint() -> None:
+    from dataclasses import replace
+
+    from skyloc import confidence
+
+    real = confidence.sigma_m
+    confidence.sigma_m = lambda terms, config, registered, outside_map=False: real(
+        terms, replace(config, outside_footprints=1.0), registered, outside_map)
+
+
+def _offset_unturned() -> None:
+    from skyloc import confidence
+
+    confidence.turned_offset = lambda verified, verifier: (float("nan"), float("nan"))
+
+
+def _rival_unexplained() -> None:
+    from skyloc import confidence
+
+    confidence._rival = lambda terms, config, own: terms["rival_m"]
 
 
 def _fallback_model() -> None:
@@ -607,6 +663,7 @@ def apply(name: str) -> None:
          "no-inverted-retry": _no_inverted_retry, "predicted-ignored": _predicted_ignored,
          "no-dense-retry": _no_dense_retry, "no-neighbours": _no_neighbours,
          "dense-turn-unchecked": _dense_turn_unchecked,
+         "cascade-one-turn": _cascade_one_turn, "cascade-query-keypoints": _cascade_query_keypoints,
          "lighterglue-mutual": _lighterglue_mutual,
          "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
          "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
@@ -621,6 +678,8 @@ def apply(name: str) -> None:
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
+         "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
+         "rival-unexplained": _rival_unexplained,
          "gc-unfrozen": _gc_unfrozen}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")

@@ -16,27 +16,27 @@ from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera, register, tagcheck
+from skyloc.registration import camera, posefit, register, tagcheck
 
-from conftest import DATA, need_data, results_arrays, trivial_errors
+from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors
 
 
 def test_the_flight_direction_is_known_only_on_a_straight_run():
     """A lawnmower: north along x = 0, a U-turn, south along x = 200. The old rule (centred difference) points
     the lines' last and first frames across the turn; on a straight run they take their line's direction."""
     track = np.array([[0, 0, 0], [0, 30, 0], [0, 60, 0], [200, 60, 0], [200, 30, 0], [200, 0, 0]], float)
-    np.testing.assert_allclose(np.degrees(camera.track_azimuth(track, 30.0)), [0, 0, 0, 180, 180, 180], atol=1e-9)
-    assert abs(math.degrees(camera.track_azimuth(track)[2])) > 45  # the old rule, across the turn
+    np.testing.assert_allclose(np.degrees(posefit.track_azimuth(track, 30.0)), [0, 0, 0, 180, 180, 180], atol=1e-9)
+    assert abs(math.degrees(posefit.track_azimuth(track)[2])) > 45  # the old rule, across the turn
     # a line's last frame, then a straight return: the runs ending and starting at frame 1 disagree: unknown
     back = np.array([[0, 0, 0], [0, 30, 0], [0, 60, 0], [60, 0, 0], [120, -60, 0]], float)
-    azimuth = np.degrees(camera.track_azimuth(back, 30.0))
+    azimuth = np.degrees(posefit.track_azimuth(back, 30.0))
     assert np.isnan(azimuth[2]) and azimuth[0] == pytest.approx(0.0) and azimuth[3] == pytest.approx(135.0)
     # no straight run anywhere: no direction, so no prior pose
     zigzag = np.array([[0, 0, 0], [30, 30, 0], [60, 0, 0], [90, 30, 0]], float)
-    assert np.isnan(camera.track_azimuth(zigzag, 30.0)).all()
-    empty = camera.fit_poses(np.c_[zigzag[:, :2], np.full(4, 100.0)], {}, np.full((4, 2), [512, 384]),
+    assert np.isnan(posefit.track_azimuth(zigzag, 30.0)).all()
+    empty = posefit.fit_poses(np.c_[zigzag[:, :2], np.full(4, 100.0)], {}, np.full((4, 2), [512, 384]),
                              np.full(4, 0.5), np.zeros(4), 0.0)
-    poses, prior = camera.with_priors(empty, 40.0, 0.0, 30.0)
+    poses, prior = posefit.with_priors(empty, 40.0, 0.0, 30.0)
     assert not prior.any() and not np.isfinite(poses.angles).any()
 
 
@@ -64,7 +64,7 @@ def test_seneca_prior_poses_face_the_aircrafts_course_and_its_split_places_bette
         submap = mapstore.load_submap(folder, record)
         poses = camera.unpack(submap.refine)
         unfitted = ~np.isfinite(poses.angles).all(axis=1) | (poses.angles[:, :2] == 0).all(axis=1)  # level: a prior
-        old = camera.track_azimuth(submap.track)  # the old rule's direction for the same frames
+        old = posefit.track_azimuth(submap.track)  # the old rule's direction for the same frames
         for k in np.flatnonzero(unfitted):
             truth = course[record.frames[k]]
             old_offsets.append(abs(np.angle(np.exp(1j * (old[k] - truth)))))
@@ -114,6 +114,70 @@ def test_a_tag_the_sub_map_contradicts_is_flagged_only_where_the_earlier_pass_do
     assert not check.flag(tags, offsets, frames, courses).any()
     check.history = [2.0] * tagcheck.MIN_HISTORY
     assert not check.flag(tags, offsets, frames, courses + np.pi).any()  # the earlier pass flown the other way
+
+
+def test_the_tag_check_reads_back_what_it_no_longer_holds_and_measures_the_same():
+    """Five earlier sub-maps of two frames each (ORB keypoints with upright descriptors, 1 m a pixel along a line of
+    ground): a check that holds one sub-map's keypoints at a time, reading the others back through the map file's
+    packing, measures the same residuals as one that holds them all, and holds none of their upright descriptors."""
+    texture = ground_texture(seed=3)
+    registrar = register.Registrar(upright=True)
+    xs = [0, 60, 120, 180, 240, 300, 360, 420, 480, 540]
+    frames = [registrar.detect(texture[:, x:x + 300]) for x in xs]
+    track = np.array([[x + 150.0, 0.0, 100.0] for x in xs])
+    every, bounded = tagcheck.TagCheck(registrar, capacity=None), tagcheck.TagCheck(registrar, capacity=1)
+    for s in range(5):
+        part, factors = frames[2 * s:2 * s + 2], np.full(2, 1.0 + 0j)
+        packed = register.pack(part, factors)
+        every.remember(track[2 * s:2 * s + 2], part, factors, np.full(2, math.pi / 2))
+        bounded.remember(track[2 * s:2 * s + 2], part, factors, np.full(2, math.pi / 2),
+                         reload=lambda packed=packed: register.unpack(packed)[0])
+    queries = [(registrar.detect(texture[:, x:x + 300]), np.array([x + 150.0, 0.0, 100.0])) for x in (30, 270, 90)]
+    measured = [every.residuals(enu, k, math.pi / 2) for k, enu in queries]
+    assert all(len(r) >= 2 for r in measured)  # each registered to earlier frames of two or more sub-maps
+    assert [bounded.residuals(enu, k, math.pi / 2) for k, enu in queries] == measured
+    assert bounded.reads >= 3 and len(bounded._held) == 1 and every.reads == 0
+    assert all(k.upright is None for held in bounded._held.values() for k in held)
+
+
+def _frame_by_frame(track: np.ndarray) -> np.ndarray:
+    """The tag residuals by their definition, one frame at a time (`confidence._tag_residuals` up to main 14f30de)."""
+    en = np.asarray(track, float)[:, :2]
+    out = []
+    for k in range(2, len(en) - 2):
+        q = en[[k - 2, k - 1, k + 1, k + 2]]
+        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        if steps.min() <= 1e-3:
+            continue
+        u = (q[2] - q[1]) / steps[1]
+        s = np.array([-steps[0], 0.0, steps[1], steps[1] + steps[2]])
+        s0 = float(np.clip((en[k] - q[1]) @ u, 0.0, steps[1]))
+        w = np.array([np.prod([(s0 - s[j]) / (s[i] - s[j]) for j in range(4) if j != i]) for i in range(4)])
+        off = en[k] - w @ q
+        out.append((u[0] * off[1] - u[1] * off[0]) / math.sqrt(1.0 + float(w @ w)))
+    return np.array(out)
+
+
+def test_the_tag_residuals_at_once_are_the_frame_by_frame_ones():
+    """`confidence._tag_residuals` gives the frame-by-frame definition's figures bit for bit: on Seneca's GPS log, on a
+    random walk with repeated fixes (frames beside a repeat give none), and on tracks too short for any."""
+    from skyloc import confidence
+    from skyloc.flight import Anchor, flight_enu
+
+    rng = np.random.default_rng(0)
+    walk = np.cumsum(rng.normal(size=(300, 3)) * [10.0, 10.0, 1.0], axis=0)
+    walk[50] = walk[49]
+    tracks = [walk, walk[:4], walk[:5], np.zeros((0, 3))]
+    log = DATA / "seneca" / "gps.csv"
+    if log.exists():
+        flight = read_manifest(log)
+        first = flight.frames[0]
+        tracks.append(flight_enu(flight, Anchor(first.lat, first.lon, first.alt)))
+    for track in tracks:
+        got, want = confidence._tag_residuals(track), _frame_by_frame(track)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    assert len(confidence._tag_residuals(walk)) < len(walk) - 4
 
 
 @pytest.mark.slow

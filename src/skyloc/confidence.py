@@ -15,7 +15,10 @@ registered (the verified registration placed it, `skyloc.search.verify`), `metho
   similarity placement (no plausible pose) the stand-in metres-per-pixel / √inliers, and √2 × the map's typical
   height × tan(tilt) (`MapError.tilt_m`) × k: a similarity ignores the query's and the frame's tilt;
 - a rival: a candidate that registered elsewhere with r × the best's inliers adds r × its distance (two places
-  that look alike: the choice between them is that uncertain);
+  that look alike: the choice between them is that uncertain), where it lies beyond `rival_sigmas` × the other
+  terms (nearer, the registration's own uncertainty explains it: the same ground);
+- the map's measured tag offset b (`registration.offset`, where the map holds ground flown both ways), for a query
+  turned from its registered frame: 2 |b| sin(turn / 2), which the estimate is off by (`turned_offset`);
 and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
 measured two ways, the larger taken:
 - the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
@@ -31,8 +34,8 @@ the agreeing candidates' spread, the rival, and `map_k` × the sub-map's height 
 not registered (the sub-map search and its estimator placed it): the RMS distance of the training frames most
 like the query (the verifier's CNN candidates) from the estimate × `unregistered_k`, and at least
 `unregistered_footprints` × their footprint width: the search says no more than "somewhere near these frames".
-Flagged `outside_map` as well, at least the RMS distance of all the map's frames (with a footprint): it is
-anywhere around the map.
+Flagged `outside_map` as well, at least √(the RMS distance of all the map's frames² + (`outside_footprints` ×
+a footprint width)²): it is anywhere around the map, and beyond its ground.
 
 The constants (`ConfidenceConfig` in `skyloc.config`) were fitted on the robustness benchmark's flights and
 checked leave-one-flight-out (`benchmarks/fit_confidence.py`): `docs/confidence.md` says how and what each flight
@@ -47,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from skyloc.config import ConfidenceConfig
-from skyloc.registration import camera
+from skyloc.registration import camera, offset
 from skyloc.search.verify import Verified, Verifier
 
 
@@ -64,25 +67,33 @@ def typical_scale(verifier: Verifier) -> tuple[float, float]:
 
 
 def _tag_residuals(track: np.ndarray) -> np.ndarray:
-    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres):
-    the cubic through them in the distance flown (Lagrange, the frame's own distance its projection on the chord
-    p₋₁ → p₊₁), exact on a smooth curve at any pace, and across the track (perpendicular to that chord) exact on a
-    straight line. A frame between neighbours twice as far apart as the others (a test frame left out of the
-    track) is predicted as well as any. The residual is the noise of five tags, √(1 + Σ wᵢ²) times one tag's."""
+    """One tag's share of each frame's distance across the track from where its four neighbours put it (metres),
+    for all frames at once: the cubic through them in the distance flown (Lagrange, the frame's own distance its
+    projection on the chord p₋₁ → p₊₁), exact on a smooth curve at any pace, and across the track (perpendicular to
+    that chord) exact on a straight line. A frame between neighbours twice as far apart as the others (a test frame
+    left out of the track) is predicted as well as any. The residual is the noise of five tags, √(1 + Σ wᵢ²) times
+    one tag's. Frames whose neighbours lie within a millimetre of each other give none."""
     en = np.asarray(track, float)[:, :2]
-    out = []
-    for k in range(2, len(en) - 2):
-        q = en[[k - 2, k - 1, k + 1, k + 2]]
-        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
-        if steps.min() <= 1e-3:
-            continue
-        u = (q[2] - q[1]) / steps[1]
-        s = np.array([-steps[0], 0.0, steps[1], steps[1] + steps[2]])
-        s0 = float(np.clip((en[k] - q[1]) @ u, 0.0, steps[1]))
-        w = np.array([np.prod([(s0 - s[j]) / (s[i] - s[j]) for j in range(4) if j != i]) for i in range(4)])
-        off = en[k] - w @ q
-        out.append((u[0] * off[1] - u[1] * off[0]) / math.sqrt(1.0 + float(w @ w)))
-    return np.array(out)
+    if len(en) < 5:
+        return np.zeros(0)
+    k = np.arange(2, len(en) - 2)
+    q = np.stack([en[k - 2], en[k - 1], en[k + 1], en[k + 2]], axis=1)  # (m, 4, 2)
+    steps = np.linalg.norm(np.diff(q, axis=1), axis=2)  # (m, 3)
+    keep = steps.min(axis=1) > 1e-3
+    q, steps, p = q[keep], steps[keep], en[k[keep]]
+    u = (q[:, 2] - q[:, 1]) / steps[:, 1:2]
+    s = np.column_stack([-steps[:, 0], np.zeros(len(q)), steps[:, 1], steps[:, 1] + steps[:, 2]])
+    along = p - q[:, 1]
+    # products as `@` takes them frame by frame (numpy's matmul, stacked): the same figures to the last bit
+    s0 = np.clip(np.matmul(along[:, None, :], u[:, :, None])[:, 0, 0], 0.0, steps[:, 1])
+    w = np.ones((len(q), 4))
+    for i in range(4):
+        for j in range(4):
+            if j != i:
+                w[:, i] = w[:, i] * ((s0 - s[:, j]) / (s[:, i] - s[:, j]))
+    off = p - np.matmul(w[:, None, :], q)[:, 0]
+    norm = np.matmul(w[:, None, :], w[:, :, None])[:, 0, 0]
+    return (u[:, 0] * off[:, 1] - u[:, 1] * off[:, 0]) / np.sqrt(1.0 + norm)
 
 
 def tag_noise_m(tracks: list[np.ndarray]) -> float:
@@ -150,6 +161,26 @@ def _sane(value: float, typical: float) -> float:
     return value if np.isfinite(value) and typical / 3 <= value <= 3 * typical else typical
 
 
+def turned_offset(verified: Verified, verifier: Verifier) -> tuple[float, float]:
+    """How far (degrees, 0–180) the query is turned from the frame it registered on, and what the map's measured
+    tag offset (`registration.offset`: the tags off the images by b in the aircraft's frame, a camera–GPS lag)
+    moves the estimate by there: |R(ψ_q) b − R(ψ_t) b| = 2 |b| sin(turn / 2), 0 flown the same way, 2 |b| the
+    other way (metres; NaN where the map measured no significant offset). Where the verifier corrects its
+    candidates flown the other way by it (`estimator.tag_offset`), what is left is the correction's own σ, in the
+    same proportion."""
+    frames = verifier.frames.get(verified.submap)
+    if frames is None:
+        return float("nan"), float("nan")
+    trained = frames.heading_deg(verified.frame)
+    turn = abs((float(verified.heading_deg) - trained + 180.0) % 360.0 - 180.0)
+    measured = verifier.offset
+    if measured is None or not measured.significant or not np.isfinite(turn):
+        return turn, float("nan")
+    if verifier.correct and turn >= offset.MIN_GAP_DEG:
+        return turn, 2.0 * measured.sigma_m * math.sin(math.radians(turn) / 2.0)
+    return turn, float(np.linalg.norm(measured.vector(verified.heading_deg) - measured.vector(trained)))
+
+
 def registered_terms(verified: Verified, verifier: Verifier,
                      typical: tuple[float, float] = (float("nan"), float("nan")),
                      georef: MapError | None = None) -> dict[str, float]:
@@ -167,8 +198,11 @@ def registered_terms(verified: Verified, verifier: Verifier,
     if poses is not None and np.isfinite(poses.tilt_rms):
         height = _sane(float(poses.centres[verified.frame, 2] - poses.ground_z), typical[1])
         map_m = float(height * math.tan(poses.tilt_rms))
-    return {"gsd_m": gsd, "formal_m": float(formal), "spread_m": float(verified.spread_m),
-            "rival_m": float(verified.rival_m * verified.rival_share), "map_m": map_m, "pose": float(pose is not None),
+    turn, shift = turned_offset(verified, verifier)
+    return {"turn_deg": turn, "offset_m": shift, "gsd_m": gsd, "formal_m": float(formal),
+            "spread_m": float(verified.spread_m),
+            "rival_m": float(verified.rival_m * verified.rival_share), "rival_distance_m": float(verified.rival_m),
+            "map_m": map_m, "pose": float(pose is not None),
             "inliers": float(verified.inliers), "registered": float(verified.registered),
             "rms_px": float(pose.rms_px) if pose is not None else float("nan"),
             "tag_m": georef.tag_m, "georef_m": georef.height_m,
@@ -212,6 +246,16 @@ def _resolved(disagreement: float, resolution: float) -> float:
     return math.sqrt(max(disagreement * disagreement - resolution * resolution, 0.0))
 
 
+def _rival(terms: dict[str, float], config: ConfidenceConfig, own: float) -> float:
+    """The rival's term, where it lies more than `rival_sigmas` × the registration's `own` σ (every other term) from
+    the estimate: nearer, the registration's own uncertainty explains it, and it is the same ground placed by a weaker
+    registration. The verifier's agreement (`verify.AGREE_M`, 10 m) is 45–100 ground pixels on the flights it was
+    chosen on and 2 on 5 m NAIP flown at 1,350 m, where every weak registration of a neighbour frame "rivals" the
+    best 10–90 m away (σ 33 m for 9.6 m errors)."""
+    near = terms.get("rival_distance_m", float("inf")) <= config.rival_sigmas * own
+    return 0.0 if near else terms["rival_m"]
+
+
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring). A registered frame flagged
     `outside_map` (its registration placed it off the map's ground, or is weak where its CNN match is too: a chance
@@ -229,12 +273,14 @@ def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool,
             misfit = disagreement / terms["gsd_m"]  # in ground pixels: the camera model's misfit where the map lies
             k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
             parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
-                     terms["rival_m"], max(georef) if georef else float("nan")]
+                     max(georef) if georef else float("nan"), terms.get("offset_m", float("nan"))]
+            own = math.sqrt(sum(p * p for p in parts if np.isfinite(p)))
+            parts.append(_rival(terms, config, own))
         parts = [p for p in parts if np.isfinite(p)]
         return float(math.sqrt(sum(p * p for p in parts))) if parts else float("nan")
     values = [config.unregistered_k * terms["candidates_m"], config.unregistered_footprints * terms["footprint_m"]]
     if outside_map:  # off the map, the search says nothing: anywhere around it
         footprint = terms["footprint_m"] if np.isfinite(terms["footprint_m"]) else 0.0
-        values.append(math.hypot(terms["map_spread_m"], footprint))
+        values.append(math.hypot(terms["map_spread_m"], config.outside_footprints * footprint))
     values = [v for v in values if np.isfinite(v)]
     return float(max(values)) if values else float("nan")
