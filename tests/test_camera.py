@@ -256,7 +256,7 @@ def test_the_query_pose_fit_is_scipys_own_finite_differences_to_the_bit():
     from scipy.optimize import least_squares
     rng = np.random.default_rng(7)
     size = (512, 384)
-    K = camera.matrix(camera.focal_from_fov(60.0), size)
+    K = camera.matrix(intrinsics.focal_from_fov(60.0), size)
     R = camera.rotation(math.radians(2.0), math.radians(-1.5), math.radians(40.0))
     centre = np.array([3.0, -2.0, 80.0])
     pixels = np.column_stack([rng.uniform(0, size[0], 60), rng.uniform(0, size[1], 60)])
