@@ -49,6 +49,7 @@ MIN_INLIERS_PREDICTED = {"orb": 15, "sift": 15, "xfeat": 12}
 # past 1.2³ only cost time. Measured against OpenCV's 8: detection ~15 % cheaper, as many frames registered and as
 # accurate (Seneca median 17.1 → 14.7 m, demo 2.2 → 2.1 m, Brighton 1.1 → 1.2 m).
 ORB_LEVELS = 4
+ORB_SCALE = 1.2  # OpenCV's default scaleFactor, which `_detector` keeps
 _XFEAT_EXPORT_VERSION = 1
 
 
@@ -108,12 +109,12 @@ class OpenCVFeatures:
         """`angle` (ORB only): every keypoint described at this orientation (OpenCV's keypoint angle, degrees)
         instead of its own, as if the image were turned by it (`detect_upright`)."""
         if angle is None:
-            return self._points(*self._detector(n).detectAndCompute(grey, None))
+            return self._points(*self._detector(n).detectAndCompute(grey, None), grey.shape)
         detector = self._detector(n)
         points = detector.detect(grey, None)
         for p in points:
             p.angle = float(angle % 360.0)
-        return self._points(*detector.compute(grey, points))
+        return self._points(*detector.compute(grey, points), grey.shape)
 
     def detect_upright(self, grey: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """ORB keypoints with two descriptors each: at their own orientation (rotation-invariant, as `detect`) and
@@ -124,7 +125,7 @@ class OpenCVFeatures:
         median 53 true matches in their two best training frames against 8 (`benchmarks/bench_naip_frames.py`)."""
         detector = self._detector(n)
         points, steered = detector.detectAndCompute(grey, None)
-        xy, steered = self._points(points, steered)
+        xy, steered = self._points(points, steered, grey.shape)
         if not len(xy):
             return xy, steered, steered.copy()
         for p in points:
@@ -135,12 +136,14 @@ class OpenCVFeatures:
         return xy, steered, np.ascontiguousarray(upright).astype(np.uint8)
 
     def _detector(self, n: int):
-        return cv2.ORB_create(n, nlevels=ORB_LEVELS) if self.binary else cv2.SIFT_create(n)
+        return cv2.ORB_create(n, scaleFactor=ORB_SCALE, nlevels=ORB_LEVELS) if self.binary else cv2.SIFT_create(n)
 
-    def _points(self, points, descriptors) -> tuple[np.ndarray, np.ndarray]:
+    def _points(self, points, descriptors, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         if descriptors is None:
             descriptors = np.zeros((0, self.width), np.uint8)
         xy = np.array([p.pt for p in points], np.float32).reshape(-1, 2)
+        if self.binary and len(xy):
+            xy = orb_centres(xy, np.array([p.octave for p in points]), shape)
         return xy, np.ascontiguousarray(descriptors).astype(np.uint8)
 
     def match(self, a: np.ndarray, b: np.ndarray, matching: str) -> np.ndarray:
@@ -158,6 +161,20 @@ class OpenCVFeatures:
             pairs = [(m[0].queryIdx, m[0].trainIdx) for m in cv2.BFMatcher(norm).knnMatch(da, db, k=2)
                      if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
         return np.array(pairs, np.int64).reshape(-1, 2)
+
+
+def orb_centres(xy: np.ndarray, octave: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """ORB keypoints (k, 2) as positions in the image's pixels (OpenCV's convention: integer = pixel centre).
+
+    OpenCV's ORB reports a keypoint found at pixel p of pyramid level L as p·1.2^L. Level L is the image resized
+    (centre-aligned) to round(size / 1.2^L) pixels, so p lies at (p + ½)·size / round(size / 1.2^L) − ½: off by
+    −(1.2^L − 1)/2 at the image's corner, up to ±0.6 px across the frame at level 3 with the rounding, per axis.
+    Constant in the aircraft's frame, it does not cancel between a query and a frame flown the other way
+    (`benchmarks/sim_bias.py`: 0.6–0.8 px on the simulated returns)."""
+    h, w = shape[:2]
+    scale = ORB_SCALE ** octave.astype(np.float64)
+    level = np.column_stack([np.round(w / scale), np.round(h / scale)])  # cvRound, as ORB sizes its levels
+    return ((xy / scale[:, None] + 0.5) * np.array([w, h]) / level - 0.5).astype(np.float32)
 
 
 def _hamming_match(faiss, a: np.ndarray, b: np.ndarray, matching: str) -> np.ndarray:
