@@ -120,6 +120,9 @@ BREAKS = {
                                    ["tests/test_verify.py::test_a_query_registered_at_once_costs_no_retry_detection"]),
     "eager-plain-detection": Break("the verifier detects the query's unprepared keypoints, needed or not",
                                    ["tests/test_verify.py::test_a_query_turned_to_its_candidates_never_detects_unturned"]),
+    "orb-level-corner": Break("ORB keypoints at OpenCV's p·1.2^L (not their pixel's centre, features.orb_centres)",
+                              ["tests/test_features.py::test_orb_keypoints_of_an_image_turned_half_a_turn_are_its_"
+                               "keypoints_turned"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
@@ -435,6 +438,12 @@ def _faiss_cross_always() -> None:
     features._hamming_match = lambda faiss, a, b, matching, *args, **kwargs: real(faiss, a, b, "cross")
 
 
+def _orb_level_corner() -> None:
+    from skyloc.registration import features
+
+    features.orb_centres = lambda xy, *args, **kwargs: xy
+
+
 def _lighterglue_mutual() -> None:
     from skyloc.registration import features, lighterglue
 
@@ -668,6 +677,7 @@ def apply(name: str) -> None:
          "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
          "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
+         "orb-level-corner": _orb_level_corner,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,

@@ -34,6 +34,19 @@ def test_each_method_registers_a_shifted_view(method):
     assert abs(register.centre_in(reg.M, a, b) - complex(-20, 0)) < 1.5  # a's centre lies 20 px west in b
 
 
+def test_orb_keypoints_of_an_image_turned_half_a_turn_are_its_keypoints_turned():
+    """Pixel (x, y) of a w × h image is (w − 1 − x, h − 1 − y) of it turned half a turn; ORB's keypoints at every
+    pyramid level must follow (OpenCV's own positions, p·1.2^L, miss by up to 1.2 px at level 3: a bias fixed in
+    the aircraft's frame, `docs/simulator.md`)."""
+    image = np.ascontiguousarray(TEXTURE[:, 100:612])  # 512 px: ORB's levels round their sizes
+    h, w = image.shape[:2]
+    r = register.Registrar()
+    a, b = r.detect(image), r.detect(cv2.rotate(image, cv2.ROTATE_180))
+    turned = np.array([w - 1, h - 1]) - a.xy
+    nearest = np.min(np.linalg.norm(turned[:, None] - b.xy[None], axis=2), axis=1)
+    assert np.mean(nearest < 0.05) > 0.8  # 96 %; at OpenCV's positions 35 % (level 0's only)
+
+
 @needs_xfeat
 def test_xfeat_descriptors_are_float16_and_unit_length():
     xy, d = features.get("xfeat").detect(cv2.cvtColor(crop(300), cv2.COLOR_RGB2GRAY), 200)
