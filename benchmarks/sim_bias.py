@@ -1,87 +1,97 @@
 #!/usr/bin/env python
-"""Does a query rendered at a known pose get located where it was rendered? The simulator ↔ camera model check.
+"""Is a query rendered at a known pose located where it was rendered? The simulator ↔ camera model check.
 
-Renders a training frame A and a query B over an orthophoto at known poses (no jitter), registers B on A as the
-pipeline does (ORB, CLAHE, the similarity's inliers), casts A's inlier pixels to the ground with A's *true* pose
-and locates B by `camera.locate`; prints B's error in its own image axes (right, forward: metres and pixels),
-for several turns of B against A. A second line per world does the same with exact correspondences (ground points
-projected by the simulator's own `ground_to_image`): geometry conventions alone, no image.
+Per pair: a training frame A and a query B rendered over an orthophoto at known poses (nadir, B a few metres
+off and turned from A; the query's level prior a gimbal's); B registered on A as the pipeline does (ORB, CLAHE, the similarity's inliers), A's
+inlier pixels cast to the ground with A's *true* pose, B located by `camera.locate`. Prints B's mean error in its
+own axes (right, forward; metres and image pixels) over pairs flown the same way (turn 0 ± 20°) and the other way
+(180 ± 20°), and the same with exact correspondences (ground points projected by the simulator's
+`ground_to_image`: the geometry conventions alone). An offset fixed in the image cancels the same way and
+doubles the other way. `--opencv-orb`: ORB keypoints where OpenCV puts them (p·1.2^L), not at their pixel's
+centre (`skyloc.registration.features.orb_centres`).
 
-    benchmarks/sim_bias.py [--world world|callas] [--height M]
+    benchmarks/sim_bias.py [--world world|callas] [--pairs N] [--opencv-orb]
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
 
 import numpy as np
 import pymap3d
+from rasterio.warp import transform as warp_transform
 
-from skyloc.registration import camera
+from skyloc.registration import camera, features
 from skyloc.registration.register import Registrar
-from skyloc.sim.render import Camera, Pose, ground_to_image, load_ortho, render_frame
+from skyloc.sim.render import WGS84, Camera, Pose, ground_to_image, load_ortho, render_frame
 from skyloc.sim.world import ensure_world
 
-
-
 DATA = Path(os.environ.get("SKYLOC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+# where to fly: a raster fraction on the ground the robustness flights cross (bench_robustness.WORLDS' paths)
+PLACES = {"world": (0.5, 0.5, 80.0), "callas": (0.30, 0.33, 60.0)}
 
 
-def body_axes(yaw_deg: float) -> np.ndarray:
-    """Rows: the image's right and forward (up) directions in ENU for a nadir camera at this yaw."""
-    y = math.radians(yaw_deg)
-    return np.array([[math.cos(y), -math.sin(y)], [math.sin(y), math.cos(y)]])
-
-
-def run(ortho, cam: Camera, height: float, turn: float, shift=(3.0, 2.0), exact: bool = False, n: int = 1000):
-    lat0, lon0 = ortho.centre
-    pa = Pose(lat0, lon0, height, yaw_deg=30.0)
-    lat1, lon1, _ = pymap3d.enu2geodetic(shift[0], shift[1], 0.0, lat0, lon0, 0.0)
-    pb = Pose(float(lat1), float(lon1), height, yaw_deg=30.0 + turn)
-    K = camera.matrix(cam.focal_px / cam.width, (cam.width, cam.height))
+def locate(ortho, cam: Camera, pa: Pose, pb: Pose, exact: bool) -> np.ndarray | None:
+    """B's located centre less its true one, east/north metres about A's nadir point; None if B does not register."""
     size = (cam.width, cam.height)
-    poses = camera.Poses(np.radians([[0.0, 0.0, pa.yaw_deg]]), np.array([[0.0, 0.0, height]]),
-                         np.array([cam.focal_px / cam.width]), 0.0)
+    focal = cam.focal_px / cam.width
+    poses = camera.Poses(np.radians([[pa.roll_deg, pa.pitch_deg, pa.yaw_deg]]), np.array([[0.0, 0.0, pa.height_m]]),
+                         np.array([focal]), 0.0)
     if exact:
-        rng = np.random.default_rng(0)
-        xy = rng.uniform([0, 0], [cam.width - 1, cam.height - 1], (300, 2))
+        xy = np.random.default_rng(0).uniform([0, 0], [cam.width - 1, cam.height - 1], (300, 2))
         ground = poses.ground(0, xy, size)
-        la, lo, _ = pymap3d.enu2geodetic(ground[:, 0], ground[:, 1], 0.0, lat0, lon0, 0.0)
-        qxy = ground_to_image(pb, cam, la, lo)
+        lat, lon, _ = pymap3d.enu2geodetic(ground[:, 0], ground[:, 1], 0.0, pa.lat, pa.lon, 0.0)
+        query_xy = ground_to_image(pb, cam, lat, lon)
     else:
-        reg = Registrar(n_features=n)
-        a = reg.detect(render_frame(ortho, pa, cam)[0])
-        b = reg.detect(render_frame(ortho, pb, cam)[0])
-        r = reg.register(b, a)
+        registrar = Registrar()
+        a = registrar.detect(render_frame(ortho, pa, cam)[0])
+        b = registrar.detect(render_frame(ortho, pb, cam)[0])
+        r = registrar.register(b, a)
         if r is None:
             return None
-        ground, qxy = poses.ground(0, r.train_xy, size), r.query_xy
-    q = camera.locate(qxy, ground, K)
-    err = q.centre[:2] - np.array(shift)
-    rf = body_axes(pb.yaw_deg).T @ err  # (right, forward) in metres
-    return rf, rf / (height / cam.focal_px), q.inliers
+        ground, query_xy = poses.ground(0, r.train_xy, size), r.query_xy
+    q = camera.locate(query_xy, ground, camera.matrix(focal, size), tilt_rms=0.0)  # a gimbal's level prior
+    if q is None:
+        return None
+    e, n, _ = pymap3d.geodetic2enu(pb.lat, pb.lon, 0.0, pa.lat, pa.lon, 0.0)
+    return q.centre[:2] - [e, n]
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--world", choices=["world", "callas"], default="world")
-    p.add_argument("--height", type=float, default=None)
-    args = p.parse_args()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--world", choices=sorted(PLACES), default="world")
+    parser.add_argument("--pairs", type=int, default=24, help="pairs per direction (same way, other way)")
+    parser.add_argument("--opencv-orb", action="store_true", help="ORB keypoints at OpenCV's p·1.2^L")
+    args = parser.parse_args()
+    if args.opencv_orb:
+        features.orb_centres = lambda xy, *_: xy
     ortho = load_ortho(ensure_world() if args.world == "world" else DATA / "ortho" / "callas.tif")
-    height = args.height or (80.0 if args.world == "world" else 60.0)
+    fx, fy, height = PLACES[args.world]
+    h, w = ortho.valid.shape
+    x, y, _ = ortho.px_to_crs @ [fx * (w - 1), fy * (h - 1), 1.0]
+    lon0, lat0 = (float(v[0]) for v in warp_transform(ortho.crs, WGS84, [x], [y]))
     cam = Camera()
+    gsd = height / cam.focal_px
+    rng = np.random.default_rng(1)
     for exact in (True, False):
-        for turn in (0.0, 90.0, 180.0, 270.0):
-            out = run(ortho, cam, height, turn, exact=exact)
-            if out is None:
-                print(f"{args.world} turn {turn:5.0f}: no registration")
-                continue
-            rf, px, inl = out
-            print(f"{args.world} {'exact' if exact else 'ORB  '} turn {turn:5.0f}: error right {rf[0]:+.3f} m "
-                  f"forward {rf[1]:+.3f} m  ({px[0]:+.2f}, {px[1]:+.2f}) px, {inl} inliers")
+        for way, turn0 in (("same way", 0.0), ("other way", 180.0)):
+            errors = []
+            for _ in range(args.pairs):
+                yaw, turn = rng.uniform(0, 360), turn0 + rng.uniform(-20, 20)
+                e, n = rng.uniform(-8, 8, 2)
+                lat, lon, _ = pymap3d.enu2geodetic(e, n, 0.0, lat0, lon0, 0.0)
+                pa = Pose(lat0, lon0, height, yaw_deg=yaw)
+                pb = Pose(float(lat), float(lon), height, yaw_deg=yaw + turn)
+                d = locate(ortho, cam, pa, pb, exact)
+                if d is not None:
+                    c, s = np.cos(np.radians(pb.yaw_deg)), np.sin(np.radians(pb.yaw_deg))
+                    errors.append([d[0] * c - d[1] * s, d[0] * s + d[1] * c])  # (right, forward) of B
+            m = np.mean(errors, axis=0) if errors else np.full(2, np.nan)
+            rms = np.sqrt(np.mean(np.sum((np.asarray(errors) - m) ** 2, axis=1))) if errors else np.nan
+            print(f"{args.world:<7}{'exact' if exact else 'ORB':<6}{way:<10} {len(errors):>3} pairs: mean error right "
+                  f"{m[0]:+.3f} m forward {m[1]:+.3f} m ({m[0] / gsd:+.2f}, {m[1] / gsd:+.2f} px), scatter {rms:.3f} m")
 
 
 if __name__ == "__main__":
