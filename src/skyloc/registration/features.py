@@ -169,8 +169,8 @@ def orb_centres(xy: np.ndarray, octave: np.ndarray, shape: tuple[int, ...]) -> n
     OpenCV's ORB reports a keypoint found at pixel p of pyramid level L as p·1.2^L. Level L is the image resized
     (centre-aligned) to round(size / 1.2^L) pixels, so p lies at (p + ½)·size / round(size / 1.2^L) − ½: off by
     −(1.2^L − 1)/2 at the image's corner, up to ±0.6 px across the frame at level 3 with the rounding, per axis.
-    Constant in the aircraft's frame, it does not cancel between a query and a frame flown the other way
-    (`benchmarks/sim_bias.py`: 0.6–0.8 px on the simulated returns)."""
+    Fixed in the image (so in the aircraft's frame), it does not cancel between a query and a frame flown the
+    other way (`benchmarks/sim_bias.py`: 0.6–0.7 px on simulated returns; `docs/simulator.md`)."""
     h, w = shape[:2]
     scale = ORB_SCALE ** octave.astype(np.float64)
     level = np.column_stack([np.round(w / scale), np.round(h / scale)])  # cvRound, as ORB sizes its levels
