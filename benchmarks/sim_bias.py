@@ -2,13 +2,13 @@
 """Is a query rendered at a known pose located where it was rendered? The simulator ↔ camera model check.
 
 Per pair: a training frame A and a query B rendered over an orthophoto at known poses (nadir, B a few metres
-off and turned from A; the query's level prior a gimbal's); B registered on A as the pipeline does (ORB, CLAHE, the similarity's inliers), A's
-inlier pixels cast to the ground with A's *true* pose, B located by `camera.locate`. Prints B's mean error in its
-own axes (right, forward; metres and image pixels) over pairs flown the same way (turn 0 ± 20°) and the other way
-(180 ± 20°), and the same with exact correspondences (ground points projected by the simulator's
-`ground_to_image`: the geometry conventions alone). An offset fixed in the image cancels the same way and
-doubles the other way. `--opencv-orb`: ORB keypoints where OpenCV puts them (p·1.2^L), not at their pixel's
-centre (`skyloc.registration.features.orb_centres`).
+off and turned from A; the query's level prior a gimbal's). B is registered on A as the pipeline does (ORB,
+CLAHE, the similarity's inliers), A's inlier pixels cast to the ground with A's *true* pose, B located by
+`camera.locate`. Prints B's mean error in its own axes (right, forward; metres and image pixels) over pairs flown
+the same way (turn 0 ± 20°) and the other way (180 ± 20°), and the same with exact correspondences (ground points
+projected by the simulator's `ground_to_image`: the geometry conventions alone). An offset fixed in the image
+cancels the same way and doubles the other way. `--opencv-orb`: ORB keypoints where OpenCV puts them (p·1.2^L),
+not at their pixel's centre (`skyloc.registration.features.orb_centres`).
 
     benchmarks/sim_bias.py [--world world|callas] [--pairs N] [--opencv-orb]
 """

@@ -63,8 +63,6 @@ def true_poses(map_dir: Path, rows: dict[str, dict], out: Path, what: str) -> No
 
 def fitted_errors(map_dir: Path, rows: dict[str, dict]) -> str:
     manifest = json.loads((map_dir / "manifest.json").read_text())
-    a = manifest["anchor"]
-    anchor = Anchor(a["lat"], a["lon"], a["alt"])
     errors = []
     for s in manifest["submaps"]:
         z = np.load(map_dir / s["file"], allow_pickle=False)
@@ -80,9 +78,9 @@ def fitted_errors(map_dir: Path, rows: dict[str, dict]) -> str:
             d[2] = (d[2] + 180.0) % 360.0 - 180.0
             errors.append([*d, height - true_height])
     e = np.array(errors)
-    return (f"{len(e)} fitted frames: fitted − true roll {e[:, 0].mean():+.3f}° (RMS {np.sqrt(np.mean(e[:, 0] ** 2)):.3f}), "
-            f"pitch {e[:, 1].mean():+.3f}° ({np.sqrt(np.mean(e[:, 1] ** 2)):.3f}), yaw {e[:, 2].mean():+.3f}° "
-            f"({np.sqrt(np.mean(e[:, 2] ** 2)):.3f}), height {e[:, 3].mean():+.3f} m ({np.sqrt(np.mean(e[:, 3] ** 2)):.3f})")
+    mean, rms = e.mean(axis=0), np.sqrt(np.mean(e ** 2, axis=0))
+    return (f"{len(e)} fitted frames: fitted − true roll {mean[0]:+.3f}° (RMS {rms[0]:.3f}), pitch {mean[1]:+.3f}° "
+            f"({rms[1]:.3f}), yaw {mean[2]:+.3f}° ({rms[2]:.3f}), height {mean[3]:+.3f} m ({rms[3]:.3f})")
 
 
 def errors(map_dir: Path, sim: Path, rows: dict[str, dict]) -> str:
@@ -90,7 +88,8 @@ def errors(map_dir: Path, sim: Path, rows: dict[str, dict]) -> str:
     frames = [f for f in result["frames"] if f.get("refined")]
     d = np.array([np.subtract(f["estimate"][:2], f["truth"][:2]) for f in frames])
     yaw = np.radians([float(rows[f["file"]]["yaw_deg"]) for f in frames])
-    body = np.column_stack([d[:, 0] * np.cos(yaw) - d[:, 1] * np.sin(yaw), d[:, 0] * np.sin(yaw) + d[:, 1] * np.cos(yaw)])
+    c, s = np.cos(yaw), np.sin(yaw)
+    body = np.column_stack([d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c])  # (right, forward)
     e = np.linalg.norm(d, axis=1)
     return (f"{len(frames)} frames: median {np.median(e):.2f} m, p90 {np.percentile(e, 90):.2f} m; mean error east "
             f"{d[:, 0].mean():+.3f} north {d[:, 1].mean():+.3f} m, right {body[:, 0].mean():+.3f} forward "
