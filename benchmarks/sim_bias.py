@@ -23,7 +23,7 @@ import numpy as np
 import pymap3d
 from rasterio.warp import transform as warp_transform
 
-from skyloc.registration import camera, features
+from skyloc.registration import camera
 from skyloc.registration.register import Registrar
 from skyloc.sim.render import WGS84, Camera, Pose, ground_to_image, load_ortho, render_frame
 from skyloc.sim.world import ensure_world
@@ -31,6 +31,7 @@ from skyloc.sim.world import ensure_world
 DATA = Path(os.environ.get("SKYLOC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 # where to fly: a raster fraction on the ground the robustness flights cross (bench_robustness.WORLDS' paths)
 PLACES = {"world": (0.5, 0.5, 80.0), "callas": (0.30, 0.33, 60.0)}
+REGISTRAR = Registrar(orb_centres=True)  # `--opencv-orb`: OpenCV's positions (the default `refine_orb_centres`)
 
 
 def locate(ortho, cam: Camera, pa: Pose, pb: Pose, exact: bool) -> np.ndarray | None:
@@ -45,7 +46,7 @@ def locate(ortho, cam: Camera, pa: Pose, pb: Pose, exact: bool) -> np.ndarray | 
         lat, lon, _ = pymap3d.enu2geodetic(ground[:, 0], ground[:, 1], 0.0, pa.lat, pa.lon, 0.0)
         query_xy = ground_to_image(pb, cam, lat, lon)
     else:
-        registrar = Registrar()
+        registrar = REGISTRAR
         a = registrar.detect(render_frame(ortho, pa, cam)[0])
         b = registrar.detect(render_frame(ortho, pb, cam)[0])
         r = registrar.register(b, a)
@@ -65,8 +66,8 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=24, help="pairs per direction (same way, other way)")
     parser.add_argument("--opencv-orb", action="store_true", help="ORB keypoints at OpenCV's p·1.2^L")
     args = parser.parse_args()
-    if args.opencv_orb:
-        features.orb_centres = lambda xy, *_: xy
+    global REGISTRAR
+    REGISTRAR = Registrar(orb_centres=not args.opencv_orb)
     ortho = load_ortho(ensure_world() if args.world == "world" else DATA / "ortho" / "callas.tif")
     fx, fy, height = PLACES[args.world]
     h, w = ortho.valid.shape

@@ -40,7 +40,7 @@ def test_orb_keypoints_of_an_image_turned_half_a_turn_are_its_keypoints_turned()
     the aircraft's frame, `docs/simulator.md`)."""
     image = np.ascontiguousarray(TEXTURE[:, 100:612])  # 512 px: ORB's levels round their sizes
     h, w = image.shape[:2]
-    r = register.Registrar()
+    r = register.Registrar(orb_centres=True)
     a, b = r.detect(image), r.detect(cv2.rotate(image, cv2.ROTATE_180))
     turned = np.array([w - 1, h - 1]) - a.xy
     nearest = np.min(np.linalg.norm(turned[:, None] - b.xy[None], axis=2), axis=1)
@@ -113,7 +113,7 @@ NAIP_WEAK = [(269, 394, 31, 55), (170, 263, 45, -9), (492, 147, -14, -12)]
 def test_a_registration_as_the_hints_predicted_needs_fewer_inliers():
     """NAIP 2012 against 2018 by their colour bands, 160 px crops (200 keypoints): XFeat's true registrations have
     12–23 inliers, fewer than the 50 it needs blind; with the query's turn predicted (0°, as it is) they register
-    within a few pixels, with a wrong prediction (90°) not, and ORB registers none of them truly."""
+    within a few pixels, with a wrong prediction (90°) not, and ORB registers none of them."""
     old, new = naip_colour("2012"), naip_colour("2018")
     r, orb, size = register.Registrar("xfeat", n_features=200), register.Registrar("orb"), 160
     centre = np.array([size - 1, size - 1]) / 2.0
@@ -122,8 +122,7 @@ def test_a_registration_as_the_hints_predicted_needs_fewer_inliers():
         train, query = r.detect(a), r.detect(b)
         assert r.register(query, train) is None  # blind: < 50 inliers
         assert r.register(replace(query, turn_deg=90.0), train) is None
-        chance = orb.register(orb.detect(b), orb.detect(a))  # none, or by chance (one crop: 21 inliers, 62 px off)
-        assert chance is None or np.linalg.norm(chance.M[:, :2] @ centre + chance.M[:, 2] - (centre + [dx, dy])) > 20
+        assert orb.register(orb.detect(b), orb.detect(a)) is None
         reg = r.register(replace(query, turn_deg=0.0), train)
         assert reg is not None
         assert features.MIN_INLIERS_PREDICTED["xfeat"] <= reg.inliers < features.MIN_INLIERS["xfeat"]

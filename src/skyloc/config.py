@@ -127,6 +127,12 @@ class EstimatorConfig:
     # 100 % registered, median 419 -> 25 m; 9.6 m with sub-maps by footprint). 32 bytes more per training keypoint;
     # false: the way before. docs/registration.md, "ORB across years: upright descriptors".
     refine_upright: bool = True
+    # ORB: keypoints at their pixel's centre ((p + ½)·size / level size − ½) instead of OpenCV's p·1.2^L, up to
+    # 0.6 px off at level 3, a bias fixed in the image that doubles on a return flown the other way. Simulated
+    # returns 30–85 % less biased (Callas base median 0.38 -> 0.22 m); the real flights not resolved at this level
+    # (Seneca 5.0 -> 5.4, Brighton's 4 frames 2.6 -> 5.4, m3t 4.0 -> 4.5 m; a 0.05 px jitter moves them as much),
+    # and sigma_m is sized on the old errors: off until both are re-measured. docs/simulator.md.
+    refine_orb_centres: bool = False
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
     # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")
     refine_model: str = "similarity"  # "similarity" | "homography"

@@ -97,8 +97,9 @@ class Features(Protocol):
 class OpenCVFeatures:
     """ORB or SIFT from OpenCV (no downloaded weights)."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, centred: bool = False) -> None:
         self.name = name
+        self.centred = centred and name == "orb"  # ORB keypoints at their pixel's centre (`orb_centres`)
         self.width = 32 if name == "orb" else 128
         self.dtype = np.uint8
         self.binary = name == "orb"
@@ -142,7 +143,7 @@ class OpenCVFeatures:
         if descriptors is None:
             descriptors = np.zeros((0, self.width), np.uint8)
         xy = np.array([p.pt for p in points], np.float32).reshape(-1, 2)
-        if self.binary and len(xy):
+        if self.centred and len(xy):
             xy = orb_centres(xy, np.array([p.octave for p in points]), shape)
         return xy, np.ascontiguousarray(descriptors).astype(np.uint8)
 
@@ -361,13 +362,15 @@ def _onnx_run(module, weights: Path, threads: int):
 _CACHE: dict[str, Features] = {}
 
 
-def get(name: str) -> Features:
-    """The features of a method name ("orb", "sift", "xfeat"), one shared instance each (XFeat loads once)."""
-    if name not in _CACHE:
+def get(name: str, centred: bool = False) -> Features:
+    """The features of a method name ("orb", "sift", "xfeat"), one shared instance each (XFeat loads once);
+    `centred`: ORB's keypoints at their pixel's centre (`orb_centres`, `estimator.refine_orb_centres`)."""
+    key = f"{name}-centred" if centred and name == "orb" else name
+    if key not in _CACHE:
         if name in ("orb", "sift"):
-            _CACHE[name] = OpenCVFeatures(name)
+            _CACHE[key] = OpenCVFeatures(name, centred)
         elif name == "xfeat":
-            _CACHE[name] = XFeatFeatures(os.environ.get("SKYLOC_XFEAT_RUNTIME", "auto"))
+            _CACHE[key] = XFeatFeatures(os.environ.get("SKYLOC_XFEAT_RUNTIME", "auto"))
         else:
             raise SkylocError(f"unknown local features {name!r}: choose orb, sift or xfeat")
-    return _CACHE[name]
+    return _CACHE[key]

@@ -88,6 +88,7 @@ class Registrar:
     model: str = "similarity"
     clahe: bool = True  # equalise contrast first (the ORB relocalisation baseline keeps its plain keypoints)
     upright: bool = False  # training frames: ORB keypoints also described in the frame's own axes (`Keypoints.upright`)
+    orb_centres: bool = False  # ORB keypoints at their pixel's centre, not OpenCV's p·1.2^L (`features.orb_centres`)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS or self.matching not in MATCHING or self.model not in MODELS:
@@ -125,11 +126,11 @@ class Registrar:
         for name in self.methods[:1] if first_only else self.methods:
             upright = None
             if steer is not None and name == "orb":
-                xy, descriptors = features.get(name).detect(grey, self.n_features, angle=-steer)
+                xy, descriptors = features.get(name, self.orb_centres).detect(grey, self.n_features, angle=-steer)
             elif self.upright and name == "orb" and warp is None:
-                xy, descriptors, upright = features.get(name).detect_upright(grey, self.n_features)
+                xy, descriptors, upright = features.get(name, self.orb_centres).detect_upright(grey, self.n_features)
             else:
-                xy, descriptors = features.get(name).detect(grey, self.n_features)
+                xy, descriptors = features.get(name, self.orb_centres).detect(grey, self.n_features)
             if warp is not None and len(xy):
                 xy, descriptors = _unwarp(xy, descriptors, warp, size)
             sets.append(Keypoints(xy, descriptors, size, scale, warp=warp,
@@ -167,7 +168,8 @@ class Registrar:
 
     def second_stage(self) -> Registrar:
         """The cascade's second method alone (it registers the `second` keypoints of frames)."""
-        return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe, self.upright)
+        return Registrar(self.methods[-1], self.n_features, self.matching, self.model, self.clahe, self.upright,
+                         self.orb_centres)
 
     def _register(self, a: Keypoints, b: Keypoints, method: str) -> Registration | None:
         """a to b by one method. Where a's preparation predicted the registration (`Keypoints.turn_deg`), fewer
@@ -253,7 +255,7 @@ def make_registrar(estimator: EstimatorConfig, clahe: bool = True, query: bool =
     frames' ORB keypoints also upright where `refine_upright`)."""
     n = estimator.refine_query_features if query and estimator.refine_query_features else estimator.refine_features
     return Registrar(estimator.refine_method, n, estimator.refine_matching, estimator.refine_model, clahe,
-                     estimator.refine_upright and not query)
+                     estimator.refine_upright and not query, estimator.refine_orb_centres)
 
 
 def detect(image: np.ndarray, n_features: int = 500) -> Keypoints:
