@@ -7,7 +7,7 @@ Each flight's learnt part is learnt with the defaults (the check on). Printed pe
   same way nearby, placed by their tags and factors, less its own tag (metres; n, p50, p90, max). A right tag's
   residual is the tags' disagreement between passes plus the factors' error;
 - the frames whose sub-map nearly or wholly contradicts their tag (every misfit over 0.3; contradicted, over
-  `register.GPS_MISFIT` = 0.5: `tagcheck.misfits`), each with its residuals and the flight's median residual at
+  `factorfit.GPS_MISFIT` = 0.5: `tagcheck.misfits`), each with its residuals and the flight's median residual at
   that point (the threshold that vouches for a tag): **flagged** (left unposed) where contradicted and every
   residual is over it, *vouched* where one is within it, *no evidence* where none was measured, *not
   contradicted* under 0.5.
@@ -33,7 +33,7 @@ from skyloc.flight import Flight  # noqa: E402
 from skyloc.io.sources import read_manifest  # noqa: E402
 from skyloc.registration import posefit, tagcheck  # noqa: E402
 
-NEAR_MISFIT = 0.3  # frames whose smallest misfit is over this are listed (contradicted: over register.GPS_MISFIT)
+NEAR_MISFIT = 0.3  # frames whose smallest misfit is over this are listed (contradicted: over factorfit.GPS_MISFIT)
 FLIGHTS = ("seneca-split,brighton-split,thermal-m2ea,thermal-m3t,seneca-lines,brighton-line2,callas:base,"
            "callas:gps-noise-3m")
 
@@ -55,7 +55,7 @@ class Recording(learner.Learner):
                 m = tagcheck.misfits(track, group.offsets, k)
                 if len(m) >= 2 and min(m) > NEAR_MISFIT:
                     r = check.residuals(frame.enu, frame.keypoints, float(courses[k]))
-                    verdict = ("not contradicted" if min(m) <= tagcheck.register.GPS_MISFIT else
+                    verdict = ("not contradicted" if min(m) <= tagcheck.factorfit.GPS_MISFIT else
                                "no evidence" if not r or not np.isfinite(before) else
                                "FLAGGED" if min(r) > before else "vouched")
                     self.decisions.append(f"{frame.name} {verdict} (misfits {', '.join(f'{x:.2f}' for x in m)}; "

@@ -521,9 +521,9 @@ def _tag_offset_never() -> None:
 
 
 def _fit_unchecked() -> None:
-    from skyloc.registration import camera, register
+    from skyloc.registration import camera, factorfit
 
-    register.explains_gps = lambda *args, **kwargs: True
+    factorfit.explains_gps = lambda *args, **kwargs: True
     camera.sane = lambda poses, *args, **kwargs: np.ones(len(poses.angles), bool)
 
 

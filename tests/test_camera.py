@@ -23,7 +23,7 @@ from skyloc.flight import Anchor
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera, intrinsics, posefit, register
+from skyloc.registration import camera, factorfit, intrinsics, posefit, register
 from skyloc.sim.render import Camera, Ortho, Pose, camera_rotation, render_frame
 
 from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors
@@ -130,7 +130,7 @@ def test_pose_fit_recovers_tilts_and_pnp_places_a_tilted_query(ortho):
                 continue
             offsets[i, j], offsets[j, i], relations[j, i] = register.relation(reg, keypoints[j], keypoints[i])
             pairs[j, i] = (reg.query_xy, reg.train_xy)
-    factors = register.factors_from_pairs(centres, offsets, relations)
+    factors = factorfit.factors_from_pairs(centres, offsets, relations)
     sizes = np.array([k.size for k in keypoints])
     focal = np.full(len(EASTS), CAMERA.focal_px / CAMERA.width)
     poses = posefit.fit_submap(centres, pairs, sizes, focal, factors)

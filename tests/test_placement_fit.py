@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from skyloc.registration import camera, register
+from skyloc.registration import camera, factorfit, register
 from skyloc.registration.features import Keypoints
 from skyloc.search.verify import Candidate, FrameSet, Verifier
 
@@ -73,9 +73,9 @@ def test_fitted_factors_that_leave_the_gps_unexplained_are_degenerate():
         for j in range(4):
             if i != j and abs(i - j) <= 2:
                 offsets[i, j] = complex((positions[j, 0] - positions[i, 0]) / 0.17, 0.0)
-    assert register.explains_gps(positions, offsets, right)
-    assert not register.explains_gps(positions, offsets, right / 50)
-    assert register.explains_gps(positions, {}, right / 50)  # nothing to judge by
+    assert factorfit.explains_gps(positions, offsets, right)
+    assert not factorfit.explains_gps(positions, offsets, right / 50)
+    assert factorfit.explains_gps(positions, {}, right / 50)  # nothing to judge by
 
 
 def test_a_pose_tilted_past_the_limit_or_at_another_height_is_not_sane():

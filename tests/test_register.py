@@ -8,7 +8,7 @@ from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import register
+from skyloc.registration import factorfit, register
 
 from conftest import ground_texture, write_line_flight
 
@@ -53,7 +53,7 @@ def test_pixel_to_ground_factor_and_arrays_round_trip():
     for j in range(1, len(xs)):
         offsets[j - 1, j], offsets[j, j - 1] = register.pair_offsets(keypoints[j], keypoints[j - 1])
     assert offsets[0, 1] == pytest.approx(10.0, abs=0.5)  # frame 1's centre lies 10 px east in frame 0
-    factors = register.factors_from_pairs(positions, offsets)
+    factors = factorfit.factors_from_pairs(positions, offsets)
     np.testing.assert_allclose(factors, 1.0 + 0j, atol=0.05)
     again, factors_again = register.unpack(register.pack(keypoints, factors))
     np.testing.assert_array_equal(again[2].descriptors, keypoints[2].descriptors)
@@ -86,7 +86,7 @@ def test_joint_factors_beat_per_frame_ones_under_gps_noise():
         for i in range(max(0, j - 2), j):
             d = complex(*(true[j, :2] - true[i, :2]))  # 1 px = 1 m, image up = north
             offsets[i, j], offsets[j, i], relations[j, i] = d, -d, 1.0 + 0j
-    alone = register.factors_from_pairs(noisy, offsets)
-    joint = register.factors_from_pairs(noisy, offsets, relations)
+    alone = factorfit.factors_from_pairs(noisy, offsets)
+    joint = factorfit.factors_from_pairs(noisy, offsets, relations)
     assert np.abs(joint - 1).max() < 0.5 * np.abs(alone - 1).max()
     assert np.abs(np.angle(joint, deg=True)).max() < 2.0

@@ -143,7 +143,7 @@ class EstimatorConfig:
     camera_fov_deg: float = 0.0  # horizontal field of view; 0: a manifest's fov_deg, EXIF, else 60°
     # A sub-map's fit checked against its GPS (`skyloc.learner.Learner._write`; false: the fit before): similarity
     # factors that leave the GPS baselines unexplained are refitted frame by frame
-    # (`registration.register.explains_gps`), and a frame's pose tilted past camera.MAX_TILT_DEG or off the earlier
+    # (`registration.factorfit.explains_gps`), and a frame's pose tilted past camera.MAX_TILT_DEG or off the earlier
     # sub-maps' height (`registration.camera.sane`) is replaced by a prior pose (`registration.posefit.with_priors`).
     # docs/registration.md, "Checking a sub-map's fit".
     check_fit: bool = True

@@ -30,7 +30,7 @@ from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, flight_enu, path_length
 from skyloc.learnt import Group, LearntFrame, cell_keyframes, read_cell
-from skyloc.registration import camera, intrinsics, offset, posefit, register, tagcheck
+from skyloc.registration import camera, factorfit, intrinsics, offset, posefit, register, tagcheck
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
@@ -230,9 +230,9 @@ class Learner:
                 group.offsets.pop(key)
                 group.relations.pop(key, None)
                 group.pairs.pop(key, None)
-            factors = register.factors_from_pairs(track, group.offsets, group.relations)
-            if self.config.estimator.check_fit and not register.explains_gps(track, group.offsets, factors):
-                factors = register.factors_from_pairs(track, group.offsets)  # frame by frame, not tied together
+            factors = factorfit.factors_from_pairs(track, group.offsets, group.relations)
+            if self.config.estimator.check_fit and not factorfit.explains_gps(track, group.offsets, factors):
+                factors = factorfit.factors_from_pairs(track, group.offsets)  # frame by frame, not tied together
             poses = self._poses(group, track, factors) if self._camera else None  # fills factors from prior poses
             factors[wrong] = np.nan  # a wrong tag places no query
             if poses is not None:

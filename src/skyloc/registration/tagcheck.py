@@ -4,7 +4,7 @@ A frame whose tag is off (Seneca's IMG_0554, 25 m) corrupts its sub-map's fit, a
 inherits it. Two pieces of evidence, both at hand when the sub-map closes (nothing retrained):
 
 1. *Inside the sub-map* (`contradicted`): every one of the frame's registrations (two or more) contradicts its tag by
-   more than `register.GPS_MISFIT` of the baseline, with the factors its partners fit without it. In a chain of
+   more than `factorfit.GPS_MISFIT` of the baseline, with the factors its partners fit without it. In a chain of
    three where two tags are shifted alike this cannot say which tag is wrong (Seneca's right tag IMG_0553 misfits
    by 0.48 against 0.5).
 2. *Against the map's earlier passes* (`TagCheck.residuals`): the frame registered to earlier sub-maps' frames
@@ -33,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-from skyloc.registration import register
+from skyloc.registration import factorfit, register
 
 SAME_DEG = 45.0  # earlier frames flown within this of the frame's heading
 NEAREST = 4  # at most this many earlier frames (the nearest) are registered per frame: a bounded cost at close
@@ -44,22 +44,22 @@ CACHED_SUBMAPS = 8  # earlier sub-maps whose keypoints stay in memory (those use
 
 def misfits(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> list[float]:
     """How far each of frame k's registrations in its sub-map (over baselines of at least
-    `register.PAIR_BASELINE_M`) contradicts its tag, as a share of the baseline, with the factors its partners fit
+    `factorfit.PAIR_BASELINE_M`) contradicts its tag, as a share of the baseline, with the factors its partners fit
     without it."""
     ground = track[:, 0] + 1j * track[:, 1]
-    partners = [i for (i, j) in offsets if j == k and i != k and abs(ground[k] - ground[i]) >= register.PAIR_BASELINE_M]
+    partners = [i for (i, j) in offsets if j == k and i != k and abs(ground[k] - ground[i]) >= factorfit.PAIR_BASELINE_M]
     if len(partners) < 2:
         return []
-    factors = register.factors_from_pairs(track, {key: z for key, z in offsets.items() if k not in key})
+    factors = factorfit.factors_from_pairs(track, {key: z for key, z in offsets.items() if k not in key})
     return [float(abs(factors[i] * offsets[i, k] - (ground[k] - ground[i])) / abs(ground[k] - ground[i]))
             for i in partners if np.isfinite(factors[i])]
 
 
 def contradicted(track: np.ndarray, offsets: dict[tuple[int, int], complex], k: int) -> bool:
     """Whether every one of frame k's registrations in its sub-map (two or more) contradicts its tag by over
-    `register.GPS_MISFIT` of the baseline (`misfits`)."""
+    `factorfit.GPS_MISFIT` of the baseline (`misfits`)."""
     m = misfits(track, offsets, k)
-    return len(m) >= 2 and min(m) > register.GPS_MISFIT
+    return len(m) >= 2 and min(m) > factorfit.GPS_MISFIT
 
 
 class TagCheck:
