@@ -60,6 +60,15 @@ def flights(name: str, work: Path):
     return scenario.train, scenario.test
 
 
+def learnt(name: str, work: Path, config: Config, describer) -> tuple:
+    """Flight `name`'s training and test parts, its training part learnt into a map under `work`, and that map's
+    localiser."""
+    train, test = flights(name, work)
+    folder = work / f"map-{name.replace(':', '-')}"
+    learn(train, folder, config, describer, progress=False)
+    return train, test, Localiser(folder, describer)
+
+
 def hints(flight) -> dict[str, tuple[float, float, float]]:
     """The flight's `yaw_deg`, `roll_deg` and `pitch_deg` columns (the simulator's), by resolved frame path, as
     `skyloc evaluate` hints them; empty where it has none."""
@@ -189,10 +198,7 @@ def main() -> None:
     diagnosed, fallen = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.flights.split(","):
-            train, test = flights(name, Path(tmp))
-            folder = Path(tmp) / f"map-{name.replace(':', '-')}"
-            learn(train, folder, config, describer, progress=False)
-            localiser = Localiser(folder, describer)
+            train, test, localiser = learnt(name, Path(tmp), config, describer)
             anchor, known = localiser.manifest.anchor, hints(test)
             localiser.config.estimator.fallback = "candidates"  # the default's, before and now
             for frame in test.frames:

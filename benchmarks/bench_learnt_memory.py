@@ -29,11 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_robustness as robustness  # noqa: E402
+from bench_tagcheck import flight, run  # noqa: E402
 
-from skyloc import learner, mapstore  # noqa: E402
-from skyloc.config import Config  # noqa: E402
-from skyloc.describe import make_describer  # noqa: E402
-from skyloc.flight import Flight  # noqa: E402
+from skyloc import learner  # noqa: E402
 from skyloc.io.sources import read_manifest  # noqa: E402
 from skyloc.registration import tagcheck  # noqa: E402
 
@@ -83,29 +81,6 @@ class Measured(learner.Learner):
         check.flag, check.remember = timed_flag, weighed_remember
 
 
-def flight(name: str, work: Path) -> Flight:
-    """`<name>-split`: ../shared/data/<name>/train.csv; a .csv: that manifest; else a `bench_robustness.py`
-    scenario's learnt part."""
-    if name.endswith(".csv"):
-        return read_manifest(Path(name))
-    if name.endswith("-split"):
-        return read_manifest(robustness.DATA / name[: -len("-split")] / "train.csv")
-    return robustness.build(name, work).train
-
-
-def run(train: Flight, map_dir: Path) -> Measured:
-    """`skyloc.learner.learn`'s loop, with the measured learner."""
-    config = Config()
-    describer = make_describer(config.descriptor)
-    with mapstore.locked(map_dir):
-        measured = Measured(map_dir, config, describer, train.frames[0], train.altitude_datum)
-        for frame in train.frames:
-            if measured.wants(frame):
-                measured.add(frame, describer.load(frame.path, config.estimator.refine_image_px))
-        measured.finish()
-    return measured
-
-
 def residuals(frames: int) -> None:
     """Time the tag residuals on one long track (the frame-by-frame loop they replaced took 1,065 ms at 13,000
     frames, main 14f30de with this command) and the tag noise they give."""
@@ -141,7 +116,7 @@ def main() -> None:
           f"  digest (cache {getattr(tagcheck, 'CACHED_SUBMAPS', 'none')} sub-maps)")
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.flights.split(","):
-            m = run(flight(name, Path(tmp)), Path(tmp) / f"map-{name.replace(':', '-')}")
+            m = run(flight(name, Path(tmp)), Path(tmp) / f"map-{name.replace(':', '-')}", Measured)
             check = m._tags
             digest = hashlib.sha1(np.asarray(check.history, float).tobytes()
                                   + b"".join(f.tobytes() for f in m.flags)).hexdigest()[:12]

@@ -31,14 +31,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_fallback import flights, hints  # noqa: E402
+from bench_fallback import hints, learnt  # noqa: E402
 
 from skyloc.config import Config  # noqa: E402
 from skyloc.configure import load_config  # noqa: E402
 from skyloc.describe import make_describer  # noqa: E402
 from skyloc.hint import Hint  # noqa: E402
-from skyloc.learner import learn  # noqa: E402
-from skyloc.localiser import Localiser  # noqa: E402
 from skyloc.search import verify  # noqa: E402
 
 TARGET_M = 15.0  # issue 15's p90 target: the frames beyond it are listed
@@ -87,10 +85,7 @@ def main() -> None:
     listed, classes, disagreement = [], {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.flights.split(","):
-            train, test = flights(name, Path(tmp))
-            folder = Path(tmp) / f"map-{name.replace(':', '-')}"
-            learn(train, folder, config, describer, progress=False)
-            localiser = Localiser(folder, describer)
+            train, test, localiser = learnt(name, Path(tmp), config, describer)
             anchor, known = localiser.manifest.anchor, hints(test)
             course = courses(Path(test.source).parent)
             tags = np.array([anchor.to_enu(f.lat, f.lon, f.alt)[:2] for f in train.frames])

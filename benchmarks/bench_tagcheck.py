@@ -65,22 +65,26 @@ class Recording(learner.Learner):
 
 
 def flight(name: str, work: Path) -> Flight:
+    """`<name>-split`: ../shared/data/<name>/train.csv; a .csv: that manifest; else a `bench_robustness.py`
+    scenario's learnt part."""
+    if name.endswith(".csv"):
+        return read_manifest(Path(name))
     if name.endswith("-split"):
         return read_manifest(robustness.DATA / name[: -len("-split")] / "train.csv")
     return robustness.build(name, work).train
 
 
-def run(train: Flight, map_dir: Path) -> Recording:
-    """`skyloc.learner.learn`'s loop, with the recording learner."""
+def run(train: Flight, map_dir: Path, kind: type[learner.Learner] = Recording) -> learner.Learner:
+    """`skyloc.learner.learn`'s loop, with a measuring learner (`kind`: the recording one by default)."""
     config = Config()
     describer = make_describer(config.descriptor)
     with mapstore.locked(map_dir):
-        recording = Recording(map_dir, config, describer, train.frames[0], train.altitude_datum)
+        measuring = kind(map_dir, config, describer, train.frames[0], train.altitude_datum)
         for frame in train.frames:
-            if recording.wants(frame):
-                recording.add(frame, describer.load(frame.path, config.estimator.refine_image_px))
-        recording.finish()
-    return recording
+            if measuring.wants(frame):
+                measuring.add(frame, describer.load(frame.path, config.estimator.refine_image_px))
+        measuring.finish()
+    return measuring
 
 
 def main() -> None:
