@@ -110,14 +110,16 @@ def main() -> None:
             for r in mapstore.read_manifest(source).submaps:  # whole sub-maps: the localiser holds only its search's
                 verifiers[name].add_submap(mapstore.load_submap(source, r))
         refine_ms: dict[str, list[float]] = {"forward": [], **{name: [] for name in refining}, HINTED: []}
+        cpu_ms: dict[str, list[float]] = {"forward": [], "default": []}  # process CPU time, every thread
         anchor = refiner.manifest.anchor
         for _ in range(args.repeat):
             for frame in frames:
                 image = describer.load(frame.path, refining["default"].estimator.refine_image_px)
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 feature = backbone.forward_batch(backbone.preprocess([cv2.resize(image, (size, size),
                                                                                  interpolation=cv2.INTER_AREA)]))[0]
                 refine_ms["forward"].append((time.perf_counter() - t0) * 1e3)
+                cpu_ms["forward"].append((time.process_time() - c0) * 1e3)
                 names = list(verifiers)
                 shift = (frames.index(frame) + _) % len(names)  # the order rotates: the first timed after the
                 for name in names[shift:] + names[:shift]:  # forward pass pays for its cold caches (up to 1.3x)
@@ -125,9 +127,11 @@ def main() -> None:
                     if profile and name == "default":
                         profile.enable()
                     own.active = name == args.method
-                    t0 = time.perf_counter()
+                    c0, t0 = time.process_time(), time.perf_counter()
                     verifier.verify(None, feature, image)  # as Localiser: the query detected as needed
                     refine_ms[name].append((time.perf_counter() - t0) * 1e3)
+                    if name == "default":
+                        cpu_ms[name].append((time.process_time() - c0) * 1e3)
                     own.active = False
                     if profile and name == "default":
                         profile.disable()
@@ -170,6 +174,10 @@ def main() -> None:
     for name in ("default", HINTED, "orb", *(n for n in refining if n.startswith("default, verify_enough")),
                  *([args.method] if args.method else [])):
         print(f"  a whole frame, {name}: {whole + r[name] / r['forward']:.2f} × forward (medians; target ≤ 3)")
+    c = {k: float(np.median(v)) for k, v in cpu_ms.items()}
+    print(f"  in CPU time (the process's, every thread; medians): forward {c['forward']:.2f} ms (on "
+          f"{c['forward'] / r['forward']:.1f} cores), default verification {c['default']:.2f} ms = "
+          f"{c['default'] / c['forward']:.2f} × the forward's CPU time (wall: {r['default'] / r['forward']:.2f} ×)")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     if args.method:
         n, f = len(refine_ms[args.method]), r["forward"]

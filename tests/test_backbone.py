@@ -71,6 +71,13 @@ def test_lite0_shape_and_determinism(lite_onnx, frames):
     assert lite_onnx.describe([]).shape == (0, 1280)
 
 
+def test_onnx_threads_sleep_between_runs(lite_onnx):
+    """The runtime's thread pool does not busy-wait: spinning after each forward pass, it burnt a core (25 ms of CPU
+    in the 50 ms after) that the frame's registration, next on the same cores, then lacked."""
+    assert lite_onnx._session.get_session_options().get_session_config_entry(
+        "session.intra_op.allow_spinning") == "0"
+
+
 def test_onnx_matches_torch(lite_onnx, lite_torch, frames):
     assert lite_torch.runtime == "torch"
     a, b = lite_onnx.describe(frames), lite_torch.describe(frames)
