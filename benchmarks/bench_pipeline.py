@@ -9,8 +9,9 @@ stages interleaved so that both searches and the bare forward pass see the same 
 per stage, the backbone's bare forward time, the ratio of everything else to it (target ≤ 0.20), the sub-map
 training times (target ≤ 100 ms) and the map's bytes per sub-map; then verification + refinement at the
 default settings (also hinted by each frame's altitude, as `evaluate` and `fly` hint it), a faster preset and ORB
-alone against the backbone forward timed on the same frames (target ≤ 1.0×), a whole frame's cost (target ≤ 3×), and
-the CNN candidate search on a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are
+alone against the backbone forward timed on the same frames (target ≤ 1.0×), a whole frame's cost (target ≤ 3×), the
+default's verification in CPU time beside the forward's (every thread of the process: the forward runs on several,
+registration on one) and what the runtime's threads burn idle after a forward pass, and the CNN candidate search on a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are
 noisy: read the ratios.
 """
 
@@ -42,6 +43,7 @@ FAST = Path(__file__).resolve().parents[1] / "configs/fast.toml"  # the faster p
 ORB = Path(__file__).resolve().parents[1] / "configs/orb.toml"  # ORB alone (no learned fallback, no scale search)
 SCALE = (1000, 5)  # the synthetic map: sub-maps × frames each (3 keyframes each, at every learnt rotation)
 HINTED = "default, hinted by the frame's altitude"
+IDLE_S = 0.05  # the wait after a forward pass over which the runtime's idle threads' CPU is measured
 STAGES = ("load", "resize+preprocess", "forward", "histogram", "search", "estimate")
 
 
@@ -140,6 +142,7 @@ def main() -> None:
                 v.verify(None, feature, image, frame.alt - anchor.alt)
                 refine_ms[HINTED].append((time.perf_counter() - t0) * 1e3)
         refine_bytes = bytes_per
+        idle_cpu = idle_burn(backbone, image)
         scale = candidate_search_at_scale(backbone.dim)
 
     print(f"data {args.data.name}: {len(frames)} test frames × {args.repeat}, backbone {backbone.name} "
@@ -177,7 +180,8 @@ def main() -> None:
     c = {k: float(np.median(v)) for k, v in cpu_ms.items()}
     print(f"  in CPU time (the process's, every thread; medians): forward {c['forward']:.2f} ms (on "
           f"{c['forward'] / r['forward']:.1f} cores), default verification {c['default']:.2f} ms = "
-          f"{c['default'] / c['forward']:.2f} × the forward's CPU time (wall: {r['default'] / r['forward']:.2f} ×)")
+          f"{c['default'] / c['forward']:.2f} × the forward's CPU time (wall: {r['default'] / r['forward']:.2f} ×); "
+          f"the process's CPU in the {IDLE_S * 1e3:.0f} ms after a forward pass, idle: {idle_cpu:.2f} ms")
     print(f"  map bytes per sub-map with keypoints: {refine_bytes:.0f}")
     if args.method:
         n, f = len(refine_ms[args.method]), r["forward"]
@@ -192,6 +196,19 @@ def main() -> None:
           f"verification candidates {scale['candidates']:.3f} ms per query (target < 1 ms); the exact scan "
           f"{scale['exact scan']:.3f} ms; the search names the exact scan's sub-map for {scale['agree']:.1%} "
           f"of queries")
+
+
+def idle_burn(backbone, image: np.ndarray, runs: int = 10) -> float:
+    """Median CPU time (ms, every thread) the process spends in the IDLE_S seconds after a forward pass while its own
+    thread sleeps: what the runtime's threads burn spinning, which the frame's registration, next, would lack."""
+    x = backbone.preprocess([cv2.resize(image, (backbone.input_size,) * 2, interpolation=cv2.INTER_AREA)])
+    burnt = []
+    for _ in range(runs):
+        backbone.forward_batch(x)
+        c0 = time.process_time()
+        time.sleep(IDLE_S)
+        burnt.append((time.process_time() - c0) * 1e3)
+    return float(np.median(burnt))
 
 
 class Own:
