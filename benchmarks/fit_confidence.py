@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
         [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
-        [--rival-sigmas 3,…]
+        [--rival-sigmas 3,…] [--offset-prior-m 0,2,4,…]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
 every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
@@ -80,7 +80,7 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
     those flown the other way (> 120°): an offset fixed in the aircraft's frame cancels in the first and doubles in
     the second."""
     print("registered frames: n, bias m (mean error vector) / scatter m (RMS about it), median error / formal σ, "
-          "median error same way | other way (m)")
+          "median error same way | other way (m), bias along / across the query's heading (m)")
     for name, frames in rows.items():
         reg = [f for _, f in frames if f["refined"] and not f["outside_map"]]
         if not reg:
@@ -90,10 +90,13 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
         formal = np.array([f["evidence"]["formal_m"] for f in reg])
         turn = np.array([f["evidence"].get("turn_deg", np.nan) for f in reg])
         bias = d.mean(axis=0)
+        h = np.radians([f.get("heading_deg") or np.nan for f in reg])  # the image "up" of each query
+        along = np.nanmean(d[:, 0] * np.sin(h) + d[:, 1] * np.cos(h))
+        across = np.nanmean(d[:, 0] * np.cos(h) - d[:, 1] * np.sin(h))
         way = [f"{np.median(e[m]):.2f} ({m.sum()})" if m.any() else "-" for m in (turn < 60, turn > 120)]
         scatter = np.sqrt(np.mean(np.sum((d - bias) ** 2, axis=1)))
         print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {scatter:5.2f}  {np.median(e / formal):5.2f}"
-              f"  {way[0]} | {way[1]}")
+              f"  {way[0]} | {way[1]}  {along:+6.2f} / {across:+6.2f}")
 
 
 def main() -> None:
@@ -108,6 +111,7 @@ def main() -> None:
     parser.add_argument("--floor-px", default="1")
     parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
     parser.add_argument("--rival-sigmas", default="3")
+    parser.add_argument("--offset-prior-m", default="0")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate)
     diagnose(rows)
@@ -116,10 +120,10 @@ def main() -> None:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
     grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c,
-                             outside_footprints=o, rival_sigmas=rp)
-            for a, m, b, r, c, o, rp in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                             outside_footprints=o, rival_sigmas=rp, offset_prior_m=op)
+            for a, m, b, r, c, o, rp, op in itertools.product(*[[float(v) for v in g.split(",")] for g in (
                 args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px,
-                args.outside_footprints, args.rival_sigmas)])]
+                args.outside_footprints, args.rival_sigmas, args.offset_prior_m)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -140,7 +144,8 @@ def main() -> None:
         c = grid[k]
         return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
                 f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}, "
-                f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}")
+                f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}, "
+                f"offset_prior_m {c.offset_prior_m:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
@@ -160,7 +165,7 @@ def main() -> None:
     print("leave one flight out (the constants fitted on the others; the held-out flight's 1σ / 2σ coverage):")
     for f in every:
         held = best([g for g in every if g != f])
-        print(f"  {label[f]:<26}{constants(held):<52}{figures(held, f)}")
+        print(f"  {label[f]:<26}{constants(held)} | {figures(held, f)}")
     print("skyloc fly --max-sigma T with the defaults: sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
     default = ConfidenceConfig()
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),

@@ -173,6 +173,9 @@ BREAKS = {
     "offset-unturned": Break("sigma_m ignores the map's measured tag offset for a query flown the other way",
                              ["tests/test_confidence.py::test_a_query_flown_the_other_way_carries_the_maps_measured_"
                               "tag_offset"]),
+    "offset-prior-unturned": Break("sigma_m gives a map's offset prior to every query, flown the same way or not",
+                                   ["tests/test_confidence.py::test_a_map_that_measured_no_tag_offset_gives_a_turned_"
+                                    "query_its_prior"]),
     "rival-unexplained": Break("sigma_m counts every rival, however well the registration's own σ explains it",
                                ["tests/test_confidence.py::test_a_rival_the_registration_explains_is_no_rival"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
@@ -570,6 +573,13 @@ def _offset_unturned() -> None:
     confidence.turned_offset = lambda verified, verifier: (float("nan"), float("nan"))
 
 
+def _offset_prior_unturned() -> None:
+    from skyloc import confidence
+
+    prior = confidence._offset_prior
+    confidence._offset_prior = lambda terms, config, d: prior(terms | {"turn_deg": 180.0}, config, d)
+
+
 def _rival_unexplained() -> None:
     from skyloc import confidence
 
@@ -689,7 +699,7 @@ def apply(name: str) -> None:
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
-         "rival-unexplained": _rival_unexplained,
+         "rival-unexplained": _rival_unexplained, "offset-prior-unturned": _offset_prior_unturned,
          "gc-unfrozen": _gc_unfrozen}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")

@@ -228,6 +228,36 @@ def test_a_query_flown_the_other_way_carries_the_maps_measured_tag_offset():
     assert confidence.turned_offset(verified, verifier)[1] == pytest.approx(2.0)
 
 
+def test_a_map_that_measured_no_tag_offset_gives_a_turned_query_its_prior():
+    """A map flown one way cannot measure its tags' offset b (thermal-m2ea: 1.1 s of lag, 5.9 m, seen only when both
+    ways are learnt); with `offset_prior_m` set, a query it registered flown the other way carries 2 × the prior, one
+    turned 90° √2 ×, one flown the same way nothing. A map that measured an offset (significant or not) carries its
+    own instead, and one whose images and tags agree within the fit's resolution (an exact simulated GPS) none."""
+    prior = 4.7
+    c, off = ConfidenceConfig(offset_prior_m=prior), ConfidenceConfig()
+    assert off.offset_prior_m == 0.0  # the default: measured, docs/confidence.md "Seventh round"
+    base = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
+            "tag_m": 0.0, "georef_m": 0.6}
+    for heading, expected in ((180.0, 2 * prior), (90.0, math.sqrt(2) * prior), (0.0, 0.0)):
+        verified, verifier = _turned_verifier(heading, None)
+        terms = base | {k: v for k, v in confidence.registered_terms(
+            verified, verifier, georef=confidence.MapError(0.0, 0.6, float("nan"))).items() if k in (
+            "turn_deg", "offset_m", "offset_measured")}
+        assert terms["offset_measured"] == 0.0
+        assert confidence.sigma_m(terms, c, True) == pytest.approx(math.hypot(confidence.sigma_m(terms, off, True),
+                                                                              expected))
+    verified, verifier = _turned_verifier(180.0, offset.TagOffset(-0.5, 0.0, 1.0, 28))  # measured, not significant
+    measured = base | {k: v for k, v in confidence.registered_terms(
+        verified, verifier, georef=confidence.MapError(0.0, 0.6, float("nan"))).items() if k in (
+        "turn_deg", "offset_m", "offset_measured")}
+    assert measured["offset_measured"] == 1.0
+    assert confidence.sigma_m(measured, c, True) == confidence.sigma_m(measured, off, True)
+    exact = terms | {"turn_deg": 180.0, "georef_m": 0.1}  # within a ground pixel (0.2 m): d = 0
+    assert confidence.sigma_m(exact, c, True) == confidence.sigma_m(exact, off, True)
+    old = {k: v for k, v in (terms | {"turn_deg": 180.0}).items() if k != "offset_measured"}  # evidence written before
+    assert confidence.sigma_m(old, c, True) == pytest.approx(math.hypot(confidence.sigma_m(old, off, True), 2 * prior))
+
+
 def test_sequence_filter_weighs_a_fix_by_its_sigma():
     c = FilterConfig()
     fix = Estimate(np.zeros(3), 0.0, 0.0, 0.0, None, 0.0, refined=True, sigma_m=8.0)

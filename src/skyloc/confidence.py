@@ -18,7 +18,9 @@ registered (the verified registration placed it, `skyloc.search.verify`), `metho
   that look alike: the choice between them is that uncertain), where it lies beyond `rival_sigmas` × the other
   terms (nearer, the registration's own uncertainty explains it: the same ground);
 - the map's measured tag offset b (`registration.offset`, where the map holds ground flown both ways), for a query
-  turned from its registered frame: 2 |b| sin(turn / 2), which the estimate is off by (`turned_offset`);
+  turned from its registered frame: 2 |b| sin(turn / 2), which the estimate is off by (`turned_offset`); on a map
+  that measured none (flown one way), `offset_prior_m` in place of |b| (`_offset_prior`; 0 by default: see
+  docs/confidence.md, "Seventh round");
 and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
 measured two ways, the larger taken:
 - the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
@@ -199,7 +201,8 @@ def registered_terms(verified: Verified, verifier: Verifier,
         height = _sane(float(poses.centres[verified.frame, 2] - poses.ground_z), typical[1])
         map_m = float(height * math.tan(poses.tilt_rms))
     turn, shift = turned_offset(verified, verifier)
-    return {"turn_deg": turn, "offset_m": shift, "gsd_m": gsd, "formal_m": float(formal),
+    return {"turn_deg": turn, "offset_m": shift, "offset_measured": float(verifier.offset is not None),
+            "gsd_m": gsd, "formal_m": float(formal),
             "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "rival_distance_m": float(verified.rival_m),
             "map_m": map_m, "pose": float(pose is not None),
@@ -256,6 +259,20 @@ def _rival(terms: dict[str, float], config: ConfidenceConfig, own: float) -> flo
     return 0.0 if near else terms["rival_m"]
 
 
+def _offset_prior(terms: dict[str, float], config: ConfidenceConfig, disagreement: float) -> float:
+    """What an offset of the tags the map could not measure moves a turned query by: 2 sin(turn / 2) ×
+    `offset_prior_m` (metres; 0 flown the same way as the registered frame, twice the prior the other way). Only on a
+    map that measured no offset (flown one way: `registration.offset` needs ground flown both ways; a map that measured
+    one carries its own, `turned_offset`) and whose images and tags disagree beyond the fit's resolution (an exact
+    simulated GPS, `disagreement` 0, has no offset either). Evidence written before it was measured has no
+    `offset_measured`: the map measured one where `offset_m` is a number."""
+    measured = terms.get("offset_measured", float(np.isfinite(terms.get("offset_m", float("nan")))))
+    turn = terms.get("turn_deg", float("nan"))
+    if not config.offset_prior_m > 0 or measured or not np.isfinite(turn) or not disagreement > 0:
+        return float("nan")
+    return 2.0 * config.offset_prior_m * math.sin(math.radians(turn) / 2.0)
+
+
 def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool, outside_map: bool = False) -> float:
     """1-σ horizontal (metres) of an estimate from its terms (see the module docstring). A registered frame flagged
     `outside_map` (its registration placed it off the map's ground, or is weak where its CNN match is too: a chance
@@ -273,7 +290,8 @@ def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool,
             misfit = disagreement / terms["gsd_m"]  # in ground pixels: the camera model's misfit where the map lies
             k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
             parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
-                     max(georef) if georef else float("nan"), terms.get("offset_m", float("nan"))]
+                     max(georef) if georef else float("nan"), terms.get("offset_m", float("nan")),
+                     _offset_prior(terms, config, disagreement)]
             own = math.sqrt(sum(p * p for p in parts if np.isfinite(p)))
             parts.append(_rival(terms, config, own))
         parts = [p for p in parts if np.isfinite(p)]

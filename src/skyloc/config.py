@@ -204,6 +204,7 @@ class ConfidenceConfig:
     georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
     georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     rival_sigmas: float = 3.0  # georef: a rival within this × the registration's other terms is the same ground
+    offset_prior_m: float = 0.0  # georef: a tag offset (metres) assumed where the map measured none, for turned queries
     floor_px: float = 4.0  # tilt: the floor, in ground pixels of the registered training frame
     tilt_formal_k: float = 4.0  # tilt: × the PnP centre's formal 1-σ
     spread_k: float = 0.75  # tilt: × the agreeing candidates' RMS spread about the estimate
