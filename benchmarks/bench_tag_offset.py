@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/bench_tag_offset.py [--scenarios a,b] [--out DIR]   (data: $SKYLOC_DATA)
 
 For each split of `bench_robustness.py` whose test frames are flown the other way (`seneca-lines`, `thermal-m2ea`,
-`thermal-m3t`, `callas:base`), two maps: the split's training frames alone (one way: the offset is unobservable),
-and the training and test frames together in time order (both ways: `skyloc.registration.offset` measures b).
+`thermal-m3t`, `brighton-line2`, `callas:base`), two maps: the split's training frames alone (one way: the offset is
+unobservable), and the training and test frames together in time order (both ways: `skyloc.registration.offset`
+measures b, where the images' headings differ: Brighton's gimbal holds one yaw on every line, so it cannot).
 Printed: b (along the flight, to its right, its 1-σ, registrations, lag); the shift it predicts for the split's
 test frames placed from frames flown the other way (−2·b in the test frames' own frame); the shift observed (median
 error of the one-way map's estimates projected on the test frames' direction); and the split evaluated with that
@@ -33,14 +34,14 @@ from skyloc.learner import learn
 from skyloc.localiser import Localiser
 from skyloc.registration import offset, posefit
 
-SPLITS = ["seneca-lines", "thermal-m2ea", "thermal-m3t", "callas:base"]
+SPLITS = ["seneca-lines", "thermal-m2ea", "thermal-m3t", "brighton-line2", "callas:base"]
 
 
 def _gps_headings() -> dict[str, float]:
     """File → direction of flight (compass degrees) from the real flights' gps.csv: the GPS track (Seneca) or DJI's
-    flight yaw (the thermal flights)."""
+    flight yaw (the thermal flights, Brighton)."""
     out = {}
-    for folder in (DATA / "seneca", DATA / "thermal" / "m2ea", DATA / "thermal" / "m3t"):
+    for folder in (DATA / "seneca", DATA / "thermal" / "m2ea", DATA / "thermal" / "m3t", DATA / "brighton"):
         with (folder / "gps.csv").open(newline="") as f:
             for row in csv.DictReader(f):
                 value = row.get("gps_track_deg") or row.get("flight_yaw")
