@@ -16,9 +16,11 @@ The constants chosen put the most scenarios on both targets (60–80 % at 1σ, �
 90 % at 2σ, then the least loss: per scenario how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the
 targets weighing 4×), summed. Prints each scenario's coverage under method "tilt", the "georef" σ before the
 misfit and the default, the fit on every flight, then for each flight the constants fitted on all the others and
-its coverage under them (figures on data the constants were not chosen on). Then, for the defaults, what
-`skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with `sigma_m` ≤ T, and their
-p90 / max horizontal error, on the real and on the simulated flights.
+its coverage under them (figures on data the constants were not chosen on). With several `--offset-prior-m`
+values, each scenario's coverage under each (the other constants at their defaults). Then, for the defaults (and
+each `--offset-prior-m`), what `skyloc fly --max-sigma T` would send: the share of frames placed, not
+`outside_map`, with `sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights,
+and the rank correlation of σ with the registered frames' errors.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from skyloc.config import ConfidenceConfig
 from skyloc.confidence import sigma_m
@@ -166,21 +169,44 @@ def main() -> None:
     for f in every:
         held = best([g for g in every if g != f])
         print(f"  {label[f]:<26}{constants(held)} | {figures(held, f)}")
-    print("skyloc fly --max-sigma T with the defaults: sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
-    default = ConfidenceConfig()
+    priors = sorted({float(v) for v in args.offset_prior_m.split(",")})
+    if len(priors) > 1:
+        print("per scenario over --offset-prior-m (the other constants at their defaults), 1σ / 2σ; "
+              "the scenarios that move:")
+        by = {p: ConfidenceConfig(offset_prior_m=p) for p in priors}
+        table = {n: [coverage(rows[n], by[p])[:2] for p in priors] for n in rows}
+        print(f"  {'':<24}" + "".join(f"{p:>12g}" for p in priors))
+        for n, row in table.items():
+            if len(set(row)) > 1:
+                print(f"  {n:<24}" + "".join(f"{c1:>6.0%}/{c2:<5.0%}" for c1, c2 in row))
+        print(f"  {'on both targets':<24}" + "".join(
+            f"{sum(0.6 <= table[n][i][0] <= 0.8 and table[n][i][1] >= 0.9 for n in rows):>12d}"
+            for i in range(len(priors))))
+    for prior in priors:
+        fly(rows, ConfidenceConfig(offset_prior_m=prior))
+
+
+def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig) -> None:
+    """What `skyloc fly --max-sigma T` would send under `config`: the share of frames placed, not `outside_map`,
+    with σ ≤ T, their p90 / max error, on the real and the simulated flights; and how well σ ranks the registered
+    frames' errors (Spearman's rank correlation)."""
+    print(f"skyloc fly --max-sigma T, offset_prior_m {config.offset_prior_m:g} (the other constants at their "
+          "defaults): sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
-        frames = [(e, frame_sigma(f, default), f["outside_map"])
+        frames = [(e, frame_sigma(f, config), f["outside_map"], f["refined"])
                   for n in names for e, f in rows[n]]
         line = []
         for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, float("inf")):
-            sent = np.array([e for e, s, out in frames if not out and s <= t])
+            sent = np.array([e for e, s, out, _ in frames if not out and s <= t])
             p90, top = (np.percentile(sent, 90), sent.max()) if len(sent) else (float("nan"),) * 2
             line.append(f"T {t:g}: {len(sent) / len(frames):.0%}, {p90:.1f} / {top:.1f}")
-        far = [s for e, s, out in frames if not out and e > 30.0]
+        far = [s for e, s, out, _ in frames if not out and e > 30.0]
+        placed = np.array([(e, s) for e, s, out, reg in frames if reg and not out])
+        rank = spearmanr(placed[:, 1], placed[:, 0])[0] if len(placed) > 2 else float("nan")
         print(f"  {kind:<18}" + " | ".join(line) + f"; the smallest σ of a fix > 30 m off: "
-              f"{min(far) if far else float('nan'):.1f} m")
-
+              f"{min(far) if far else float('nan'):.1f} m; rank correlation of σ with the error (registered) "
+              f"{rank:.2f}")
 
 if __name__ == "__main__":
     main()
