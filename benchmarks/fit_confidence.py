@@ -208,5 +208,6 @@ def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig) -> 
               f"{min(far) if far else float('nan'):.1f} m; rank correlation of σ with the error (registered) "
               f"{rank:.2f}")
 
+
 if __name__ == "__main__":
     main()

@@ -233,28 +233,27 @@ def test_a_map_that_measured_no_tag_offset_gives_a_turned_query_its_prior():
     ways are learnt); with `offset_prior_m` set, a query it registered flown the other way carries 2 × the prior, one
     turned 90° √2 ×, one flown the same way nothing. A map that measured an offset (significant or not) carries its
     own instead, and one whose images and tags agree within the fit's resolution (an exact simulated GPS) none."""
-    prior = 4.7
+    prior = 4.3
     c, off = ConfidenceConfig(offset_prior_m=prior), ConfidenceConfig()
     assert off.offset_prior_m == 0.0  # the default: measured, docs/confidence.md "Seventh round"
     base = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
             "tag_m": 0.0, "georef_m": 0.6}
+
+    def terms(heading: float, tags: offset.TagOffset | None) -> dict[str, float]:
+        verified, verifier = _turned_verifier(heading, tags)
+        measured = confidence.registered_terms(verified, verifier, georef=confidence.MapError(0.0, 0.6, float("nan")))
+        return base | {k: measured[k] for k in ("turn_deg", "offset_m", "offset_measured")}
+
     for heading, expected in ((180.0, 2 * prior), (90.0, math.sqrt(2) * prior), (0.0, 0.0)):
-        verified, verifier = _turned_verifier(heading, None)
-        terms = base | {k: v for k, v in confidence.registered_terms(
-            verified, verifier, georef=confidence.MapError(0.0, 0.6, float("nan"))).items() if k in (
-            "turn_deg", "offset_m", "offset_measured")}
-        assert terms["offset_measured"] == 0.0
-        assert confidence.sigma_m(terms, c, True) == pytest.approx(math.hypot(confidence.sigma_m(terms, off, True),
-                                                                              expected))
-    verified, verifier = _turned_verifier(180.0, offset.TagOffset(-0.5, 0.0, 1.0, 28))  # measured, not significant
-    measured = base | {k: v for k, v in confidence.registered_terms(
-        verified, verifier, georef=confidence.MapError(0.0, 0.6, float("nan"))).items() if k in (
-        "turn_deg", "offset_m", "offset_measured")}
+        t = terms(heading, None)
+        assert t["offset_measured"] == 0.0
+        assert confidence.sigma_m(t, c, True) == pytest.approx(math.hypot(confidence.sigma_m(t, off, True), expected))
+    measured = terms(180.0, offset.TagOffset(-0.5, 0.0, 1.0, 28))  # measured, not significant
     assert measured["offset_measured"] == 1.0
     assert confidence.sigma_m(measured, c, True) == confidence.sigma_m(measured, off, True)
-    exact = terms | {"turn_deg": 180.0, "georef_m": 0.1}  # within a ground pixel (0.2 m): d = 0
+    exact = terms(180.0, None) | {"georef_m": 0.1}  # within a ground pixel (0.2 m): d = 0
     assert confidence.sigma_m(exact, c, True) == confidence.sigma_m(exact, off, True)
-    old = {k: v for k, v in (terms | {"turn_deg": 180.0}).items() if k != "offset_measured"}  # evidence written before
+    old = {k: v for k, v in terms(180.0, None).items() if k != "offset_measured"}  # evidence written before
     assert confidence.sigma_m(old, c, True) == pytest.approx(math.hypot(confidence.sigma_m(old, off, True), 2 * prior))
 
 
