@@ -81,9 +81,11 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
     frame: an offset the map cannot see) and the RMS scatter about it, their median error over the formal PnP σ,
     and the median error of the frames flown the same way as the frame they registered on (turned < 60°) and of
     those flown the other way (> 120°): an offset fixed in the aircraft's frame cancels in the first and doubles in
-    the second."""
+    the second; then their 1σ coverage under the defaults, and the bias along and across the query's heading."""
     print("registered frames: n, bias m (mean error vector) / scatter m (RMS about it), median error / formal σ, "
-          "median error same way | other way (m), bias along / across the query's heading (m)")
+          "median error (n) same way | other way (m), 1σ same way | other way, bias along / across the query's "
+          "heading (m)")
+    default = ConfidenceConfig()
     for name, frames in rows.items():
         reg = [f for _, f in frames if f["refined"] and not f["outside_map"]]
         if not reg:
@@ -96,10 +98,12 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
         h = np.radians([f.get("heading_deg") or np.nan for f in reg])  # the image "up" of each query
         along = np.nanmean(d[:, 0] * np.sin(h) + d[:, 1] * np.cos(h))
         across = np.nanmean(d[:, 0] * np.cos(h) - d[:, 1] * np.sin(h))
+        sigma = np.array([frame_sigma(f, default) for f in reg])
         way = [f"{np.median(e[m]):.2f} ({m.sum()})" if m.any() else "-" for m in (turn < 60, turn > 120)]
+        within = [f"{np.mean(e[m] <= sigma[m]):.0%}" if m.any() else "-" for m in (turn < 60, turn > 120)]
         scatter = np.sqrt(np.mean(np.sum((d - bias) ** 2, axis=1)))
         print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {scatter:5.2f}  {np.median(e / formal):5.2f}"
-              f"  {way[0]} | {way[1]}  {along:+6.2f} / {across:+6.2f}")
+              f"  {way[0]} | {way[1]}  {within[0]} | {within[1]}  {along:+6.2f} / {across:+6.2f}")
 
 
 def main() -> None:
