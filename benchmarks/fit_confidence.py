@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
         [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
-        [--rival-sigmas 3,…]
+        [--rival-sigmas 3,…] [--offset-prior-m 0,2,4,…]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
 every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
@@ -16,9 +16,11 @@ The constants chosen put the most scenarios on both targets (60–80 % at 1σ, �
 90 % at 2σ, then the least loss: per scenario how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the
 targets weighing 4×), summed. Prints each scenario's coverage under method "tilt", the "georef" σ before the
 misfit and the default, the fit on every flight, then for each flight the constants fitted on all the others and
-its coverage under them (figures on data the constants were not chosen on). Then, for the defaults, what
-`skyloc fly --max-sigma T` would send: the share of frames placed, not `outside_map`, with `sigma_m` ≤ T, and their
-p90 / max horizontal error, on the real and on the simulated flights.
+its coverage under them (figures on data the constants were not chosen on). With several `--offset-prior-m`
+values, each scenario's coverage under each (the other constants at their defaults). Then, for the defaults (and
+each `--offset-prior-m`), what `skyloc fly --max-sigma T` would send: the share of frames placed, not
+`outside_map`, with `sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights,
+and the rank correlation of σ with the registered frames' errors.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from skyloc.config import ConfidenceConfig
 from skyloc.confidence import sigma_m
@@ -78,9 +81,11 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
     frame: an offset the map cannot see) and the RMS scatter about it, their median error over the formal PnP σ,
     and the median error of the frames flown the same way as the frame they registered on (turned < 60°) and of
     those flown the other way (> 120°): an offset fixed in the aircraft's frame cancels in the first and doubles in
-    the second."""
+    the second; then their 1σ coverage under the defaults, and the bias along and across the query's heading."""
     print("registered frames: n, bias m (mean error vector) / scatter m (RMS about it), median error / formal σ, "
-          "median error same way | other way (m)")
+          "median error (n) same way | other way (m), 1σ same way | other way, bias along / across the query's "
+          "heading (m)")
+    default = ConfidenceConfig()
     for name, frames in rows.items():
         reg = [f for _, f in frames if f["refined"] and not f["outside_map"]]
         if not reg:
@@ -90,10 +95,15 @@ def diagnose(rows: dict[str, list[tuple[float, dict]]]) -> None:
         formal = np.array([f["evidence"]["formal_m"] for f in reg])
         turn = np.array([f["evidence"].get("turn_deg", np.nan) for f in reg])
         bias = d.mean(axis=0)
+        h = np.radians([f.get("heading_deg") or np.nan for f in reg])  # the image "up" of each query
+        along = np.nanmean(d[:, 0] * np.sin(h) + d[:, 1] * np.cos(h))
+        across = np.nanmean(d[:, 0] * np.cos(h) - d[:, 1] * np.sin(h))
+        sigma = np.array([frame_sigma(f, default) for f in reg])
         way = [f"{np.median(e[m]):.2f} ({m.sum()})" if m.any() else "-" for m in (turn < 60, turn > 120)]
+        within = [f"{np.mean(e[m] <= sigma[m]):.0%}" if m.any() else "-" for m in (turn < 60, turn > 120)]
         scatter = np.sqrt(np.mean(np.sum((d - bias) ** 2, axis=1)))
         print(f"  {name:<24}{len(reg):>4} {np.linalg.norm(bias):6.2f} / {scatter:5.2f}  {np.median(e / formal):5.2f}"
-              f"  {way[0]} | {way[1]}")
+              f"  {way[0]} | {way[1]}  {within[0]} | {within[1]}  {along:+6.2f} / {across:+6.2f}")
 
 
 def main() -> None:
@@ -108,6 +118,7 @@ def main() -> None:
     parser.add_argument("--floor-px", default="1")
     parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
     parser.add_argument("--rival-sigmas", default="3")
+    parser.add_argument("--offset-prior-m", default="0")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate)
     diagnose(rows)
@@ -116,10 +127,10 @@ def main() -> None:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
     grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c,
-                             outside_footprints=o, rival_sigmas=rp)
-            for a, m, b, r, c, o, rp in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                             outside_footprints=o, rival_sigmas=rp, offset_prior_m=op)
+            for a, m, b, r, c, o, rp, op in itertools.product(*[[float(v) for v in g.split(",")] for g in (
                 args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px,
-                args.outside_footprints, args.rival_sigmas)])]
+                args.outside_footprints, args.rival_sigmas, args.offset_prior_m)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -140,7 +151,8 @@ def main() -> None:
         c = grid[k]
         return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
                 f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}, "
-                f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}")
+                f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}, "
+                f"offset_prior_m {c.offset_prior_m:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
@@ -160,21 +172,45 @@ def main() -> None:
     print("leave one flight out (the constants fitted on the others; the held-out flight's 1σ / 2σ coverage):")
     for f in every:
         held = best([g for g in every if g != f])
-        print(f"  {label[f]:<26}{constants(held):<52}{figures(held, f)}")
-    print("skyloc fly --max-sigma T with the defaults: sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
-    default = ConfidenceConfig()
+        print(f"  {label[f]:<26}{constants(held)} | {figures(held, f)}")
+    priors = sorted({float(v) for v in args.offset_prior_m.split(",")})
+    if len(priors) > 1:
+        print("per scenario over --offset-prior-m (the other constants at their defaults), 1σ / 2σ; "
+              "the scenarios that move:")
+        by = {p: ConfidenceConfig(offset_prior_m=p) for p in priors}
+        table = {n: [coverage(rows[n], by[p])[:2] for p in priors] for n in rows}
+        print(f"  {'':<24}" + "".join(f"{p:>12g}" for p in priors))
+        for n, row in table.items():
+            if len(set(row)) > 1:
+                print(f"  {n:<24}" + "".join(f"{c1:>6.0%}/{c2:<5.0%}" for c1, c2 in row))
+        print(f"  {'on both targets':<24}" + "".join(
+            f"{sum(0.6 <= table[n][i][0] <= 0.8 and table[n][i][1] >= 0.9 for n in rows):>12d}"
+            for i in range(len(priors))))
+    for prior in priors:
+        fly(rows, ConfidenceConfig(offset_prior_m=prior))
+
+
+def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig) -> None:
+    """What `skyloc fly --max-sigma T` would send under `config`: the share of frames placed, not `outside_map`,
+    with σ ≤ T, their p90 / max error, on the real and the simulated flights; and how well σ ranks the registered
+    frames' errors (Spearman's rank correlation)."""
+    print(f"skyloc fly --max-sigma T, offset_prior_m {config.offset_prior_m:g} (the other constants at their "
+          "defaults): sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
-        frames = [(e, frame_sigma(f, default), f["outside_map"])
+        frames = [(e, frame_sigma(f, config), f["outside_map"], f["refined"])
                   for n in names for e, f in rows[n]]
         line = []
         for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, float("inf")):
-            sent = np.array([e for e, s, out in frames if not out and s <= t])
+            sent = np.array([e for e, s, out, _ in frames if not out and s <= t])
             p90, top = (np.percentile(sent, 90), sent.max()) if len(sent) else (float("nan"),) * 2
             line.append(f"T {t:g}: {len(sent) / len(frames):.0%}, {p90:.1f} / {top:.1f}")
-        far = [s for e, s, out in frames if not out and e > 30.0]
+        far = [s for e, s, out, _ in frames if not out and e > 30.0]
+        placed = np.array([(e, s) for e, s, out, reg in frames if reg and not out])
+        rank = spearmanr(placed[:, 1], placed[:, 0])[0] if len(placed) > 2 else float("nan")
         print(f"  {kind:<18}" + " | ".join(line) + f"; the smallest σ of a fix > 30 m off: "
-              f"{min(far) if far else float('nan'):.1f} m")
+              f"{min(far) if far else float('nan'):.1f} m; rank correlation of σ with the error (registered) "
+              f"{rank:.2f}")
 
 
 if __name__ == "__main__":
