@@ -202,6 +202,8 @@ BREAKS = {
                              "tests/test_confidence.py::test_sigma_follows_the_maps_gps_and_covers_a_simulated_flight"]),
     "gc-unfrozen": Break("fly leaves what is loaded before the flight in the cyclic collector's way",
                          ["tests/test_live.py::test_live_frame_sources_with_arrays"]),
+    "onnx-spinning": Break("the backbone's onnxruntime threads busy-wait between runs",
+                           ["tests/test_backbone.py::test_onnx_threads_sleep_between_runs"]),
     "gps-never-lost": Break("the GPS state never says lost", ["tests/test_live_gps.py"]),
     "fly-no-hints": Break("the live loop's hints never reach the localiser",
                           ["tests/test_live_hints.py::test_fly_hinted_by_the_autopilots_altitude_registers_a_higher_return"]),
@@ -549,6 +551,14 @@ def _gc_unfrozen() -> None:
     gc.freeze = lambda: None
 
 
+def _onnx_spinning() -> None:
+    import onnxruntime as ort
+
+    add = ort.SessionOptions.add_session_config_entry
+    ort.SessionOptions.add_session_config_entry = (
+        lambda self, key, value: None if key == "session.intra_op.allow_spinning" else add(self, key, value))
+
+
 def _outside_sigma_ignored() -> None:
     from skyloc import confidence
 
@@ -700,7 +710,7 @@ def apply(name: str) -> None:
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "rival-unexplained": _rival_unexplained, "offset-prior-unturned": _offset_prior_unturned,
-         "gc-unfrozen": _gc_unfrozen}[name]()
+         "gc-unfrozen": _gc_unfrozen, "onnx-spinning": _onnx_spinning}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")
 

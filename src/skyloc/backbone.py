@@ -285,9 +285,9 @@ class CnnBackbone:
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.intra_op_num_threads = threads or os.cpu_count() or 1
-        # no busy-waiting: by default the pool's threads spin after each run, burning a core (25 ms of CPU in the
-        # 50 ms after a 7 ms forward pass) that the frame's registration, on the same cores next, then lacks;
-        # the features are the same to the bit (docs/benchmarks.md, "Cost")
+        # no busy-waiting: by default the pool's threads spin after each run, burning a core (17 ms of CPU in the
+        # 50 ms after a forward pass, `benchmarks/bench_pipeline.py`) that the frame's registration, next on the
+        # same cores, then lacks; the features are the same to the bit (docs/benchmarks.md, "Cost")
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.onnx_path = path
