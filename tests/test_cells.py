@@ -19,7 +19,7 @@ from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.live.fly import FlyOptions, fly
 from skyloc.localiser import Localiser
-from skyloc.registration import register
+from skyloc.registration import packing
 from skyloc.submap import cell_of
 
 from conftest import trivial_errors, write_line_flight
@@ -72,9 +72,9 @@ def test_a_lawnmower_learns_one_sub_map_per_cell_and_revisits_refit_it(tmp_path,
             assert set(np.round(submap.track[:, 1])) == {0.0, 40.0}
         if r.revision:  # registered across the passes, not only along each
             track = submap.track
-            _, relations = register.unpack_pairs(submap.refine)
+            _, relations = packing.unpack_pairs(submap.refine)
             assert any(abs(track[i, 1] - track[j, 1]) > 25 for i, j in relations)
-            assert np.isfinite(register.unpack(submap.refine)[1]).mean() > 0.8  # factors of most frames
+            assert np.isfinite(packing.unpack(submap.refine)[1]).mean() > 0.8  # factors of most frames
     assert not list((tmp_path / "map" / "submaps").glob("*.tmp"))
     files = {p.name for p in (tmp_path / "map" / "submaps").iterdir()}
     assert files == {Path(r.file).name for r in by_id.values()}  # the refitted cells' old files are gone

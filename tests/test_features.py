@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from skyloc.errors import SkylocError
-from skyloc.registration import features, register
+from skyloc.registration import features, packing, register
 from conftest import DATA, ground_texture, naip_colour
 
 TEXTURE = ground_texture(seed=3)
@@ -59,12 +59,12 @@ def test_the_cascade_keeps_both_sets_and_they_survive_the_map_file():
     r = register.Registrar("orb+xfeat")
     keypoints = [r.detect(crop(x)) for x in (300, 330)]
     assert all(k.second is not None and k.second.descriptors.dtype == np.float16 for k in keypoints)
-    back, _ = register.unpack(register.pack(keypoints, np.ones(2, complex)))
+    back, _ = packing.unpack(packing.pack(keypoints, np.ones(2, complex)))
     for k, b in zip(keypoints, back):
         assert np.array_equal(k.descriptors, b.descriptors) and np.array_equal(k.second.descriptors, b.second.descriptors)
         assert b.descriptors.dtype == np.uint8 and b.second.descriptors.dtype == np.float16
-    older = {k: v for k, v in register.pack(keypoints, np.ones(2, complex)).items() if not k.startswith("second_")}
-    assert all(k.second is None for k in register.unpack(older)[0])  # maps from before the cascade still open
+    older = {k: v for k, v in packing.pack(keypoints, np.ones(2, complex)).items() if not k.startswith("second_")}
+    assert all(k.second is None for k in packing.unpack(older)[0])  # maps from before the cascade still open
 
 
 @needs_xfeat
@@ -214,11 +214,11 @@ def test_upright_descriptors_survive_the_map_file_and_older_maps_have_none():
     keypoints = [r.detect(crop(x)) for x in (300, 330)]
     assert all(k.upright is not None and np.array_equal(k.upright.xy, k.xy) for k in keypoints)
     assert not np.array_equal(keypoints[0].upright.descriptors, keypoints[0].descriptors)
-    packed = register.pack(keypoints, np.ones(2, complex))
-    for k, b in zip(keypoints, register.unpack(packed)[0]):
+    packed = packing.pack(keypoints, np.ones(2, complex))
+    for k, b in zip(keypoints, packing.unpack(packed)[0]):
         assert np.array_equal(k.upright.descriptors, b.upright.descriptors) and np.array_equal(k.xy, b.upright.xy)
     older = {k: v for k, v in packed.items() if k != "upright_descriptors"}
-    assert all(k.upright is None for k in register.unpack(older)[0])
+    assert all(k.upright is None for k in packing.unpack(older)[0])
     assert register.Registrar().detect(crop(300)).upright is None  # a query's keypoints: no upright set
 
 

@@ -16,7 +16,7 @@ from skyloc.hint import Hint
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import camera, posefit, register, tagcheck
+from skyloc.registration import camera, packing, posefit, register, tagcheck
 
 from conftest import DATA, ground_texture, need_data, results_arrays, trivial_errors
 
@@ -128,10 +128,10 @@ def test_the_tag_check_reads_back_what_it_no_longer_holds_and_measures_the_same(
     every, bounded = tagcheck.TagCheck(registrar, capacity=None), tagcheck.TagCheck(registrar, capacity=1)
     for s in range(5):
         part, factors = frames[2 * s:2 * s + 2], np.full(2, 1.0 + 0j)
-        packed = register.pack(part, factors)
+        packed = packing.pack(part, factors)
         every.remember(track[2 * s:2 * s + 2], part, factors, np.full(2, math.pi / 2))
         bounded.remember(track[2 * s:2 * s + 2], part, factors, np.full(2, math.pi / 2),
-                         reload=lambda packed=packed: register.unpack(packed)[0])
+                         reload=lambda packed=packed: packing.unpack(packed)[0])
     queries = [(registrar.detect(texture[:, x:x + 300]), np.array([x + 150.0, 0.0, 100.0])) for x in (30, 270, 90)]
     measured = [every.residuals(enu, k, math.pi / 2) for k, enu in queries]
     assert all(len(r) >= 2 for r in measured)  # each registered to earlier frames of two or more sub-maps
@@ -189,7 +189,7 @@ def test_seneca_wrong_tags_are_left_unposed_and_the_frame_they_misplaced_is_plac
     folder, results = seneca_split
     factor = {}
     for record in mapstore.read_manifest(folder).submaps:
-        factors = register.unpack(mapstore.load_submap(folder, record).refine)[1]
+        factors = packing.unpack(mapstore.load_submap(folder, record).refine)[1]
         factor.update(zip(record.frames, factors))
     assert not np.isfinite(factor["IMG_0554.jpg"]) and not np.isfinite(factor["IMG_0555.jpg"])
     assert np.isfinite(factor["IMG_0553.jpg"])

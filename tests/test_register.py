@@ -8,7 +8,7 @@ from skyloc.evaluate import evaluate
 from skyloc.io.sources import read_manifest
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
-from skyloc.registration import factorfit, register
+from skyloc.registration import factorfit, packing, register
 
 from conftest import ground_texture, write_line_flight
 
@@ -55,7 +55,7 @@ def test_pixel_to_ground_factor_and_arrays_round_trip():
     assert offsets[0, 1] == pytest.approx(10.0, abs=0.5)  # frame 1's centre lies 10 px east in frame 0
     factors = factorfit.factors_from_pairs(positions, offsets)
     np.testing.assert_allclose(factors, 1.0 + 0j, atol=0.05)
-    again, factors_again = register.unpack(register.pack(keypoints, factors))
+    again, factors_again = packing.unpack(packing.pack(keypoints, factors))
     np.testing.assert_array_equal(again[2].descriptors, keypoints[2].descriptors)
     np.testing.assert_allclose(factors_again, factors)
 

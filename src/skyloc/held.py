@@ -16,7 +16,7 @@ import numpy as np
 from skyloc import mapstore
 from skyloc.errors import SkylocError
 from skyloc.estimators import Model
-from skyloc.registration import register
+from skyloc.registration import packing, register
 
 
 class Held:
@@ -27,7 +27,7 @@ class Held:
         self._by_file: OrderedDict[str, tuple[list[register.Keypoints] | None, Model | None]] = OrderedDict()
 
     def keep(self, record: mapstore.SubmapRecord, s: mapstore.Submap) -> None:
-        keypoints = register.unpack(s.refine)[0] if "offsets" in s.refine else None
+        keypoints = packing.unpack(s.refine)[0] if "offsets" in s.refine else None
         self._by_file[record.file] = (keypoints, self.estimator.load(s.model) if self.models else None)
         while self.capacity is not None and len(self._by_file) > self.capacity:
             self._by_file.popitem(last=False)

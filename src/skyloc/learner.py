@@ -30,7 +30,7 @@ from skyloc.errors import SkylocError
 from skyloc.estimators import learnt_rows, make_estimator
 from skyloc.flight import Anchor, Flight, Frame, flight_enu, path_length
 from skyloc.learnt import Group, LearntFrame, cell_keyframes, read_cell
-from skyloc.registration import camera, factorfit, intrinsics, offset, posefit, register, tagcheck
+from skyloc.registration import camera, factorfit, intrinsics, offset, packing, posefit, register, tagcheck
 from skyloc.submap import Cell, CellSegmenter, Segmenter, cell_of, keyframe_indices
 
 # Each frame is registered with this many frames before it in its sub-map (and so as many after); in a cell,
@@ -239,12 +239,12 @@ class Learner:
                 poses.angles[wrong] = np.nan
             if self._tags:
                 remembered = (track, keypoints, factors, courses)
-            refine = register.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
+            refine = packing.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
             fixed = np.array([f.angles is not None for f in group.frames])
             if fixed.any():
                 refine["pose_fixed"] = fixed
             if self.cells:
-                refine.update(register.pack_pairs(group.offsets, group.relations))
+                refine.update(packing.pack_pairs(group.offsets, group.relations))
         submap = mapstore.Submap(submap_id, features, positions, rotations, keyframes,
                                  np.array([samples[k].histogram for k in keyframes], np.float32), model, refine,
                                  thumbnails if keep_thumbnails else None,
@@ -265,7 +265,7 @@ class Learner:
         if replaced is not None:
             (self.map_dir / replaced).unlink(missing_ok=True)
         if remembered is not None:  # its keypoints read back from the file when the check no longer holds them
-            self._tags.remember(*remembered, reload=lambda: register.unpack(
+            self._tags.remember(*remembered, reload=lambda: packing.unpack(
                 mapstore.load_submap(self.map_dir, record).refine)[0])
         self.written.append(record)
         if group is self._open:
@@ -316,7 +316,7 @@ class Learner:
                 features = np.concatenate([s.features[r] for s, r in zip(submaps, rows)])
             positions = np.concatenate([s.positions[r] for s, r in zip(submaps, rows)])
             if self.estimator.inputs == "keypoints":  # one entry per frame, kept in the sub-maps' refine arrays
-                features = [k for s in submaps for k in register.unpack(s.refine)[0]]
+                features = [k for s in submaps for k in packing.unpack(s.refine)[0]]
                 positions = np.concatenate([s.track for s in submaps])
             model = self.estimator.fit(features, positions)
             self.global_train_ms = (time.perf_counter() - t0) * 1e3

@@ -15,7 +15,7 @@ import numpy as np
 
 from skyloc import mapstore
 from skyloc.describe import Description
-from skyloc.registration import camera, register
+from skyloc.registration import camera, packing, register
 from skyloc.submap import spread_keyframes
 
 
@@ -54,7 +54,7 @@ def read_cell(map_dir: Path, record: mapstore.SubmapRecord, rotations: int) -> G
     group = Group()
     submap = mapstore.load_submap(map_dir, record)
     n = len(submap.track)
-    keypoints = register.unpack(submap.refine)[0] if submap.refine else [None] * n
+    keypoints = packing.unpack(submap.refine)[0] if submap.refine else [None] * n
     poses = camera.unpack(submap.refine) if submap.refine else None
     focal = poses.focal if poses is not None else np.full(n, np.nan)
     fixed = submap.refine.get("pose_fixed", np.zeros(n, bool))
@@ -65,7 +65,7 @@ def read_cell(map_dir: Path, record: mapstore.SubmapRecord, rotations: int) -> G
                                     else submap.thumbnails[i]) for i in samples]
         group.frames.append(LearntFrame(record.frames[k], submap.track[k], descriptions, keypoints[k],
                                         float(focal[k]), poses.angles[k].copy() if fixed[k] else None))
-    group.offsets, group.relations = register.unpack_pairs(submap.refine)
+    group.offsets, group.relations = packing.unpack_pairs(submap.refine)
     group.ground_z = poses.ground_z if fixed.any() else None
     group.record, group.old = record, n
     return group

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from skyloc.registration import register
+from skyloc.registration import packing
 from skyloc.registration.register import Keypoints
 
 WORDS = 500  # vocabulary size
@@ -120,7 +120,7 @@ class OrbModel:
         return out
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        packed = register.pack(self.keypoints, np.full(len(self.keypoints), np.nan, complex))
+        packed = packing.pack(self.keypoints, np.full(len(self.keypoints), np.nan, complex))
         packed.pop("factors")
         return {**packed, "positions": self.positions, "vocabulary": self.vocabulary, "idf": self.idf,
                 "database": self.database}

@@ -247,7 +247,7 @@ def learnt_heights(poses: Poses, track: np.ndarray) -> tuple[float, float]:
 
 
 def pack(poses: Poses) -> dict[str, np.ndarray]:
-    """A sub-map's poses as plain arrays for its refine arrays (`skyloc.registration.register.pack`)."""
+    """A sub-map's poses as plain arrays for its refine arrays (`skyloc.registration.packing.pack`)."""
     return {"pose_angles": poses.angles.astype(np.float64), "pose_centres": poses.centres.astype(np.float64),
             "pose_focal": poses.focal.astype(np.float64), "pose_ground_z": np.array([poses.ground_z]),
             "pose_tilt_rms": np.array([poses.tilt_rms])}

@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
-from skyloc.registration import camera, posefit, register
+from skyloc.registration import camera, packing, posefit, register
 
 if TYPE_CHECKING:
     from skyloc.mapstore import Submap
@@ -95,7 +95,7 @@ def measure(submaps: list[Submap], registrar: register.Registrar, speed_mps: flo
     for s in submaps:
         if not s.refine or "pose_angles" not in s.refine:
             continue
-        keypoints, factors = register.unpack(s.refine)
+        keypoints, factors = packing.unpack(s.refine)
         poses = camera.unpack(s.refine)
         track = posefit.track_azimuth(s.track)
         for i, (k, f) in enumerate(zip(keypoints, factors)):
