@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc.backbone import make_backbone
+from skyloc.backbones import make_backbone
 from skyloc.registration import features, lighterglue, register
 
 DATA = Path(os.environ.get("SKYLOC_DATA") or Path(__file__).resolve().parents[2] / "shared/data")

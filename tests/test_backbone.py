@@ -9,8 +9,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-import skyloc.backbone as bb
-from skyloc.backbone import Backbone, ResNet18Features, make_backbone
+import skyloc.backbones.runtime as bb
+from skyloc.backbones import Backbone, make_backbone
+from skyloc.backbones.networks import ResNet18Features
 from skyloc.descriptor import normalise
 from skyloc.errors import SkylocError
 

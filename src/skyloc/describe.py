@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skyloc.backbone import Backbone, make_backbone
+from skyloc.backbones import Backbone, make_backbone
 from skyloc.config import DescriptorConfig
 from skyloc.descriptor import check_rgb, colour_histogram
 from skyloc.io.image import image_size, load_image, pick_reduce

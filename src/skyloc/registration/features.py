@@ -7,7 +7,7 @@
   as float16, cosine): learned on MegaDepth, it matches across seasons, years, palettes and low texture where ORB
   finds no common corners (NAIP 2012 against 2018, thermal), but it is neither rotation- nor much scale-invariant,
   so the query is turned and scaled to the candidate first (`skyloc.search.verify`). Its network runs in
-  onnxruntime (exported once, cached beside the backbone's, as `skyloc.backbone` does; torch where that fails);
+  onnxruntime (exported once, cached beside the backbone's, as `skyloc.backbones.runtime` does; torch where that fails);
   keypoint selection (soft-max heat map, 5 × 5 non-maximum suppression, reliability) and descriptor sampling
   (bilinear) are done here in numpy, as the package does in torch.
 
@@ -334,7 +334,7 @@ def _onnx_run(module, weights: Path, threads: int):
     import onnxruntime as ort
     import torch
 
-    from skyloc.backbone import cache_dir, weights_digest
+    from skyloc.backbones.runtime import cache_dir, weights_digest
 
     path = cache_dir() / f"xfeat-{weights_digest(weights)}-v{_XFEAT_EXPORT_VERSION}.onnx"
     if not path.is_file():

@@ -83,7 +83,7 @@ def _start(raster: str, config_dict: dict, prior: PriorConfig, anchor: Anchor, d
 
 
 def _single_threaded(config: Config) -> Describer:
-    from skyloc.backbone import make_backbone
+    from skyloc.backbones import make_backbone
 
     d = config.descriptor
     backbone = make_backbone(d.backbone, Path(d.weights) if d.weights else None, d.runtime, d.input_size, threads=1)
