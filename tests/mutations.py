@@ -204,6 +204,10 @@ BREAKS = {
                           ["tests/test_live_hints.py::test_fly_hinted_by_the_autopilots_altitude_registers_a_higher_return"]),
     "mavlink-swap": Break("every autopilot route (GPS_INPUT, ExtNav, NMEA) has latitude and longitude swapped",
                           ["tests/test_mavlink.py", "tests/test_autopilot.py"]),
+    "map-any-version": Break("a map is opened whatever its format version and settings, without saying which skyloc "
+                             "wrote it", ["tests/test_map_versions.py"]),
+    "retired-refused": Break("a setting removed since is refused at every value, so the maps that carry it no longer "
+                             "open", ["tests/test_map_versions.py"]),
 }
 
 
@@ -540,6 +544,18 @@ def _fallback_spread_ignored() -> None:
     localiser.SPREAD_FOOTPRINTS = float("inf")
 
 
+def _map_any_version() -> None:
+    from skyloc import mapstore
+
+    mapstore.check_readable = lambda *args, **kwargs: None
+
+
+def _retired_refused() -> None:
+    from skyloc import config
+
+    config.retired = lambda *args, **kwargs: False
+
+
 def _gc_unfrozen() -> None:
     import gc
 
@@ -690,6 +706,7 @@ def apply(name: str) -> None:
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "rival-unexplained": _rival_unexplained,
+         "map-any-version": _map_any_version, "retired-refused": _retired_refused,
          "gc-unfrozen": _gc_unfrozen}[name]()
     else:
         raise ValueError(f"unknown break {name!r} (known: {', '.join(BREAKS)})")

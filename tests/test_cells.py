@@ -299,5 +299,5 @@ def test_a_version_1_map_opens_and_its_sub_maps_read_as_track(tmp_path, describe
     assert Localiser(map_dir, describer).localise_file(read_manifest(tmp_path / "one.csv").frames[3].path).refined
     data["version"] = 99
     path.write_text(json.dumps(data))
-    with pytest.raises(SkylocError, match="version 99 is not supported"):
+    with pytest.raises(SkylocError, match="in map format 99; this skyloc .* reads map formats up to 2: upgrade"):
         mapstore.read_manifest(map_dir)

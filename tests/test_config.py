@@ -30,6 +30,10 @@ def test_toml_overrides_and_round_trip(tmp_path: Path):
     ("[submap]\nlength_m = -1\n", "length_m > 0"),
     ("[bogus]\nx = 1\n", "unknown table"),
     ("[descriptor]\nlearn_rotations = [90]\n", "learn_rotations"),
+    ("[submap]\nlength_m = '100'\n", "submap.length_m must be a number, not '100'"),  # not a deep TypeError
+    ("[descriptor]\nlearn_rotations = 90\n", "learn_rotations must be a list of integers"),
+    ("[estimator]\nrefine = 1\n", "estimator.refine must be true or false"),
+    ("[estimator]\nverify_k = 2.5\n", "estimator.verify_k must be an integer"),
     ("not toml [", "not valid TOML"),
 ])
 def test_bad_config_names_file_and_problem(tmp_path: Path, text: str, message: str):

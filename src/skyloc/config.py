@@ -303,13 +303,13 @@ class Config:
             known = {g.name for g in dataclasses.fields(stage)}
             for key, value in table.items():
                 if key not in known:
+                    if retired(f"{f.name}.{key}", value):
+                        continue
+                    if f"{f.name}.{key}" in RETIRED:
+                        raise SkylocError(f"{where}: {f.name}.{key} = {value!r} was removed from skyloc; it now "
+                                          f"always behaves as {RETIRED[f'{f.name}.{key}'][0]!r}")
                     raise SkylocError(f"{where}: unknown key {f.name}.{key} (known: {', '.join(sorted(known))})")
-                default = getattr(stage, key)
-                if isinstance(default, tuple):
-                    value = tuple(value)
-                elif isinstance(default, float) and isinstance(value, int):
-                    value = float(value)
-                setattr(stage, key, value)
+                setattr(stage, key, typed(value, getattr(stage, key), f"{where}: {f.name}.{key}"))
             parts[f.name] = stage
         unknown = set(data) - set(parts)
         if unknown:
@@ -318,3 +318,60 @@ class Config:
             return cls(**parts).validate()
         except SkylocError as exc:  # validate() says "config: …"; name the file the values came from
             raise SkylocError(str(exc).replace("config:", f"{where}:", 1)) from None
+
+
+# Settings an earlier skyloc had, which maps learnt then still carry: the values whose behaviour is today's (the
+# setting is dropped on reading and the map opens as it did), or None where today's code gives any value's
+RETIRED: dict[str, tuple[Any, ...] | None] = {
+    "estimator.direction": ("all",),  # "own" (placing by the candidates flown the query's way) lost wherever it acted
+    "confidence.registered_px": None,  # the first calibration's σ floors, replaced by the georef and tilt models
+    "confidence.similarity_px": None,
+}
+
+
+def retired(key: str, value: Any) -> bool:
+    """Whether `key` ("table.key") is a setting this skyloc no longer has, at a value whose behaviour is today's."""
+    return key in RETIRED and (RETIRED[key] is None or value in RETIRED[key])
+
+
+def unknown_keys(data: Any) -> list[str]:
+    """The tables and "table.key" settings of a config's nested dicts that this skyloc does not know (a retired one
+    as "table.key = value", where that value's behaviour is gone)."""
+    if not isinstance(data, dict):
+        return []
+    stages = {f.name: {g.name for g in dataclasses.fields(f.default_factory())} for f in dataclasses.fields(Config)}
+    unknown = []
+    for name, table in data.items():
+        if name not in stages:
+            unknown.append(name)
+            continue
+        for key, value in table.items() if isinstance(table, dict) else ():
+            if key not in stages[name] and not retired(f"{name}.{key}", value):
+                unknown.append(f"{name}.{key}" + (f" = {value!r}" if f"{name}.{key}" in RETIRED else ""))
+    return unknown
+
+
+def typed(value: Any, default: Any, what: str) -> Any:
+    """A setting's value as the type of its default (an integer for a float, a list for a tuple), or SkylocError
+    naming it: a string where a number belongs would otherwise fail deep in a stage, or compare as no number does."""
+    def number(v: Any) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = number(value) and float(value).is_integer()
+        value = int(value) if ok else value
+    elif isinstance(default, float):
+        ok = number(value)
+        value = float(value) if ok else value
+    elif isinstance(default, tuple):
+        ok = isinstance(value, (list, tuple)) and all(number(v) and float(v).is_integer() for v in value)
+        value = tuple(int(v) for v in value) if ok else value
+    else:  # a string, or an optional path (None)
+        ok = isinstance(value, str) or (default is None and value is None)
+    if not ok:
+        kind = {bool: "true or false", int: "an integer", float: "a number", tuple: "a list of integers"}.get(
+            type(default), "a string")
+        raise SkylocError(f"{what} must be {kind}, not {value!r}")
+    return value
