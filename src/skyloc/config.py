@@ -354,19 +354,16 @@ def unknown_keys(data: Any) -> list[str]:
 def typed(value: Any, default: Any, what: str) -> Any:
     """A setting's value as the type of its default (an integer for a float, a list for a tuple), or SkylocError
     naming it: a string where a number belongs would otherwise fail deep in a stage, or compare as no number does."""
-    def number(v: Any) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-
     if isinstance(default, bool):
         ok = isinstance(value, bool)
     elif isinstance(default, int):
-        ok = number(value) and float(value).is_integer()
+        ok = _number(value) and float(value).is_integer()
         value = int(value) if ok else value
     elif isinstance(default, float):
-        ok = number(value)
+        ok = _number(value)
         value = float(value) if ok else value
     elif isinstance(default, tuple):
-        ok = isinstance(value, (list, tuple)) and all(number(v) and float(v).is_integer() for v in value)
+        ok = isinstance(value, (list, tuple)) and all(_number(v) and float(v).is_integer() for v in value)
         value = tuple(int(v) for v in value) if ok else value
     else:  # a string, or an optional path (None)
         ok = isinstance(value, str) or (default is None and value is None)
@@ -375,3 +372,8 @@ def typed(value: Any, default: Any, what: str) -> Any:
             type(default), "a string")
         raise SkylocError(f"{what} must be {kind}, not {value!r}")
     return value
+
+
+def _number(value: Any) -> bool:
+    """A number, not a bool (which Python counts as an int)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
