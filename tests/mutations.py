@@ -545,9 +545,9 @@ def _fallback_spread_ignored() -> None:
 
 
 def _map_any_version() -> None:
-    from skyloc import mapstore
+    from skyloc import mapversion
 
-    mapstore.check_readable = lambda *args, **kwargs: None
+    mapversion.check_readable = lambda *args, **kwargs: None
 
 
 def _retired_refused() -> None:

@@ -16,7 +16,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS: list[tuple[str, ...]] = [
     ("skyloc", "skyloc.errors", "skyloc.config", "skyloc.flight", "skyloc.hint", "skyloc.strict_json",
      "skyloc.cluster"),  # plain values; the optional Ray cluster
-    ("skyloc.io", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulated flights
+    ("skyloc.io", "skyloc.mapversion", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulation
     ("skyloc.descriptor", "skyloc.backbones", "skyloc.describe", "skyloc.heading"),  # a frame → its description
     ("skyloc.submap", "skyloc.registration"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search

@@ -14,9 +14,7 @@ that was closed before the kill. A refitted sub-map (a cell revisited) is writte
 manifest names it, then the old file goes: a kill leaves the old sub-map or the new one, whole (at worst an
 unnamed new file that the next refit overwrites). Nothing is pickled; arrays load with allow_pickle=False.
 
-A map this skyloc cannot read as it was written (a newer format version, a setting of its config this skyloc does
-not know) is refused on reading its manifest, with the version of the skyloc that wrote it (`check_readable`;
-docs/map-format.md, "A map opened by another skyloc").
+A map this skyloc cannot read as it was written is refused on reading its manifest (`skyloc.mapversion`).
 
 Opening a map reads MAP/index.npz (`open_index`): every sub-map's features, positions, rotations, keyframes,
 keyframe histograms and camera poses, concatenated into a few arrays, each sub-map's under its id and the sha256
@@ -36,7 +34,6 @@ import hashlib
 import io
 import json
 import os
-import re
 import tempfile
 import zipfile
 from dataclasses import asdict, dataclass, field
@@ -45,8 +42,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from skyloc import __version__
-from skyloc.config import unknown_keys
+from skyloc import __version__, mapversion
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor
 
@@ -92,8 +88,8 @@ class Manifest:
 
     def to_json(self) -> dict[str, Any]:
         return {"format": FORMAT, "version": VERSION, "skyloc_version": __version__, "config": self.config,
-                "anchor": asdict(self.anchor), "altitude_datum": self.altitude_datum, "backbone": self.backbone, "flights": self.flights,
-                "submaps": [asdict(s) for s in self.submaps], "global_model": self.global_model}
+                "anchor": asdict(self.anchor), "altitude_datum": self.altitude_datum, "backbone": self.backbone,
+                "flights": self.flights, "submaps": [asdict(s) for s in self.submaps], "global_model": self.global_model}
 
 
 # The turns of a frame that a model fitted across a sub-map's samples learns (every estimator but the nearest
@@ -195,44 +191,13 @@ def read_manifest(map_dir: Path) -> Manifest:
         raise SkylocError(f"{path}: manifest is not valid JSON ({exc})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise SkylocError(f"{path}: not a skyloc map manifest")
-    check_readable(path, data)
+    mapversion.check_readable(path, data, READS)
     try:
         return Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
                         backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
                         flights=data["flights"], global_model=data["global_model"])
     except (KeyError, TypeError) as exc:
         raise SkylocError(f"{path}: manifest is missing or has malformed fields ({exc})") from None
-
-
-def check_readable(path: Path, data: dict[str, Any]) -> None:
-    """SkylocError unless this skyloc reads the map as it was written: a format version it reads, and no setting
-    in its config that it does not know (which it would otherwise refuse later, or misread). The message says which
-    skyloc wrote the map (the manifest's `skyloc_version`; maps from before it say none) and what to do."""
-    version, writer = data.get("version"), data.get("skyloc_version")
-    written = f"skyloc {writer}" if isinstance(writer, str) else "a skyloc that recorded no version"
-    if type(version) is int and version > max(READS):
-        raise SkylocError(f"{path}: this map was written by {written} in map format {version}; this skyloc "
-                          f"({__version__}) reads map formats up to {max(READS)}: upgrade skyloc to open it")
-    if version not in READS or type(version) is not int:
-        raise SkylocError(f"{path}: map format version {version!r} is not supported (this skyloc reads "
-                          f"{', '.join(map(str, READS))})")
-    unknown = unknown_keys(data.get("config"))
-    if unknown:
-        mine, theirs = _release(__version__), _release(writer)
-        if mine and theirs > mine:
-            todo = f"upgrade skyloc to {writer} or later to open it"
-        elif theirs and theirs < mine:
-            todo = f"open it with skyloc {writer}, or learn it again with this one"
-        else:
-            todo = "open it with the skyloc that wrote it, or learn it again with this one"
-        raise SkylocError(f"{path}: this map was written by {written} (map format {version}) with settings this "
-                          f"skyloc ({__version__}) does not know: {', '.join(unknown)}; {todo}")
-
-
-def _release(version: Any) -> tuple[int, ...]:
-    """A version's release numbers ("0.2.1" → (0, 2, 1)); () where there is none to compare."""
-    parts = re.match(r"\d+(\.\d+)*", version) if isinstance(version, str) else None
-    return tuple(int(p) for p in parts.group().split(".")) if parts else ()
 
 
 def _submap_bytes(submap: Submap) -> bytes:
