@@ -16,12 +16,12 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS: list[tuple[str, ...]] = [
     ("skyloc", "skyloc.errors", "skyloc.config", "skyloc.flight", "skyloc.hint", "skyloc.strict_json",
      "skyloc.cluster"),  # plain values; the optional Ray cluster
-    ("skyloc.io", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulated flights
-    ("skyloc.descriptor", "skyloc.backbone", "skyloc.describe", "skyloc.heading"),  # a frame → its description
+    ("skyloc.io", "skyloc.mapversion", "skyloc.mapstore", "skyloc.sim"),  # frames in, the map on disk, simulation
+    ("skyloc.descriptor", "skyloc.backbones", "skyloc.describe", "skyloc.heading"),  # a frame → its description
     ("skyloc.submap", "skyloc.registration"),  # frames → sub-maps, registration
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
     ("skyloc.configure", "skyloc.confidence", "skyloc.learnt", "skyloc.learner",
-     "skyloc.sim.prior"),  # checked configs; learning
+     "skyloc.sim.priorplan", "skyloc.sim.prior"),  # checked configs; learning; prior maps
     ("skyloc.tiles", "skyloc.held", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
     ("skyloc.commands", "skyloc.cli"),  # what each command does; the command line over them

@@ -1,6 +1,7 @@
 """The learnt map on disk: a directory with a versioned JSON manifest and one .npz of plain arrays per sub-map.
 
-    MAP/manifest.json        format, version, config, ENU anchor, backbone, flights, sub-maps (file + sha256)
+    MAP/manifest.json        format, version, skyloc's version, config, ENU anchor, backbone, flights, sub-maps
+                             (file + sha256)
     MAP/submaps/000000.npz   samples (features, positions, rotations), keyframes, keyframe histograms,
                              model arrays ("model.*"), keypoints when refining ("refine.*")
     MAP/submaps/000003-2.npz a cell's sub-map as refitted for the 2nd time (`[submap] kind = "cells"`)
@@ -12,6 +13,8 @@ files it names are complete: killing the process at any moment leaves a map that
 that was closed before the kill. A refitted sub-map (a cell revisited) is written under a new name, then the
 manifest names it, then the old file goes: a kill leaves the old sub-map or the new one, whole (at worst an
 unnamed new file that the next refit overwrites). Nothing is pickled; arrays load with allow_pickle=False.
+
+A map this skyloc cannot read as it was written is refused on reading its manifest (`skyloc.mapversion`).
 
 Opening a map reads MAP/index.npz (`open_index`): every sub-map's features, positions, rotations, keyframes,
 keyframe histograms and camera poses, concatenated into a few arrays, each sub-map's under its id and the sha256
@@ -39,6 +42,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from skyloc import __version__, mapversion
 from skyloc.errors import SkylocError
 from skyloc.flight import Anchor
 
@@ -83,9 +87,9 @@ class Manifest:
     global_model: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {"format": FORMAT, "version": VERSION, "config": self.config, "anchor": asdict(self.anchor),
-                "altitude_datum": self.altitude_datum, "backbone": self.backbone, "flights": self.flights,
-                "submaps": [asdict(s) for s in self.submaps], "global_model": self.global_model}
+        return {"format": FORMAT, "version": VERSION, "skyloc_version": __version__, "config": self.config,
+                "anchor": asdict(self.anchor), "altitude_datum": self.altitude_datum, "backbone": self.backbone,
+                "flights": self.flights, "submaps": [asdict(s) for s in self.submaps], "global_model": self.global_model}
 
 
 # The turns of a frame that a model fitted across a sub-map's samples learns (every estimator but the nearest
@@ -187,9 +191,7 @@ def read_manifest(map_dir: Path) -> Manifest:
         raise SkylocError(f"{path}: manifest is not valid JSON ({exc})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise SkylocError(f"{path}: not a skyloc map manifest")
-    if data.get("version") not in READS:
-        raise SkylocError(f"{path}: map format version {data.get('version')} is not supported (this skyloc reads "
-                          f"{', '.join(map(str, READS))})")
+    mapversion.check_readable(path, data, READS)
     try:
         return Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
                         backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
