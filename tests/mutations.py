@@ -572,7 +572,7 @@ def _onnx_spinning() -> None:
 
     add = ort.SessionOptions.add_session_config_entry
     ort.SessionOptions.add_session_config_entry = (
-        lambda self, key, value: None if key == "session.intra_op.allow_spinning" else add(self, key, value))
+        lambda self, key, value: None if key == "session.intra_op.spin_duration_us" else add(self, key, value))
 
 
 def _outside_sigma_ignored() -> None:

@@ -73,13 +73,13 @@ def test_lite0_shape_and_determinism(lite_onnx, frames):
 
 
 def test_onnx_threads_sleep_between_runs(lite_onnx):
-    """The runtime's thread pool does not busy-wait: spinning after each forward pass, it burnt a core (17 ms of CPU
-    in the 50 ms after) that the frame's registration, next on the same cores, then lacked."""
+    """The runtime's thread pool busy-waits for the next operator only briefly: spinning on after each forward pass,
+    it burnt a core (17 ms of CPU in the 50 ms after) that the frame's registration, next on the same cores, lacked."""
     try:
-        spinning = lite_onnx._session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
-    except RuntimeError:  # not set: the runtime's default, spinning
-        spinning = None
-    assert spinning == "0"
+        spin_us = lite_onnx._session.get_session_options().get_session_config_entry("session.intra_op.spin_duration_us")
+    except RuntimeError:  # not set: the runtime's default, spinning on
+        spin_us = None
+    assert spin_us == str(bb.SPIN_US) and bb.SPIN_US <= 1000
 
 
 def test_onnx_matches_torch(lite_onnx, lite_torch, frames):

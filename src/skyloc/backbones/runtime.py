@@ -23,6 +23,7 @@ from skyloc.errors import SkylocError
 Images = list[np.ndarray] | np.ndarray
 _EXPORT_VERSION = 1  # bump when the exported graph changes, so stale cache entries are not reused
 _OPSET = 17
+SPIN_US = 100  # onnxruntime's idle threads busy-wait this long for more work before they sleep (see `_onnx_session`)
 
 
 def cache_dir() -> Path:
@@ -165,10 +166,11 @@ class CnnBackbone:
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.intra_op_num_threads = threads or os.cpu_count() or 1
-        # no busy-waiting: by default the pool's threads spin after each run, burning a core (17 ms of CPU in the
-        # 50 ms after a forward pass, `benchmarks/bench_pipeline.py`) that the frame's registration, next on the
-        # same cores, then lacks; the features are the same to the bit (docs/benchmarks.md, "Cost")
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # the pool's threads busy-wait for work at most SPIN_US: long enough to catch the next operator of a run (not
+        # spinning at all, a quiet forward pass took 30 % longer), not the frame's registration that follows it
+        # (by default they spun on: 17 ms of CPU in the 50 ms after a forward pass, `benchmarks/bench_pipeline.py`,
+        # a core the registration lacked); the features are the same to the bit (docs/benchmarks.md, "Cost")
+        options.add_session_config_entry("session.intra_op.spin_duration_us", str(SPIN_US))
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.onnx_path = path
         return session
