@@ -28,6 +28,7 @@ QUERY_TILT_RANGE_RAD = (math.radians(1.0), math.radians(10.0))  # the query's ti
 # deviation (an autopilot's attitude estimate and a camera mount's alignment: a few tenths of a degree)
 ATTITUDE_HINT_RAD = math.radians(0.25)
 RANSAC_PX = 3.0  # the ground → image homography's inlier threshold, at the registration's image size
+GROUP_SHARE = 0.5  # a training frame's matches enter a joint pose only if the consensus keeps this share of them
 MAX_RMS_PX = 2.0  # a pose whose inliers reproject worse than this is not trusted (Seneca: 0.8–1.9 px)
 MAX_TILT_DEG = 20.0  # a query pose tilted more is not trusted (Seneca's fitted training frames: |tilt| p90 ~10°)
 HEIGHT_RANGE = (0.6, 1.6)  # the query's height over the training frames' (the same flight, about the same height)
@@ -117,14 +118,16 @@ class QueryPose:
 
 
 def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: float = float("nan"),
-           attitude: tuple[float, float] = (float("nan"), float("nan"))) -> QueryPose | None:
+           attitude: tuple[float, float] = (float("nan"), float("nan")),
+           groups: np.ndarray | None = None) -> QueryPose | None:
     """The camera that sees ground points (m, 3, ENU, near one plane) at pixels (m, 2): a RANSAC homography
     ground → image decomposed with K, refined by iterative PnP on its inliers, then with roll and pitch pulled
     towards level with the standard deviation `tilt_rms` (the training frames' fitted tilts, clipped to
     `QUERY_TILT_RANGE_RAD`): matches from a part of the image hardly tell a tilt from a shift, and the map says
     how much this camera tilts (a gimbal: about 1°; a fixed-wing without one: about 5°). Where the aircraft says
-    its `attitude` (roll, pitch radians), they are pulled to it instead, within `ATTITUDE_HINT_RAD`. None with too
-    few inliers."""
+    its `attitude` (roll, pitch radians), they are pulled to it instead, within `ATTITUDE_HINT_RAD`. `groups` (m,):
+    which training frame each match's ground point came from: a frame of which the consensus keeps under
+    GROUP_SHARE of its matches is left out, and the pose refitted on the others' (`_consistent_groups`). None with too few inliers."""
     ok = np.isfinite(ground).all(axis=1)
     image_xy, ground = np.asarray(image_xy, np.float64)[ok], ground[ok]
     if len(ground) < MIN_PNP_INLIERS:
@@ -135,6 +138,10 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     if H is None or int(mask.sum()) < MIN_PNP_INLIERS:
         return None
     inliers = mask.ravel().astype(bool)
+    if groups is not None and len(np.unique(groups := np.asarray(groups)[ok])) > 1:
+        whole = _consistent_groups(inliers, groups)
+        if not whole.all():  # a frame the consensus mostly left out: the pose of the others, all their matches
+            return locate(image_xy[whole], ground[whole], K, tilt_rms, attitude, groups[whole]) if whole.any() else None
     A = np.linalg.inv(K) @ H
     scale = 2.0 / (np.linalg.norm(A[:, 0]) + np.linalg.norm(A[:, 1]))
     if A[2, 2] * scale < 0:  # the plane must lie in front of the camera
@@ -163,6 +170,21 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     tilt = math.degrees(math.acos(float(np.clip(-R[2, 2], -1.0, 1.0))))
     return QueryPose(centre, angles(R), float(np.mod(math.degrees(math.atan2(up[0], up[1])), 360.0)), tilt,
                      int(inliers.sum()), rms, cov[:2, :2], float(np.sqrt(max(cov[2, 2], 0.0))))
+
+
+def _consistent_groups(inliers: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Which matches belong to a group (a training frame's) of which the homography keeps at least GROUP_SHARE.
+
+    Each frame's ground points carry that frame's own pose error, so where two frames' fitted poses disagree by
+    more than the RANSAC threshold the consensus is one frame's matches plus a few of the other's that fit it by
+    chance. Those few sit elsewhere in the image and decide the tilt against a shift: on Brighton's DJI_0032 the
+    consensus kept 22 of one frame's 29 matches (a 181 × 77 px patch) and 9 of another's 20, and placed the camera
+    12.7° tilted, 8.9 m off, where each frame alone gives 3.7 and 0.3 m (`docs/confidence.md`, "Seventh round")."""
+    kept = np.zeros(len(groups), bool)
+    for g in np.unique(groups):
+        own = groups == g
+        kept |= own & (inliers[own].sum() >= GROUP_SHARE * own.sum())
+    return kept
 
 
 def _project(points: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray) -> np.ndarray:

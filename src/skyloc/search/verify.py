@@ -351,12 +351,13 @@ class Verifier:
                 query_heading: float = float("nan")) -> camera.QueryPose | None:
         """One PnP over the candidates' inlier matches (query pixels ↔ ground points through the candidate frame's
         pose, moved by `_shift`); None where no candidate has a pose or the pose is not plausible."""
-        pixels, ground, heights, ground_z, focal, tilts = [], [], [], [], [], []
+        pixels, ground, heights, ground_z, focal, tilts, groups = [], [], [], [], [], [], []
         for c, _, r in agree:
             frames = self.frames[c.submap]
             if frames.poses is None or not frames.poses.known(c.frame):
                 continue
             pixels.append(r.query_xy)
+            groups.append(np.full(len(r.query_xy), len(groups)))
             ground.append(frames.poses.ground(c.frame, r.train_xy, frames.keypoints[c.frame].size)
                           + [*self._shift(c, query_heading), 0.0])
             heights.append(frames.poses.centres[c.frame, 2] - frames.poses.ground_z)
@@ -368,7 +369,7 @@ class Verifier:
             return None
         pose = camera.locate(np.concatenate(pixels), np.concatenate(ground),
                              camera.matrix(float(np.median(focal)), query_size),
-                             float(np.median(tilts)) if tilts else float("nan"), attitude)
+                             float(np.median(tilts)) if tilts else float("nan"), attitude, np.concatenate(groups))
         if pose is None or not camera.plausible(pose, np.array(heights), float(np.median(ground_z))):
             return None
         return pose
