@@ -123,6 +123,12 @@ BREAKS = {
     "orb-level-corner": Break("ORB keypoints at OpenCV's p·1.2^L (not their pixel's centre, features.orb_centres)",
                               ["tests/test_features.py::test_orb_keypoints_of_an_image_turned_half_a_turn_are_its_"
                                "keypoints_turned"]),
+    "xfeat-corner": Break("XFeat keypoints scaled corner to corner from the network's resized image (w/w32)",
+                          ["tests/test_features.py::test_xfeat_keypoints_lie_on_the_frames_pixels_where_it_was_"
+                           "resized_for_the_network"]),
+    "joint-every-frame": Break("a joint PnP keeps every frame's consensus matches, however few of a frame's agree",
+                               ["tests/test_camera.py::test_a_joint_pose_leaves_out_a_frame_whose_matches_mostly_"
+                                "disagree"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
@@ -444,6 +450,30 @@ def _orb_level_corner() -> None:
     features.orb_centres = lambda xy, *args, **kwargs: xy
 
 
+def _xfeat_corner() -> None:
+    import numpy as np
+
+    from skyloc.registration import features
+
+    detect = features.XFeatFeatures.detect
+
+    def corner(self, grey, n):
+        xy, descriptors = detect(self, grey, n)
+        h, w = grey.shape
+        scale = np.array([w / max(32, w // 32 * 32), h / max(32, h // 32 * 32)])
+        return (((xy + 0.5) / scale - 0.5) * scale if self.centred else xy).astype(np.float32), descriptors
+
+    features.XFeatFeatures.detect = corner
+
+
+def _joint_every_frame() -> None:
+    import numpy as np
+
+    from skyloc.registration import camera
+
+    camera._consistent_groups = lambda inliers, groups: np.ones(len(groups), bool)
+
+
 def _lighterglue_mutual() -> None:
     from skyloc.registration import features, lighterglue
 
@@ -677,7 +707,7 @@ def apply(name: str) -> None:
          "upright-unsteered": _upright_unsteered, "upright-stage-off": _upright_stage_off,
          "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
-         "orb-level-corner": _orb_level_corner,
+         "orb-level-corner": _orb_level_corner, "xfeat-corner": _xfeat_corner, "joint-every-frame": _joint_every_frame,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,

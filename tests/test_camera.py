@@ -280,3 +280,31 @@ def test_the_query_pose_fit_is_scipys_own_finite_differences_to_the_bit():
         expected = np.linalg.inv(fit.jac.T @ fit.jac)[3:, 3:] * max(float(np.sum(fit.fun[:m] ** 2)) / (m - 6), 1e-6)
         np.testing.assert_array_equal(cov, expected)
         assert np.linalg.norm(c_fit[:2] - centre[:2]) < 2.0
+
+
+def test_a_joint_pose_leaves_out_a_frame_whose_matches_mostly_disagree():
+    """Two training frames' ground points, each through its own fitted pose: A's 29 matches in a 180 × 80 px patch,
+    B's 20 elsewhere, its pose 0.45 m off (4 px at 50 m). The consensus keeps A's and the few of B's that fit by
+    chance, and those decide the tilt against a shift (Brighton's DJI_0032): with the frames named, B is left out
+    whole and the pose is A's alone; a B that agrees with A is kept."""
+    size = (512, 384)
+    K = camera.matrix(intrinsics.focal_from_fov(60.0), size)
+    R, centre, tilt = camera.rotation(0.0, 0.0, math.radians(40.0)), np.array([0.0, 0.0, 50.0]), math.radians(5.0)
+    groups = np.r_[np.zeros(29), np.ones(20)]
+    for seed in (1, 4):
+        rng = np.random.default_rng(seed)
+        a = np.column_stack([rng.uniform(250, 430, 29), rng.uniform(170, 250, 29)])
+        b = np.column_stack([rng.uniform(150, 290, 20), rng.uniform(40, 160, 20)])
+        ground_a, ground_b = camera._cast(centre, R, K, a, 0.0), camera._cast(centre, R, K, b, 0.0)
+        off = ground_b.copy()
+        off[:, :2] += [0.4, -0.2] + rng.normal(0.0, 0.25, (20, 2))
+        a, b = a + rng.normal(0.0, 1.0, a.shape), b + rng.normal(0.0, 1.0, b.shape)
+        pixels = np.concatenate([a, b])
+        error = {name: np.linalg.norm(pose.centre[:2] - centre[:2]) for name, pose in (
+            ("joint", camera.locate(pixels, np.concatenate([ground_a, off]), K, tilt)),
+            ("grouped", camera.locate(pixels, np.concatenate([ground_a, off]), K, tilt, groups=groups)),
+            ("A", camera.locate(a, ground_a, K, tilt)))}
+        assert error["grouped"] == pytest.approx(error["A"], abs=1e-6)
+        assert error["joint"] > 2.5 * error["grouped"]  # measured 6.1 → 1.7 m and 6.2 → 2.2 m
+        agreeing = camera.locate(pixels, np.concatenate([ground_a, ground_b]), K, tilt, groups=groups)
+        assert agreeing.inliers > 40

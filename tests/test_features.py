@@ -265,3 +265,19 @@ def test_a_steered_query_matches_upright_descriptors_mutually_so_other_ground_do
         pa, pb = one_way._matches(replace(query, steer_deg=float("nan")), train.upright, "orb")
         M, inliers = cv2.estimateAffinePartial2D(pa, pb, method=cv2.RANSAC, ransacReprojThreshold=3.0)
         assert M is not None and inliers.sum() >= register.MIN_INLIERS  # the chance the mutual rule keeps out
+
+
+@needs_xfeat
+def test_xfeat_keypoints_lie_on_the_frames_pixels_where_it_was_resized_for_the_network():
+    """XFeat detects on the frame resized (centre-aligned) to a multiple of 32. A 500 × 300 frame made from a
+    480 × 288 image is resized back to it, so a keypoint at the image's pixel p must lie at the frame's
+    (p + ½)·500/480 − ½. With `refine_orb_centres` 71 % of them do to 0.005 px; scaled corner to corner (the setting
+    off) none, all 0.02 px off: ½(w/w32 − 1), small beside ORB's levels but fixed in the image."""
+    image = cv2.cvtColor(np.ascontiguousarray(TEXTURE[:288, 100:580]), cv2.COLOR_RGB2GRAY)
+    frame = cv2.resize(image, (500, 300), interpolation=cv2.INTER_LINEAR)
+    for centred, share in ((True, (0.5, 1.0)), (False, (0.0, 0.05))):
+        f = features.XFeatFeatures(centred=centred)
+        expected = (f.detect(image, 500)[0] + 0.5) * np.array([500 / 480, 300 / 288]) - 0.5
+        found = f.detect(frame, 500)[0]
+        nearest = np.min(np.linalg.norm(expected[:, None] - found[None], axis=2), axis=1)
+        assert share[0] <= np.mean(nearest < 0.005) <= share[1], (centred, np.mean(nearest < 0.005))

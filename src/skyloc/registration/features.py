@@ -223,8 +223,9 @@ class XFeatFeatures:
     min_inliers = MIN_INLIERS["xfeat"]
     min_predicted = MIN_INLIERS_PREDICTED["xfeat"]
 
-    def __init__(self, runtime: str = "auto", threads: int = 2) -> None:
+    def __init__(self, runtime: str = "auto", threads: int = 2, centred: bool = False) -> None:
         self.runtime = runtime
+        self.centred = centred  # keypoints at their pixel's centre in the frame (see `detect`)
         self.threads = threads
         self._lock = threading.Lock()
         self._run = None
@@ -252,7 +253,9 @@ class XFeatFeatures:
         xy = xy[keep]
         descriptors = _sample(feats[0], xy, (w32, h32))
         descriptors /= np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-6)
-        xy = xy * np.array([w / w32, h / h32], np.float32)
+        # the network saw the frame resized (centre-aligned) to w32 × h32: its pixel p is the frame's
+        # (p + ½)·w/w32 − ½; p·w/w32 (`centred` off) is up to ½(w/w32 − 1) px off, ≤ 0.03 px at 512 px
+        xy = (xy + 0.5) * np.array([w / w32, h / h32]) - 0.5 if self.centred else xy * np.array([w / w32, h / h32])
         return xy.astype(np.float32), descriptors.astype(np.float16)
 
     def match(self, a: np.ndarray, b: np.ndarray, matching: str) -> np.ndarray:
@@ -307,8 +310,10 @@ def _xfeat_module():
     return module, Path(str(XFEAT_PRETRAINED_WEIGHTS_PATH))
 
 
+@functools.cache
 def _xfeat_network(runtime: str, threads: int):
-    """XFeat's network: onnxruntime on a cached export (runtime "auto"/"onnx"), else torch."""
+    """XFeat's network: onnxruntime on a cached export (runtime "auto"/"onnx"), else torch; one per process (the
+    plain and the centred `XFeatFeatures` share it)."""
     try:
         module, weights = _xfeat_module()
     except ImportError:
@@ -364,13 +369,13 @@ _CACHE: dict[str, Features] = {}
 
 def get(name: str, centred: bool = False) -> Features:
     """The features of a method name ("orb", "sift", "xfeat"), one shared instance each (XFeat loads once);
-    `centred`: ORB's keypoints at their pixel's centre (`orb_centres`, `estimator.refine_orb_centres`)."""
-    key = f"{name}-centred" if centred and name == "orb" else name
+    `centred`: ORB's and XFeat's keypoints at their pixel's centre (`orb_centres`, `estimator.refine_orb_centres`)."""
+    key = f"{name}-centred" if centred and name in ("orb", "xfeat") else name
     if key not in _CACHE:
         if name in ("orb", "sift"):
             _CACHE[key] = OpenCVFeatures(name, centred)
         elif name == "xfeat":
-            _CACHE[key] = XFeatFeatures(os.environ.get("SKYLOC_XFEAT_RUNTIME", "auto"))
+            _CACHE[key] = XFeatFeatures(os.environ.get("SKYLOC_XFEAT_RUNTIME", "auto"), centred=centred)
         else:
             raise SkylocError(f"unknown local features {name!r}: choose orb, sift or xfeat")
     return _CACHE[key]
