@@ -149,29 +149,53 @@ def test_large_maps_search_a_shortlist_with_the_exact_answer(monkeypatch):
 
 @pytest.mark.slow
 def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path):
-    """Real DJI frames: verified, registered positions beat the nearest training frame's GPS, the track centre
-    and the papers' pipeline by a wide margin (measured: median 1.1 m vs 26.4 m for the papers')."""
+    """Real DJI frames, two maps: Brighton's own split (learn train.csv, fly its 4 test frames) and its line 2 flown
+    between lines 1 and 3 (6 frames). Verified, registered positions beat the nearest training frame's GPS, the
+    track centre, the first frame and the papers' pipeline by a wide margin. Ten frames, not four: the split's
+    median alone rests on one frame's pair of candidates (DJI_0032) and moved 1.9–10.0 m under 0.05 px of null
+    jitter on the keypoints; the ten frames' moved 2.9–3.6 m (docs/confidence.md, "Seventh round")."""
+    import csv
+
     from skyloc.describe import make_describer
-    from skyloc.flight import flight_enu
+    from skyloc.flight import Flight, Frame, flight_enu
+    from skyloc.io.sources import parse_time
 
     from conftest import DATA, need_data
 
     root = DATA / "brighton"
     need_data(root / "train.csv")
-    train, test = read_manifest(root / "train.csv"), read_manifest(root / "test.csv")
-    describer = make_describer(Config().descriptor)
-    medians = {}
-    for name, config in (("default", Config()), ("papers", Config.papers())):
-        learn(train, tmp_path / name, config, describer, progress=False)
-        results = evaluate(Localiser(tmp_path / name, describer), test, progress=False)
-        medians[name] = results["error_m"]["median"]
-    truth = np.array([f["truth"] for f in results["frames"]])
-    track = flight_enu(train, Localiser(tmp_path / "default", describer).manifest.anchor)
-    nearest_gps = np.median(np.linalg.norm(truth[:, None, :2] - track[None, :, :2], axis=2).min(1))
-    centre = np.median(np.linalg.norm(truth[:, :2] - track[:, :2].mean(0), axis=1))
-    assert medians["default"] < 3.0
-    assert medians["default"] < 0.3 * min(nearest_gps, centre, medians["papers"])
+    with (root / "gps.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    line, lines = 0, []  # a new line where DJI's flight yaw turns by more than 90°
+    for i, r in enumerate(rows):
+        turn = abs((float(r["flight_yaw"]) - float(rows[i - 1]["flight_yaw"]) + 180.0) % 360.0 - 180.0) if i else 0.0
+        line += turn > 90.0
+        lines.append(line)
 
+    def flight(chosen):
+        return Flight([Frame(root / "images" / r["file"], float(r["lat"]), float(r["lon"]), float(r["alt"]),
+                             parse_time(r["datetime"])) for r in chosen], root / "gps.csv")
+
+    splits = {"split": (read_manifest(root / "train.csv"), read_manifest(root / "test.csv")),
+              "line2": (flight([r for r, k in zip(rows, lines) if k != 1]),
+                        flight([r for r, k in zip(rows, lines) if k == 1]))}
+    describer = make_describer(Config().descriptor)
+    errors: dict[str, list[float]] = {"default": [], "papers": [], "nearest": [], "centre": [], "first": []}
+    for split, (train, test) in splits.items():
+        for name, config in (("default", Config()), ("papers", Config.papers())):
+            learn(train, tmp_path / split / name, config, describer, progress=False)
+            results = evaluate(Localiser(tmp_path / split / name, describer), test, progress=False)
+            errors[name] += [float(np.hypot(*np.subtract(f["estimate"][:2], f["truth"][:2])))
+                             for f in results["frames"]]
+        truth = np.array([f["truth"] for f in results["frames"]])[:, :2]
+        track = flight_enu(train, Localiser(tmp_path / split / "default", describer).manifest.anchor)[:, :2]
+        errors["nearest"] += list(np.linalg.norm(truth[:, None] - track[None], axis=2).min(1))
+        errors["centre"] += list(np.linalg.norm(truth - track.mean(0), axis=1))
+        errors["first"] += list(np.linalg.norm(truth - track[0], axis=1))
+    median = {name: float(np.median(e)) for name, e in errors.items()}
+    assert len(errors["default"]) == 10
+    assert median["default"] < 4.0  # measured 3.38 m (3.1–3.2 m at OpenCV's positions; null jitters 2.9–3.6 m)
+    assert median["default"] < 0.3 * min(median[k] for k in ("nearest", "centre", "first", "papers"))
 
 def test_a_contrast_inverted_query_registers_by_its_inverted_retry():
     """A thermal palette can invert the contrast against the learnt imagery: no plain registration survives it
