@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
         [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
-        [--rival-sigmas 3,…]
+        [--rival-sigmas 3,…] [--config NAME]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
 every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
@@ -34,11 +34,12 @@ from skyloc.config import ConfidenceConfig
 from skyloc.confidence import sigma_m
 
 
-def load(path: Path, evaluated: list[str]) -> tuple[dict[str, list[tuple[float, dict]]], dict[str, str]]:
-    """{scenario: [(horizontal error, frame)]} of the default configuration's rows, and {scenario: its map}; each
-    of `evaluated` ("NAME=FILE", `skyloc evaluate --json`) a scenario of its own."""
+def load(path: Path, evaluated: list[str], config: str = "default") -> tuple[dict[str, list[tuple[float, dict]]],
+                                                                           dict[str, str]]:
+    """{scenario: [(horizontal error, frame)]} of one configuration's rows (`config`, its name in the table), and
+    {scenario: its map}; each of `evaluated` ("NAME=FILE", `skyloc evaluate --json`) a scenario of its own."""
     results = {key: value["result"] for key, value in json.loads(path.read_text()).items()
-               if key.split("|")[1] == "default"}
+               if key.split("|")[1] == config}
     for item in evaluated:
         name, file = item.split("=", 1)
         results[name] = json.loads(Path(file).read_text(), object_hook=lambda d: {  # its JSON writes NaN as null
@@ -101,6 +102,7 @@ def main() -> None:
     parser.add_argument("results", type=Path, help="bench_robustness.py --json output")
     parser.add_argument("--evaluate", action="append", default=[], metavar="NAME=FILE",
                         help="a flight from `skyloc evaluate --json` (repeatable)")
+    parser.add_argument("--config", default="default", help="the configuration's rows to read (its name in the table)")
     parser.add_argument("--formal-k", default="1,1.25,1.5,1.75,2,2.5,3,4", help="comma-separated grid")
     parser.add_argument("--misfit-k", default="0,0.5,0.75,1,1.25")
     parser.add_argument("--georef-k", default="4,5,6,7,8,9,10,12")
@@ -109,7 +111,7 @@ def main() -> None:
     parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
     parser.add_argument("--rival-sigmas", default="3")
     args = parser.parse_args()
-    rows, maps = load(args.results, args.evaluate)
+    rows, maps = load(args.results, args.evaluate, args.config)
     diagnose(rows)
     flights: dict[str, list[str]] = {}
     for name in rows:
@@ -148,7 +150,7 @@ def main() -> None:
 
     print("per scenario, 1σ / 2σ coverage and median σ (m): method \"tilt\" | \"georef\" before (formal_k 4, "
           "georef_k 8, misfit_k 0, resolution_px 0) | the default")
-    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0)
+    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0, georef_floor_px=1.0)
     for name in rows:
         print(f"  {name:<24}" + " | ".join(f"{c1:>5.0%} {c2:>5.0%} {s:>7.2f}" for c1, c2, s in (
             coverage(rows[name], c) for c in (ConfidenceConfig(method="tilt"), before, ConfidenceConfig()))))

@@ -5,9 +5,9 @@
 Each argument is a `skyloc evaluate --json` file or a `bench_robustness.py --json` file, the latter optionally
 with `:CONFIG` (the configuration's name in its table, `default` where omitted). Scenarios are paired by name, and
 frames by file. Per scenario it prints the median errors, the mean paired change of the horizontal error (CHANGED −
-BASE, m; negative: better), the frames better and worse by over 0.5 m, and the same for each NULL against BASE: runs
+BASE, m; negative: better) and its median, the frames better and worse by over 0.5 m, and the same for each NULL against BASE: runs
 that differ from BASE only by chance (`benchmarks/orb_jitter.py`), so an effect can be told from noise. The last
-row per scenario is the nulls' spread: the largest |mean change| and the most frames moved.
+row per scenario is the nulls' spread: the largest |mean| and |median change| and the most frames moved.
 """
 
 from __future__ import annotations
@@ -35,12 +35,13 @@ def runs(spec: str) -> dict[str, dict[str, float]]:
                    for f in frames if f.get("estimate") is not None} for name, frames in chosen.items()}
 
 
-def paired(base: dict[str, float], other: dict[str, float]) -> tuple[float, float, int, int, int]:
-    """Median of other's errors, the mean change, frames better / worse by over MOVED_M, frames paired."""
+def paired(base: dict[str, float], other: dict[str, float]) -> tuple[float, float, float, int, int, int]:
+    """Median of other's errors, the mean and median change, frames better / worse by over MOVED_M, frames
+    paired."""
     common = sorted(set(base) & set(other))
     d = np.array([other[f] - base[f] for f in common])
-    return (float(np.median([other[f] for f in common])), float(d.mean()), int(np.sum(d < -MOVED_M)),
-            int(np.sum(d > MOVED_M)), len(common))
+    return (float(np.median([other[f] for f in common])), float(d.mean()), float(np.median(d)),
+            int(np.sum(d < -MOVED_M)), int(np.sum(d > MOVED_M)), len(common))
 
 
 def main() -> None:
@@ -50,19 +51,21 @@ def main() -> None:
     parser.add_argument("--null", action="append", default=[], help="a run differing from BASE by chance only")
     args = parser.parse_args()
     base, changed, nulls = runs(args.base), runs(args.changed), [runs(n) for n in args.null]
-    print(f"{'scenario':<16} {'run':<8} {'n':>3} {'median':>7} {'→':>7} {'mean Δ':>7} {'better':>6} {'worse':>6}")
+    print(f"{'scenario':<16} {'run':<8} {'n':>3} {'median':>7} {'→':>7} {'mean Δ':>7} {'med Δ':>7} {'better':>6} "
+          f"{'worse':>6}")
     for name, errors in base.items():
         if name not in changed:
             continue
         b = float(np.median(list(errors.values())))
         rows = [("change", paired(errors, changed[name]))]
         rows += [(f"null{i}", paired(errors, n[name])) for i, n in enumerate(nulls) if name in n]
-        for label, (m, d, better, worse, n) in rows:
-            print(f"{name:<16} {label:<8} {n:>3} {b:>7.2f} {m:>7.2f} {d:>+7.2f} {better:>6} {worse:>6}")
+        for label, (m, d, md, better, worse, n) in rows:
+            print(f"{name:<16} {label:<8} {n:>3} {b:>7.2f} {m:>7.2f} {d:>+7.2f} {md:>+7.2f} {better:>6} {worse:>6}")
         if len(rows) > 1:
-            spread = rows[1:]
-            print(f"{name:<16} {'nulls':<8} {'':>3} {'':>7} {'':>7} {max(abs(r[1][1]) for r in spread):>7.2f} "
-                  f"{max(r[1][2] for r in spread):>6} {max(r[1][3] for r in spread):>6}   (largest of {len(spread)})")
+            spread = [r[1] for r in rows[1:]]
+            print(f"{name:<16} {'nulls':<8} {'':>3} {'':>7} {'':>7} {max(abs(r[1]) for r in spread):>7.2f} "
+                  f"{max(abs(r[2]) for r in spread):>7.2f} {max(r[3] for r in spread):>6} {max(r[4] for r in spread):>6}"
+                  f"   (largest of {len(spread)})")
 
 
 if __name__ == "__main__":

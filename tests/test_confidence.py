@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -134,17 +135,19 @@ def test_the_maps_georeferencing_error_and_sigma_follow_its_gps():
 
 def test_a_height_disagreement_beyond_a_ground_pixel_widens_the_registration():
     """The map's camera heights within one ground pixel of its tags are the fit's resolution: σ is the
-    registration's own (1.5 × formal, a pixel's floor); 0.8 m off at 0.2 m pixels (4 pixels, as on the real DJI
-    flights) is a camera model that misfits: the formal σ widens by √15 pixels and the map's term is
-    6 × √(0.8² − 0.2²) m. The σ before (formal 4, no misfit, no resolution, georef 8) is one setting away."""
+    registration's own (formal_k × formal, georef_floor_px pixels' floor); 0.8 m off at 0.2 m pixels (4 pixels, as
+    on the real DJI flights) is a camera model that misfits: the formal σ widens by misfit_k × √15 pixels and the
+    map's term is georef_k × √(0.8² − 0.2²) m. The σ before (formal 4, no misfit, no resolution, georef 8) is one
+    setting away."""
     c = ConfidenceConfig()
     terms = {"gsd_m": 0.2, "formal_m": 0.1, "spread_m": 1.0, "rival_m": 0.0, "map_m": 1.0, "untilted_m": 0.0,
              "tag_m": 0.0}
-    assert confidence.sigma_m(terms | {"georef_m": 0.15}, c, True) == pytest.approx(math.hypot(0.2, 1.5 * 0.1))
+    floor = c.georef_floor_px * 0.2
+    assert confidence.sigma_m(terms | {"georef_m": 0.15}, c, True) == pytest.approx(math.hypot(floor, c.formal_k * 0.1))
     misfit = math.sqrt(0.8 ** 2 - 0.2 ** 2)
     assert confidence.sigma_m(terms | {"georef_m": 0.8}, c, True) == pytest.approx(
-        math.hypot(0.2, math.hypot(1.5, misfit / 0.2) * 0.1, 6 * misfit))
-    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0)
+        math.hypot(floor, math.hypot(c.formal_k, c.misfit_k * misfit / 0.2) * 0.1, c.georef_k * misfit))
+    before = ConfidenceConfig(formal_k=4.0, misfit_k=0.0, georef_k=8.0, georef_resolution_px=0.0, georef_floor_px=1.0)
     assert confidence.sigma_m(terms | {"georef_m": 0.15}, before, True) == pytest.approx(
         math.hypot(0.2, 4 * 0.1, 8 * 0.15))
     with pytest.raises(SkylocError, match="confidence.method"):
@@ -181,15 +184,16 @@ def test_a_rival_the_registration_explains_is_no_rival():
     """A candidate placing the query more than `verify.AGREE_M` (10 m) from the best is a rival: r × its distance
     joins σ, unless it lies within 3 × the registration's own σ (every other term). At 0.2 m pixels, own σ 0.25 m,
     a rival 12 m away is another place; on NAIP from 1,350 m (4.5 m pixels, own σ 15.7 m) one 40 m away is the same
-    ground placed by a weak neighbour, one 55 m away is not (a frame 63 m off: its rival kept it from `fly`)."""
-    c = ConfidenceConfig()
+    ground placed by a weak neighbour, one 55 m away is not (a frame 63 m off: its rival kept it from `fly`). At the
+    σ constants those figures were measured with (before the seventh round's refit)."""
+    c = ConfidenceConfig(formal_k=1.5, georef_floor_px=1.0)
     terms = {"formal_m": 0.1, "spread_m": 1.0, "map_m": 1.0, "untilted_m": 0.0, "tag_m": 0.0, "georef_m": 0.0}
     low = terms | {"gsd_m": 0.2, "rival_m": 0.8 * 12.0, "rival_distance_m": 12.0}
     assert confidence.sigma_m(low, c, True) == pytest.approx(math.hypot(0.2, 0.15, 9.6))
     own = math.hypot(4.5, 15.0)
     high = terms | {"gsd_m": 4.5, "formal_m": 10.0, "rival_m": 0.8 * 40.0, "rival_distance_m": 40.0}
     assert confidence.sigma_m(high, c, True) == pytest.approx(own)
-    assert confidence.sigma_m(high, ConfidenceConfig(rival_sigmas=0.0), True) == pytest.approx(math.hypot(own, 32.0))
+    assert confidence.sigma_m(high, replace(c, rival_sigmas=0.0), True) == pytest.approx(math.hypot(own, 32.0))
     far = high | {"rival_m": 0.8 * 55.0, "rival_distance_m": 55.0}
     assert confidence.sigma_m(far, c, True) == pytest.approx(math.hypot(own, 44.0))
 

@@ -85,3 +85,27 @@ def test_the_docs_list_every_setting_with_its_default(tmp_path: Path):
 
 
 _COMMENTED = {"descriptor": {"weights"}}  # listed as a comment: a path to the user's own weights, none by default
+
+
+def test_a_map_learnt_before_a_default_changed_keeps_the_value_it_was_learnt_with(tmp_path: Path):
+    """ORB's keypoints are at their pixel's centre by default now; a map whose manifest stores no
+    `refine_orb_centres` was learnt at OpenCV's positions and opens that way (its training keypoints' convention),
+    one that stores the value keeps it, and `configs/opencv-orb.toml` is the way before."""
+    from skyloc import mapstore
+    from skyloc.configure import from_dict
+    from skyloc.flight import Anchor
+
+    assert Config().estimator.refine_orb_centres
+    root = Path(__file__).parents[1]
+    assert not load_config(root / "configs" / "opencv-orb.toml").estimator.refine_orb_centres
+    assert not load_config(root / "configs" / "orb.toml").estimator.refine_orb_centres
+    for stored, opened in ((None, False), (False, False), (True, True)):
+        config = Config().to_dict()
+        if stored is None:
+            del config["estimator"]["refine_orb_centres"]
+        else:
+            config["estimator"]["refine_orb_centres"] = stored
+        mapstore.write_manifest(tmp_path, mapstore.Manifest(config=config, anchor=Anchor(46.0, -92.0, 200.0),
+                                                            altitude_datum="unknown", backbone={"name": "x", "dim": 1}))
+        manifest = mapstore.read_manifest(tmp_path)
+        assert from_dict(manifest.config).estimator.refine_orb_centres is opened

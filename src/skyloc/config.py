@@ -127,12 +127,12 @@ class EstimatorConfig:
     # 100 % registered, median 419 -> 25 m; 9.6 m with sub-maps by footprint). 32 bytes more per training keypoint;
     # false: the way before. docs/registration.md, "ORB across years: upright descriptors".
     refine_upright: bool = True
-    # ORB: keypoints at their pixel's centre ((p + ½)·size / level size − ½) instead of OpenCV's p·1.2^L, up to
-    # 0.6 px off at level 3, a bias fixed in the image that doubles on a return flown the other way. Simulated
-    # returns 30–85 % less biased (Callas base median 0.38 -> 0.22 m); the real flights not resolved at this level
-    # (Seneca 5.0 -> 5.4, Brighton's 4 frames 2.6 -> 5.4, m3t 4.0 -> 4.5 m; a 0.05 px jitter moves them as much),
-    # and sigma_m is sized on the old errors: off until both are re-measured. docs/simulator.md.
-    refine_orb_centres: bool = False
+    # ORB (and XFeat): keypoints at their pixel's centre ((p + ½)·size / level size − ½) instead of OpenCV's p·1.2^L,
+    # up to 0.6 px off at level 3, a bias fixed in the image that doubles on a return flown the other way. Simulated
+    # returns 30–85 % less biased; the real flights within a 0.05 px null jitter's moves (docs/confidence.md,
+    # "Seventh round"). false (configs/opencv-orb.toml): OpenCV's positions, the way before; a map that stores no
+    # value was learnt that way and keeps it (`mapstore.LEARNT_WITHOUT`).
+    refine_orb_centres: bool = True
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
     # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")
     refine_model: str = "similarity"  # "similarity" | "homography"
@@ -198,10 +198,13 @@ class ConfidenceConfig:
     `misfit_k = 0`, `georef_k = 8`, `georef_resolution_px = 0`."""
 
     method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
-    formal_k: float = 1.5  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
-    misfit_k: float = 1.0  # georef: … and in quadrature this × the map's height disagreement in ground pixels
-    georef_k: float = 6.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags')
-    georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
+    # formal_k, misfit_k, georef_k, georef_floor_px: refitted with ORB's keypoints at their pixel's centre (1.5, 1,
+    # 6, 1 before: sized on OpenCV's positions, which maps learnt before keep with them; docs/confidence.md "Seventh
+    # round")
+    formal_k: float = 1.0  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
+    misfit_k: float = 1.25  # georef: … and in quadrature this × the map's height disagreement in ground pixels
+    georef_k: float = 7.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags')
+    georef_floor_px: float = 0.75  # georef: a registered estimate's floor, in ground pixels of the registered frame
     georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     rival_sigmas: float = 3.0  # georef: a rival within this × the registration's other terms is the same ground
     floor_px: float = 4.0  # tilt: the floor, in ground pixels of the registered training frame

@@ -45,6 +45,10 @@ from skyloc.flight import Anchor
 FORMAT = "skyloc-map"
 VERSION = 2  # 2: sub-map records say their cell and revision (spatial sub-maps); version 1 maps read as track
 READS = (1, 2)
+# Settings whose default changed after maps were learnt without them: a map that stores none keeps the value it
+# was learnt with (its training keypoints' convention, and sigma_m's constants sized on it), not today's default
+LEARNT_WITHOUT = {"estimator": {"refine_orb_centres": False},
+                  "confidence": {"formal_k": 1.5, "misfit_k": 1.0, "georef_k": 6.0, "georef_floor_px": 1.0}}
 MANIFEST = "manifest.json"
 INDEX = "index.npz"
 INDEX_VERSION = 1
@@ -191,10 +195,13 @@ def read_manifest(map_dir: Path) -> Manifest:
         raise SkylocError(f"{path}: map format version {data.get('version')} is not supported (this skyloc reads "
                           f"{', '.join(map(str, READS))})")
     try:
+        for part, values in LEARNT_WITHOUT.items():
+            for key, value in values.items():
+                data["config"].setdefault(part, {}).setdefault(key, value)
         return Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
                         backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
                         flights=data["flights"], global_model=data["global_model"])
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, AttributeError) as exc:
         raise SkylocError(f"{path}: manifest is missing or has malformed fields ({exc})") from None
 
 

@@ -127,7 +127,8 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     how much this camera tilts (a gimbal: about 1°; a fixed-wing without one: about 5°). Where the aircraft says
     its `attitude` (roll, pitch radians), they are pulled to it instead, within `ATTITUDE_HINT_RAD`. `groups` (m,):
     which training frame each match's ground point came from: a frame of which the consensus keeps under
-    GROUP_SHARE of its matches is left out, and the pose refitted on the others' (`_consistent_groups`). None with too few inliers."""
+    GROUP_SHARE of its matches is left out, and the pose refitted on the others' (`_consistent_groups`). None with
+    too few inliers."""
     ok = np.isfinite(ground).all(axis=1)
     image_xy, ground = np.asarray(image_xy, np.float64)[ok], ground[ok]
     if len(ground) < MIN_PNP_INLIERS:
