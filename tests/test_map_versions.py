@@ -49,8 +49,14 @@ def test_the_manifest_records_its_format_and_skyloc_version(learnt):
 
 
 def test_a_map_written_as_earlier_skyloc_wrote_it_opens_and_localises_the_same(learnt, describer):
-    """No version recorded, the retired settings at the values whose behaviour is today's, none of the later ones."""
-    map_dir, images = learnt
+    """No version recorded, the retired settings at the values whose behaviour is today's, none of the later ones.
+    A setting whose default changed since (`mapstore.LEARNT_WITHOUT`: ORB's keypoint positions) is learnt as the
+    earlier skyloc did, which a map that stores none of it opens with."""
+    first, images = learnt
+    config = Config()
+    config.estimator.refine_orb_centres = False
+    map_dir = first.parent / "earlier"
+    learn(read_manifest(first.parent / "train.csv"), map_dir, config, describer, progress=False)
     before = positions(map_dir, images, describer)
 
     def earlier(data):
