@@ -198,13 +198,12 @@ class ConfidenceConfig:
     `misfit_k = 0`, `georef_k = 8`, `georef_resolution_px = 0`."""
 
     method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
-    # formal_k, misfit_k, georef_k, georef_floor_px: refitted with ORB's keypoints at their pixel's centre (1.5, 1,
-    # 6, 1 before: sized on OpenCV's positions, which maps learnt before keep with them; docs/confidence.md "Seventh
-    # round")
+    # formal_k, misfit_k, georef_k: refitted with ORB's keypoints at their pixel's centre (1.5, 1, 6 before: sized
+    # on OpenCV's positions, which maps learnt before keep with them; docs/confidence.md "Seventh round")
     formal_k: float = 1.0  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
     misfit_k: float = 1.25  # georef: … and in quadrature this × the map's height disagreement in ground pixels
     georef_k: float = 7.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags')
-    georef_floor_px: float = 0.75  # georef: a registered estimate's floor, in ground pixels of the registered frame
+    georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
     georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     rival_sigmas: float = 3.0  # georef: a rival within this × the registration's other terms is the same ground
     offset_prior_m: float = 0.0  # georef: a tag offset (metres) assumed where the map measured none, for turned queries
