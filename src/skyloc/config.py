@@ -129,9 +129,10 @@ class EstimatorConfig:
     refine_upright: bool = True
     # ORB (and XFeat): keypoints at their pixel's centre ((p + ½)·size / level size − ½) instead of OpenCV's p·1.2^L,
     # up to 0.6 px off at level 3, a bias fixed in the image that doubles on a return flown the other way. Simulated
-    # returns 30–85 % less biased; the real flights within a 0.05 px null jitter's moves (docs/confidence.md,
-    # "Seventh round"). false (configs/opencv-orb.toml): OpenCV's positions, the way before; a map that stores no
-    # value was learnt that way and keeps it (`mapstore.LEARNT_WITHOUT`).
+    # returns 30–85 % less biased; the real flights within six null runs' moves but m2ea (better) and m3t (worse: one
+    # frame's PnP pose); docs/confidence.md, "Seventh round: keypoint positions". false (configs/opencv-orb.toml):
+    # OpenCV's positions, the way before; a map that stores no value was learnt that way and keeps it
+    # (`mapstore.LEARNT_WITHOUT`).
     refine_orb_centres: bool = True
     refine_matching: str = "nearest"  # "nearest" (within a Hamming radius) | "cross" (mutual) | "ratio" (Lowe's)
     # | "lighterglue" (XFeat keypoints by the XFeat authors' attention matcher; a cascade's ORB stage: "nearest")
