@@ -153,7 +153,7 @@ def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path
     between lines 1 and 3 (6 frames). Verified, registered positions beat the nearest training frame's GPS, the
     track centre, the first frame and the papers' pipeline by a wide margin. Ten frames, not four: the split's
     median alone rests on one frame's pair of candidates (DJI_0032) and moved 1.9–10.0 m under 0.05 px of null
-    jitter on the keypoints; the ten frames' moved 2.9–3.6 m (docs/confidence.md, "Seventh round")."""
+    jitter on the keypoints; the ten frames' moved 2.8–3.6 m (docs/confidence.md, "Seventh round")."""
     import csv
 
     from skyloc.describe import make_describer
@@ -194,7 +194,7 @@ def test_brighton_defaults_are_metre_level_and_beat_the_trivial_answers(tmp_path
         errors["first"] += list(np.linalg.norm(truth - track[0], axis=1))
     median = {name: float(np.median(e)) for name, e in errors.items()}
     assert len(errors["default"]) == 10
-    assert median["default"] < 4.0  # measured 3.38 m (3.1–3.2 m at OpenCV's positions; null jitters 2.9–3.6 m)
+    assert median["default"] < 4.0  # measured 3.38 m (3.1–3.2 m at OpenCV's positions; null jitters 2.8–3.6 m)
     assert median["default"] < 0.3 * min(median[k] for k in ("nearest", "centre", "first", "papers"))
 
 def test_a_contrast_inverted_query_registers_by_its_inverted_retry():
