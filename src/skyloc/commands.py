@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 from pathlib import Path
 
@@ -18,11 +19,42 @@ from tqdm import tqdm
 from skyloc import configure, mapstore, strict_json
 from skyloc.config import Config
 from skyloc.configure import load_config
-from skyloc.errors import SkylocError
+from skyloc.errors import MapError, SkylocError
+
+
+def map_folder(path: Path) -> Path:
+    """--map (or MAP) checked before any work: a map is a folder, so a file there is the wrong argument."""
+    if path.exists() and not path.is_dir():
+        raise SkylocError(f"{path}: a file, not a map (a map is the folder `skyloc learn FLIGHT --map MAP` writes)")
+    return path
+
+
+def output_file(path: Path | None, option: str) -> Path | None:
+    """An output file's folder made before the work (as --plot does), so a bad path fails now, not at the end."""
+    if path is None:
+        return None
+    if path.is_dir():
+        raise SkylocError(f"{path}: {option} names a folder; give a file name")
+    output_folder(path.parent, option)
+    return path
+
+
+def output_folder(path: Path, option: str) -> Path:
+    """An output folder made (with its parents) before the work; SkylocError where it cannot be."""
+    if path.exists() and not path.is_dir():
+        raise SkylocError(f"{path}: {option} names a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SkylocError(f"{path}: cannot create the folder for {option} ({exc.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise SkylocError(f"{path}: cannot write into the folder for {option} (permission denied)")
+    return path
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
     """Defaults ← the existing map's config (when appending) or --config FILE ← command-line options."""
+    map_folder(args.map)
     if args.config is None and (args.map / mapstore.MANIFEST).exists():
         config = configure.from_dict(mapstore.read_manifest(args.map).config, where=str(args.map))
     else:
@@ -77,13 +109,16 @@ def checked_radius(args: argparse.Namespace) -> float | None:
 def cmd_localise(args: argparse.Namespace) -> None:
     from skyloc.localiser import Localiser
 
-    localiser = Localiser(args.map, search=args.search, radius_m=checked_radius(args))
+    output_file(args.csv, "--csv")
+    localiser = Localiser(map_folder(args.map), search=args.search, radius_m=checked_radius(args))
     fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms", "heading_deg", "refined", "inliers",
               "sigma_m", "outside_map"]
     rows, failed = [], []
     for path in tqdm(args.images, desc="localise", unit="image", disable=args.quiet or len(args.images) < 2):
         try:
             e = localiser.localise_file(path)
+        except MapError:
+            raise  # the map is damaged: no later image would do better
         except SkylocError as exc:
             failed.append((str(path), str(exc)))
             continue
@@ -113,7 +148,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from skyloc.io.sources import read_flight
     from skyloc.localiser import Localiser
 
-    localiser = Localiser(args.map, search=args.search, radius_m=checked_radius(args))
+    output_file(args.json, "--json")
+    output_file(args.plot, "--plot")
+    localiser = Localiser(map_folder(args.map), search=args.search, radius_m=checked_radius(args))
     test = read_flight(args.test_flight, altitude=args.altitude)
     results = evaluate(localiser, test, progress=not args.quiet, hints=not args.no_hints)
     table = [(method_name(results), results)]
@@ -157,6 +194,7 @@ def cmd_benchmark(args: argparse.Namespace) -> None:
         raise SkylocError(f"--workers must be at least 1, not {args.workers}")
     config = load_config(args.config)
     pairs = flight_pairs(args.flights, args.altitude)
+    output_folder(args.out, "--out")
     report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray,
                            quiet=args.quiet)
     print(report.files["markdown"].read_text())
@@ -191,7 +229,7 @@ def cmd_fly(args: argparse.Namespace) -> None:
                          mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea,
                          hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading,
                                           camera_mount=args.camera_mount), radius_m=radius_m)
-    out = args.out or Path(f"{args.map}.fly")
+    out = output_folder(args.out or Path(f"{args.map}.fly"), "--out")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
     print(f"positions: {out / 'positions.csv'}, track: {out / 'track.geojson'}")
@@ -208,7 +246,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
                        brightness=args.brightness, contrast=args.contrast, hue_shift_deg=args.hue,
                        blur_sigma_px=args.blur, noise_std=args.noise, line_spacing_m=args.line_spacing,
                        seed=args.seed)
-    report = simulate(args.ortho, args.out, config, progress=not args.quiet)
+    report = simulate(args.ortho, output_folder(args.out, "--out"), config, progress=not args.quiet)
     legs = "".join(f", {leg} leg: {path}" for leg, path in report.leg_csvs.items())
     print(f"wrote {report.n_written} frames ({report.path_length_m:.0f} m planned, {report.gsd_m:.2f} m/px) to "
           f"{report.csv}{legs}; dropped {report.n_dropped} whose view left the orthophoto's valid area")
@@ -217,6 +255,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 def cmd_prior(args: argparse.Namespace) -> None:
     from skyloc.sim.prior import PriorConfig, build_prior
 
+    map_folder(args.map)
     config = load_config(args.config) if args.config else None
     if config is not None:
         config.submap.kind = "cells"  # its cell_m as the file says
@@ -233,7 +272,7 @@ def cmd_prior(args: argparse.Namespace) -> None:
 def cmd_demo(args: argparse.Namespace) -> None:
     from skyloc.demo import run_demo
 
-    report = run_demo(args.out, quick=args.quick, progress=not args.quiet)
+    report = run_demo(output_folder(args.out, "--out"), quick=args.quick, progress=not args.quiet)
     print(f"\nlearnt {report.n_out} frames on the way out with GPS; localised {report.n_back} frames "
           f"on the way back from the image alone:\n")
     print(report.table)

@@ -57,6 +57,10 @@ def load_config(path: Path | None) -> Config:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SkylocError(f"{path}: config file not found") from None
+    except IsADirectoryError:
+        raise SkylocError(f"{path}: a folder, not a TOML config file") from None
+    except OSError as exc:
+        raise SkylocError(f"{path}: cannot read the config file ({exc.strerror})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SkylocError(f"{path}: not valid TOML ({exc})") from None
     return from_dict(data, where=str(path))

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from skyloc.errors import SkylocError
+from skyloc.errors import MapError, SkylocError
 from skyloc.flight import Flight, flight_enu
 from skyloc.heading import heading_error, manifest_column, true_headings
 from skyloc.hint import Hint
@@ -73,6 +73,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         try:
             estimate = localiser.localise_file(frame.path, hint) if track is None \
                 else _filtered(localiser, track, frame, i)
+        except MapError:
+            raise  # the map is damaged: no later frame would do better
         except SkylocError as exc:
             skipped.append((frame.path.name, str(exc)))
             continue

@@ -10,7 +10,7 @@ import numpy as np
 
 from skyloc import confidence, configure, mapstore
 from skyloc.describe import Describer, make_describer
-from skyloc.errors import SkylocError
+from skyloc.errors import MapError, SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
 from skyloc.held import Held, LazyKeypoints, Models
 from skyloc.hint import Hint
@@ -70,6 +70,12 @@ class Localiser:
                  around: np.ndarray | None = None) -> None:
         self.map_dir = Path(map_dir)
         self.manifest = mapstore.read_manifest(self.map_dir)
+        if any(not (self.map_dir / r.file).is_file() for r in self.manifest.submaps):
+            self.manifest = mapstore.read_manifest(self.map_dir)  # a learner may have replaced a file since: once more
+            lost = [r.file for r in self.manifest.submaps if not (self.map_dir / r.file).is_file()]
+            if lost:
+                raise MapError(f"{self.map_dir / lost[0]}: sub-map file named in {mapstore.MANIFEST} is missing"
+                               + (f" (and {len(lost) - 1} more)" if len(lost) > 1 else "") + "; the map is damaged")
         if not self.manifest.submaps:
             raise SkylocError(f"{map_dir}: map has no sub-maps yet")
         self.config = configure.from_dict(self.manifest.config, where=str(self.map_dir / mapstore.MANIFEST))

@@ -43,8 +43,8 @@ from typing import Any, Iterator
 import numpy as np
 
 from skyloc import __version__, mapversion
-from skyloc.errors import SkylocError
-from skyloc.flight import Anchor
+from skyloc.errors import MapError, SkylocError
+from skyloc.flight import Anchor, check_position
 
 FORMAT = "skyloc-map"
 VERSION = 2  # 2: sub-map records say their cell and revision (spatial sub-maps); version 1 maps read as track
@@ -171,14 +171,14 @@ def read_npz(path: Path, sha256: str | None = None) -> dict[str, np.ndarray]:
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise SkylocError(f"{path}: cannot read map file ({exc.strerror})") from None
+        raise MapError(f"{path}: cannot read map file ({exc.strerror})") from None
     if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise SkylocError(f"{path}: map file does not match its manifest hash (corrupted or replaced)")
+        raise MapError(f"{path}: map file does not match its manifest hash (corrupted or replaced)")
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             return {k: npz[k] for k in npz.files}
     except (ValueError, OSError) as exc:
-        raise SkylocError(f"{path}: not a valid map array file ({exc})") from None
+        raise MapError(f"{path}: not a valid map array file ({exc})") from None
 
 
 def write_manifest(map_dir: Path, manifest: Manifest) -> None:
@@ -200,11 +200,16 @@ def read_manifest(map_dir: Path) -> Manifest:
         for part, values in LEARNT_WITHOUT.items():
             for key, value in values.items():
                 data["config"].setdefault(part, {}).setdefault(key, value)
-        return Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
-                        backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
-                        flights=data["flights"], global_model=data["global_model"])
+        manifest = Manifest(config=data["config"], anchor=Anchor(**data["anchor"]), altitude_datum=data["altitude_datum"],
+                            backbone=data["backbone"], submaps=[SubmapRecord(**s) for s in data["submaps"]],
+                            flights=data["flights"], global_model=data["global_model"])
     except (KeyError, TypeError, AttributeError) as exc:
         raise SkylocError(f"{path}: manifest is missing or has malformed fields ({exc})") from None
+    anchor = (manifest.anchor.lat, manifest.anchor.lon, manifest.anchor.alt)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in anchor):
+        raise SkylocError(f"{path}: anchor must hold numbers lat, lon, alt (got {data['anchor']})")
+    check_position(*anchor, f"{path}: anchor")
+    return manifest
 
 
 def _submap_bytes(submap: Submap) -> bytes:
@@ -266,7 +271,7 @@ def load_submap(map_dir: Path, record: SubmapRecord) -> Submap:
         return Submap(record.id, a["features"], a["positions"], a["rotations"], a["keyframes"],
                       a["keyframe_histograms"], model, refine, a.get("thumbnails"), a.get("histograms"))
     except KeyError as exc:
-        raise SkylocError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
+        raise MapError(f"{Path(map_dir) / record.file}: map file lacks array {exc}") from None
 
 
 def light(submap: Submap) -> Submap:
