@@ -189,11 +189,15 @@ def _outside_truth(results: dict) -> str:
 def cmd_benchmark(args: argparse.Namespace) -> None:
     from skyloc.bench.benchmark import flight_pairs, run_benchmark
     from skyloc.bench.methods import parse_methods
+    from skyloc.io.sources import read_flight
 
     if args.workers < 1:
         raise SkylocError(f"--workers must be at least 1, not {args.workers}")
     config = load_config(args.config)
     pairs = flight_pairs(args.flights, args.altitude)
+    for pair in pairs:  # a bad flight is one error now, not a failure in every run of the table
+        read_flight(pair.train, pair.altitude)
+        read_flight(pair.test, pair.altitude)
     output_folder(args.out, "--out")
     report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray,
                            quiet=args.quiet)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from skyloc.errors import SkylocError
 
@@ -81,9 +81,13 @@ def image_size(path: Path) -> tuple[int, int]:
     path = Path(path)
     if not path.is_file():
         raise SkylocError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise SkylocError(f"{path}: file is empty (0 bytes)")
     try:
         with Image.open(path) as im:
             return im.size
+    except UnidentifiedImageError:
+        raise SkylocError(f"{path}: not an image (neither JPEG, PNG, TIFF nor another format Pillow reads)") from None
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise SkylocError(f"{path}: not a readable image ({exc})") from None
 
@@ -102,7 +106,7 @@ def load_image(path: Path, reduce: int = 1) -> np.ndarray:
         raise SkylocError(f"{path}: no such file")
     data = np.fromfile(path, np.uint8)  # not cv2.imread: works with non-ASCII paths everywhere
     if data.size == 0:
-        raise SkylocError(f"{path}: file is empty")
+        raise SkylocError(f"{path}: file is empty (0 bytes)")
     raw = data.tobytes()
     kind = image_format(raw[:8])
     if (kind == "jpeg" and not jpeg_is_complete(raw)) or (kind == "png" and not png_is_complete(raw)):

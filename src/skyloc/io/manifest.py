@@ -42,7 +42,7 @@ def read_manifest(csv_path: Path) -> Flight:
             frames.append(Frame(path=row.path, lat=row.lat, lon=row.lon, alt=row.alt, time=row.time,
                                 fov_deg=row.fov_deg))
     if not frames:
-        first = f" (e.g. {skipped[0][0]}: {skipped[0][1]})" if skipped else ""
+        first = f" (e.g. {skipped[0][0]}: {skipped[0][1]})" if skipped else " (a header but no rows)"
         raise SkylocError(f"{csv_path}: no frames{first}")
     return Flight(frames=frames, source=csv_path, altitude_datum="unknown", skipped=skipped)
 
@@ -78,9 +78,16 @@ def manifest_rows(csv_path: Path) -> Iterator[ManifestRow]:
             if missing:
                 raise SkylocError(f"{csv_path}: header lacks column(s) {', '.join(missing)} "
                                   f"(needs file, lat, lon, alt; optional time)")
+            seen: dict[Path | str, int] = {}  # image → the line that named it first
             for row in reader:
                 if any(cell.strip() for cell in row):
-                    yield _manifest_row(csv_path, reader.line_num, row, columns)
+                    read = _manifest_row(csv_path, reader.line_num, row, columns)
+                    key = read.path.resolve() if read.path is not None else read.name
+                    if key in seen:
+                        raise SkylocError(f"{csv_path}: line {reader.line_num} ({read.name}): the same image as line "
+                                          f"{seen[key]} (a manifest lists each frame once)")
+                    seen[key] = reader.line_num
+                    yield read
     except UnicodeDecodeError as exc:
         raise SkylocError(f"{csv_path}: not a UTF-8 text file ({exc.reason})") from None
     except csv.Error as exc:
@@ -121,6 +128,9 @@ def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, 
             values.append(float(text))
         except ValueError:
             raise SkylocError(f"{where}: {key} is not a number ({text!r})") from None
+    if abs(values[0]) > 90 >= abs(values[1]):
+        raise SkylocError(f"{where}: latitude {values[0]} is outside [-90, 90] and longitude {values[1]} would be a "
+                          "latitude: are the lat and lon columns swapped?")
     check_position(*values, where)
     fov = None
     if cell("fov_deg"):

@@ -82,6 +82,16 @@ def parse_srt(path: Path) -> list[SrtEntry]:
     return entries
 
 
+def video_seconds(path: Path) -> float | None:
+    """The video's length from its header (frame count / rate); None where the container does not say."""
+    capture = cv2.VideoCapture(str(path))
+    try:
+        count, fps = capture.get(cv2.CAP_PROP_FRAME_COUNT), capture.get(cv2.CAP_PROP_FPS)
+    finally:
+        capture.release()
+    return count / fps if count > 0 and fps > 0 else None
+
+
 @dataclass
 class VideoSource:
     path: Path
@@ -102,6 +112,10 @@ class VideoSource:
         if self.rate_hz <= 0:
             raise SkylocError(f"{self.path}: frame rate must be positive, not {self.rate_hz}")
         self.entries = parse_srt(Path(self.srt))
+        length, covered = video_seconds(self.path), self.entries[-1].end
+        if length is not None and covered + 1.0 + 0.05 * length < length:  # the last fix would hold for the rest
+            raise SkylocError(f"{self.srt}: its telemetry covers {covered:.1f} s of the {length:.1f} s of {self.path} "
+                              "(another video's .SRT?)")
         self._starts = [e.start for e in self.entries]
         with_alt = [e for e in self.entries if e.alt is not None]
         self.altitude_datum = with_alt[0].datum if with_alt else "unknown"
