@@ -123,14 +123,14 @@ def test_manifest_errors(tmp_path, rows, header, message):
 
 
 def test_manifest_rows_without_fix_or_image_are_skipped_and_counted(tmp_path):
-    write_jpeg(tmp_path / "a.jpg")
-    write_jpeg(tmp_path / "b.jpg")
+    for name in ("a.jpg", "b.jpg", "c.jpg", "d.jpg"):
+        write_jpeg(tmp_path / name)
     path = write_csv(tmp_path / "m.csv", [["a.jpg", 1, 2, 3, ""], ["b.jpg", "", "", "", ""], ["gone.jpg", 1, 2, 3, ""],
-                                          ["b.jpg", "NaN", "nan", 3, ""], ["a.jpg", 1.5, 2, 3, ""]],
+                                          ["c.jpg", "NaN", "nan", 3, ""], ["d.jpg", 1.5, 2, 3, ""]],
                      ("file", "lat", "lon", "alt", "time"))
     flight = read_manifest(path)
     assert [f.lat for f in flight.frames] == [1.0, 1.5]
-    assert [name for name, _ in flight.skipped] == ["b.jpg", "gone.jpg", "b.jpg"]
+    assert [name for name, _ in flight.skipped] == ["b.jpg", "gone.jpg", "c.jpg"]
     assert "line 3: no GPS fix" in flight.skipped[0][1] and "image not found" in flight.skipped[1][1]
 
 

@@ -35,6 +35,9 @@ def output_file(path: Path | None, option: str) -> Path | None:
         return None
     if path.is_dir():
         raise SkylocError(f"{path}: {option} names a folder; give a file name")
+    above = next(p for p in (path.parent, *path.parent.parents) if p.exists())
+    if not above.is_dir():
+        raise SkylocError(f"{path}: cannot write {option} there: {above} is a file, not a folder")
     output_folder(path.parent, option)
     return path
 

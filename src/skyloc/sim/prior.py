@@ -38,7 +38,7 @@ from typing import Iterator
 
 import numpy as np
 import rasterio
-from rasterio.errors import RasterioError
+from rasterio.errors import NotGeoreferencedWarning, RasterioError
 from rasterio.warp import transform as warp_transform
 from tqdm import tqdm
 
@@ -94,9 +94,15 @@ def _open_dem(path: Path | None):
     if path is None:
         return None
     try:
-        return rasterio.open(path)
+        with warnings.catch_warnings():  # a raster without a geotransform is refused below, in one line
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            dem = rasterio.open(path)
     except RasterioError as exc:
         raise SkylocError(f"{path}: cannot read the DEM ({exc})") from None
+    if dem.crs is None:
+        dem.close()
+        raise SkylocError(f"{path}: the DEM has no coordinate reference system (not georeferenced)")
+    return dem
 
 
 def _ground(lat: float, lon: float) -> float:
@@ -154,6 +160,8 @@ def build_prior(raster: Path, map_dir: Path, prior: PriorConfig, config: Config 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ortho = load_ortho(raster)
+    if prior.dem is not None:
+        _open_dem(prior.dem).close()  # a DEM that cannot be used fails before the map is touched
     exists = (map_dir / mapstore.MANIFEST).exists()
     if exists:
         config = Config.from_dict(mapstore.read_manifest(map_dir).config, where=str(map_dir / mapstore.MANIFEST))
