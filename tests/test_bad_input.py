@@ -141,7 +141,7 @@ def test_learn_onto_a_file(tmp_path, capsys):
     ("[submap]\nlenght_m = 50\n", "unknown key submap.lenght_m"),
     ("[submap]\nlength_m = 'fifty'\n", "submap.length_m must be a number, not 'fifty'"),
     ("[estimator]\nrefine = 'yes'\n", "estimator.refine must be true or false"),
-    ("[submap]\nmin_frames = 2.5\n", "submap.min_frames must be a whole number"),
+    ("[submap]\nmin_frames = 2.5\n", "submap.min_frames must be an integer"),
     ("[submap]\nlength_m = -3\n", "length_m > 0"),
     ("[submap\n", "not valid TOML"),
     (None, "a folder, not a TOML config file"),

@@ -96,6 +96,16 @@ def test_video_frames_subsampled_with_their_fix(tmp_path):
         VideoSource(tmp_path / "alone.avi")
 
 
+def test_an_srt_shorter_than_its_video_is_refused(tmp_path):
+    """Past the SRT's end every frame would take its last fix: another video's telemetry is refused by name."""
+    frames = list(ManifestSource(out_and_back(tmp_path, length=5)).frames())
+    video = write_video(tmp_path, frames, fps=2.0)
+    srt = video.with_suffix(".SRT")
+    srt.write_text("\n\n".join(srt.read_text().split("\n\n")[:2]) + "\n")  # 1 s of the 5 s video
+    with pytest.raises(SkylocError, match=r"DJI_0001.SRT: its telemetry covers 1.0 s of the 5.0 s of .*DJI_0001.avi"):
+        VideoSource(video)
+
+
 def test_fly_a_video(tmp_path, describer):
     frames = list(ManifestSource(out_and_back(tmp_path)).frames())
     video = write_video(tmp_path, frames, fps=2.0)  # 10 m per 0.5 s: 20 m/s
