@@ -1,7 +1,7 @@
 """Read a flight from a CSV manifest (columns file, lat, lon, alt; optional time, fov_deg, yaw_deg).
 
 A manifest is written by the user, so a bad value is an error naming the CSV, the line and the file; a row with
-no GPS fix (empty or NaN lat/lon) or a missing image is skipped and counted, as a live recording has such rows.
+no GPS fix (empty or NaN lat/lon, or 0, 0) or a missing image is skipped and counted, as a live recording has such rows.
 Its altitude datum is "unknown": the `alt` column is taken as written (in ../shared/data/*/train.csv the camera's
 EXIF GPSAltitude, metres above mean sea level). The live replay reads every row, with or without a fix
 (`manifest_rows`); `parse_time` also reads the EXIF and video readers' times.
@@ -29,7 +29,7 @@ def read_manifest(csv_path: Path) -> Flight:
 
     `file` is relative to the CSV's folder, or else to an images/ folder beside it. `time` is float
     seconds, EXIF style "YYYY:MM:DD HH:MM:SS" or ISO 8601 (naive times read as UTC), or empty.
-    A row with empty or NaN lat/lon (no GPS fix at that frame) or whose image file is missing is skipped
+    A row with empty or NaN lat/lon, or 0, 0 (no GPS fix at that frame), or whose image file is missing is skipped
     and listed in `Flight.skipped`; any other bad value is an error.
     """
     csv_path = Path(csv_path)
@@ -76,8 +76,10 @@ def manifest_rows(csv_path: Path) -> Iterator[ManifestRow]:
             columns = {name.strip().lower(): i for i, name in enumerate(header)}
             missing = [c for c in _REQUIRED if c not in columns]
             if missing:
+                other = next((f" (is it separated by {d!r}? skyloc reads commas)" for d in (";", "\t", "|")
+                              if len(header) == 1 and d in header[0]), "")
                 raise SkylocError(f"{csv_path}: header lacks column(s) {', '.join(missing)} "
-                                  f"(needs file, lat, lon, alt; optional time)")
+                                  f"(needs file, lat, lon, alt; optional time){other}")
             seen: dict[Path | str, int] = {}  # image → the line that named it first
             for row in reader:
                 if any(cell.strip() for cell in row):
@@ -128,6 +130,8 @@ def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, 
             values.append(float(text))
         except ValueError:
             raise SkylocError(f"{where}: {key} is not a number ({text!r})") from None
+    if values[0] == 0 and values[1] == 0:  # what a GPS logs before its first fix (as the folder and SRT readers read it)
+        return ManifestRow(name, path, None, None, None, time, f"line {line}: no GPS fix (lat, lon 0, 0)", yaw_deg=yaw)
     if abs(values[0]) > 90 >= abs(values[1]):
         raise SkylocError(f"{where}: latitude {values[0]} is outside [-90, 90] and longitude {values[1]} would be a "
                           "latitude: are the lat and lon columns swapped?")
