@@ -140,6 +140,13 @@ def test_learn_onto_a_file(tmp_path, capsys):
                    "flight.csv", "a file, not a map")
 
 
+def test_append_with_other_settings(learnt, a_map, tmp_path, capsys):
+    (tmp_path / "c.toml").write_text("[descriptor]\nlearn_rotations = [0]\n")
+    err = one_line_error(capsys, ["learn", str(learnt[1]), "--map", str(a_map), "--config", str(tmp_path / "c.toml"),
+                                  "--quiet"], str(a_map), "descriptor.learn_rotations = (0, 90, 180, 270), not (0,)")
+    assert "estimator" not in err  # only what differs
+
+
 @pytest.mark.parametrize("toml, problem", [
     ("[submap]\nlenght_m = 50\n", "unknown key submap.lenght_m"),
     ("[submap]\nlength_m = 'fifty'\n", "submap.length_m must be a number, not 'fifty'"),

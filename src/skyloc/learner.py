@@ -66,7 +66,9 @@ def check_compatible(manifest: mapstore.Manifest, config: Config, map_dir: Path)
             settings.pop("runtime", None)
             settings.pop("height", None)
         if was != now:
-            raise SkylocError(f"{map_dir}: map was learnt with {part} {was}, not {now}; learn into a new map instead")
+            differ = ", ".join(f"{part}.{k} = {was[k]!r}, not {now.get(k)!r}" for k in was if was[k] != now.get(k))
+            raise SkylocError(f"{map_dir}: map was learnt with {differ}; learn into a new map instead (or leave out "
+                              "what changed: without --config a map keeps its own settings)")
 
 
 class Learner:
