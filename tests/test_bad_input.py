@@ -73,6 +73,15 @@ def test_bad_manifest(tmp_path, capsys, write, problem):
     assert not (tmp_path / "m" / "manifest.json").exists()
 
 
+def test_fly_checks_the_whole_manifest_before_the_first_frame(tmp_path, capsys):
+    rows = frames(tmp_path, 4)
+    rows[3] = rows[3].replace(rows[3].split(",")[1], "north", 1)
+    (tmp_path / "flight.csv").write_text(HEADER + "\n".join(rows))
+    one_line_error(capsys, ["fly", str(tmp_path / "flight.csv"), "--map", str(tmp_path / "m"), "--speed", "max",
+                            "--quiet"], "flight.csv", "line 5", "lat is not a number")
+    assert not (tmp_path / "m.fly" / "positions.csv").exists()
+
+
 def test_folder_without_gps(tmp_path, capsys):
     frames(tmp_path)  # images without EXIF
     one_line_error(capsys, ["learn", str(tmp_path / "images"), "--map", str(tmp_path / "m"), "--quiet"],

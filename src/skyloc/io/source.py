@@ -37,6 +37,8 @@ class ManifestSource:
     def __post_init__(self) -> None:
         self.path = Path(self.path)
         self.description = self.description or f"manifest {self.path}"
+        for _ in manifest_rows(self.path):  # a bad row is an error now, not after the frames before it were flown
+            pass
 
     def frames(self) -> Iterator[LiveFrame]:
         for i, row in enumerate(manifest_rows(self.path)):
