@@ -82,6 +82,18 @@ def test_fly_checks_the_whole_manifest_before_the_first_frame(tmp_path, capsys):
     assert not (tmp_path / "m.fly" / "positions.csv").exists()
 
 
+@pytest.mark.parametrize("option, value", [("--max-speed", "-1"), ("--gps-timeout", "0"), ("--regain-fixes", "0"),
+                                           ("--max-sigma", "-1"), ("--max-coast", "0"), ("--fps", "0")])
+def test_fly_option_out_of_range(tmp_path, capsys, option, value):
+    one_line_error(capsys, ["fly", str(tmp_path / "x.csv"), "--map", str(tmp_path / "m"), option, value],
+                   option, "must be positive")
+
+
+def test_learn_option_out_of_range(tmp_path, capsys):
+    one_line_error(capsys, ["learn", str(tmp_path / "x.csv"), "--map", str(tmp_path / "m"), "--submap-length", "-5"],
+                   "command line's submap.length_m = -5.0", "length_m > 0")
+
+
 def test_folder_without_gps(tmp_path, capsys):
     frames(tmp_path)  # images without EXIF
     one_line_error(capsys, ["learn", str(tmp_path / "images"), "--map", str(tmp_path / "m"), "--quiet"],

@@ -68,10 +68,13 @@ def resolve_config(args: argparse.Namespace) -> Config:
                  ("submap", "cell_m"): args.cell, ("descriptor", "backbone"): args.backbone,
                  ("descriptor", "weights"): args.weights and str(args.weights.resolve()),
                  ("descriptor", "runtime"): args.runtime, ("estimator", "refine"): args.refine}
+    given = []
     for (part, key), value in overrides.items():
         if value is not None:
             setattr(getattr(config, part), key, value)
-    return configure.validate(config)
+            given.append(f"{part}.{key} = {value!r}")
+    # the file's or map's settings were checked as read: what fails now is the options' doing
+    return configure.validate(config, where="the command line's " + ", ".join(given) if given else "config")
 
 
 def cmd_learn(args: argparse.Namespace) -> None:
@@ -221,6 +224,12 @@ def cmd_fly(args: argparse.Namespace) -> None:
     config = resolve_config(args)
     if args.mavlink_rate <= 0 or args.gps_id not in (0, 1, 2):
         raise SkylocError("--mavlink-rate must be positive and --gps-id 0, 1 or 2")
+    for option, value, least in (("--fps", args.fps, 0), ("--max-speed", args.max_speed, 0),
+                                 ("--gps-timeout", args.gps_timeout, 0), ("--max-coast", args.max_coast, 0),
+                                 ("--max-sigma", args.max_sigma, 0), ("--regain-fixes", args.regain_fixes, 0),
+                                 ("--satellites", args.satellites, -1)):
+        if not value > least:
+            raise SkylocError(f"{option} must be {'positive' if least == 0 else 'at least 0'}, not {value}")
     radius_m = checked_radius(args)  # before the source is opened (a camera, a link)
     gps = args.gps or (f"mavlink:{args.mavlink}" if args.camera and args.mavlink else None)  # one link, both ways
     source = open_source(args.source, camera=args.camera, gps=gps, image_topic=args.image_topic,
