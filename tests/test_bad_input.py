@@ -105,6 +105,7 @@ def test_folder_without_gps(tmp_path, capsys):
     (lambda p: p.write_text("not a picture"), "not an image"),
     (lambda p: p.write_bytes(b""), "file is empty (0 bytes)"),
     (lambda p: p.unlink(), "no such file"),
+    (lambda p: (p.unlink(), p.mkdir()), "a folder, not an image file"),
 ])
 def test_bad_image_to_localise(learnt, tmp_path, capsys, spoil, problem):
     image = tmp_path / "frame.jpg"

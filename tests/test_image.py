@@ -141,7 +141,7 @@ def test_bad_files(tmp_path):
     (tmp_path / "empty.png").write_bytes(b"")
     with pytest.raises(SkylocError, match=r"empty\.png: file is empty"):
         load_image(tmp_path / "empty.png")
-    with pytest.raises(SkylocError, match="no such file"):
+    with pytest.raises(SkylocError, match="a folder, not an image file"):
         load_image(tmp_path)
 
 

@@ -80,7 +80,7 @@ def image_size(path: Path) -> tuple[int, int]:
     """(width, height) as stored, read from the header without decoding pixels."""
     path = Path(path)
     if not path.is_file():
-        raise SkylocError(f"{path}: no such file")
+        raise SkylocError(f"{path}: a folder, not an image file" if path.is_dir() else f"{path}: no such file")
     if path.stat().st_size == 0:
         raise SkylocError(f"{path}: file is empty (0 bytes)")
     try:
@@ -103,7 +103,7 @@ def load_image(path: Path, reduce: int = 1) -> np.ndarray:
         raise ValueError(f"reduce must be one of {REDUCE_FACTORS}, got {reduce}")
     path = Path(path)
     if not path.is_file():
-        raise SkylocError(f"{path}: no such file")
+        raise SkylocError(f"{path}: a folder, not an image file" if path.is_dir() else f"{path}: no such file")
     data = np.fromfile(path, np.uint8)  # not cv2.imread: works with non-ASCII paths everywhere
     if data.size == 0:
         raise SkylocError(f"{path}: file is empty (0 bytes)")
