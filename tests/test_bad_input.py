@@ -155,6 +155,15 @@ def test_damaged_map(learnt, a_map, capsys, command, damage, names, problem):
     one_line_error(capsys, [*argv, "--quiet"], names, problem)
 
 
+def test_evaluate_a_flight_of_broken_images(learnt, tmp_path, capsys):
+    rows = frames(tmp_path, 2)
+    for row in rows:
+        (tmp_path / "images" / row.split(",")[0]).write_text("not a picture")
+    (tmp_path / "test.csv").write_text(HEADER + "\n".join(rows))
+    one_line_error(capsys, ["evaluate", str(learnt[0]), str(tmp_path / "test.csv"), "--quiet"], "test.csv",
+                   "no test frame could be read", "good_0001.jpg: not an image")
+
+
 def test_learn_onto_a_file(tmp_path, capsys):
     rows = frames(tmp_path)
     (tmp_path / "flight.csv").write_text(HEADER + "\n".join(rows))
