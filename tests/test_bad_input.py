@@ -164,11 +164,13 @@ def test_evaluate_a_flight_of_broken_images(learnt, tmp_path, capsys):
                    "no test frame could be read", "good_0001.jpg: not an image")
 
 
-def test_learn_onto_a_file(tmp_path, capsys):
+@pytest.mark.parametrize("target, problem", [("flight.csv", "a file, not a map"),
+                                             ("images", "a flight's folder (it holds good_0000.jpg), not a map")])
+def test_learn_onto_the_flight(tmp_path, capsys, target, problem):
     rows = frames(tmp_path)
     (tmp_path / "flight.csv").write_text(HEADER + "\n".join(rows))
-    one_line_error(capsys, ["learn", str(tmp_path / "flight.csv"), "--map", str(tmp_path / "flight.csv")],
-                   "flight.csv", "a file, not a map")
+    one_line_error(capsys, ["learn", str(tmp_path / "flight.csv"), "--map", str(tmp_path / target)], target, problem)
+    assert not (tmp_path / "images" / "manifest.json").exists()
 
 
 def test_append_with_other_settings(learnt, a_map, tmp_path, capsys):

@@ -26,6 +26,12 @@ def map_folder(path: Path) -> Path:
     """--map (or MAP) checked before any work: a map is a folder, so a file there is the wrong argument."""
     if path.exists() and not path.is_dir():
         raise SkylocError(f"{path}: a file, not a map (a map is the folder `skyloc learn FLIGHT --map MAP` writes)")
+    if path.is_dir() and not (path / mapstore.MANIFEST).exists():
+        from skyloc.io.folder import IMAGE_SUFFIXES
+
+        flight = next((p.name for p in sorted(path.iterdir()) if p.suffix.lower() in {*IMAGE_SUFFIXES, ".csv"}), None)
+        if flight is not None:  # a flight's folder, not a map (a map learnt until a crash holds only its own files)
+            raise SkylocError(f"{path}: a flight's folder (it holds {flight}), not a map; give --map a new folder")
     return path
 
 
