@@ -31,7 +31,8 @@ def map_folder(path: Path) -> Path:
 
         flight = next((p.name for p in sorted(path.iterdir()) if p.suffix.lower() in {*IMAGE_SUFFIXES, ".csv"}), None)
         if flight is not None:  # a flight's folder, not a map (a map learnt until a crash holds only its own files)
-            raise SkylocError(f"{path}: a flight's folder (it holds {flight}), not a map; give --map a new folder")
+            raise SkylocError(f"{path}: a flight's folder (it holds {flight}), not a map (a map is a folder of its "
+                              "own: skyloc learn FLIGHT --map NEW)")
     return path
 
 
