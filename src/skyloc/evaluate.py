@@ -93,7 +93,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                      "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
         name, why = skipped[-1]  # the last: a frame of the flight that could not be localised
-        raise SkylocError(f"{test.source}: no test frame could be read (e.g. {why if name in why else f'{name}: {why}'})")
+        why = why if name in why else f"{name}: {why}"
+        raise SkylocError(f"{test.source}: no test frame could be read (e.g. {why})")
     truth = np.array([r["truth"] for r in rows])
     estimate = np.array([r["estimate"] for r in rows])
     overlap = map_overlap(localiser, truth)

@@ -130,7 +130,7 @@ def _manifest_row(csv_path: Path, line: int, row: list[str], columns: dict[str, 
             values.append(float(text))
         except ValueError:
             raise SkylocError(f"{where}: {key} is not a number ({text!r})") from None
-    if values[0] == 0 and values[1] == 0:  # what a GPS logs before its first fix (as the folder and SRT readers read it)
+    if values[0] == 0 and values[1] == 0:  # a GPS's log before its first fix (the folder and SRT readers' rule too)
         return ManifestRow(name, path, None, None, None, time, f"line {line}: no GPS fix (lat, lon 0, 0)", yaw_deg=yaw)
     if abs(values[0]) > 90 >= abs(values[1]):
         raise SkylocError(f"{where}: latitude {values[0]} is outside [-90, 90] and longitude {values[1]} would be a "
