@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 from pathlib import Path
 
@@ -18,11 +19,52 @@ from tqdm import tqdm
 from skyloc import configure, mapstore, strict_json
 from skyloc.config import Config
 from skyloc.configure import load_config
-from skyloc.errors import SkylocError
+from skyloc.errors import MapError, SkylocError
+
+
+def map_folder(path: Path) -> Path:
+    """--map (or MAP) checked before any work: a map is a folder, so a file there is the wrong argument."""
+    if path.exists() and not path.is_dir():
+        raise SkylocError(f"{path}: a file, not a map (a map is the folder `skyloc learn FLIGHT --map MAP` writes)")
+    if path.is_dir() and not (path / mapstore.MANIFEST).exists():
+        from skyloc.io.folder import IMAGE_SUFFIXES
+
+        flight = next((p.name for p in sorted(path.iterdir()) if p.suffix.lower() in {*IMAGE_SUFFIXES, ".csv"}), None)
+        if flight is not None:  # a flight's folder, not a map (a map learnt until a crash holds only its own files)
+            raise SkylocError(f"{path}: a flight's folder (it holds {flight}), not a map (a map is a folder of its "
+                              "own: skyloc learn FLIGHT --map NEW)")
+    return path
+
+
+def output_file(path: Path | None, option: str) -> Path | None:
+    """An output file's folder made before the work (as --plot does), so a bad path fails now, not at the end."""
+    if path is None:
+        return None
+    if path.is_dir():
+        raise SkylocError(f"{path}: {option} names a folder; give a file name")
+    above = next(p for p in (path.parent, *path.parent.parents) if p.exists())
+    if not above.is_dir():
+        raise SkylocError(f"{path}: cannot write {option} there: {above} is a file, not a folder")
+    output_folder(path.parent, option)
+    return path
+
+
+def output_folder(path: Path, option: str) -> Path:
+    """An output folder made (with its parents) before the work; SkylocError where it cannot be."""
+    if path.exists() and not path.is_dir():
+        raise SkylocError(f"{path}: {option} names a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SkylocError(f"{path}: cannot create the folder for {option} ({exc.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise SkylocError(f"{path}: cannot write into the folder for {option} (permission denied)")
+    return path
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
     """Defaults ← the existing map's config (when appending) or --config FILE ← command-line options."""
+    map_folder(args.map)
     if args.config is None and (args.map / mapstore.MANIFEST).exists():
         config = configure.from_dict(mapstore.read_manifest(args.map).config, where=str(args.map))
     else:
@@ -33,10 +75,13 @@ def resolve_config(args: argparse.Namespace) -> Config:
                  ("submap", "cell_m"): args.cell, ("descriptor", "backbone"): args.backbone,
                  ("descriptor", "weights"): args.weights and str(args.weights.resolve()),
                  ("descriptor", "runtime"): args.runtime, ("estimator", "refine"): args.refine}
+    given = []
     for (part, key), value in overrides.items():
         if value is not None:
             setattr(getattr(config, part), key, value)
-    return configure.validate(config)
+            given.append(f"{part}.{key} = {value!r}")
+    # the file's or map's settings were checked as read: what fails now is the options' doing
+    return configure.validate(config, where="the command line's " + ", ".join(given) if given else "config")
 
 
 def cmd_learn(args: argparse.Namespace) -> None:
@@ -77,13 +122,16 @@ def checked_radius(args: argparse.Namespace) -> float | None:
 def cmd_localise(args: argparse.Namespace) -> None:
     from skyloc.localiser import Localiser
 
-    localiser = Localiser(args.map, search=args.search, radius_m=checked_radius(args))
+    output_file(args.csv, "--csv")
+    localiser = Localiser(map_folder(args.map), search=args.search, radius_m=checked_radius(args))
     fields = ["file", "x", "y", "z", "lat", "lon", "alt", "submap", "score", "ms", "heading_deg", "refined", "inliers",
               "sigma_m", "outside_map"]
     rows, failed = [], []
     for path in tqdm(args.images, desc="localise", unit="image", disable=args.quiet or len(args.images) < 2):
         try:
             e = localiser.localise_file(path)
+        except MapError:
+            raise  # the map is damaged: no later image would do better
         except SkylocError as exc:
             failed.append((str(path), str(exc)))
             continue
@@ -113,7 +161,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from skyloc.io.sources import read_flight
     from skyloc.localiser import Localiser
 
-    localiser = Localiser(args.map, search=args.search, radius_m=checked_radius(args))
+    output_file(args.json, "--json")
+    output_file(args.plot, "--plot")
+    localiser = Localiser(map_folder(args.map), search=args.search, radius_m=checked_radius(args))
     test = read_flight(args.test_flight, altitude=args.altitude)
     results = evaluate(localiser, test, progress=not args.quiet, hints=not args.no_hints)
     table = [(method_name(results), results)]
@@ -152,11 +202,16 @@ def _outside_truth(results: dict) -> str:
 def cmd_benchmark(args: argparse.Namespace) -> None:
     from skyloc.bench.benchmark import flight_pairs, run_benchmark
     from skyloc.bench.methods import parse_methods
+    from skyloc.io.sources import read_flight
 
     if args.workers < 1:
         raise SkylocError(f"--workers must be at least 1, not {args.workers}")
     config = load_config(args.config)
     pairs = flight_pairs(args.flights, args.altitude)
+    for pair in pairs:  # a bad flight is one error now, not a failure in every run of the table
+        read_flight(pair.train, pair.altitude)
+        read_flight(pair.test, pair.altitude)
+    output_folder(args.out, "--out")
     report = run_benchmark(pairs, parse_methods(args.methods), args.out, config, args.workers, args.ray,
                            quiet=args.quiet)
     print(report.files["markdown"].read_text())
@@ -176,6 +231,12 @@ def cmd_fly(args: argparse.Namespace) -> None:
     config = resolve_config(args)
     if args.mavlink_rate <= 0 or args.gps_id not in (0, 1, 2):
         raise SkylocError("--mavlink-rate must be positive and --gps-id 0, 1 or 2")
+    for option, value, least in (("--fps", args.fps, 0), ("--max-speed", args.max_speed, 0),
+                                 ("--gps-timeout", args.gps_timeout, 0), ("--max-coast", args.max_coast, 0),
+                                 ("--max-sigma", args.max_sigma, 0), ("--regain-fixes", args.regain_fixes, 0),
+                                 ("--satellites", args.satellites, -1)):
+        if not value > least:
+            raise SkylocError(f"{option} must be {'positive' if least == 0 else 'at least 0'}, not {value}")
     radius_m = checked_radius(args)  # before the source is opened (a camera, a link)
     gps = args.gps or (f"mavlink:{args.mavlink}" if args.camera and args.mavlink else None)  # one link, both ways
     source = open_source(args.source, camera=args.camera, gps=gps, image_topic=args.image_topic,
@@ -191,7 +252,7 @@ def cmd_fly(args: argparse.Namespace) -> None:
                          mavlink=mavlink if args.mavlink or args.nmea else None, nmea=args.nmea,
                          hints=HintConfig(not args.no_hints, not args.no_held_altitude, not args.no_track_heading,
                                           camera_mount=args.camera_mount), radius_m=radius_m)
-    out = args.out or Path(f"{args.map}.fly")
+    out = output_folder(args.out or Path(f"{args.map}.fly"), "--out")
     report = fly(source, args.map, out, config, options)
     print(report.summary())
     print(f"positions: {out / 'positions.csv'}, track: {out / 'track.geojson'}")
@@ -208,7 +269,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
                        brightness=args.brightness, contrast=args.contrast, hue_shift_deg=args.hue,
                        blur_sigma_px=args.blur, noise_std=args.noise, line_spacing_m=args.line_spacing,
                        seed=args.seed)
-    report = simulate(args.ortho, args.out, config, progress=not args.quiet)
+    report = simulate(args.ortho, output_folder(args.out, "--out"), config, progress=not args.quiet)
     legs = "".join(f", {leg} leg: {path}" for leg, path in report.leg_csvs.items())
     print(f"wrote {report.n_written} frames ({report.path_length_m:.0f} m planned, {report.gsd_m:.2f} m/px) to "
           f"{report.csv}{legs}; dropped {report.n_dropped} whose view left the orthophoto's valid area")
@@ -217,6 +278,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 def cmd_prior(args: argparse.Namespace) -> None:
     from skyloc.sim.prior import PriorConfig, build_prior
 
+    map_folder(args.map)
     config = load_config(args.config) if args.config else None
     if config is not None:
         config.submap.kind = "cells"  # its cell_m as the file says
@@ -233,7 +295,7 @@ def cmd_prior(args: argparse.Namespace) -> None:
 def cmd_demo(args: argparse.Namespace) -> None:
     from skyloc.demo import run_demo
 
-    report = run_demo(args.out, quick=args.quick, progress=not args.quiet)
+    report = run_demo(output_folder(args.out, "--out"), quick=args.quick, progress=not args.quiet)
     print(f"\nlearnt {report.n_out} frames on the way out with GPS; localised {report.n_back} frames "
           f"on the way back from the image alone:\n")
     print(report.table)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from skyloc.errors import SkylocError
+from skyloc.errors import MapError, SkylocError
 from skyloc.flight import Flight, flight_enu
 from skyloc.heading import heading_error, manifest_column, true_headings
 from skyloc.hint import Hint
@@ -73,6 +73,8 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
         try:
             estimate = localiser.localise_file(frame.path, hint) if track is None \
                 else _filtered(localiser, track, frame, i)
+        except MapError:
+            raise  # the map is damaged: no later frame would do better
         except SkylocError as exc:
             skipped.append((frame.path.name, str(exc)))
             continue
@@ -90,7 +92,9 @@ def evaluate(localiser: Localiser, test: Flight, progress: bool = True, sequence
                      "evidence": dict(getattr(estimate, "evidence", {})),
                      "true_heading_deg": {k: float(v[i]) for k, v in headings.items()}})
     if not rows:
-        raise SkylocError(f"{test.source}: no test frame could be read")
+        name, why = skipped[-1]  # the last: a frame of the flight that could not be localised
+        why = why if name in why else f"{name}: {why}"
+        raise SkylocError(f"{test.source}: no test frame could be read (e.g. {why})")
     truth = np.array([r["truth"] for r in rows])
     estimate = np.array([r["estimate"] for r in rows])
     overlap = map_overlap(localiser, truth)
