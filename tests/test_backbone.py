@@ -74,7 +74,7 @@ def test_lite0_shape_and_determinism(lite_onnx, frames):
 
 def test_onnx_threads_sleep_between_runs(lite_onnx):
     """The runtime's thread pool busy-waits for the next operator only briefly: spinning on after each forward pass,
-    it burnt a core (17 ms of CPU in the 50 ms after) that the frame's registration, next on the same cores, lacked."""
+    it burnt 24-35 ms of CPU in the 50 ms after, on the cores the frame's registration runs on next."""
     try:
         spin_us = lite_onnx._session.get_session_options().get_session_config_entry("session.intra_op.spin_duration_us")
     except RuntimeError:  # not set: the runtime's default, spinning on

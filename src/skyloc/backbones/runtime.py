@@ -167,9 +167,9 @@ class CnnBackbone:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.intra_op_num_threads = threads or os.cpu_count() or 1
         # the pool's threads busy-wait for work at most SPIN_US: long enough to catch the next operator of a run (not
-        # spinning at all, a quiet forward pass took 30 % longer), not the frame's registration that follows it
-        # (by default they spun on: 17 ms of CPU in the 50 ms after a forward pass, `benchmarks/bench_pipeline.py`,
-        # a core the registration lacked); the features are the same to the bit (docs/benchmarks.md, "Cost")
+        # spinning at all, a quiet forward pass took 0.9 ms longer), not the frame's registration that follows it
+        # (by default they spun on: 24-35 ms of CPU in the 50 ms after a forward pass, `benchmarks/bench_pipeline.py`,
+        # on the cores the registration runs on); the features are the same to the bit (docs/benchmarks.md, "Cost")
         options.add_session_config_entry("session.intra_op.spin_duration_us", str(SPIN_US))
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.onnx_path = path
