@@ -11,8 +11,8 @@ training times (target ≤ 100 ms) and the map's bytes per sub-map; then verific
 default settings (also hinted by each frame's altitude, as `evaluate` and `fly` hint it), a faster preset and ORB
 alone against the backbone forward timed on the same frames (target ≤ 1.0×), a whole frame's cost (target ≤ 3×), the
 default's verification in CPU time beside the forward's (every thread of the process: the forward runs on several,
-registration on one) and what the runtime's threads burn idle after a forward pass, and the CNN candidate search on a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are
-noisy: read the ratios.
+registration on one) and what the runtime's threads burn idle after a forward pass, and the CNN candidate search on
+a synthetic map of 1,000 sub-maps (target < 1 ms a query). Absolute times are noisy: read the ratios.
 """
 
 from __future__ import annotations
