@@ -72,6 +72,16 @@ def test_lite0_shape_and_determinism(lite_onnx, frames):
     assert lite_onnx.describe([]).shape == (0, 1280)
 
 
+def test_onnx_threads_sleep_between_runs(lite_onnx):
+    """The runtime's thread pool busy-waits for the next operator only briefly: spinning on after each forward pass,
+    it burnt 24-35 ms of CPU in the 50 ms after, on the cores the frame's registration runs on next."""
+    try:
+        spin_us = lite_onnx._session.get_session_options().get_session_config_entry("session.intra_op.spin_duration_us")
+    except RuntimeError:  # not set: the runtime's default, spinning on
+        spin_us = None
+    assert spin_us == str(bb.SPIN_US) and bb.SPIN_US <= 1000
+
+
 def test_onnx_matches_torch(lite_onnx, lite_torch, frames):
     assert lite_torch.runtime == "torch"
     a, b = lite_onnx.describe(frames), lite_torch.describe(frames)
