@@ -21,7 +21,7 @@ Second table, every frame no candidate registers with the defaults: the error of
 sub-map's own model on the CNN feature), of the CNN's top candidate frame's tag, of the candidates' median (the
 default, `estimator.fallback = "candidates"`), of the best of the candidates (which nothing can pick without a
 registration), the default's `sigma_m` (metres), and how far the candidates lie from their median, in footprints (over
-`localiser.SPREAD_FOOTPRINTS` the default keeps the model's placement).
+`fallback.SPREAD_FOOTPRINTS` the default keeps the model's placement).
 Flights: `<name>-split` (../shared/data/<name>/train.csv, test.csv) or a `bench_robustness.py` scenario.
 """
 

@@ -574,9 +574,9 @@ def _prior_any_path() -> None:
 
 
 def _fallback_spread_ignored() -> None:
-    from skyloc import localiser
+    from skyloc import fallback
 
-    localiser.SPREAD_FOOTPRINTS = float("inf")
+    fallback.SPREAD_FOOTPRINTS = float("inf")
 
 
 def _map_any_version() -> None:
@@ -643,9 +643,9 @@ def _rival_unexplained() -> None:
 
 
 def _fallback_model() -> None:
-    from skyloc.localiser import Localiser
+    from skyloc import fallback
 
-    Localiser._candidates_median = lambda self, feature, enu, *args, **kwargs: enu
+    fallback.candidates_median = lambda verifier, feature, enu, *args, **kwargs: enu
 
 
 def _tag_trusted() -> None:

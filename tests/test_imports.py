@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("skyloc.estimators", "skyloc.search"),  # the registries: per-sub-map models, sub-map search
     ("skyloc.configure", "skyloc.confidence", "skyloc.learnt", "skyloc.learner",
      "skyloc.sim.priorplan", "skyloc.sim.prior"),  # checked configs; learning; prior maps
-    ("skyloc.tiles", "skyloc.held", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
+    ("skyloc.tiles", "skyloc.held", "skyloc.fallback", "skyloc.localiser"),  # a map (or the part of it about the aircraft) → positions
     ("skyloc.evaluate", "skyloc.bench", "skyloc.live", "skyloc.demo"),  # what uses positions
     ("skyloc.commands", "skyloc.cli"),  # what each command does; the command line over them
 ]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from skyloc import mapstore
+from skyloc import fallback, mapstore
 from skyloc.config import Config
 from skyloc.describe import make_describer
 from skyloc.evaluate import evaluate
@@ -233,15 +233,15 @@ def test_the_candidates_median_places_a_frame_only_where_the_candidates_agree_on
                                      factors=np.full(len(points), 0.1 + 0j),
                                      keypoints=[SimpleNamespace(size=(500, 400))] * len(points))}  # 50 m wide
         candidates = [SimpleNamespace(submap=0, frame=i, similarity=similarity) for i in range(len(points))]
-        return SimpleNamespace(verifier=SimpleNamespace(frames=frames, candidates=lambda feature: candidates))
+        return SimpleNamespace(frames=frames, candidates=lambda feature: candidates)
 
     model = np.array([500.0, 500.0, 80.0])
     near = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 5.0], [5.0, 30.0], [15.0, 10.0]])
-    placed = Localiser._candidates_median(fake(near), np.zeros(8), model)
+    placed = fallback.candidates_median(fake(near), np.zeros(8), model)
     assert np.allclose(placed, [10.0, 5.0, 80.0])
     apart = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [400.0, 400.0], [800.0, 800.0]])
-    assert np.allclose(Localiser._candidates_median(fake(apart), np.zeros(8), model), model)
-    assert np.allclose(Localiser._candidates_median(fake(near, similarity=0.995), np.zeros(8), model), model)
+    assert np.allclose(fallback.candidates_median(fake(apart), np.zeros(8), model), model)
+    assert np.allclose(fallback.candidates_median(fake(near, similarity=0.995), np.zeros(8), model), model)
 
 
 @pytest.mark.slow

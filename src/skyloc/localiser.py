@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skyloc import confidence, configure, mapstore
+from skyloc import confidence, configure, fallback, mapstore
 from skyloc.describe import Describer, make_describer
 from skyloc.errors import MapError, SkylocError
 from skyloc.estimators import Model, NearestModel, make_estimator
@@ -24,11 +24,6 @@ HEIGHT_SIGMAS = 2.0  # estimator.height "auto": a pose this many σ outside the 
 HEIGHT_FORMAL_K = 4.0  # … its σ: the PnP's formal vertical σ × this (real flights' errors are 3–10 × the formal σ)
 HELD = 64  # sub-maps whose models and keypoints a lazy Localiser keeps (~1 MB each for a prior at 80 m); a frame
 # is verified against 4 sub-maps (`estimator.verify_submaps`), so this is the ground of a few minutes of flight
-SAME_FRAME = 0.99  # fallback "candidates": a query this alike a training frame (cosine) is that frame: the model placed it
-# … and candidates whose median distance from their median is over this many footprints are about no one place: the
-# model places it (the demo's prior: 3.6, where the median was 292 m off; the simulated world 40 m aside: 1.6, where
-# it won; the real flights: 0.3–1.1. A choice between the two measured cases, not a fit)
-SPREAD_FOOTPRINTS = 2.0
 
 
 @dataclass
@@ -361,7 +356,7 @@ class Localiser:
         outside_map = outside.is_outside(overlap, inliers, nearest, self.calibration, weak)
         if verified is None:
             if self.config.estimator.fallback == "candidates" and self.refine and self.verifier.frames:
-                enu = self._candidates_median(description.feature, enu, candidates)
+                enu = fallback.candidates_median(self.verifier, description.feature, enu, candidates)
                 lat, lon, alt = self.manifest.anchor.to_geodetic(enu)
             terms = self._search_terms(description.feature, enu, submap, candidates)
             terms.update(nearest=nearest, overlap=float("nan") if overlap is None else overlap)
@@ -381,23 +376,6 @@ class Localiser:
         no keypoints)."""
         track = next((s.track for s in self.submaps if s.id == submap), self.submaps[0].track)
         return confidence.unregistered_terms(self.verifier, feature, enu, track, self._everywhere, candidates)
-
-    def _candidates_median(self, feature: np.ndarray, enu: np.ndarray, candidates: list | None = None) -> np.ndarray:
-        """An unregistered frame's east/north: the median of the CNN's candidate frames' tags (its height kept); the
-        model's placement where the frame is one the map holds (a candidate's feature the same: the model fitted it),
-        or where the candidates do not agree on one place (their median distance from their median over
-        `SPREAD_FOOTPRINTS` footprints: from far-apart parts of the map, their median lies between them, on no
-        frame; docs/registration.md, "The unregistered frames' fallback"). `candidates`: the verifier's, where
-        already searched."""
-        candidates = self.verifier.candidates(feature) if candidates is None else candidates
-        if not candidates or candidates[0].similarity >= SAME_FRAME:
-            return enu
-        points, footprint = confidence.candidate_places(self.verifier, candidates)
-        median = np.median(points, axis=0)
-        spread = float(np.median(np.linalg.norm(points - median, axis=1)))
-        if not np.isfinite(footprint) or spread > SPREAD_FOOTPRINTS * footprint:
-            return enu
-        return np.array([*median, enu[2]])
 
     def _relocalise(self, image: np.ndarray) -> Estimate:
         """Keypoint estimators (ORB relocalisation): no CNN; a NaN position where the image is not relocalised."""
