@@ -31,12 +31,11 @@ import numpy as np
 from skyloc.errors import SkylocError
 from skyloc.registration import features, lighterglue
 from skyloc.registration.features import Keypoints
-from skyloc.registration.packing import unpack  # search.verify reads a sub-map's keypoints as `register.unpack`
 
 if TYPE_CHECKING:
     from skyloc.config import EstimatorConfig
 
-__all__ = ["Keypoints", "Registrar", "Registration", "unpack"]
+__all__ = ["Keypoints", "Registrar", "Registration"]
 
 MIN_INLIERS = features.MIN_INLIERS["orb"]  # ORB's and SIFT's; XFeat needs more (`registration.features.MIN_INLIERS`)
 SCALE_RANGE = (0.7, 1.4)  # query vs training frame, after the query's preparation: the same ground resolution

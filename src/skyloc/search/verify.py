@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from skyloc.descriptor import normalise
-from skyloc.registration import camera, offset, register
+from skyloc.registration import camera, offset, packing, register
 from skyloc.search.keyframe import Recogniser
 from skyloc.search.prepare import ROTATION_INVARIANT, Candidate, FrameSet, Prepared, stretched
 
@@ -109,7 +109,7 @@ class Verifier:
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
         if s.refine:
-            self.add(s.id, s.features[s.keyframes], s.features, *register.unpack(s.refine), s.track,
+            self.add(s.id, s.features[s.keyframes], s.features, *packing.unpack(s.refine), s.track,
                      camera.unpack(s.refine), s.rotations)
 
     def add(self, submap: int, keyframe_features: np.ndarray, features: np.ndarray,
