@@ -23,7 +23,7 @@ from skyloc.errors import SkylocError
 Images = list[np.ndarray] | np.ndarray
 _EXPORT_VERSION = 1  # bump when the exported graph changes, so stale cache entries are not reused
 _OPSET = 17
-SPIN_US = 100  # onnxruntime's idle threads busy-wait this long for more work before they sleep (see `_onnx_session`)
+SPIN_US = 100  # onnxruntime's idle threads busy-wait this long for more work before they sleep (see `cpu_session`)
 
 
 def cache_dir() -> Path:
@@ -95,21 +95,41 @@ def load_weights(module: nn.Module, state: Mapping[str, torch.Tensor], path: Pat
 
 def export_onnx(module: nn.Module, path: Path, input_size: int) -> None:
     """Export `module` (NCHW float32 -> pooled features) to ONNX at `path`, written atomically."""
+    write_onnx(module, path, torch.zeros(1, 3, input_size, input_size), input_names=["input"],
+               output_names=["features"], dynamic_axes={"input": {0: "batch"}, "features": {0: "batch"}})
+
+
+def write_onnx(module: nn.Module, path: Path, example: torch.Tensor, **names) -> None:
+    """Export `module` traced on `example` to ONNX at `path` (torch.onnx.export's `names`: input and output names,
+    dynamic axes), written atomically: a cache read by another process never holds half a model."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the legacy exporter's deprecation and constant-folding notes
-            torch.onnx.export(module, (torch.zeros(1, 3, input_size, input_size),), tmp,
-                              input_names=["input"], output_names=["features"],
-                              dynamic_axes={"input": {0: "batch"}, "features": {0: "batch"}},
-                              opset_version=_OPSET, dynamo=False)
+            torch.onnx.export(module, (example,), tmp, opset_version=_OPSET, dynamo=False, **names)
         os.chmod(tmp, 0o644)  # mkstemp makes it private; a cache may be shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def cpu_session(path: Path, threads: int):
+    """An onnxruntime CPU session on the model at `path`, every graph optimisation on, `threads` intra-op threads.
+
+    The pool's threads busy-wait for work at most SPIN_US: long enough to catch the next operator of a run (not
+    spinning at all, a quiet forward pass took 0.9 ms longer), not the frame's registration that follows it (by
+    default they spun on: 24-35 ms of CPU in the 50 ms after a forward pass, `benchmarks/bench_pipeline.py`, on the
+    cores the registration runs on); the outputs are the same to the bit (docs/benchmarks.md, "Cost")."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.intra_op_num_threads = threads
+    options.add_session_config_entry("session.intra_op.spin_duration_us", str(SPIN_US))
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
 class CnnBackbone:
@@ -158,20 +178,10 @@ class CnnBackbone:
             return "torch"
 
     def _onnx_session(self, threads: int | None):
-        import onnxruntime as ort
-
         path = onnx_cache_path(self.name, self.weights, self.input_size)
         if not path.is_file():
             export_onnx(self._torch_module(), path, self.input_size)
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.intra_op_num_threads = threads or os.cpu_count() or 1
-        # the pool's threads busy-wait for work at most SPIN_US: long enough to catch the next operator of a run (not
-        # spinning at all, a quiet forward pass took 0.9 ms longer), not the frame's registration that follows it
-        # (by default they spun on: 24-35 ms of CPU in the 50 ms after a forward pass, `benchmarks/bench_pipeline.py`,
-        # on the cores the registration runs on); the features are the same to the bit (docs/benchmarks.md, "Cost")
-        options.add_session_config_entry("session.intra_op.spin_duration_us", str(SPIN_US))
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        session = cpu_session(path, threads or os.cpu_count() or 1)
         self.onnx_path = path
         return session
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import functools
 import os
-import tempfile
 import threading
 import warnings
 from dataclasses import dataclass
@@ -336,31 +335,15 @@ def _xfeat_network(runtime: str, threads: int):
 
 
 def _onnx_run(module, weights: Path, threads: int):
-    import onnxruntime as ort
     import torch
 
-    from skyloc.backbones.runtime import cache_dir, weights_digest
+    from skyloc.backbones.runtime import cache_dir, cpu_session, weights_digest, write_onnx
 
     path = cache_dir() / f"xfeat-{weights_digest(weights)}-v{_XFEAT_EXPORT_VERSION}.onnx"
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                torch.onnx.export(module, (torch.zeros(1, 1, 384, 512),), tmp, input_names=["image"],
-                                  output_names=["features", "keypoints", "reliability"],
-                                  dynamic_axes={"image": {2: "h", 3: "w"}}, opset_version=17, dynamo=False)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.intra_op_num_threads = threads
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        write_onnx(module, path, torch.zeros(1, 1, 384, 512), input_names=["image"],
+                   output_names=["features", "keypoints", "reliability"], dynamic_axes={"image": {2: "h", 3: "w"}})
+    session = cpu_session(path, threads)
     return lambda x: tuple(session.run(None, {"image": x}))
 
 
