@@ -186,6 +186,9 @@ BREAKS = {
                                ["tests/test_confidence.py::test_a_rival_the_registration_explains_is_no_rival"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
                             "median", ["tests/test_prior_poses.py"]),
+    "breakdown-2b-unturned": Break("benchmarks/error_breakdown.py predicts no tag offset for a query flown the other "
+                                   "way (the training frame's heading taken as the query's)",
+                                   ["tests/test_error_breakdown.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
                          ["tests/test_prior_poses.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
@@ -573,6 +576,14 @@ def _prior_any_path() -> None:
     posefit.track_azimuth = lambda centres, straight_deg=0.0: real(centres)
 
 
+def _breakdown_2b_unturned() -> None:
+    sys.path.insert(0, str(TESTS.parent / "benchmarks"))
+    import error_breakdown
+
+    real = error_breakdown.two_b
+    error_breakdown.two_b = lambda b, trained_deg, query_deg, *args, **kwargs: real(b, query_deg, query_deg)
+
+
 def _fallback_spread_ignored() -> None:
     from skyloc import fallback
 
@@ -752,7 +763,7 @@ def apply(name: str) -> None:
          "area-near-ignored": _area_near_ignored, "fusion-joint": _fusion_joint,
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
-         "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
+         "tag-trusted": _tag_trusted, "fallback-model": _fallback_model, "breakdown-2b-unturned": _breakdown_2b_unturned,
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "rival-unexplained": _rival_unexplained, "offset-prior-unturned": _offset_prior_unturned,
