@@ -8,7 +8,7 @@ flight. Every frame placed more than `--over` metres off, and every unregistered
 as `skyloc evaluate` does (the manifest's altitude as a hint, `yaw_deg` where it has one), recording the registrations
 the verifier found. Per frame:
 - `along`, `right`: the error (estimate less truth) in the query's heading frame (gps.csv's `gps_track_deg`, else its
-  `flight_yaw`, else the registered heading less the map's mount angle);
+  `flight_yaw`, else the manifest's `yaw_deg`, else the registered heading less the map's mount angle);
 - `2b`: the part a map cannot see where its tags are off the images by b in the aircraft's frame: a frame registered
   to a training frame flown another way lands off by b(training heading) − b(query heading), 2b flown back
   (`registration.offset`). b is the map's own measurement where it made one (a map flown both ways), else `--offset`
@@ -21,13 +21,13 @@ the verifier found. Per frame:
   training frame of another sub-map within half a footprint (as `skyloc learn` measures b, nearer), the median distance
   from its tag once b is taken off: the truth's own noise between passes, which no registration removes;
   the same over every training frame of the map is printed below the table: the floor a frame placed from another
-  pass sits at;
+  pass sits at; so is the mean error of the registered frames along and right of their course (the bias);
 - for an unregistered frame: the nearest training frame (m), the most RANSAC inliers its own keypoints reach on the
   training frames within a footprint (ORB needs 15) and what rejects them, the CNN rank of the nearest training frame,
   the fallback's error (`skyloc.fallback`: the candidates' median) and the best single candidate's.
 `cause` names, in this order, each that applies: `fallback` (unregistered), `candidate` (`best` under 10 m while the
-error is over 10 m more), `tilt` (tilt over `--tilt-deg` and `sim` at least 5 m better), `2b` (taking 2b off brings the error at least 5 m closer), `tags` (`pass` at least half of what is left after
-2b), `?` (none).
+error is over 10 m more), `tilt` (tilt over `--tilt-deg` and `sim` at least 5 m better), `2b` (taking 2b off brings the
+error at least 5 m closer), `tags` (`pass` at least half of what is left after 2b), `?` (none).
 """
 
 from __future__ import annotations
@@ -252,7 +252,7 @@ def main() -> None:
                 moved = float(np.linalg.norm(again.enu[:2] - estimate[:2]))
                 e = estimate[:2] - truth[:2]
                 v = recorder.verified
-                q_course = course.get(f["file"], float("nan"))
+                q_course = course.get(f["file"], yaw)
                 if not np.isfinite(q_course) and v is not None:
                     q_course = v.heading_deg - (b.mount_deg if b is not None else 0.0)
                 row = {"file": f["file"], "error": error, "registered": bool(f["refined"]), "moved": moved,
@@ -277,6 +277,13 @@ def main() -> None:
                     row.update(unregistered(localiser, image, feature, truth[:2]))
                 rows.append(row)
             print_table(name, r, rows, source, b, args)
+            bias = [heading_frame(np.subtract(f["estimate"][:2], f["truth"][:2]),
+                                  course.get(f["file"], f["true_heading_deg"].get("yaw_deg", float("nan"))))
+                    for f in r["frames"] if f["refined"]]
+            bias = np.array([x for x in bias if np.isfinite(x).all()]).reshape(-1, 2)
+            if len(bias):
+                print(f"mean error of the {len(bias)} registered frames with a course: {bias[:, 0].mean():+.1f} m along, "
+                      f"{bias[:, 1].mean():+.1f} m right")
             every = [passes.disagreement(f[0], f[1], b) for f in passes.frames]
             every = [g for g in every if np.isfinite(g)]
             if every:
@@ -294,8 +301,8 @@ def print_table(name: str, r: dict, rows: list[dict], source: str, b, args) -> N
           f"{'turn':>5}{'2b al':>7}{'2b ri':>6}{'after':>6}{'tilt':>6}{'sim':>6}{'best':>6}{'pass':>6}  cause")
     for row in rows:
         mark = "*" if row["moved"] > AGAIN_M else " "
-        head = (f"{Path(row['file']).stem[-13:]:<13}{mark}{row['error']:6.1f}{row['along_right'][0]:7.1f}{row['along_right'][1]:7.1f}"
-                f"{row['course']:7.0f} ")
+        along, right = row["along_right"]
+        head = f"{Path(row['file']).stem[-13:]:<13}{mark}{row['error']:6.1f}{along:7.1f}{right:7.1f}{row['course']:7.0f} "
         if row["registered"] and "trained" in row:
             print(head + f"{Path(row['trained']).stem[-15:]:<16}{row['inliers']:4d}{row['n_reg']:4d}{row['turn']:5.0f}"
                   f"{row['2b'][0]:7.1f}{row['2b'][1]:6.1f}{row['after']:6.1f}{row['tilt']:6.1f}{row['sim']:6.1f}"
