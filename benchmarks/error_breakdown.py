@@ -20,8 +20,8 @@ the verifier found. Per frame:
 - `pass`: the training frame's tag against the map's other passes over its ground: the frame placed by PnP on each
   training frame of another sub-map within half a footprint (as `skyloc learn` measures b, nearer), the median distance
   from its tag once b is taken off: the truth's own noise between passes, which no registration removes;
-  the same over every training frame of the map is printed below the table: the floor a frame placed from another
-  pass sits at; so is the mean error of the registered frames along and right of their course (the bias);
+  the same over every training frame of the map is printed below the table, and over its pairs taken within 30 s
+  (one pass, split between two sub-maps) and further apart (another pass), where the map's manifests give times; so is the mean error of the registered frames along and right of their course (the bias);
 - for an unregistered frame: the nearest training frame (m), the most RANSAC inliers its own keypoints reach on the
   training frames within a footprint (ORB needs 15) and what rejects them, the CNN rank of the nearest training frame,
   the fallback's error (`skyloc.fallback`: the candidates' median) and the best single candidate's.
@@ -48,11 +48,14 @@ from skyloc.config import Config  # noqa: E402
 from skyloc.confidence import candidate_places  # noqa: E402
 from skyloc.describe import make_describer  # noqa: E402
 from skyloc.descriptor import normalise  # noqa: E402
+from skyloc.errors import SkylocError  # noqa: E402
 from skyloc.hint import Hint  # noqa: E402
+from skyloc.io.manifest import read_manifest  # noqa: E402
 from skyloc.localiser import Localiser  # noqa: E402
 from skyloc.registration import offset, posefit  # noqa: E402
 from skyloc.search import verify  # noqa: E402
 
+SAME_PASS_S = 30.0  # two training frames this close in time are one pass (`bench_passes.py`'s --gap)
 PASS_NEAR = 0.5  # `pass`: the training frames of other sub-maps within this share of the footprint's width
 AGAIN_M = 0.5  # a frame localised again further than this from the JSON's estimate is marked (*)
 
@@ -138,26 +141,38 @@ class Passes:
         widths = [abs(f[3]) * f[2].size[0] for f in self.frames]
         self.width = float(np.median(widths)) if widths else float("nan")
         self.registrar = localiser.verifier.registrar
+        self.times = {}  # (sub-map, frame): seconds, from the manifests the map was learnt from, where they are readable
+        when = {}
+        for flight in localiser.manifest.flights:
+            try:
+                when.update({f.path.name: f.time for f in read_manifest(Path(flight["source"])).frames
+                             if f.time is not None})
+            except (SkylocError, OSError, KeyError):
+                continue
+        for s in localiser.manifest.submaps:
+            self.times.update({(s.id, i): when[name] for i, name in enumerate(s.frames) if name in when})
 
-    def disagreement(self, submap: int, frame: int, b: offset.TagOffset | None) -> float:
-        """Median distance (m) of a training frame's placements on other sub-maps' frames from its tag, b taken off;
-        NaN where it has no pose or nothing registers."""
+    def pairs(self, submap: int, frame: int, b: offset.TagOffset | None) -> list[tuple[float, float]]:
+        """(seconds apart, metres) per placement of a training frame on another sub-map's frame over its ground: how
+        far from its own tag it lands, b taken off (NaN seconds where a time is unknown); none without a pose."""
         n = self.index.get((submap, frame))
         if n is None or self.tree is None:
-            return float("nan")
-        me = self.frames[n]
-        gaps = []
+            return []
+        me, found = self.frames[n], []
         for m in self.tree.query_ball_point(self.tags[n], PASS_NEAR * self.width):
             other = self.frames[m]
             if other[0] == me[0]:
                 continue
             r = offset._placed(me, other, self.registrar)
-            if r is None:
-                continue
-            if b is not None:
-                r = r - (b.vector(other[5]) - b.vector(me[5]))
-            gaps.append(float(np.linalg.norm(r)))
-        return float(np.median(gaps)) if gaps else float("nan")
+            if r is not None:
+                gap = abs(self.times.get(other[:2], np.nan) - self.times.get(me[:2], np.nan))
+                found.append((gap, float(np.linalg.norm(r - two_b(b, other[5], me[5])))))
+        return found
+
+    def disagreement(self, submap: int, frame: int, b: offset.TagOffset | None) -> float:
+        """The median of `pairs` (NaN where there are none)."""
+        found = self.pairs(submap, frame, b)
+        return float(np.median([d for _, d in found])) if found else float("nan")
 
 
 def two_b(b: offset.TagOffset | None, trained_deg: float, query_deg: float) -> np.ndarray:
@@ -284,11 +299,18 @@ def main() -> None:
             if len(bias):
                 print(f"mean error of the {len(bias)} registered frames with a course: {bias[:, 0].mean():+.1f} m along, "
                       f"{bias[:, 1].mean():+.1f} m right")
-            every = [passes.disagreement(f[0], f[1], b) for f in passes.frames]
-            every = [g for g in every if np.isfinite(g)]
-            if every:
-                print(f"the map's own tags between passes (`pass` of each of its {len(every)} placed training frames): "
-                      f"median {np.median(every):.1f} m, p90 {np.percentile(every, 90):.1f} m")
+            every = [passes.pairs(f[0], f[1], b) for f in passes.frames]
+            medians = [np.median([d for _, d in found]) for found in every if found]
+            if medians:
+                print(f"the map's own tags between sub-maps (`pass` of each of its {len(medians)} placed training "
+                      f"frames): median {np.median(medians):.1f} m, p90 {np.percentile(medians, 90):.1f} m")
+                placed = [p for found in every for p in found]
+                for label, keep in ((f"within {SAME_PASS_S:g} s (one pass)", lambda g: g <= SAME_PASS_S),
+                                    (f"over {SAME_PASS_S:g} s apart (another pass)", lambda g: g > SAME_PASS_S)):
+                    d = [m for g, m in placed if keep(g)]
+                    if d:
+                        print(f"  its frame pairs {label}: {len(d)}, median {np.median(d):.1f} m, "
+                              f"p90 {np.percentile(d, 90):.1f} m")
 
 
 def print_table(name: str, r: dict, rows: list[dict], source: str, b, args) -> None:
