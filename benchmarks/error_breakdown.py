@@ -17,11 +17,12 @@ the verifier found. Per frame:
   placement, which does not tilt: a PnP that trades tilt for shift tilts far and lands further off than `sim`;
 - `best`: the smallest error of any other registration found, alone (its own similarity placement): far below the
   error, another candidate would have placed the frame, and the chosen one is a wrong candidate or sub-map;
-- `pass`: the training frame's tag against the map's other passes over its ground: the frame placed by PnP on each
+- `pass`: the training frame's tag against the map's other sub-maps over its ground: the frame placed by PnP on each
   training frame of another sub-map within half a footprint (as `skyloc learn` measures b, nearer), the median distance
-  from its tag once b is taken off: the truth's own noise between passes, which no registration removes;
-  the same over every training frame of the map is printed below the table, and over its pairs taken within 30 s
-  (one pass, split between two sub-maps) and further apart (another pass), where the map's manifests give times; so is the mean error of the registered frames along and right of their course (the bias);
+  from its tag once b is taken off: the truth's own noise as the map holds it, which no registration of the query
+  removes (0.6 m on an exact simulated map). The same over every training frame of the map is printed below the
+  table, and over its pairs taken within 30 s (one pass split between two sub-maps) and further apart (another pass)
+  where the map's manifests give times; so is the registered frames' mean error along and right of their course;
 - for an unregistered frame: the nearest training frame (m), the most RANSAC inliers its own keypoints reach on the
   training frames within a footprint (ORB needs 15) and what rejects them, the CNN rank of the nearest training frame,
   the fallback's error (`skyloc.fallback`: the candidates' median) and the best single candidate's.
@@ -141,7 +142,7 @@ class Passes:
         widths = [abs(f[3]) * f[2].size[0] for f in self.frames]
         self.width = float(np.median(widths)) if widths else float("nan")
         self.registrar = localiser.verifier.registrar
-        self.times = {}  # (sub-map, frame): seconds, from the manifests the map was learnt from, where they are readable
+        self.times = {}  # (sub-map, frame): seconds, from the manifests the map was learnt from (where readable)
         when = {}
         for flight in localiser.manifest.flights:
             try:
@@ -216,6 +217,7 @@ def unregistered(localiser: Localiser, image: np.ndarray, feature: np.ndarray, t
 
 
 def causes(row: dict, tilt_deg: float) -> str:
+    """The causes a frame's figures name, comma-separated (the module docstring's `cause`; `?`: none)."""
     if not row["registered"]:
         return "fallback"
     found, error = [], row["error"]
@@ -246,8 +248,8 @@ def main() -> None:
     for path in args.json:
         for name, r in results(path, args.scenario):
             localiser = Localiser(Path(r["map"]), describer)
-            anchor, b_and_source = localiser.manifest.anchor, mount_and_offset(localiser, given)
-            b, source = b_and_source
+            anchor = localiser.manifest.anchor
+            b, source = mount_and_offset(localiser, given)
             passes = Passes(localiser)
             names = {s.id: s.frames for s in localiser.manifest.submaps}
             folder = Path(r["test_flight"]).parent
@@ -272,7 +274,7 @@ def main() -> None:
                     q_course = v.heading_deg - (b.mount_deg if b is not None else 0.0)
                 row = {"file": f["file"], "error": error, "registered": bool(f["refined"]), "moved": moved,
                        "along_right": heading_frame(e, q_course) if np.isfinite(q_course) else (np.nan, np.nan),
-                       "course": q_course, "sigma": f["sigma_m"]}
+                       "course": q_course}
                 if v is not None and recorder.placed:
                     alone = [(c, p, float(np.linalg.norm(p.en - truth[:2]))) for c, p in recorder.placed]
                     c, p, sim = max(alone, key=lambda a: a[1].inliers)
@@ -297,8 +299,8 @@ def main() -> None:
                     for f in r["frames"] if f["refined"]]
             bias = np.array([x for x in bias if np.isfinite(x).all()]).reshape(-1, 2)
             if len(bias):
-                print(f"mean error of the {len(bias)} registered frames with a course: {bias[:, 0].mean():+.1f} m along, "
-                      f"{bias[:, 1].mean():+.1f} m right")
+                print(f"mean error of the {len(bias)} registered frames with a course: "
+                      f"{bias[:, 0].mean():+.1f} m along, {bias[:, 1].mean():+.1f} m right")
             every = [passes.pairs(f[0], f[1], b) for f in passes.frames]
             medians = [np.median([d for _, d in found]) for found in every if found]
             if medians:
@@ -324,7 +326,8 @@ def print_table(name: str, r: dict, rows: list[dict], source: str, b, args) -> N
     for row in rows:
         mark = "*" if row["moved"] > AGAIN_M else " "
         along, right = row["along_right"]
-        head = f"{Path(row['file']).stem[-13:]:<13}{mark}{row['error']:6.1f}{along:7.1f}{right:7.1f}{row['course']:7.0f} "
+        head = (f"{Path(row['file']).stem[-13:]:<13}{mark}{row['error']:6.1f}{along:7.1f}{right:7.1f}"
+                f"{row['course']:7.0f} ")
         if row["registered"] and "trained" in row:
             print(head + f"{Path(row['trained']).stem[-15:]:<16}{row['inliers']:4d}{row['n_reg']:4d}{row['turn']:5.0f}"
                   f"{row['2b'][0]:7.1f}{row['2b'][1]:6.1f}{row['after']:6.1f}{row['tilt']:6.1f}{row['sim']:6.1f}"
