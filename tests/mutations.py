@@ -129,6 +129,9 @@ BREAKS = {
     "joint-every-frame": Break("a joint PnP keeps every frame's consensus matches, however few of a frame's agree",
                                ["tests/test_camera.py::test_a_joint_pose_leaves_out_a_frame_whose_matches_mostly_"
                                 "disagree"]),
+    "level-never": Break("a PnP pose tilted beyond its limit is never held level (the limit ignored)",
+                         ["tests/test_camera.py::test_a_pose_tilted_beyond_its_map_is_held_level_where_the_matches_"
+                          "do_not_demand_the_tilt"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
@@ -483,6 +486,18 @@ def _joint_every_frame() -> None:
     camera._consistent_groups = lambda inliers, groups: np.ones(len(groups), bool)
 
 
+def _level_never() -> None:
+    from skyloc.registration import camera
+
+    locate = camera.locate
+
+    def unlimited(*args, **kwargs):
+        kwargs.pop("tilt_limit_deg", None)
+        return locate(*args[:7], **kwargs)  # the 8th: the limit
+
+    camera.locate = unlimited
+
+
 def _lighterglue_mutual() -> None:
     from skyloc.registration import features, lighterglue
 
@@ -744,6 +759,7 @@ def apply(name: str) -> None:
          "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "orb-level-corner": _orb_level_corner, "xfeat-corner": _xfeat_corner, "joint-every-frame": _joint_every_frame,
+         "level-never": _level_never,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,

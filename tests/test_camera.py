@@ -308,3 +308,34 @@ def test_a_joint_pose_leaves_out_a_frame_whose_matches_mostly_disagree():
         assert error["joint"] > 2.5 * error["grouped"]  # measured 6.1 → 1.7 m and 6.2 → 2.2 m
         agreeing = camera.locate(pixels, np.concatenate([ground_a, ground_b]), K, tilt, groups=groups)
         assert agreeing.inliers > 40
+
+
+def test_a_pose_tilted_beyond_its_map_is_held_level_where_the_matches_do_not_demand_the_tilt():
+    """A level camera whose 60 matches lie in one 120 × 80 px corner: free, the PnP trades tilt for shift (up to 3°
+    and 3 m off at 50 m: thermal-m3t's 0035 was 12.3° and 16 m); beyond a limit, held level, it is placed within
+    0.3 m. A camera really tilted 9°, its matches over the whole image, keeps its tilt (held level, its inliers
+    reproject 4 × worse: 5.5 against 1.3 px), and without a limit nothing changes."""
+    size = (512, 384)
+    K = camera.matrix(intrinsics.focal_from_fov(60.0), size)
+    centre = np.array([0.0, 0.0, 50.0])
+    free, held = [], []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        pixels = np.column_stack([rng.uniform(340, 460, 60), rng.uniform(40, 120, 60)])
+        ground = camera._cast(centre, camera.rotation(0.0, 0.0, math.radians(30.0)), K, pixels, 0.0)
+        ground[:, :2] += rng.normal(0.0, 0.15, (60, 2))  # the training frame's own pose and keypoint noise
+        pixels = pixels + rng.normal(0.0, 1.0, pixels.shape)
+        pose, level = (camera.locate(pixels, ground, K, math.radians(2.0), tilt_limit_deg=limit)
+                       for limit in (float("nan"), 0.5))
+        unlimited = camera.locate(pixels, ground, K, math.radians(2.0))
+        np.testing.assert_array_equal(pose.centre, unlimited.centre)
+        assert level.tilt_deg < 0.05 and level.rms_px <= camera.LEVEL_RMS_RATIO * pose.rms_px
+        free.append(np.linalg.norm(pose.centre[:2] - centre[:2]))
+        held.append(np.linalg.norm(level.centre[:2] - centre[:2]))
+    assert max(held) < 0.3 and np.mean(free) > 4 * np.mean(held)  # measured 0.15 against 1.66 m
+    rng = np.random.default_rng(0)
+    pixels = np.column_stack([rng.uniform(20, 490, 120), rng.uniform(20, 360, 120)])
+    ground = camera._cast(centre, camera.rotation(math.radians(8.0), math.radians(-4.0), 0.0), K, pixels, 0.0)
+    tilted = camera.locate(pixels + rng.normal(0.0, 1.0, pixels.shape), ground, K, math.radians(2.0),
+                           tilt_limit_deg=0.5)
+    assert tilted.tilt_deg > 8.0 and np.linalg.norm(tilted.centre[:2] - centre[:2]) < 0.5

@@ -168,6 +168,12 @@ class EstimatorConfig:
     # default: at the default early stop the median wins Seneca's track maps and loses its cells map, m2ea's p90 and
     # sigma_m's coverage, for a PnP per candidate (docs/registration.md, "Placing the query").
     pose_fusion: str = "joint"
+    # A PnP pose tilted more than this many times the largest tilt its candidates' sub-maps fitted to their own frames
+    # is refitted held level, and the level pose taken where it reprojects the same inliers within
+    # camera.LEVEL_RMS_RATIO of the tilted one's error (the matches do not demand the tilt: a tilt traded for a shift,
+    # thermal-m3t's frame 0035, 12.3° against its sub-map's 5.9°). 0: off, the way before. Off by default: it moves
+    # one real frame of 115 beyond the null runs (docs/registration.md, "Eighth round: tilt for shift").
+    level_beyond_tilt: float = 0.0
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
     # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
@@ -276,6 +282,8 @@ class Config:
             raise SkylocError(f"config: estimator.fallback must be 'model' or 'candidates' (got {e.fallback!r})")
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
+        if not e.level_beyond_tilt >= 0:
+            raise SkylocError(f"config: estimator.level_beyond_tilt must be >= 0 (got {e.level_beyond_tilt!r})")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")

@@ -30,6 +30,8 @@ ATTITUDE_HINT_RAD = math.radians(0.25)
 RANSAC_PX = 3.0  # the ground → image homography's inlier threshold, at the registration's image size
 GROUP_SHARE = 0.5  # a training frame's matches enter a joint pose only if the consensus keeps this share of them
 MAX_RMS_PX = 2.0  # a pose whose inliers reproject worse than this is not trusted (Seneca: 0.8–1.9 px)
+LEVEL_SIGMA_RAD = math.radians(0.01)  # a pose "held level": roll and pitch pinned to 0 (`locate`'s `tilt_limit_deg`)
+LEVEL_RMS_RATIO = 1.5  # ... taken where it reprojects the inliers within this factor of the tilted pose's RMS
 MAX_TILT_DEG = 20.0  # a query pose tilted more is not trusted (Seneca's fitted training frames: |tilt| p90 ~10°)
 HEIGHT_RANGE = (0.6, 1.6)  # the query's height over the training frames' (the same flight, about the same height)
 FD_STEP = np.finfo(np.float64).eps ** 0.5  # scipy's relative step for 2-point differences (`_level_prior`)
@@ -72,6 +74,14 @@ class Poses:
     focal: np.ndarray  # (n,)
     ground_z: float
     tilt_rms: float = float("nan")
+
+    @property
+    def tilt_max_deg(self) -> float:
+        """The largest tilt off nadir (degrees) of the frames whose poses were fitted (NaN where none was)."""
+        if not np.isfinite(self.tilt_rms):
+            return float("nan")
+        a = self.angles[np.isfinite(self.angles).all(axis=1)]
+        return float(np.degrees(np.arccos(np.clip(np.cos(a[:, 0]) * np.cos(a[:, 1]), -1.0, 1.0))).max())
 
     def known(self, i: int) -> bool:
         return bool(np.isfinite(self.angles[i]).all())
@@ -119,7 +129,7 @@ class QueryPose:
 
 def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: float = float("nan"),
            attitude: tuple[float, float] = (float("nan"), float("nan")),
-           groups: np.ndarray | None = None) -> QueryPose | None:
+           groups: np.ndarray | None = None, tilt_limit_deg: float = float("nan")) -> QueryPose | None:
     """The camera that sees ground points (m, 3, ENU, near one plane) at pixels (m, 2): a RANSAC homography
     ground → image decomposed with K, refined by iterative PnP on its inliers, then with roll and pitch pulled
     towards level with the standard deviation `tilt_rms` (the training frames' fitted tilts, clipped to
@@ -127,8 +137,10 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     how much this camera tilts (a gimbal: about 1°; a fixed-wing without one: about 5°). Where the aircraft says
     its `attitude` (roll, pitch radians), they are pulled to it instead, within `ATTITUDE_HINT_RAD`. `groups` (m,):
     which training frame each match's ground point came from: a frame of which the consensus keeps under
-    GROUP_SHARE of its matches is left out, and the pose refitted on the others' (`_consistent_groups`). None with
-    too few inliers."""
+    GROUP_SHARE of its matches is left out, and the pose refitted on the others' (`_consistent_groups`). A pose tilted
+    more than `tilt_limit_deg` is refitted held level (`LEVEL_SIGMA_RAD`), and the level pose returned where its
+    inliers reproject within LEVEL_RMS_RATIO of the tilted pose's RMS: the matches do not demand the tilt, which
+    traded for a shift (`docs/registration.md`, "Eighth round: tilt for shift"). None with too few inliers."""
     ok = np.isfinite(ground).all(axis=1)
     image_xy, ground = np.asarray(image_xy, np.float64)[ok], ground[ok]
     if len(ground) < MIN_PNP_INLIERS:
@@ -142,7 +154,8 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     if groups is not None and len(np.unique(groups := np.asarray(groups)[ok])) > 1:
         whole = _consistent_groups(inliers, groups)
         if not whole.all():  # a frame the consensus mostly left out: the pose of the others, all their matches
-            return locate(image_xy[whole], ground[whole], K, tilt_rms, attitude, groups[whole]) if whole.any() else None
+            return locate(image_xy[whole], ground[whole], K, tilt_rms, attitude, groups[whole],
+                          tilt_limit_deg) if whole.any() else None
     A = np.linalg.inv(K) @ H
     scale = 2.0 / (np.linalg.norm(A[:, 0]) + np.linalg.norm(A[:, 1]))
     if A[2, 2] * scale < 0:  # the plane must lie in front of the camera
@@ -163,12 +176,15 @@ def locate(image_xy: np.ndarray, ground: np.ndarray, K: np.ndarray, tilt_rms: fl
     level = np.zeros(2)
     if np.isfinite(attitude).all():
         level, sigma = np.asarray(attitude, float), ATTITUDE_HINT_RAD
-    R, centre, cov = _level_prior(obj, img, K, world_to_camera.T, (-world_to_camera.T @ tvec).ravel(), sigma, level)
-    projected = _project(obj, K, R, centre)
-    rms = float(np.sqrt(np.mean(np.sum((projected - img) ** 2, axis=1))))
+    start = world_to_camera.T, (-world_to_camera.T @ tvec).ravel()
+    R, centre, cov = _level_prior(obj, img, K, *start, sigma, level)
+    rms, tilt = _rms(obj, img, K, R, centre), _tilt_deg(R)
+    if tilt > tilt_limit_deg and not np.isfinite(attitude).all():  # (never with the limit NaN)
+        held = _level_prior(obj, img, K, *start, LEVEL_SIGMA_RAD)
+        if _rms(obj, img, K, *held[:2]) <= LEVEL_RMS_RATIO * rms:
+            (R, centre, cov), rms, tilt = held, _rms(obj, img, K, *held[:2]), _tilt_deg(held[0])
     centre = origin + centre
     up = R @ [0.0, -1.0, 0.0]
-    tilt = math.degrees(math.acos(float(np.clip(-R[2, 2], -1.0, 1.0))))
     return QueryPose(centre, angles(R), float(np.mod(math.degrees(math.atan2(up[0], up[1])), 360.0)), tilt,
                      int(inliers.sum()), rms, cov[:2, :2], float(np.sqrt(max(cov[2, 2], 0.0))))
 
@@ -186,6 +202,16 @@ def _consistent_groups(inliers: np.ndarray, groups: np.ndarray) -> np.ndarray:
         own = groups == g
         kept |= own & (inliers[own].sum() >= GROUP_SHARE * own.sum())
     return kept
+
+
+def _rms(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray) -> float:
+    """RMS reprojection error (px) of ENU points at their pixels for a camera (rotation camera → ENU, centre)."""
+    return float(np.sqrt(np.mean(np.sum((_project(points, K, R, centre) - pixels) ** 2, axis=1))))
+
+
+def _tilt_deg(R: np.ndarray) -> float:
+    """The optical axis's angle off nadir (degrees) of a camera → ENU rotation."""
+    return math.degrees(math.acos(float(np.clip(-R[2, 2], -1.0, 1.0))))
 
 
 def _project(points: np.ndarray, K: np.ndarray, R: np.ndarray, centre: np.ndarray) -> np.ndarray:

@@ -81,7 +81,7 @@ class Verifier:
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
                  placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False,
-                 dense_features: int = 0, upright: bool = False) -> None:
+                 dense_features: int = 0, upright: bool = False, level_beyond_tilt: float = 0.0) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -93,6 +93,7 @@ class Verifier:
         # the dense retry's keypoint count (a training frame's; 0: the query's own)
         self.dense_features = dense_features or registrar.n_features
         self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate's
+        self.level_beyond_tilt = level_beyond_tilt  # a pose tilted past this × its sub-maps' largest: held level
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -104,7 +105,7 @@ class Verifier:
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
                    estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset,
-                   estimator.refine_features, estimator.refine_upright)
+                   estimator.refine_features, estimator.refine_upright, estimator.level_beyond_tilt)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -352,6 +353,7 @@ class Verifier:
         """One PnP over the candidates' inlier matches (query pixels ↔ ground points through the candidate frame's
         pose, moved by `_shift`); None where no candidate has a pose or the pose is not plausible."""
         pixels, ground, heights, ground_z, focal, tilts, groups = [], [], [], [], [], [], []
+        most = 0.0  # the largest fitted tilt of the candidates' sub-maps (degrees)
         for c, _, r in agree:
             frames = self.frames[c.submap]
             if frames.poses is None or not frames.poses.known(c.frame):
@@ -365,11 +367,13 @@ class Verifier:
             focal.append(frames.poses.focal[c.frame])
             if np.isfinite(frames.poses.tilt_rms):
                 tilts.append(frames.poses.tilt_rms)
+                most = max(most, frames.poses.tilt_max_deg)
         if not pixels:
             return None
         pose = camera.locate(np.concatenate(pixels), np.concatenate(ground),
                              camera.matrix(float(np.median(focal)), query_size),
-                             float(np.median(tilts)) if tilts else float("nan"), attitude, np.concatenate(groups))
+                             float(np.median(tilts)) if tilts else float("nan"), attitude, np.concatenate(groups),
+                             self.level_beyond_tilt * most if self.level_beyond_tilt and most > 0 else float("nan"))
         if pose is None or not camera.plausible(pose, np.array(heights), float(np.median(ground_z))):
             return None
         return pose
