@@ -5,7 +5,8 @@
 
 Rows: bench_robustness.py's real ones (thermal-m2ea, thermal-m3t, seneca-lines, brighton-line2) and the splits
 (seneca-split, brighton-split: learn the folder's train.csv, localise its test.csv). `--out` keeps the maps, so a
-rerun only localises. Per registered frame it prints the PnP's tilt (°, before `camera.plausible`), the tilt prior's
+rerun only localises. `--no-attitude`: the queries' roll and pitch
+unknown (the simulated rows give them, and a pose with a known attitude is never held level). Per registered frame it prints the PnP's tilt (°, before `camera.plausible`), the tilt prior's
 σ (°, the sub-map's `tilt_rms` as `locate` clips it), the candidate training frames' own fitted tilts (median, max),
 the PnP's and the similarity placement's errors (m, against the truth), their distance apart and the PnP's formal
 σ (m), the share of the image the inliers span (their bounding box's area over the image's), and which placement
@@ -28,6 +29,7 @@ from skyloc.config import Config
 from skyloc.configure import load_config
 from skyloc.describe import make_describer
 from skyloc.evaluate import evaluate
+from skyloc.hint import Hint
 from skyloc.io.sources import read_flight
 from skyloc.learner import learn
 from skyloc.localiser import Localiser
@@ -102,6 +104,10 @@ class Recorder:
             rec.rows[rec.file] = {
                 "sim": rec.fused.en.tolist(), "pnp": None if pose is None else pose.centre[:2].tolist(),
                 "tilt": float("nan") if pose is None else pose.tilt_deg,
+                "dz": float("nan") if pose is None or frames.poses is None
+                else float(pose.centre[2] - np.median(frames.poses.centres[:, 2])),
+                "level_dz": float("nan") if rec.raw.get("level") is None or frames.poses is None
+                else float(rec.raw["level"].centre[2] - np.median(frames.poses.centres[:, 2])),
                 "pnp_sigma": float("nan") if pose is None else pose.sigma_en_m,
                 "inliers": 0 if pose is None else pose.inliers, "rms": float("nan") if pose is None else pose.rms_px,
                 "prior_deg": math.degrees(float(np.clip(rec.raw.get("tilt_rms", np.nan),
@@ -128,12 +134,16 @@ def main() -> None:
     parser.add_argument("--config", help="TOML file (default: the defaults)")
     parser.add_argument("--out", type=Path, help="keep maps here")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--no-attitude", action="store_true",
+                        help="queries without the manifest's roll and pitch (the simulated flights give them)")
     parser.add_argument("--level", type=float, help="estimator.level_beyond_tilt for the queries (default: the map's)")
     args = parser.parse_args()
     config = load_config(args.config) if args.config else Config()
     describer = make_describer(config.descriptor)
     rec = Recorder()
     rec.install()
+    if args.no_attitude:
+        Hint.attitude_rad = property(lambda self: (float("nan"), float("nan")))
     every: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = args.out or Path(tmp)

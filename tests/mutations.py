@@ -132,6 +132,9 @@ BREAKS = {
     "level-never": Break("a PnP pose tilted beyond its limit is never held level (the limit ignored)",
                          ["tests/test_camera.py::test_a_pose_tilted_beyond_its_map_is_held_level_where_the_matches_"
                           "do_not_demand_the_tilt"]),
+    "level-setting-ignored": Break("estimator.level_beyond_tilt never reaches the verifier (always off)",
+                                   ["tests/test_verify.py::test_a_pose_is_held_level_beyond_level_beyond_tilt_times_"
+                                    "its_sub_maps_largest_fitted_tilt"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
@@ -493,9 +496,22 @@ def _level_never() -> None:
 
     def unlimited(*args, **kwargs):
         kwargs.pop("tilt_limit_deg", None)
-        return locate(*args[:7], **kwargs)  # the 8th: the limit
+        return locate(*args[:6], **kwargs)  # the 7th: the limit
 
     camera.locate = unlimited
+
+
+def _level_setting_ignored() -> None:
+    from skyloc.search import verify
+
+    from_config = verify.Verifier.from_config.__func__
+
+    def off(cls, *args, **kwargs):
+        verifier = from_config(cls, *args, **kwargs)
+        verifier.level_beyond_tilt = 0.0
+        return verifier
+
+    verify.Verifier.from_config = classmethod(off)
 
 
 def _lighterglue_mutual() -> None:
@@ -759,7 +775,7 @@ def apply(name: str) -> None:
          "submap-fixed-length": _submap_fixed_length, "steered-one-way": _steered_one_way,
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "orb-level-corner": _orb_level_corner, "xfeat-corner": _xfeat_corner, "joint-every-frame": _joint_every_frame,
-         "level-never": _level_never,
+         "level-never": _level_never, "level-setting-ignored": _level_setting_ignored,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,

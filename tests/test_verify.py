@@ -373,3 +373,28 @@ def test_brighton_dji_0020_over_canopy_registers_by_the_cascade(tmp_path):
     error = np.linalg.norm(estimate - truth)
     assert error < 5.0 and error < min(trivial["centre"][0], trivial["first"][0], nearest) / 3
     assert results["refined_share"] == 1.0
+
+
+def test_a_pose_is_held_level_beyond_level_beyond_tilt_times_its_sub_maps_largest_fitted_tilt(monkeypatch):
+    """`estimator.level_beyond_tilt` reaches `camera.locate` as its tilt limit: that many times the largest tilt the
+    candidates' sub-maps fitted to their own frames (roll 3°, pitch 4°: 5.0° here); none where it is 0 (the default)
+    or where a sub-map fitted no frame (its poses all priors: `tilt_rms` NaN)."""
+    from types import SimpleNamespace
+
+    from skyloc.registration import camera
+    from skyloc.search.prepare import Candidate, FrameSet
+
+    limits = []
+    monkeypatch.setattr(camera, "locate", lambda *args: limits.append(args[6]))
+    angles = np.radians([[3.0, 4.0, 0.0], [1.0, 0.0, 90.0], [np.nan, np.nan, np.nan]])
+    size = SimpleNamespace(size=(512, 384))
+    xy = np.random.default_rng(0).uniform(0, 300, (20, 2))
+    chosen = [(Candidate(0, 1, 0.9), None, SimpleNamespace(query_xy=xy, train_xy=xy))]
+    for k, tilt_rms, expected in ((2.0, 0.05, 10.0), (0.0, 0.05, np.nan), (2.0, np.nan, np.nan)):
+        poses = camera.Poses(angles, np.array([[0.0, 0.0, 50.0]] * 3), np.full(3, 0.9), 0.0, tilt_rms)
+        verifier = Verifier(R, level_beyond_tilt=k)
+        verifier.frames[0] = FrameSet(np.zeros((3, 4)), [size] * 3, np.ones(3, complex), np.zeros((3, 3)), poses)
+        verifier._locate((512, 384), chosen)
+        np.testing.assert_allclose(limits[-1], expected, atol=0.01)
+    config = Config.from_dict({"estimator": {"level_beyond_tilt": 2.5}})
+    assert Verifier.from_config(config.estimator).level_beyond_tilt == 2.5
