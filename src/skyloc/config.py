@@ -171,8 +171,10 @@ class EstimatorConfig:
     # A PnP pose tilted more than this many times the largest tilt its candidates' sub-maps fitted to their own frames
     # is refitted held level, and the level pose taken where it reprojects the same inliers within
     # camera.LEVEL_RMS_RATIO of the tilted one's error (the matches do not demand the tilt: a tilt traded for a shift,
-    # thermal-m3t's frame 0035, 12.3° against its sub-map's 5.9°). 0: off, the way before. Off by default: it moves
-    # one real frame of 115 beyond the null runs (docs/registration.md, "Eighth round: tilt for shift").
+    # thermal-m3t's frame 0035, 12.3° against its sub-map's 5.9°). 0: off, the way before. Off by default: at 2 it
+    # wins that frame (m3t −0.87 m a frame, beyond four null runs) and loses real 4–6° tilts on Seneca's split (worse
+    # in every null map) and Brighton's line 2; no simulated or NAIP frame moves (docs/registration.md, "Eighth
+    # round: tilt for shift").
     level_beyond_tilt: float = 0.0
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
