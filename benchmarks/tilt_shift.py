@@ -185,6 +185,14 @@ def main() -> None:
             print(f"{name}: {len(frames)} frames; estimate median {np.median(e):.2f} mean {e.mean():.2f} m; "
                   f"PnP median {np.nanmedian(e_p):.2f}, similarity {np.median(e_s):.2f}; PnP better on "
                   f"{int(np.sum(e_p[both] < e_s[both]))} of {int(both.sum())}")
+            truth = np.array([f["truth"][:2] for f in r["frames"] if f["file"] in rec.rows])
+            if len(truth) > 1 and both.any():  # the mean error along and across the test flight's overall direction
+                along = (truth[-1] - truth[0]) / np.linalg.norm(truth[-1] - truth[0])
+                axes = np.array([along, [-along[1], along[0]]])
+                pnp = np.array([x["pnp"] for x in frames if x["pnp"] is not None]) - truth[both]
+                sim = np.array([x["sim"] for x in frames]) - truth
+                print(f"{name}: mean error along / across the flight: PnP {np.mean(pnp @ axes.T, axis=0).round(1)} m, "
+                      f"similarity {np.mean(sim @ axes.T, axis=0).round(1)} m (across: to the left)")
             every[name] = {"frames": frames, "result": {"frames": r["frames"]}}
     if args.json:  # bench_robustness.py's layout (name|config), which paired_errors.py reads, with the rows above
         args.json.write_text(json.dumps({f"{k}|default": v for k, v in every.items()}, indent=1, default=float))
