@@ -1,17 +1,28 @@
-"""Frame by frame on the real rows: the PnP's tilt against the map's, and the PnP against the similarity placement.
+"""Frame by frame: the PnP's tilt against the map's, and the PnP against the similarity placement.
 
     .venv/bin/python benchmarks/tilt_shift.py [--rows thermal-m3t,seneca-split,…] [--config FILE] [--out DIR]
-                                              [--json J]
+                                              [--level K] [--no-attitude] [--json J]
 
-Rows: bench_robustness.py's real ones (thermal-m2ea, thermal-m3t, seneca-lines, brighton-line2) and the splits
-(seneca-split, brighton-split: learn the folder's train.csv, localise its test.csv). `--out` keeps the maps, so a
-rerun only localises. `--no-attitude`: the queries' roll and pitch
-unknown (the simulated rows give them, and a pose with a known attitude is never held level). Per registered frame it prints the PnP's tilt (°, before `camera.plausible`), the tilt prior's
-σ (°, the sub-map's `tilt_rms` as `locate` clips it), the candidate training frames' own fitted tilts (median, max),
-the PnP's and the similarity placement's errors (m, against the truth), their distance apart and the PnP's formal
-σ (m), the share of the image the inliers span (their bounding box's area over the image's), and which placement
-the estimate took (`pnp` / `sim`). Only the error columns read the truth. Scratch diagnostics for
-`docs/registration.md`, "Eighth round: tilt for shift".
+Rows: bench_robustness.py's scenarios (the real ones by default: thermal-m2ea, thermal-m3t, seneca-lines,
+brighton-line2) and the splits (seneca-split, brighton-split: learn the folder's train.csv, localise its test.csv).
+`--out` keeps the maps, so a rerun only localises. `--level K`: the queries localised with
+`estimator.level_beyond_tilt = K` whatever the map says. `--no-attitude`: the queries' roll and pitch unknown (the
+simulated rows give them, and a pose with a known attitude is never held level).
+
+Per registered frame it prints:
+- the PnP's tilt (°, before `camera.plausible`);
+- the tilt prior's σ (°, the sub-maps' `tilt_rms` as `locate` clips it);
+- the best candidate's sub-map's fitted tilts (median, p90);
+- the PnP's and the similarity placement's errors (m), their distance apart and the PnP's formal σ (m);
+- the share of the image its matches span (their bounding box's area over the image's);
+- its PnP inliers and registered candidates;
+- the inliers' RMS (px) tilted and with the same matches held level, and the level pose's error;
+- which placement the estimate took.
+
+Only the error columns read the truth. Per row it prints the medians, how often the PnP beats the similarity
+placement, and their mean errors along and across the test flight's overall direction. `--json` writes
+bench_robustness.py's layout, which `paired_errors.py` reads. For docs/registration.md, "Eighth round: tilt for
+shift".
 """
 
 from __future__ import annotations
@@ -168,9 +179,11 @@ def main() -> None:
                 truth = np.array(f["truth"][:2])
                 row["file"] = f["file"]
                 row["e_sim"] = float(np.linalg.norm(np.array(row["sim"]) - truth))
-                row["e_pnp"] = float("nan") if row["pnp"] is None else float(np.linalg.norm(np.array(row["pnp"]) - truth))
-                row["gap"] = float("nan") if row["pnp"] is None else float(np.linalg.norm(np.subtract(row["pnp"], row["sim"])))
-                row["e_lvl"] = float("nan") if row["level"] is None else float(np.linalg.norm(np.array(row["level"]) - truth))
+                off = {k: float("nan") if row[k] is None else float(np.linalg.norm(np.subtract(row[k], truth)))
+                       for k in ("pnp", "level")}
+                row["e_pnp"], row["e_lvl"] = off["pnp"], off["level"]
+                row["gap"] = float("nan") if row["pnp"] is None \
+                    else float(np.linalg.norm(np.subtract(row["pnp"], row["sim"])))
                 row["e_est"] = float(np.linalg.norm(np.array(f["estimate"][:2]) - truth))
                 frames.append(row)
                 print(f"{f['file'][:21]:<22}{row['tilt']:>6.1f}{row['prior_deg']:>6.1f}{row['map_tilt_med']:>7.1f}"

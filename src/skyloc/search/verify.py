@@ -352,8 +352,7 @@ class Verifier:
                 query_heading: float = float("nan")) -> camera.QueryPose | None:
         """One PnP over the candidates' inlier matches (query pixels ↔ ground points through the candidate frame's
         pose, moved by `_shift`); None where no candidate has a pose or the pose is not plausible."""
-        pixels, ground, heights, ground_z, focal, tilts, groups = [], [], [], [], [], [], []
-        most = 0.0  # the largest fitted tilt of the candidates' sub-maps (degrees)
+        pixels, ground, heights, ground_z, focal, tilts, groups, most = [], [], [], [], [], [], [], 0.0  # most: tilt °
         for c, _, r in agree:
             frames = self.frames[c.submap]
             if frames.poses is None or not frames.poses.known(c.frame):
