@@ -7,7 +7,8 @@ Rows: bench_robustness.py's scenarios (the real ones by default: thermal-m2ea, t
 brighton-line2) and the splits (seneca-split, brighton-split: learn the folder's train.csv, localise its test.csv).
 `--out` keeps the maps, so a rerun only localises. `--level K`: the queries localised with
 `estimator.level_beyond_tilt = K` whatever the map says. `--no-attitude`: the queries' roll and pitch unknown (the
-simulated rows give them, and a pose with a known attitude is never held level).
+simulated rows give them, and a pose with a known attitude is never held level). `--unroll` (a diagnostic): every
+sub-map's fitted poses with their mean roll taken off (`unrolled`).
 
 Per registered frame it prints:
 - the PnP's tilt (°, before `camera.plausible`);
@@ -139,6 +140,20 @@ class Recorder:
         Localiser.localise_file = file_hook
 
 
+_unpack = camera.unpack
+
+
+def unrolled(arrays: dict) -> camera.Poses | None:
+    """A sub-map's poses with the fitted frames' mean roll taken off each: a roll common to a straight line flown one
+    way moves every ground point across the line alike, which that line's GPS baselines cannot see."""
+    poses = _unpack(arrays)
+    if poses is not None and np.isfinite(poses.tilt_rms):
+        known = np.isfinite(poses.angles).all(axis=1)
+        poses.angles = poses.angles.copy()
+        poses.angles[known, 0] -= poses.angles[known, 0].mean()
+    return poses
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rows", default=",".join(REAL))
@@ -147,12 +162,16 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--no-attitude", action="store_true",
                         help="queries without the manifest's roll and pitch (the simulated flights give them)")
+    parser.add_argument("--unroll", action="store_true",
+                        help="every sub-map's fitted poses with their mean roll removed (a diagnostic)")
     parser.add_argument("--level", type=float, help="estimator.level_beyond_tilt for the queries (default: the map's)")
     args = parser.parse_args()
     config = load_config(args.config) if args.config else Config()
     describer = make_describer(config.descriptor)
     rec = Recorder()
     rec.install()
+    if args.unroll:
+        camera.unpack = unrolled
     if args.no_attitude:
         Hint.attitude_rad = property(lambda self: (float("nan"), float("nan")))
     every: dict[str, list[dict]] = {}
