@@ -189,6 +189,10 @@ def main() -> None:
             r = evaluate(localiser, s.test, progress=False)
             frames = []
             print(f"\n{name}")
+            for k, fs in sorted(localiser.verifier.frames.items()):  # the sub-maps' fitted rolls (°), mean ± spread
+                if fs.poses is not None and np.isfinite(fs.poses.tilt_rms):
+                    roll = np.degrees(fs.poses.angles[np.isfinite(fs.poses.angles).all(axis=1), 0])
+                    print(f"sub-map {k}: {len(roll)} fitted frames, roll {roll.mean():+.1f} ± {roll.std():.1f}°")
             print(f"{'file':<22}{'tilt':>6}{'prior':>6}{'mapmed':>7}{'map90':>6}{'e_pnp':>7}{'e_sim':>7}{'gap':>6}"
                   f"{'σpnp':>6}{'span':>6}{'inl':>5}{'cand':>5}{'rms':>6}{'rmsL':>6}{'e_lvl':>6} used")
             for f in r["frames"]:
