@@ -55,6 +55,18 @@ class FrameSet:
             return float("nan")
         return float(self.poses.centres[i, 2] - self.poses.ground_z)
 
+    def candidates(self, submap: int, q: np.ndarray, frame: int | None = None) -> list[Candidate]:
+        """Every frame (or the one `frame`) as a candidate of sub-map `submap` for the normalised query feature q:
+        its cosine at its best learnt rotation, and that rotation as the query's turn."""
+        n = len(self.track)
+        by_turn = (self.features @ q).reshape(-1, n) if frame is None else (self.features[frame::n] @ q)[:, None]
+        best, similarity = by_turn.argmax(0), by_turn.max(0)
+        turns = self.rotations if self.rotations is not None else np.zeros(len(by_turn))
+        indices = range(n) if frame is None else [frame]
+        # the query looks like the frame turned clockwise by r: turning the query by −r brings it to the frame
+        return [Candidate(submap, int(i), float(similarity[k]), float(-turns[best[k]] % 360))
+                for k, i in enumerate(indices)]
+
 
 class Prepared:
     """One stage's query keypoints per preparation: the image turned to a candidate's heading and scaled to its

@@ -137,7 +137,7 @@ class Verifier:
             frames = self.frames.get(match.submap)
             if frames is None:
                 continue
-            found.extend(_alike(match.submap, frames, q))
+            found.extend(frames.candidates(match.submap, q))
         found.sort(key=lambda c: -c.similarity)
         return found[:widen * self.k]
 
@@ -153,7 +153,7 @@ class Verifier:
             for j in (c.frame - 1, c.frame + 1):
                 if 0 <= j < len(frames.track) and (c.submap, j) not in seen:
                     seen.add((c.submap, j))
-                    found.append(_alike(c.submap, frames, q, j)[0])
+                    found.append(frames.candidates(c.submap, q, j)[0])
         return found
 
     def verify(self, query: register.Keypoints | None, feature: np.ndarray, image: np.ndarray | None = None,
@@ -376,19 +376,6 @@ class Verifier:
         if pose is None or not camera.plausible(pose, np.array(heights), float(np.median(ground_z))):
             return None
         return pose
-
-
-
-def _alike(submap: int, frames: FrameSet, q: np.ndarray, frame: int | None = None) -> list[Candidate]:
-    """Every frame of a sub-map (or the one `frame`) as a candidate for the normalised query feature q: its cosine
-    at its best learnt rotation, and that rotation as the query's turn."""
-    n = len(frames.track)
-    by_turn = (frames.features @ q).reshape(-1, n) if frame is None else (frames.features[frame::n] @ q)[:, None]
-    best, similarity = by_turn.argmax(0), by_turn.max(0)
-    turns = frames.rotations if frames.rotations is not None else np.zeros(len(by_turn))
-    indices = range(n) if frame is None else [frame]
-    # the query looks like the frame turned clockwise by r: turning the query by −r brings it to the frame
-    return [Candidate(submap, int(i), float(similarity[k]), float(-turns[best[k]] % 360)) for k, i in enumerate(indices)]
 
 
 def _agreement(placed: list, agree: list, en: np.ndarray, best_inliers: int) -> tuple[float, float, float]:
