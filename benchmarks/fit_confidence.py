@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_robustness.py --json results.json
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
         [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
-        [--rival-sigmas 3,…] [--offset-prior-m 0,2,4,…] [--config NAME]
+        [--rival-sigmas 3,…] [--offset-prior-m 0,2,4,…] [--lever-px 0,1,…] [--config NAME]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
 every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +122,7 @@ def main() -> None:
     parser.add_argument("--outside-footprints", default="1,1.5,2,2.5,3")
     parser.add_argument("--rival-sigmas", default="3")
     parser.add_argument("--offset-prior-m", default="0")
+    parser.add_argument("--lever-px", default="0")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate, args.config)
     diagnose(rows)
@@ -129,10 +131,10 @@ def main() -> None:
         flights.setdefault(maps[name], []).append(name)
     label = {m: Path(m).name.removesuffix("-default") for m in flights}  # the map's folder: what was learnt
     grid = [ConfidenceConfig(formal_k=a, misfit_k=m, georef_k=b, georef_resolution_px=r, georef_floor_px=c,
-                             outside_footprints=o, rival_sigmas=rp, offset_prior_m=op)
-            for a, m, b, r, c, o, rp, op in itertools.product(*[[float(v) for v in g.split(",")] for g in (
+                             outside_footprints=o, rival_sigmas=rp, offset_prior_m=op, lever_px=lp)
+            for a, m, b, r, c, o, rp, op, lp in itertools.product(*[[float(v) for v in g.split(",")] for g in (
                 args.formal_k, args.misfit_k, args.georef_k, args.resolution_px, args.floor_px,
-                args.outside_footprints, args.rival_sigmas, args.offset_prior_m)])]
+                args.outside_footprints, args.rival_sigmas, args.offset_prior_m, args.lever_px)])]
     cache: dict[tuple[int, str], tuple[float, float, float]] = {}
 
     def cov(k: int, name: str) -> tuple[float, float, float]:
@@ -154,7 +156,7 @@ def main() -> None:
         return (f"formal_k {c.formal_k:g}, misfit_k {c.misfit_k:g}, georef_k {c.georef_k:g}, "
                 f"resolution_px {c.georef_resolution_px:g}, floor_px {c.georef_floor_px:g}, "
                 f"outside_footprints {c.outside_footprints:g}, rival_sigmas {c.rival_sigmas:g}, "
-                f"offset_prior_m {c.offset_prior_m:g}")
+                f"offset_prior_m {c.offset_prior_m:g}, lever_px {c.lever_px:g}")
 
     def figures(k: int, flight: str) -> str:
         return "; ".join(f"{n} {cov(k, n)[0]:.0%} / {cov(k, n)[1]:.0%} (median σ {cov(k, n)[2]:.2f} m)"
@@ -175,29 +177,36 @@ def main() -> None:
     for f in every:
         held = best([g for g in every if g != f])
         print(f"  {label[f]:<26}{constants(held)} | {figures(held, f)}")
-    priors = sorted({float(v) for v in args.offset_prior_m.split(",")})
-    if len(priors) > 1:
-        print("per scenario over --offset-prior-m (the other constants at their defaults), 1σ / 2σ; "
-              "the scenarios that move:")
-        by = {p: ConfidenceConfig(offset_prior_m=p) for p in priors}
-        table = {n: [coverage(rows[n], by[p])[:2] for p in priors] for n in rows}
-        print(f"  {'':<24}" + "".join(f"{p:>12g}" for p in priors))
-        for n, row in table.items():
-            if len(set(row)) > 1:
-                print(f"  {n:<24}" + "".join(f"{c1:>6.0%}/{c2:<5.0%}" for c1, c2 in row))
-        print(f"  {'on both targets':<24}" + "".join(
-            f"{sum(0.6 <= table[n][i][0] <= 0.8 and table[n][i][1] >= 0.9 for n in rows):>12d}"
-            for i in range(len(priors))))
-    for prior in priors:
-        fly(rows, ConfidenceConfig(offset_prior_m=prior))
+    for setting in ("offset_prior_m", "lever_px"):
+        values = sorted({float(v) for v in getattr(args, setting).split(",")})
+        if len(values) > 1:
+            sweep(rows, setting, values)
+    for setting in ("offset_prior_m", "lever_px"):
+        for value in sorted({float(v) for v in getattr(args, setting).split(",")}):
+            if value or setting == "offset_prior_m":
+                fly(rows, replace(ConfidenceConfig(), **{setting: value}))
+
+
+def sweep(rows: dict[str, list[tuple[float, dict]]], setting: str, values: list[float]) -> None:
+    """Each scenario's 1σ / 2σ coverage over the values of one setting (the other constants at their defaults)."""
+    print(f"per scenario over --{setting.replace('_', '-')} (the other constants at their defaults), 1σ / 2σ; "
+          "the scenarios that move:")
+    table = {n: [coverage(rows[n], replace(ConfidenceConfig(), **{setting: v}))[:2] for v in values] for n in rows}
+    print(f"  {'':<24}" + "".join(f"{v:>12g}" for v in values))
+    for n, row in table.items():
+        if len(set(row)) > 1:
+            print(f"  {n:<24}" + "".join(f"{c1:>6.0%}/{c2:<5.0%}" for c1, c2 in row))
+    print(f"  {'on both targets':<24}" + "".join(
+        f"{sum(0.6 <= table[n][i][0] <= 0.8 and table[n][i][1] >= 0.9 for n in rows):>12d}"
+        for i in range(len(values))))
 
 
 def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig) -> None:
     """What `skyloc fly --max-sigma T` would send under `config`: the share of frames placed, not `outside_map`,
     with σ ≤ T, their p90 / max error, on the real and the simulated flights; and how well σ ranks the registered
     frames' errors (Spearman's rank correlation)."""
-    print(f"skyloc fly --max-sigma T, offset_prior_m {config.offset_prior_m:g} (the other constants at their "
-          "defaults): sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
+    print(f"skyloc fly --max-sigma T, offset_prior_m {config.offset_prior_m:g}, lever_px {config.lever_px:g} (the "
+          "other constants at their defaults): sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
         frames = [(e, frame_sigma(f, config), f["outside_map"], f["refined"])

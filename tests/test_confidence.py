@@ -127,7 +127,8 @@ def test_the_maps_georeferencing_error_and_sigma_follow_its_gps():
     def sigma(georef: confidence.MapError, config: ConfidenceConfig = c) -> float:
         return confidence.sigma_m(registration | {"tag_m": georef.tag_m, "georef_m": georef.height_m}, config, True)
 
-    assert sigma(exact) < 1.0 and sigma(noisy) > 4.0  # the noise's radial 1-σ: √2 × 3 m
+    # at least the radial 1-σ of the noise the map measures in its own tags (2.3 m per axis here, of 3 m)
+    assert sigma(exact) < 1.0 and sigma(noisy) >= math.sqrt(2.0) * noisy.tag_m > 3.0
     assert sigma(noisy) > 4 * sigma(exact)
     old = ConfidenceConfig(method="tilt")
     assert sigma(exact, old) == sigma(noisy, old) == pytest.approx(math.hypot(4 * 0.2, 4 * 0.1, 0.75, 1.75))

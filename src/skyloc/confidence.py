@@ -183,6 +183,24 @@ def turned_offset(verified: Verified, verifier: Verifier) -> tuple[float, float]
     return turn, float(np.linalg.norm(measured.vector(verified.heading_deg) - measured.vector(trained)))
 
 
+def _lever(verified: Verified, frames) -> tuple[float, float]:
+    """How far a one-pixel error of the registered frame's fitted pose at its frame's edge moves the estimate
+    (metres): 2 D / w, D the estimate's distance from the frame's own position, w the frame's width in pixels. The
+    frame's ground is placed from its pose; an error of its yaw or its height (scale) turns or scales that ground
+    about the frame's nadir, so the shift grows with the distance from it: nothing on a query under the frame, half
+    a pixel at its edge, and more where the query is placed beside it from the part they share. Also the query's
+    camera height over the frame's (the PnP's; NaN where either is unknown). NaN without the frame."""
+    if frames is None:
+        return float("nan"), float("nan")
+    distance = float(np.linalg.norm(np.asarray(verified.en, float)[:2] - frames.track[verified.frame, :2]))
+    keypoints = frames.keypoints[verified.frame]
+    width = float(max(keypoints.size)) if keypoints is not None else float("nan")
+    pose, height = verified.pose, frames.height(verified.frame)
+    ratio = float((pose.centre[2] - frames.poses.ground_z) / height) if pose is not None and height > 0 \
+        else float("nan")
+    return (2.0 * distance / width if width > 0 else float("nan")), ratio
+
+
 def registered_terms(verified: Verified, verifier: Verifier,
                      typical: tuple[float, float] = (float("nan"), float("nan")),
                      georef: MapError | None = None) -> dict[str, float]:
@@ -201,7 +219,9 @@ def registered_terms(verified: Verified, verifier: Verifier,
         height = _sane(float(poses.centres[verified.frame, 2] - poses.ground_z), typical[1])
         map_m = float(height * math.tan(poses.tilt_rms))
     turn, shift = turned_offset(verified, verifier)
+    lever, ratio = _lever(verified, frames)
     return {"turn_deg": turn, "offset_m": shift, "offset_measured": float(verifier.offset is not None),
+            "lever_m": lever, "height_ratio": ratio,
             "gsd_m": gsd, "formal_m": float(formal),
             "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "rival_distance_m": float(verified.rival_m),
@@ -291,7 +311,7 @@ def sigma_m(terms: dict[str, float], config: ConfidenceConfig, registered: bool,
             k = math.hypot(config.formal_k, config.misfit_k * misfit) if np.isfinite(misfit) else config.formal_k
             parts = [config.georef_floor_px * terms["gsd_m"], k * terms["formal_m"], k * terms["untilted_m"],
                      max(georef) if georef else float("nan"), terms.get("offset_m", float("nan")),
-                     _offset_prior(terms, config, disagreement)]
+                     _offset_prior(terms, config, disagreement), config.lever_px * terms.get("lever_m", float("nan"))]
             own = math.sqrt(sum(p * p for p in parts if np.isfinite(p)))
             parts.append(_rival(terms, config, own))
         parts = [p for p in parts if np.isfinite(p)]

@@ -52,7 +52,7 @@ READS = (1, 2)
 # Settings whose default changed after maps were learnt without them: a map that stores none keeps the value it
 # was learnt with (its training keypoints' convention, and sigma_m's constants sized on it), not today's default
 LEARNT_WITHOUT = {"estimator": {"refine_orb_centres": False},
-                  "confidence": {"formal_k": 1.5, "misfit_k": 1.0, "georef_k": 6.0}}
+                  "confidence": {"formal_k": 1.5, "misfit_k": 1.0, "georef_k": 6.0, "lever_px": 0.0}}
 MANIFEST = "manifest.json"
 INDEX = "index.npz"
 INDEX_VERSION = 1
