@@ -181,10 +181,12 @@ def main() -> None:
         values = sorted({float(v) for v in getattr(args, setting).split(",")})
         if len(values) > 1:
             sweep(rows, setting, values)
-    for setting in ("offset_prior_m", "lever_px"):
-        for value in sorted({float(v) for v in getattr(args, setting).split(",")}):
-            if value or setting == "offset_prior_m":
-                fly(rows, replace(ConfidenceConfig(), **{setting: value}))
+    configs = [ConfidenceConfig()] + [replace(ConfidenceConfig(), **{setting: float(v)})
+                                      for setting in ("offset_prior_m", "lever_px")
+                                      for v in getattr(args, setting).split(",")]
+    for i, config in enumerate(configs):  # each once, the defaults first
+        if config not in configs[:i]:
+            fly(rows, config)
 
 
 def sweep(rows: dict[str, list[tuple[float, dict]]], setting: str, values: list[float]) -> None:
@@ -208,11 +210,14 @@ def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig) -> 
     print(f"skyloc fly --max-sigma T, offset_prior_m {config.offset_prior_m:g}, lever_px {config.lever_px:g} (the "
           "other constants at their defaults): sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
+                        ("naip-years", [n for n in rows if n == "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):
+        if not names:
+            continue
         frames = [(e, frame_sigma(f, config), f["outside_map"], f["refined"])
                   for n in names for e, f in rows[n]]
         line = []
-        for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, float("inf")):
+        for t in (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0, float("inf")):
             sent = np.array([e for e, s, out, _ in frames if not out and s <= t])
             p90, top = (np.percentile(sent, 90), sent.max()) if len(sent) else (float("nan"),) * 2
             line.append(f"T {t:g}: {len(sent) / len(frames):.0%}, {p90:.1f} / {top:.1f}")

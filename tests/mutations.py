@@ -182,6 +182,8 @@ BREAKS = {
     "offset-prior-unturned": Break("sigma_m gives a map's offset prior to every query, flown the same way or not",
                                    ["tests/test_confidence.py::test_a_map_that_measured_no_tag_offset_gives_a_turned_"
                                     "query_its_prior"]),
+    "lever-ignored": Break("sigma_m ignores how far the estimate lies from the frame it registered on",
+                           ["tests/test_confidence.py::test_a_query_placed_beside_its_frame_carries_the_frames_lever"]),
     "rival-unexplained": Break("sigma_m counts every rival, however well the registration's own σ explains it",
                                ["tests/test_confidence.py::test_a_rival_the_registration_explains_is_no_rival"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
@@ -636,6 +638,13 @@ def _offset_prior_unturned() -> None:
     confidence._offset_prior = lambda terms, config, d: prior(terms | {"turn_deg": 180.0}, config, d)
 
 
+def _lever_ignored() -> None:
+    from skyloc import confidence
+
+    lever = confidence._lever
+    confidence._lever = lambda verified, frames: (0.0, lever(verified, frames)[1])
+
+
 def _rival_unexplained() -> None:
     from skyloc import confidence
 
@@ -756,6 +765,7 @@ def apply(name: str) -> None:
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "rival-unexplained": _rival_unexplained, "offset-prior-unturned": _offset_prior_unturned,
+         "lever-ignored": _lever_ignored,
          "map-any-version": _map_any_version, "retired-refused": _retired_refused,
          "gc-unfrozen": _gc_unfrozen, "onnx-spinning": _onnx_spinning}[name]()
     else:

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from skyloc import confidence
+from skyloc import confidence, mapstore
 from skyloc.config import Config, ConfidenceConfig, EstimatorConfig
 from skyloc.describe import make_describer
 from skyloc.errors import SkylocError
@@ -260,6 +260,28 @@ def test_a_map_that_measured_no_tag_offset_gives_a_turned_query_its_prior():
     assert confidence.sigma_m(exact, c, True) == confidence.sigma_m(exact, off, True)
     old = {k: v for k, v in terms(180.0, None).items() if k != "offset_measured"}  # evidence written before
     assert confidence.sigma_m(old, c, True) == pytest.approx(math.hypot(confidence.sigma_m(old, off, True), 2 * prior))
+
+
+def test_a_query_placed_beside_its_frame_carries_the_frames_lever():
+    """The registered frame's ground is placed from its fitted pose; an error of its yaw or height turns or scales
+    that ground about the frame's nadir, so a query placed beside its frame is off by more than one under it
+    (callas:aside-40m and world:aside-40m, 40 m aside, were 43–54 % within 1σ): σ gains `lever_px` × 2 D / w, D the
+    estimate's distance from the frame's tag, w the frame's width in pixels. `lever_px` 0 is the σ before, and a
+    map learnt before the term keeps 0."""
+    verifier = Verifier(register.make_registrar(EstimatorConfig()))
+    keypoints = register.Keypoints(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), (400, 300))
+    verifier.frames[0] = FrameSet(np.zeros((1, 1)), [keypoints], np.array([0.2 + 0j]), np.array([[10.0, 20.0, 60.0]]))
+    georef = confidence.MapError(0.0, 0.05, float("nan"))
+    terms = {d: confidence.registered_terms(Verified(0, 0, np.array([10.0 + d, 20.0]), 0.0, 100, 1), verifier,
+                                            georef=georef) for d in (0.0, 40.0)}
+    assert terms[0.0]["lever_m"] == 0.0 and terms[40.0]["lever_m"] == pytest.approx(2 * 40.0 / 400)
+    c = ConfidenceConfig()
+    assert c.lever_px > 0  # the default: fitted leave one flight out, docs/confidence.md "Eighth round"
+    near, beside = (confidence.sigma_m(terms[d], c, True) for d in (0.0, 40.0))
+    assert beside == pytest.approx(math.hypot(near, c.lever_px * 0.2))
+    off = replace(c, lever_px=0.0)
+    assert confidence.sigma_m(terms[40.0], off, True) == pytest.approx(near)
+    assert mapstore.LEARNT_WITHOUT["confidence"]["lever_px"] == 0.0
 
 
 def test_sequence_filter_weighs_a_fix_by_its_sigma():
