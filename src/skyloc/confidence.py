@@ -21,6 +21,9 @@ registered (the verified registration placed it, `skyloc.search.verify`), `metho
   turned from its registered frame: 2 |b| sin(turn / 2), which the estimate is off by (`turned_offset`); on a map
   that measured none (flown one way), `offset_prior_m` in place of |b| (`_offset_prior`; 0 by default: see
   docs/confidence.md, "Seventh round");
+- the lever: `lever_px` × 2 D / w (`_lever`), D the estimate's distance from the registered frame's tag, w that
+  frame's width in pixels: the frame's ground is placed from its fitted pose, known to about `lever_px` pixels at
+  its edge, and an error of its yaw or scale grows from its nadir (a query 40 m beside its frame: "Eighth round");
 and σ_map, the map's own georeferencing error, what the map can observe of it (`map_error`, once per map),
 measured two ways, the larger taken:
 - the white noise of its GPS tags (`tag_noise_m`: each frame's distance across the track from the cubic
