@@ -1,0 +1,115 @@
+"""The slow test's Callas flight, for `sigma_m` on a flight no fit saw, and leads for `sigma_m` not in it.
+
+    .venv/bin/python benchmarks/sigma_unseen.py --out DIR                      (data: $SKYLOC_DATA or ../shared/data)
+    .venv/bin/python benchmarks/sigma_unseen.py --leads R.json [--evaluate NAME=FILE …]
+
+`--out DIR`: the Callas orthophoto flown out and back at 20 m/s, the out leg learnt with its exact GPS and with 3 m
+of GPS noise, the exact way back localised on each (as `tests/test_confidence.py`'s `callas_maps`); writes
+DIR/exact.json and DIR/noisy.json (`skyloc evaluate --json`'s form), for `fit_confidence.py --evaluate`. No
+constant of `sigma_m` is fitted on this flight: it confirms them (docs/confidence.md, "Eighth round").
+
+`--leads R.json` (a `bench_robustness.py --json` file, with `--evaluate` flights as `fit_confidence.py` takes them):
+each row's 1σ / 2σ coverage under the defaults and under σ terms measured and not kept, recomputed from each frame's
+evidence: the agreeing candidates' spread (k × `spread_m`, on frames where two or more candidates agree), the lever
+counted only beyond the frame's half-width, and the formal σ in the registered frame's pixels (÷ `height_ratio`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from skyloc import confidence
+from skyloc.config import Config, ConfidenceConfig
+
+DATA = Path(os.environ.get("SKYLOC_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+
+
+def unseen(out: Path) -> None:
+    from skyloc.describe import make_describer
+    from skyloc.evaluate import evaluate
+    from skyloc.io.sources import read_manifest
+    from skyloc.learner import learn
+    from skyloc.localiser import Localiser
+    from skyloc.sim.simulate import SimConfig, simulate
+
+    describer = make_describer(Config().descriptor)
+    for name, noise in (("exact", 0.0), ("noisy", 3.0)):
+        simulate(DATA / "ortho" / "callas.tif", out / name, SimConfig(speed_mps=20.0, gps_noise_m=(noise, noise, 0.0)),
+                 progress=False)
+        learn(read_manifest(out / name / "out.csv"), out / f"map-{name}", Config(), describer, progress=False)
+        result = evaluate(Localiser(out / f"map-{name}", describer), read_manifest(out / "exact" / "back.csv"),
+                          progress=False)
+        result["map"] = str(out / f"map-{name}")
+        (out / f"{name}.json").write_text(json.dumps(result, default=float))
+        print(f"{name}: within 1σ {result['sigma_coverage']['1']:.0%}, 2σ {result['sigma_coverage']['2']:.0%} "
+              f"of {result['sigma_coverage']['n']} frames -> {out / f'{name}.json'}")
+
+
+def leads(rows: dict) -> None:
+    from fit_confidence import coverage
+
+    default = ConfidenceConfig()
+    real = confidence.sigma_m
+
+    def spread(k: float):
+        def sigma(terms, config, registered, outside_map=False):
+            s = real(terms, config, registered, outside_map)
+            agree = registered and not outside_map and terms.get("registered", 0) >= 2
+            return math.hypot(s, k * terms["spread_m"]) if agree else s
+        return sigma
+
+    def with_terms(change):
+        return lambda terms, config, registered, outside_map=False: real(
+            change(dict(terms)) if registered else terms, config, registered, outside_map)
+
+    def beyond(t):
+        if np.isfinite(t.get("lever_m", np.nan)):
+            t["lever_m"] = max(0.0, t["lever_m"] - t["gsd_m"])
+        return t
+
+    def frame_pixels(t):
+        r = t.get("height_ratio", np.nan)
+        if np.isfinite(r) and r > 0:
+            t["formal_m"] = t["formal_m"] / r
+        return t
+
+    variants = {"defaults": real, "spread 0.25": spread(0.25), "spread 0.5": spread(0.5), "spread 1": spread(1.0),
+                "lever beyond": with_terms(beyond), "formal ÷ ratio": with_terms(frame_pixels)}
+    table = {}
+    import fit_confidence
+    for name, function in variants.items():
+        fit_confidence.sigma_m = function
+        table[name] = {n: coverage(rows[n], default)[:2] for n in rows}
+    fit_confidence.sigma_m = real
+    print("1σ / 2σ per row under the defaults and each lead (* on both targets)")
+    print(f"  {'':<26}" + "".join(f"{n:>16}" for n in variants))
+    for n in rows:
+        print(f"  {n:<26}" + "".join(f"{('*' if 0.6 <= c1 <= 0.8 and c2 >= 0.9 else '') + f'{c1:.0%}/{c2:.0%}':>16}"
+                                     for c1, c2 in (table[v][n] for v in variants)))
+    print(f"  {'on both targets':<26}" + "".join(
+        f"{sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in table[v].values()):>16d}" for v in variants))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, help="write the unseen Callas flight's two evaluations here")
+    parser.add_argument("--leads", type=Path, help="a bench_robustness.py --json file")
+    parser.add_argument("--evaluate", action="append", default=[], metavar="NAME=FILE")
+    args = parser.parse_args()
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        unseen(args.out)
+    if args.leads:
+        from fit_confidence import load
+        leads(load(args.leads, args.evaluate)[0])
+
+
+if __name__ == "__main__":
+    main()
