@@ -56,6 +56,7 @@ import numpy as np
 
 from skyloc.config import ConfidenceConfig
 from skyloc.registration import camera, offset
+from skyloc.search.prepare import FrameSet
 from skyloc.search.verify import Verified, Verifier
 
 
@@ -186,13 +187,13 @@ def turned_offset(verified: Verified, verifier: Verifier) -> tuple[float, float]
     return turn, float(np.linalg.norm(measured.vector(verified.heading_deg) - measured.vector(trained)))
 
 
-def _lever(verified: Verified, frames) -> tuple[float, float]:
+def _lever(verified: Verified, frames: FrameSet | None) -> tuple[float, float]:
     """How far a one-pixel error of the registered frame's fitted pose at its frame's edge moves the estimate
-    (metres): 2 D / w, D the estimate's distance from the frame's own position, w the frame's width in pixels. The
-    frame's ground is placed from its pose; an error of its yaw or its height (scale) turns or scales that ground
-    about the frame's nadir, so the shift grows with the distance from it: nothing on a query under the frame, half
-    a pixel at its edge, and more where the query is placed beside it from the part they share. Also the query's
-    camera height over the frame's (the PnP's; NaN where either is unknown). NaN without the frame."""
+    (metres): 2 D / w, D the estimate's distance from the frame's own tag, w the frame's width in pixels. The frame's
+    ground is placed from its pose; an error of its yaw or its height (scale) turns or scales that ground about the
+    frame's nadir, so the shift grows with the distance from it: nothing for a query under the frame, a ground pixel
+    at its edge, and more where the query is placed beside it from the part they share. Also the query's camera
+    height over the frame's (the PnP's; NaN where either is unknown). NaN without the frame."""
     if frames is None:
         return float("nan"), float("nan")
     distance = float(np.linalg.norm(np.asarray(verified.en, float)[:2] - frames.track[verified.frame, :2]))
