@@ -16,11 +16,11 @@ The constants chosen put the most scenarios on both targets (60–80 % at 1σ, �
 90 % at 2σ, then the least loss: per scenario how far its 1σ / 2σ coverage lies from 68 % / 95 % (a miss of the
 targets weighing 4×), summed. Prints each scenario's coverage under method "tilt", the "georef" σ before the
 misfit and the default, the fit on every flight, then for each flight the constants fitted on all the others and
-its coverage under them (figures on data the constants were not chosen on). With several `--offset-prior-m`
-values, each scenario's coverage under each (the other constants at their defaults). Then, for the defaults (and
-each `--offset-prior-m`), what `skyloc fly --max-sigma T` would send: the share of frames placed, not
-`outside_map`, with `sigma_m` ≤ T, and their p90 / max horizontal error, on the real and on the simulated flights,
-and the rank correlation of σ with the registered frames' errors.
+its coverage under them (figures on data the constants were not chosen on). With several `--offset-prior-m` or
+`--lever-px` values, each scenario's coverage under each (the other constants at their defaults). Then, for the
+defaults (and each of those values), what `skyloc fly --max-sigma T` would send: the share of frames placed, not
+`outside_map`, with `sigma_m` ≤ T, and their p90 / max horizontal error, on the real flights, on naip-years and on
+the simulated flights, and the rank correlation of σ with the registered frames' errors.
 """
 
 from __future__ import annotations
