@@ -11,7 +11,9 @@ constant of `sigma_m` is fitted on this flight: it confirms them (docs/confidenc
 `--leads R.json` (a `bench_robustness.py --json` file, with `--evaluate` flights as `fit_confidence.py` takes them):
 each row's 1σ / 2σ coverage under the defaults and under σ terms measured and not kept, recomputed from each frame's
 evidence: the agreeing candidates' spread (k × `spread_m`, on frames where two or more candidates agree), the lever
-counted only beyond the frame's half-width, and the formal σ in the registered frame's pixels (÷ `height_ratio`).
+counted only beyond the frame's half-width, and the formal σ in the registered frame's pixels (÷ `height_ratio`);
+then, on the maps whose images and tags disagree, the frames flown the same way and the other way over `georef_k`
+and `offset_prior_m`.
 """
 
 from __future__ import annotations
@@ -97,6 +99,27 @@ def leads(rows: dict) -> None:
         f"{sum(0.6 <= c1 <= 0.8 and c2 >= 0.9 for c1, c2 in table[v].values()):>16d}" for v in variants))
 
 
+def ways(rows: dict) -> None:
+    """The brief's idea of fitting the map's terms on frames flown the same way and the offset prior on turned ones:
+    the 1σ coverage of each row's registered frames flown the same way as their frame (turned < 60°) and the other
+    way (> 120°), over `georef_k` and `offset_prior_m` (the other constants at their defaults)."""
+    from fit_confidence import frame_sigma
+
+    print("1σ of registered frames flown the same way | the other way (n), over georef_k / offset_prior_m")
+    for georef, prior in ((5.0, 0.0), (7.0, 0.0), (3.0, 0.0), (2.0, 0.0), (3.0, 2.0), (3.0, 3.0), (5.0, 2.0)):
+        config = replace(ConfidenceConfig(), georef_k=georef, offset_prior_m=prior)
+        line = []
+        for n, frames in rows.items():
+            reg = [(e, f) for e, f in frames if f["refined"] and not f["outside_map"] and f["evidence"]
+                   and (f["evidence"]["tag_m"] > 0.5 or f["evidence"]["georef_m"] > 0.2)]  # maps that misfit
+            turn = np.array([f["evidence"].get("turn_deg", np.nan) for _, f in reg])
+            within = np.array([e <= frame_sigma(f, config) for e, f in reg])
+            if len(reg):
+                line.append(f"{n} " + " | ".join(f"{within[m].mean():.0%} ({m.sum()})" if m.any() else "-"
+                                                 for m in (turn < 60, turn > 120)))
+        print(f"  georef_k {georef:g}, offset_prior_m {prior:g}: " + "; ".join(line))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, help="write the unseen Callas flight's two evaluations here")
@@ -108,7 +131,9 @@ def main() -> None:
         unseen(args.out)
     if args.leads:
         from fit_confidence import load
-        leads(load(args.leads, args.evaluate)[0])
+        rows = load(args.leads, args.evaluate)[0]
+        leads(rows)
+        ways(rows)
 
 
 if __name__ == "__main__":
