@@ -190,7 +190,7 @@ def turned_offset(verified: Verified, verifier: Verifier) -> tuple[float, float]
 def _lever(verified: Verified, frames: FrameSet | None) -> tuple[float, float]:
     """How far a one-pixel error of the registered frame's fitted pose at its frame's edge moves the estimate
     (metres): 2 D / w, D the estimate's distance from the frame's own tag, w the frame's width in pixels. The frame's
-    ground is placed from its pose; an error of its yaw or its height (scale) turns or scales that ground about the
+    ground is placed from its pose; an error of its yaw, tilt or height turns, skews or scales that ground about the
     frame's nadir, so the shift grows with the distance from it: nothing for a query under the frame, a ground pixel
     at its edge, and more where the query is placed beside it from the part they share. Also the query's camera
     height over the frame's (the PnP's; NaN where either is unknown). NaN without the frame."""
