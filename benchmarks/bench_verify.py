@@ -96,7 +96,7 @@ def main() -> None:
                 error = np.array([np.linalg.norm(np.subtract(f["truth"][:2], f["estimate"][:2])) for f in frames])
                 ms = {k: np.mean([f["ms"][k] for f in frames]) for k in ("describe", "refine")}
                 cover = result["sigma_coverage"]
-                (n_reg, reg_s), (n_det, _) = counted.calls["register"], counted.calls["detect"]
+                (n_reg, _), (n_det, _) = counted.calls["register"], counted.calls["detect"]
                 print(f"{name:13s} {text:26s} median {np.median(error):6.2f} m  p90 {np.percentile(error, 90):6.2f} m  "
                       f"registered {np.mean([f['refined'] for f in frames]):4.0%}  1σ/2σ {cover['1']:.2f}/{cover['2']:.2f}"
                       f"  registrations {n_reg / len(frames):5.2f}/frame, detections {n_det / len(frames):4.2f}/frame"

@@ -102,7 +102,6 @@ def test_learnt_in_flight_continues_on_append_and_localises(tmp_path, describer,
     results = evaluate(localiser, read_manifest(test), progress=False)
     assert (results["submap_accuracy"] is not None) == (kind == "replay")
     truth = np.array([r["truth"] for r in results["frames"]])
-    estimate = np.array([r["estimate"] for r in results["frames"]])
     track = state["frame_positions"]
     centre = np.linalg.norm(truth - track.mean(0), axis=1).mean()
     assert results["error_m"]["mean"] < 0.3 * min(centre, np.linalg.norm(truth - track[0], axis=1).mean())
