@@ -14,11 +14,20 @@ evidence: the agreeing candidates' spread (k × `spread_m`, on frames where two 
 counted only beyond the frame's half-width, and the formal σ in the registered frame's pixels (÷ `height_ratio`);
 then, on the maps whose images and tags disagree, the frames flown the same way and the other way over `georef_k`
 and `offset_prior_m`.
+
+`--attitude` (with `--leads`): a σ term for the map's own attitude noise, k × a per-map figure in metres added in
+quadrature to a registered frame's σ, over `formal_k`, `lever_px` and k (the other constants at their defaults):
+the figure measured (`georef_m`, the map's height disagreement of images and tags, the one pose-fit error a map
+stores) and, with `--oracle MAP=M` (a map folder's name and the metres its fitted attitudes cost the base return:
+√(learnt² − true²) of `sim_true_poses.py`'s medians), the map's true attitude error: what no measure of it can beat.
+`--unseen NAME=FILE` (`--out`'s JSONs): those flights' coverage under each, not counted in the fit. Then each row's
+1σ coverage with its 95 % (Wilson) interval: whether its miss of 60–80 % is more than its frames' count can tell.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -120,20 +129,73 @@ def ways(rows: dict) -> None:
         print(f"  georef_k {georef:g}, offset_prior_m {prior:g}: " + "; ".join(line))
 
 
+def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> None:
+    from fit_confidence import coverage
+
+    import fit_confidence
+    real = confidence.sigma_m
+
+    def term(figure, k: float):
+        def sigma(terms, config, registered, outside_map=False):
+            s = real(terms, config, registered, outside_map)
+            extra = figure(terms)
+            return math.hypot(s, k * extra) if registered and not outside_map and np.isfinite(extra) else s
+        return sigma
+
+    figures = {"georef_m": lambda t: t["georef_m"]}
+    if oracle:
+        figures["oracle"] = lambda t: t.get("_oracle_m", 0.0)
+    for n in list(rows) + list(unseen):
+        for _, f in (rows.get(n) or unseen[n]):
+            f["evidence"]["_oracle_m"] = oracle.get(Path(maps[n]).name, 0.0) if f["evidence"] else 0.0
+    print("the map's attitude noise as a σ term: rows on both targets (of all but the unseen), the unseen flights' "
+          "1σ / 2σ, the rows missed")
+    for (figure, measure), formal, lever, k in itertools.product(
+            figures.items(), (0.625, 0.75, 0.875, 1.0), (1.5, 2.0), (0.0, 0.5, 1.0, 1.5, 2.0)):
+        fit_confidence.sigma_m = term(measure, k)
+        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
+        cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
+        on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
+        print(f"  {figure} k {k:g}, formal_k {formal:g}, lever_px {lever:g}: {len(on)} / {len(rows)}; "
+              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
+              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+    fit_confidence.sigma_m = real
+    print("1σ coverage under the defaults, with its 95 % interval (Wilson) and the frames counted")
+    for n, r in rows.items():
+        c1, n_ok = coverage(r, ConfidenceConfig())[0], sum(np.isfinite(fit_confidence.frame_sigma(f, ConfidenceConfig()))
+                                                         for _, f in r)
+        z = 1.96
+        centre = (c1 + z * z / (2 * n_ok)) / (1 + z * z / n_ok)
+        half = z * math.sqrt(c1 * (1 - c1) / n_ok + z * z / (4 * n_ok * n_ok)) / (1 + z * z / n_ok)
+        low, high = centre - half, centre + half
+        verdict = "in the band" if 0.6 <= c1 <= 0.8 else "miss, the band inside the interval" if \
+            low <= 0.8 and high >= 0.6 else "miss beyond the interval"
+        print(f"  {n:<26}{c1:5.0%}  [{low:.0%}, {high:.0%}] of {n_ok:3d}  {verdict}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, help="write the unseen Callas flight's two evaluations here")
     parser.add_argument("--leads", type=Path, help="a bench_robustness.py --json file")
     parser.add_argument("--evaluate", action="append", default=[], metavar="NAME=FILE")
+    parser.add_argument("--attitude", action="store_true", help="with --leads: the map's attitude noise as a σ term")
+    parser.add_argument("--unseen", action="append", default=[], metavar="NAME=FILE", help="with --attitude")
+    parser.add_argument("--oracle", action="append", default=[], metavar="MAP=M", help="with --attitude")
     args = parser.parse_args()
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         unseen(args.out)
     if args.leads:
         from fit_confidence import load
-        rows = load(args.leads, args.evaluate)[0]
-        leads(rows)
-        ways(rows)
+        rows, maps = load(args.leads, args.evaluate)
+        if args.attitude:
+            unseen_rows, unseen_maps = load(args.leads, args.unseen)
+            unseen_rows = {n: unseen_rows[n] for n in unseen_rows if n not in rows}
+            oracle = {m: float(v) for m, v in (item.split("=", 1) for item in args.oracle)}
+            attitude(rows, {**maps, **unseen_maps}, unseen_rows, oracle)
+        else:
+            leads(rows)
+            ways(rows)
 
 
 if __name__ == "__main__":
