@@ -21,7 +21,8 @@ the figure measured (`georef_m`, the map's height disagreement of images and tag
 stores) and, with `--oracle MAP=M` (a map folder's name and the metres its fitted attitudes cost the base return:
 √(learnt² − true²) of `sim_true_poses.py`'s medians), the map's true attitude error: what no measure of it can beat.
 `--unseen NAME=FILE` (`--out`'s JSONs): those flights' coverage under each, not counted in the fit. Then each row's
-1σ coverage with its 95 % (Wilson) interval: whether its miss of 60–80 % is more than its frames' count can tell.
+1σ coverage with its 95 % (Wilson) interval: whether its miss of 60–80 % is more than its frames' count can tell;
+and each return's 1σ on Callas against the world's, the difference over its standard error.
 """
 
 from __future__ import annotations
@@ -161,9 +162,13 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
     fit_confidence.sigma_m = real
     print("1σ coverage under the defaults, with its 95 % interval (Wilson) and the frames counted")
-    for n, r in rows.items():
-        c1, n_ok = coverage(r, ConfidenceConfig())[0], sum(np.isfinite(fit_confidence.frame_sigma(f, ConfidenceConfig()))
-                                                         for _, f in r)
+    def counted(name: str) -> tuple[float, int]:
+        """A row's 1σ coverage under the defaults and the frames it counts (those with a σ)."""
+        return coverage(rows[name], ConfidenceConfig())[0], sum(
+            np.isfinite(fit_confidence.frame_sigma(f, ConfidenceConfig())) for _, f in rows[name])
+
+    for n in rows:
+        c1, n_ok = counted(n)
         z = 1.96
         centre = (c1 + z * z / (2 * n_ok)) / (1 + z * z / n_ok)
         half = z * math.sqrt(c1 * (1 - c1) / n_ok + z * z / (4 * n_ok * n_ok)) / (1 + z * z / n_ok)
@@ -171,6 +176,13 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
         verdict = "in the band" if 0.6 <= c1 <= 0.8 else "miss, the band inside the interval" if \
             low <= 0.8 and high >= 0.6 else "miss beyond the interval"
         print(f"  {n:<26}{c1:5.0%}  [{low:.0%}, {high:.0%}] of {n_ok:3d}  {verdict}")
+    print("the same return over the two simulated worlds: Callas' 1σ | the world's, and the difference over its "
+          "standard error (two proportions, pooled)")
+    for n in [n for n in rows if n.startswith("callas:") and "world:" + n[7:] in rows]:
+        (a, na), (b, nb) = counted(n), counted("world:" + n[7:])
+        pooled = (a * na + b * nb) / (na + nb)
+        se = math.sqrt(pooled * (1 - pooled) * (1 / na + 1 / nb))
+        print(f"  {n[7:]:<24}{a:5.0%} | {b:4.0%}  z {(b - a) / se if se > 0 else float('nan'):+5.1f}")
 
 
 def main() -> None:
