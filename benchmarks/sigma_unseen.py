@@ -161,6 +161,7 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
     fit_confidence.sigma_m = real
+    lever_3d(rows, maps, unseen)
     print("1σ coverage under the defaults, with its 95 % interval (Wilson) and the frames counted")
     def counted(name: str) -> tuple[float, int]:
         """A row's 1σ coverage under the defaults and the frames it counts (those with a σ)."""
@@ -183,6 +184,47 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
         pooled = (a * na + b * nb) / (na + nb)
         se = math.sqrt(pooled * (1 - pooled) * (1 / na + 1 / nb))
         print(f"  {n[7:]:<24}{a:5.0%} | {b:4.0%}  z {(b - a) / se if se > 0 else float('nan'):+5.1f}")
+
+
+def focal(folder: str) -> float:
+    """A map's median training focal length (image widths) from its sub-maps' fitted cameras (NaN without)."""
+    values = [np.load(p)["refine.pose_focal"] for p in sorted(Path(folder).glob("submaps/*.npz"))
+              if "refine.pose_focal" in np.load(p).files]
+    return float(np.median(np.concatenate(values))) if values else float("nan")
+
+
+def lever_3d(rows: dict, maps: dict, unseen: dict) -> None:
+    """The lever over the query camera's 3-D distance from its frame's camera, not the horizontal one: a frame's
+    attitude error is absorbed by a query at the frame's own camera (the same rays), and grows with the distance from
+    it in height as across. The vertical part is 2 |r − 1| H / w = 2 |r − 1| × gsd × focal (r the query's height over
+    the frame's, H the frame's height, w its width: H = gsd × focal × w)."""
+    from fit_confidence import coverage
+
+    import fit_confidence
+    real = confidence.sigma_m
+    focals = {m: focal(m) for m in set(maps.values())}
+
+    def sigma(terms, config, registered, outside_map=False):
+        r, f = terms.get("height_ratio", np.nan), terms.get("_focal", np.nan)
+        if registered and np.isfinite(r) and np.isfinite(f) and np.isfinite(terms.get("lever_m", np.nan)):
+            terms = {**terms, "lever_m": math.hypot(terms["lever_m"], 2.0 * (r - 1.0) * terms["gsd_m"] * f)}
+        return real(terms, config, registered, outside_map)
+
+    for n in list(rows) + list(unseen):
+        for _, f in (rows.get(n) or unseen[n]):
+            if f["evidence"]:
+                f["evidence"]["_focal"] = focals[maps[n]]
+    fit_confidence.sigma_m = sigma
+    print("the lever in 3-D (the query's height off its frame's as well): rows on both targets, the unseen flights, "
+          "the rows missed")
+    for formal, lever in itertools.product((0.875, 1.0), (1.0, 1.25, 1.5, 2.0)):
+        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
+        cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
+        on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
+        print(f"  formal_k {formal:g}, lever_px {lever:g}: {len(on)} / {len(rows)}; "
+              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
+              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+    fit_confidence.sigma_m = real
 
 
 def main() -> None:
