@@ -162,6 +162,7 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
     fit_confidence.sigma_m = real
     lever_3d(rows, maps, unseen)
+    edge(rows, unseen)
     print("1σ coverage under the defaults, with its 95 % interval (Wilson) and the frames counted")
     def counted(name: str) -> tuple[float, int]:
         """A row's 1σ coverage under the defaults and the frames it counts (those with a σ)."""
@@ -224,6 +225,50 @@ def lever_3d(rows: dict, maps: dict, unseen: dict) -> None:
         print(f"  formal_k {formal:g}, lever_px {lever:g}: {len(on)} / {len(rows)}; "
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+    fit_confidence.sigma_m = real
+
+
+def edge(rows: dict, unseen: dict) -> None:
+    """The registered frame's own attitude noise as a σ term: `edge_px` ground pixels × √(4 / p − 1), p its posed
+    neighbours (`confidence.posed_neighbours`, two each side in its sub-map): an attitude pinned by p neighbours' pairs
+    has a variance ∝ 1 / p, an interior frame's (p = 4) is in σ already. Rows on both targets over `formal_k`,
+    `lever_px` and `edge_px`; then the exact simulated returns' registered frames by p, 1σ / 2σ, and σ's rank
+    correlation with their errors."""
+    from scipy.stats import spearmanr
+
+    from fit_confidence import coverage, frame_sigma
+
+    import fit_confidence
+    real = confidence.sigma_m
+    k = [0.0]
+
+    def sigma(terms, config, registered, outside_map=False):
+        s, p = real(terms, config, registered, outside_map), terms.get("posed_neighbours", np.nan)
+        if registered and not outside_map and np.isfinite(p) and np.isfinite(s):
+            return math.hypot(s, k[0] * terms["gsd_m"] * math.sqrt(max(4.0 / max(p, 1.0) - 1.0, 0.0)))
+        return s
+
+    fit_confidence.sigma_m = sigma
+    print("the frame's own attitude noise (edge_px × √(4 / p − 1) ground pixels): rows on both targets, the unseen "
+          "flights, the rows missed")
+    for formal, lever, k[0] in itertools.product((0.75, 0.875, 1.0), (1.5, 2.0), (0.0, 0.5, 1.0, 1.5, 2.0)):
+        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
+        cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
+        on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
+        print(f"  formal_k {formal:g}, lever_px {lever:g}, edge_px {k[0]:g}: {len(on)} / {len(rows)}; "
+              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
+              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+    exact = [f for n, r in {**rows, **unseen}.items() if (":" in n or n in unseen) and "gps" not in n
+             and "no-common" not in n and "noisy" not in n for f in r]
+    print("the exact simulated returns' registered frames by posed neighbours p: n, 1σ / 2σ; rank correlation")
+    for formal, lever, k[0] in ((1.0, 1.5, 0.0), (0.875, 1.5, 1.0), (0.875, 1.5, 1.5), (0.75, 2.0, 1.0)):
+        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
+        reg = [(e, frame_sigma(f, config), f["evidence"].get("posed_neighbours", np.nan)) for e, f in exact
+               if f["refined"] and not f["outside_map"] and f["evidence"]]
+        e, s, p = (np.array(x) for x in zip(*reg))
+        print(f"  formal_k {formal:g}, lever_px {lever:g}, edge_px {k[0]:g}: " + "; ".join(
+            f"p {q:g}: {(p == q).sum()} {np.mean(e[p == q] <= s[p == q]):.0%} / {np.mean(e[p == q] <= 2 * s[p == q]):.0%}"
+            for q in sorted(set(p[np.isfinite(p)]))) + f"; rank {spearmanr(s, e)[0]:.2f}")
     fit_confidence.sigma_m = real
 
 

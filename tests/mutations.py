@@ -190,6 +190,9 @@ BREAKS = {
                                     "query_its_prior"]),
     "lever-ignored": Break("sigma_m ignores how far the estimate lies from the frame it registered on",
                            ["tests/test_confidence.py::test_a_query_placed_beside_its_frame_carries_the_frames_lever"]),
+    "neighbours-uncounted": Break("the evidence counts the registered frame's neighbours whether posed or not",
+                                  ["tests/test_confidence.py::test_the_evidence_counts_the_registered_frames_posed_"
+                                   "neighbours"]),
     "rival-unexplained": Break("sigma_m counts every rival, however well the registration's own σ explains it",
                                ["tests/test_confidence.py::test_a_rival_the_registration_explains_is_no_rival"]),
     "fallback-model": Break("an unregistered frame is placed by the searched sub-map's model, never at its candidates' "
@@ -687,6 +690,17 @@ def _lever_ignored() -> None:
     confidence._lever = lambda verified, frames: (0.0, lever(verified, frames)[1])
 
 
+def _neighbours_uncounted() -> None:
+    from skyloc import confidence
+
+    def counted(verified, frames):
+        if frames is None or frames.poses is None:
+            return float("nan")
+        return float(sum(0 <= j < len(frames.track) for j in (verified.frame - 2, verified.frame - 1,
+                                                               verified.frame + 1, verified.frame + 2)))
+    confidence.posed_neighbours = counted
+
+
 def _rival_unexplained() -> None:
     from skyloc import confidence
 
@@ -809,7 +823,7 @@ def apply(name: str) -> None:
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "rival-unexplained": _rival_unexplained, "offset-prior-unturned": _offset_prior_unturned,
-         "lever-ignored": _lever_ignored,
+         "lever-ignored": _lever_ignored, "neighbours-uncounted": _neighbours_uncounted,
          "map-any-version": _map_any_version, "retired-refused": _retired_refused,
          "gc-unfrozen": _gc_unfrozen, "onnx-spinning": _onnx_spinning}[name]()
     else:

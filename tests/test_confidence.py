@@ -284,6 +284,30 @@ def test_a_query_placed_beside_its_frame_carries_the_frames_lever():
     assert mapstore.LEARNT_WITHOUT["confidence"]["lever_px"] == 0.0
 
 
+def test_the_evidence_counts_the_registered_frames_posed_neighbours():
+    """`posed_neighbours`: how many of the registered frame's two neighbours on each side in its sub-map have a fitted
+    pose (a frame at its sub-map's end is pinned from one side in the pose fit); 2 at the end, 3 next to it, 4 inside,
+    fewer beside an unposed frame, NaN without poses. Evidence for diagnosis: σ does not use it ("Eighth round, second
+    part" of docs/confidence.md)."""
+    verifier = Verifier(register.make_registrar(EstimatorConfig()))
+    n = 7
+    keypoints = [register.Keypoints(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), (400, 300))] * n
+    track = np.column_stack([np.arange(n) * 10.0, np.zeros(n), np.full(n, 60.0)])
+    angles = np.zeros((n, 3))
+    angles[5] = np.nan  # frame 5 not posed
+    poses = camera.Poses(angles, track.copy(), np.full(n, 0.87), 0.0, 0.01)
+    verifier.frames[0] = FrameSet(np.zeros((n, 1)), keypoints, np.full(n, 0.2 + 0j), track, poses)
+    georef = confidence.MapError(0.0, 0.05, float("nan"))
+
+    def count(i: int) -> float:
+        return confidence.registered_terms(Verified(0, i, track[i, :2].copy(), 0.0, 100, 1), verifier,
+                                           georef=georef)["posed_neighbours"]
+
+    assert [count(i) for i in (0, 1, 2, 3, 6)] == [2.0, 3.0, 4.0, 3.0, 1.0]
+    verifier.frames[0] = FrameSet(np.zeros((n, 1)), keypoints, np.full(n, 0.2 + 0j), track)
+    assert math.isnan(count(3))
+
+
 def test_sequence_filter_weighs_a_fix_by_its_sigma():
     c = FilterConfig()
     fix = Estimate(np.zeros(3), 0.0, 0.0, 0.0, None, 0.0, refined=True, sigma_m=8.0)

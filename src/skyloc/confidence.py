@@ -205,6 +205,17 @@ def _lever(verified: Verified, frames: FrameSet | None) -> tuple[float, float]:
     return (2.0 * distance / width if width > 0 else float("nan")), ratio
 
 
+def posed_neighbours(verified: Verified, frames: FrameSet | None) -> float:
+    """How many of the registered frame's two neighbours on each side in its sub-map's track have a fitted pose
+    (0–4; NaN without the frame's poses): the frames whose pairs pinned its attitude in the pose fit. A frame at its
+    sub-map's end is pinned from one side only, and its fitted attitude is the less certain: evidence, for diagnosis
+    (no term of σ uses it: docs/confidence.md, "Eighth round, second part")."""
+    if frames is None or frames.poses is None:
+        return float("nan")
+    i, n = verified.frame, len(frames.track)
+    return float(sum(frames.poses.known(j) for j in (i - 2, i - 1, i + 1, i + 2) if 0 <= j < n))
+
+
 def registered_terms(verified: Verified, verifier: Verifier,
                      typical: tuple[float, float] = (float("nan"), float("nan")),
                      georef: MapError | None = None) -> dict[str, float]:
@@ -225,7 +236,7 @@ def registered_terms(verified: Verified, verifier: Verifier,
     turn, shift = turned_offset(verified, verifier)
     lever, ratio = _lever(verified, frames)
     return {"turn_deg": turn, "offset_m": shift, "offset_measured": float(verifier.offset is not None),
-            "lever_m": lever, "height_ratio": ratio,
+            "lever_m": lever, "height_ratio": ratio, "posed_neighbours": posed_neighbours(verified, frames),
             "gsd_m": gsd, "formal_m": float(formal),
             "spread_m": float(verified.spread_m),
             "rival_m": float(verified.rival_m * verified.rival_share), "rival_distance_m": float(verified.rival_m),
