@@ -204,6 +204,10 @@ def lever_3d(rows: dict, maps: dict, unseen: dict) -> None:
     import fit_confidence
     real = confidence.sigma_m
     focals = {m: focal(m) for m in set(maps.values())}
+    lost = sorted(n for n in list(rows) + list(unseen) if not np.isfinite(focals[maps[n]]))
+    if lost:
+        print(f"  no fitted focal length where the map is not kept (bench_robustness.py --out): {', '.join(lost)} keep "
+              "the horizontal lever")
 
     def sigma(terms, config, registered, outside_map=False):
         r, f = terms.get("height_ratio", np.nan), terms.get("_focal", np.nan)
