@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/sigma_unseen.py --out DIR                      (data: $SKYLOC_DATA or ../shared/data)
     .venv/bin/python benchmarks/sigma_unseen.py --leads R.json [--evaluate NAME=FILE …]
+    .venv/bin/python benchmarks/sigma_unseen.py --leads R.json --attitude [--evaluate …] [--unseen NAME=FILE …]
+        [--oracle MAP=M …]
 
 `--out DIR`: the Callas orthophoto flown out and back at 20 m/s, the out leg learnt with its exact GPS and with 3 m
 of GPS noise, the exact way back localised on each (as `tests/test_confidence.py`'s `callas_maps`); writes
@@ -20,7 +22,10 @@ quadrature to a registered frame's σ, over `formal_k`, `lever_px` and k (the ot
 the figure measured (`georef_m`, the map's height disagreement of images and tags, the one pose-fit error a map
 stores) and, with `--oracle MAP=M` (a map folder's name and the metres its fitted attitudes cost the base return:
 √(learnt² − true²) of `sim_true_poses.py`'s medians), the map's true attitude error: what no measure of it can beat.
-`--unseen NAME=FILE` (`--out`'s JSONs): those flights' coverage under each, not counted in the fit. Then each row's
+Then two per-frame forms: the lever over the 3-D distance between the query's camera and its frame's (the maps'
+focal lengths read from R.json's map folders: `bench_robustness.py --out` keeps them), and the registered frame's own
+attitude noise, `edge_px` × gsd × √(4 / p − 1) with p its `posed_neighbours` (and the exact simulated frames' coverage
+by p). `--unseen NAME=FILE` (`--out`'s JSONs): those flights' coverage under each, not counted. Then each row's
 1σ coverage with its 95 % (Wilson) interval: whether its miss of 60–80 % is more than its frames' count can tell;
 and each return's 1σ on Callas against the world's, the difference over its standard error.
 """
