@@ -268,7 +268,7 @@ def edge(rows: dict, unseen: dict) -> None:
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
               + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
     exact = [f for n, r in {**rows, **unseen}.items() if (":" in n or n in unseen) and "no-common" not in n
-             for f in r if f["evidence"] and f["evidence"].get("tag_m", np.nan) < 0.5]  # simulated, exact GPS
+             for f in r if f[1]["evidence"] and f[1]["evidence"].get("tag_m", np.nan) < 0.5]  # simulated, exact GPS
     print("the exact simulated returns' registered frames by posed neighbours p: n, 1σ / 2σ; rank correlation")
     for formal, lever, k[0] in ((1.0, 1.5, 0.0), (0.875, 1.5, 1.0), (0.875, 1.5, 1.5), (0.75, 2.0, 1.0)):
         config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
