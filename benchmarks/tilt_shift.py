@@ -1,12 +1,13 @@
 """Frame by frame: the PnP's tilt against the map's, and the PnP against the similarity placement.
 
     .venv/bin/python benchmarks/tilt_shift.py [--rows thermal-m3t,seneca-split,…] [--config FILE] [--out DIR]
-                                              [--level K] [--no-attitude] [--json J]
+                                              [--level K] [--unroll-spread S] [--no-attitude] [--json J]
 
 Rows: bench_robustness.py's scenarios (the real ones by default: thermal-m2ea, thermal-m3t, seneca-lines,
 brighton-line2) and the splits (seneca-split, brighton-split: learn the folder's train.csv, localise its test.csv).
 `--out` keeps the maps, so a rerun only localises. `--level K`: the queries localised with
-`estimator.level_beyond_tilt = K` whatever the map says. `--no-attitude`: the queries' roll and pitch unknown (the
+`estimator.level_beyond_tilt = K` whatever the map says; `--unroll-spread S` with `estimator.unroll_spread_deg = S`.
+`--no-attitude`: the queries' roll and pitch unknown (the
 simulated rows give them, and a pose with a known attitude is never held level). `--unroll` (a diagnostic): every
 sub-map's fitted poses with their mean roll taken off (`unrolled`).
 
@@ -164,6 +165,8 @@ def main() -> None:
                         help="queries without the manifest's roll and pitch (the simulated flights give them)")
     parser.add_argument("--unroll", action="store_true",
                         help="every sub-map's fitted poses with their mean roll removed (a diagnostic)")
+    parser.add_argument("--unroll-spread", type=float,
+                        help="estimator.unroll_spread_deg for the queries (default: the map's)")
     parser.add_argument("--level", type=float, help="estimator.level_beyond_tilt for the queries (default: the map's)")
     args = parser.parse_args()
     config = load_config(args.config) if args.config else Config()
@@ -172,6 +175,10 @@ def main() -> None:
     rec.install()
     if args.unroll:
         camera.unpack = unrolled
+    if args.unroll_spread is not None:  # set before the sub-maps join the verifier (`Verifier.add` applies it)
+        from_config = verify.Verifier.from_config.__func__
+        verify.Verifier.from_config = classmethod(
+            lambda cls, *a, **k: setattr(v := from_config(cls, *a, **k), "unroll_spread_deg", args.unroll_spread) or v)
     if args.no_attitude:
         Hint.attitude_rad = property(lambda self: (float("nan"), float("nan")))
     every: dict[str, list[dict]] = {}

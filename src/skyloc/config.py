@@ -176,6 +176,10 @@ class EstimatorConfig:
     # in every null map) and Brighton's line 2; no simulated or NAIP frame moves (docs/registration.md, "Eighth
     # round: tilt for shift").
     level_beyond_tilt: float = 0.0
+    # s > 0 (degrees): a sub-map flown one way whose fitted rolls spread less than s (a camera held level) has their
+    # common roll taken off at query time: its GPS tags cannot see such a roll (`camera.unrolled`; docs/registration.md,
+    # "Eighth round: the roll a one-way line cannot see"). 0: the poses as fitted.
+    unroll_spread_deg: float = 0.0
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
     # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
@@ -288,6 +292,8 @@ class Config:
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
         if not e.level_beyond_tilt >= 0:
             raise SkylocError(f"config: estimator.level_beyond_tilt must be >= 0 (got {e.level_beyond_tilt!r})")
+        if not e.unroll_spread_deg >= 0:
+            raise SkylocError(f"config: estimator.unroll_spread_deg must be >= 0 (got {e.unroll_spread_deg!r})")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")

@@ -32,6 +32,7 @@ GROUP_SHARE = 0.5  # a training frame's matches enter a joint pose only if the c
 MAX_RMS_PX = 2.0  # a pose whose inliers reproject worse than this is not trusted (Seneca: 0.8–1.9 px)
 LEVEL_SIGMA_RAD = math.radians(0.01)  # a pose "held level": roll and pitch pinned to 0 (`locate`'s `tilt_limit_deg`)
 LEVEL_RMS_RATIO = 1.5  # ... taken where it reprojects the inliers within this factor of the tilted pose's RMS
+ONE_HEADING_DEG = 20.0  # a sub-map whose fitted yaws lie (median) closer to their mean: flown one way (`one_heading`)
 MAX_TILT_DEG = 20.0  # a query pose tilted more is not trusted (Seneca's fitted training frames: |tilt| p90 ~10°)
 HEIGHT_RANGE = (0.6, 1.6)  # the query's height over the training frames' (the same flight, about the same height)
 FD_STEP = np.finfo(np.float64).eps ** 0.5  # scipy's relative step for 2-point differences (`_level_prior`)
@@ -309,6 +310,48 @@ def unpack(arrays: dict[str, np.ndarray]) -> Poses | None:
     return Poses(np.asarray(arrays["pose_angles"], float), np.asarray(arrays["pose_centres"], float),
                  np.asarray(arrays["pose_focal"], float), float(arrays["pose_ground_z"][0]),
                  float(arrays["pose_tilt_rms"][0]))
+
+
+def yaw_spread_deg(poses: Poses) -> float:
+    """The fitted frames' median angle (degrees) off their mean yaw: small for a sub-map flown one way (the median:
+    a frame fitted at the turn does not make a line observe its roll)."""
+    yaw = poses.angles[np.isfinite(poses.angles).all(axis=1), 2]
+    if not len(yaw):
+        return float("nan")
+    turn = np.exp(1j * yaw)
+    return math.degrees(float(np.median(np.abs(np.angle(turn * np.conj(turn.mean()))))))
+
+
+def one_heading(poses: Poses) -> bool:
+    """Whether a sub-map's fitted frames (at least two) were all flown one way (`ONE_HEADING_DEG`): a roll common to
+    them moves all their ground the same way, by h·tan(roll), which their GPS baselines cannot see. A turn, or lines
+    flown both ways, turns that shift with the heading, and the tags do see it."""
+    return bool(np.isfinite(poses.angles).all(axis=1).sum() >= 2 and yaw_spread_deg(poses) < ONE_HEADING_DEG)
+
+
+def roll_spread_deg(submaps: list[Poses]) -> float:
+    """How much the camera really rolls (degrees): the fitted frames' roll about their own sub-map's mean, pooled over
+    the sub-maps with two fitted frames or more (a gimbal held level: under 1°; an aircraft without one: a few
+    degrees). NaN where no sub-map has two."""
+    squares, dof = 0.0, 0
+    for poses in submaps:
+        roll = poses.angles[np.isfinite(poses.angles).all(axis=1), 0]
+        if len(roll) >= 2:
+            squares, dof = squares + float(np.sum((roll - roll.mean()) ** 2)), dof + len(roll) - 1
+    return math.degrees(math.sqrt(squares / dof)) if dof else float("nan")
+
+
+def unrolled(poses: Poses) -> Poses:
+    """The poses with their fitted frames' common (mean) roll taken off where they were all flown one way
+    (`one_heading`), else as they are. For a camera held level (`roll_spread_deg` small), that common roll is not the
+    camera's and the tags cannot have seen it (docs/registration.md, "Eighth round: the roll a one-way line cannot
+    see")."""
+    if not one_heading(poses):
+        return poses
+    known = np.isfinite(poses.angles).all(axis=1)
+    out = poses.angles.copy()
+    out[known, 0] -= out[known, 0].mean()
+    return Poses(out, poses.centres, poses.focal, poses.ground_z, poses.tilt_rms)
 
 
 def factors(poses: Poses, sizes: np.ndarray) -> np.ndarray:

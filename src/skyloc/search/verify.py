@@ -81,7 +81,8 @@ class Verifier:
 
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
                  placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False,
-                 dense_features: int = 0, upright: bool = False, level_beyond_tilt: float = 0.0) -> None:
+                 dense_features: int = 0, upright: bool = False, level_beyond_tilt: float = 0.0,
+                 unroll_spread_deg: float = 0.0) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
@@ -94,6 +95,9 @@ class Verifier:
         self.dense_features = dense_features or registrar.n_features
         self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate's
         self.level_beyond_tilt = level_beyond_tilt  # a pose tilted past this × its sub-maps' largest: held level
+        self.unroll_spread_deg = unroll_spread_deg  # the camera rolling less: one-way sub-maps' common roll off
+        self.fitted: dict[int, camera.Poses] = {}  # the sub-maps' poses as fitted (`_unroll`)
+        self._unrolled = True
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -105,7 +109,8 @@ class Verifier:
         registrar = register.make_registrar(estimator, clahe=clahe, query=True)
         return cls(registrar, estimator.verify_k, estimator.verify_submaps, estimator.verify_enough,
                    estimator.placement, estimator.refine_search, estimator.pose_fusion, estimator.tag_offset,
-                   estimator.refine_features, estimator.refine_upright, estimator.level_beyond_tilt)
+                   estimator.refine_features, estimator.refine_upright, estimator.level_beyond_tilt,
+                   estimator.unroll_spread_deg)
 
     def add_submap(self, s: Submap) -> None:
         """A stored sub-map's frames join (a no-op for sub-maps learnt without keypoints)."""
@@ -122,11 +127,25 @@ class Verifier:
         turns = None if rotations is None else np.asarray(rotations, float)[::len(track)]
         self.frames[submap] = FrameSet(features if normalised else normalise(features), keypoints, factors, track,
                                        poses, turns)
+        if poses is not None:
+            self.fitted[submap] = poses
+            self._unrolled = False
 
     def remove(self, submap: int) -> None:
         """Drop a sub-map's frames (a cell's sub-map refitted: it is added again)."""
         self.recogniser.remove(submap)
         self.frames.pop(submap, None)
+        self.fitted.pop(submap, None)
+        self._unrolled = False
+
+    def _unroll(self) -> None:
+        """Where the map's fitted rolls spread (pooled, `camera.roll_spread_deg`) less than `unroll_spread_deg`, the
+        camera is held level: each sub-map flown one way has its common roll, which its tags cannot see, taken off
+        (`camera.unrolled`); else the poses as fitted."""
+        level = camera.roll_spread_deg(list(self.fitted.values())) < self.unroll_spread_deg
+        for k, poses in self.fitted.items():
+            self.frames[k].poses = camera.unrolled(poses) if level else poses
+        self._unrolled = True
 
     def candidates(self, feature: np.ndarray, widen: int = 1) -> list[Candidate]:
         """The k training frames most like the query, from the best sub-maps by keyframe, best first (`widen`:
@@ -176,6 +195,8 @@ class Verifier:
         (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
         turned to every candidate's heading never does)."""
+        if self.unroll_spread_deg and not self._unrolled:
+            self._unroll()
         candidates = self.candidates(feature) if candidates is None else candidates
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
