@@ -135,6 +135,11 @@ BREAKS = {
     "level-setting-ignored": Break("estimator.level_beyond_tilt never reaches the verifier (always off)",
                                    ["tests/test_verify.py::test_a_pose_is_held_level_beyond_level_beyond_tilt_times_"
                                     "its_sub_maps_largest_fitted_tilt"]),
+    "roll-kept": Break("a one-way sub-map's common roll is never taken off (camera.unrolled returns the poses as fitted)",
+                       ["tests/test_camera.py::test_a_one_way_sub_maps_common_roll_is_taken_off_and_its_ground_lies_"
+                        "under_its_tags_again",
+                        "tests/test_verify.py::test_a_one_way_sub_maps_common_roll_is_taken_off_at_query_time_where_"
+                        "unroll_spread_deg_says_the_camera_is_level"]),
     "faiss-cross-always": Break("ORB's faiss matcher keeps only mutual nearest neighbours, whatever the matching",
                                 ["tests/test_features.py::test_orb_matching_by_faiss_gives_opencvs_pairs"]),
     "lighterglue-mutual": Break("LighterGlue's matches replaced by XFeat's mutual nearest neighbours",
@@ -519,6 +524,12 @@ def _level_setting_ignored() -> None:
     verify.Verifier.from_config = classmethod(off)
 
 
+def _roll_kept() -> None:
+    from skyloc.registration import camera
+
+    camera.unrolled = lambda poses: poses
+
+
 def _lighterglue_mutual() -> None:
     from skyloc.registration import features, lighterglue
 
@@ -796,6 +807,7 @@ def apply(name: str) -> None:
          "eager-retry-detection": _eager_retry_detection, "faiss-cross-always": _faiss_cross_always,
          "orb-level-corner": _orb_level_corner, "xfeat-corner": _xfeat_corner, "joint-every-frame": _joint_every_frame,
          "level-never": _level_never, "level-setting-ignored": _level_setting_ignored,
+         "roll-kept": _roll_kept,
          "eager-plain-detection": _eager_plain_detection,
          "sequence-raw": _sequence_raw, "sequence-noweigh": _sequence_noweigh,
          "gps-never-lost": _gps_never_lost, "mavlink-swap": _mavlink_swap, "fly-no-hints": _fly_no_hints,

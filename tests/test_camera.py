@@ -339,3 +339,35 @@ def test_a_pose_tilted_beyond_its_map_is_held_level_where_the_matches_do_not_dem
     tilted = camera.locate(pixels + rng.normal(0.0, 1.0, pixels.shape), ground, K, math.radians(2.0),
                            tilt_limit_deg=0.5)
     assert tilted.tilt_deg > 8.0 and np.linalg.norm(tilted.centre[:2] - centre[:2]) < 0.5
+
+
+def _line(rolls_deg: np.ndarray, yaws_deg: np.ndarray, height: float = 50.0) -> camera.Poses:
+    """Frames 10 m apart along a line east at `height` over the ground plane at 0, level but for the given rolls."""
+    n = len(rolls_deg)
+    angles = np.radians(np.column_stack([rolls_deg, np.zeros(n), yaws_deg]))
+    centres = np.column_stack([10.0 * np.arange(n), np.zeros(n), np.full(n, height)])
+    return camera.Poses(angles, centres, np.full(n, 0.9), 0.0, float(np.radians(1.0)))
+
+
+def test_a_one_way_sub_maps_common_roll_is_taken_off_and_its_ground_lies_under_its_tags_again():
+    """A roll common to a line flown one way moves its ground sideways by h·tan(roll) (1.3 m at 1.5° and 50 m), which
+    its tags cannot see: `camera.unrolled` takes it off, so each frame's image centre falls under its GPS point again
+    (within what its own roll about the mean moves it). A line flown both ways keeps its rolls (the tags see them),
+    and `roll_spread_deg` tells a camera held level (0.2°) from one that rolls (3°)."""
+    rng = np.random.default_rng(0)
+    rolls = -1.5 + rng.normal(0.0, 0.2, 8)
+    one_way = _line(rolls, np.full(8, 90.0))
+    size, centre = (640, 480), np.array([[319.5, 239.5]])
+
+    def off_tag(poses: camera.Poses) -> np.ndarray:
+        return np.array([np.linalg.norm(poses.ground(i, centre, size)[0, :2] - poses.centres[i, :2])
+                         for i in range(8)])
+
+    assert off_tag(one_way).min() > 1.0
+    level = camera.unrolled(one_way)
+    assert off_tag(level).max() < 0.5
+    assert np.degrees(level.angles[:, 0]).std() == pytest.approx(np.degrees(one_way.angles[:, 0]).std())
+    both_ways = _line(rolls, np.tile([90.0, -90.0], 4))
+    assert not camera.one_heading(both_ways) and camera.unrolled(both_ways) is both_ways
+    assert camera.roll_spread_deg([one_way, level]) < 0.3
+    assert camera.roll_spread_deg([_line(rng.normal(0.0, 3.0, 8), np.full(8, 90.0))]) > 2.0

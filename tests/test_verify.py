@@ -398,3 +398,33 @@ def test_a_pose_is_held_level_beyond_level_beyond_tilt_times_its_sub_maps_larges
         np.testing.assert_allclose(limits[-1], expected, atol=0.01)
     config = Config.from_dict({"estimator": {"level_beyond_tilt": 2.5}})
     assert Verifier.from_config(config.estimator).level_beyond_tilt == 2.5
+
+
+def test_a_one_way_sub_maps_common_roll_is_taken_off_at_query_time_where_unroll_spread_deg_says_the_camera_is_level():
+    """`estimator.unroll_spread_deg` reaches the verifier, which takes each one-way sub-map's common roll (−1.5°) off
+    before it registers a query, where the map's rolls spread (pooled) less than it (0.2° < 1°); not where it is 0
+    (the default), nor where the camera really rolls (3°); a sub-map added later counts too."""
+    from skyloc.registration import camera
+
+    rng = np.random.default_rng(1)
+
+    def line(rolls):
+        n = len(rolls)
+        angles = np.radians(np.column_stack([rolls, np.zeros(n), np.full(n, 90.0)]))
+        centres = np.column_stack([10.0 * np.arange(n), np.zeros(n), np.full(n, 50.0)])
+        return camera.Poses(angles, centres, np.full(n, 0.9), 0.0, 0.02)
+
+    def mean_rolls(setting, spread):
+        verifier = Verifier(R, unroll_spread_deg=setting)
+        for k in range(2):
+            n = 6
+            verifier.add(k, np.ones((1, 4)), np.ones((n, 4)), [None] * n, np.ones(n, complex), np.zeros((n, 3)),
+                         line(-1.5 + rng.normal(0.0, spread, n)))
+            verifier.verify(None, np.ones(4), candidates=[])
+        return [np.degrees(f.poses.angles[:, 0].mean()) for f in verifier.frames.values()]
+
+    np.testing.assert_allclose(mean_rolls(1.0, 0.2), 0.0, atol=1e-9)
+    assert np.all(np.abs(np.array(mean_rolls(0.0, 0.2)) + 1.5) < 0.3)
+    assert not np.allclose(mean_rolls(1.0, 3.0), 0.0, atol=0.05)
+    config = Config.from_dict({"estimator": {"unroll_spread_deg": 1.0}})
+    assert Verifier.from_config(config.estimator).unroll_spread_deg == 1.0
