@@ -52,7 +52,7 @@ def main() -> None:
             heights = poses.centres[known, 2]
             line = (f"{s['id']:>4}{known.sum():>4}{roll.mean():>+7.2f}{roll.std():>5.2f}"
                     f"{roll.std() / np.sqrt(known.sum()):>6.2f}{pitch.mean():>+7.2f}{camera.yaw_spread_deg(poses):>7.1f}"
-                    f"{heights.std():>6.1f}  {'yes' if camera.one_heading(poses) else 'no':>6}")
+                    f"{heights.std():>6.1f}  {"yes" if camera.one_heading(poses) else "no":>6}")
             if truth:
                 names = [n for n, k in zip(s["frames"], known) if k]
                 true = np.array([float(truth[n]["roll_deg"]) for n in names])

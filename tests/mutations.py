@@ -527,7 +527,7 @@ def _level_setting_ignored() -> None:
 def _roll_kept() -> None:
     from skyloc.registration import camera
 
-    camera.unrolled = lambda poses: poses
+    camera.unrolled = lambda poses, beyond_deg: poses
 
 
 def _lighterglue_mutual() -> None:

@@ -352,7 +352,8 @@ def _line(rolls_deg: np.ndarray, yaws_deg: np.ndarray, height: float = 50.0) -> 
 def test_a_one_way_sub_maps_common_roll_is_taken_off_and_its_ground_lies_under_its_tags_again():
     """A roll common to a line flown one way moves its ground sideways by h·tan(roll) (1.3 m at 1.5° and 50 m), which
     its tags cannot see: `camera.unrolled` takes it off, so each frame's image centre falls under its GPS point again
-    (within what its own roll about the mean moves it). A line flown both ways keeps its rolls (the tags see them),
+    (within what its own roll about the mean moves it); not where the camera's rolling (here 2°) explains it. A line
+    flown both ways keeps its rolls (the tags see them),
     and `roll_spread_deg` tells a camera held level (0.2°) from one that rolls (3°)."""
     rng = np.random.default_rng(0)
     rolls = -1.5 + rng.normal(0.0, 0.2, 8)
@@ -364,10 +365,11 @@ def test_a_one_way_sub_maps_common_roll_is_taken_off_and_its_ground_lies_under_i
                          for i in range(8)])
 
     assert off_tag(one_way).min() > 1.0
-    level = camera.unrolled(one_way)
+    level = camera.unrolled(one_way, 0.2)
     assert off_tag(level).max() < 0.5
     assert np.degrees(level.angles[:, 0]).std() == pytest.approx(np.degrees(one_way.angles[:, 0]).std())
     both_ways = _line(rolls, np.tile([90.0, -90.0], 4))
-    assert not camera.one_heading(both_ways) and camera.unrolled(both_ways) is both_ways
+    assert not camera.one_heading(both_ways) and camera.unrolled(both_ways, 0.2) is both_ways
+    assert camera.unrolled(one_way, 2.0) is one_way  # a roll the camera's own rolling explains is kept
     assert camera.roll_spread_deg([one_way, level]) < 0.3
     assert camera.roll_spread_deg([_line(rng.normal(0.0, 3.0, 8), np.full(8, 90.0))]) > 2.0

@@ -341,14 +341,14 @@ def roll_spread_deg(submaps: list[Poses]) -> float:
     return math.degrees(math.sqrt(squares / dof)) if dof else float("nan")
 
 
-def unrolled(poses: Poses) -> Poses:
+def unrolled(poses: Poses, beyond_deg: float) -> Poses:
     """The poses with their fitted frames' common (mean) roll taken off where they were all flown one way
-    (`one_heading`), else as they are. For a camera held level (`roll_spread_deg` small), that common roll is not the
-    camera's and the tags cannot have seen it (docs/registration.md, "Eighth round: the roll a one-way line cannot
-    see")."""
-    if not one_heading(poses):
-        return poses
+    (`one_heading`) and it is larger than `beyond_deg`, else as they are. For a camera held level within
+    `beyond_deg` (`roll_spread_deg`), a whole line's common roll beyond it is not the camera's, and the tags cannot
+    have seen it (docs/registration.md, "Eighth round: the roll a one-way line cannot see")."""
     known = np.isfinite(poses.angles).all(axis=1)
+    if not one_heading(poses) or not abs(math.degrees(float(poses.angles[known, 0].mean()))) > beyond_deg:
+        return poses
     out = poses.angles.copy()
     out[known, 0] -= out[known, 0].mean()
     return Poses(out, poses.centres, poses.focal, poses.ground_z, poses.tilt_rms)

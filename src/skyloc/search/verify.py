@@ -140,11 +140,11 @@ class Verifier:
 
     def _unroll(self) -> None:
         """Where the map's fitted rolls spread (pooled, `camera.roll_spread_deg`) less than `unroll_spread_deg`, the
-        camera is held level: each sub-map flown one way has its common roll, which its tags cannot see, taken off
-        (`camera.unrolled`); else the poses as fitted."""
-        level = camera.roll_spread_deg(list(self.fitted.values())) < self.unroll_spread_deg
+        camera is held level: each sub-map flown one way whose common roll exceeds that spread, which its tags cannot
+        see, has it taken off (`camera.unrolled`); else the poses as fitted."""
+        spread = camera.roll_spread_deg(list(self.fitted.values()))
         for k, poses in self.fitted.items():
-            self.frames[k].poses = camera.unrolled(poses) if level else poses
+            self.frames[k].poses = camera.unrolled(poses, spread) if spread < self.unroll_spread_deg else poses
         self._unrolled = True
 
     def candidates(self, feature: np.ndarray, widen: int = 1) -> list[Candidate]:
