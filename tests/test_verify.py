@@ -402,8 +402,8 @@ def test_a_pose_is_held_level_beyond_level_beyond_tilt_times_its_sub_maps_larges
 
 def test_a_one_way_sub_maps_common_roll_is_taken_off_at_query_time_where_unroll_spread_deg_says_the_camera_is_level():
     """`estimator.unroll_spread_deg` reaches the verifier, which takes each one-way sub-map's common roll (−1.5°) off
-    before it registers a query, where the map's rolls spread (pooled) less than it (0.2° < 1°); not where it is 0
-    (the default), nor where the camera really rolls (3°); a sub-map added later counts too."""
+    before it registers a query, where the map's rolls spread (pooled) less than it (0.2° < 1°, the default); not where
+    it is 0, nor where the camera really rolls (3°); a sub-map added later counts too."""
     from skyloc.registration import camera
 
     rng = np.random.default_rng(1)
@@ -426,5 +426,6 @@ def test_a_one_way_sub_maps_common_roll_is_taken_off_at_query_time_where_unroll_
     np.testing.assert_allclose(mean_rolls(1.0, 0.2), 0.0, atol=1e-9)
     assert np.all(np.abs(np.array(mean_rolls(0.0, 0.2)) + 1.5) < 0.3)
     assert not np.allclose(mean_rolls(1.0, 3.0), 0.0, atol=0.05)
-    config = Config.from_dict({"estimator": {"unroll_spread_deg": 1.0}})
-    assert Verifier.from_config(config.estimator).unroll_spread_deg == 1.0
+    config = Config.from_dict({"estimator": {"unroll_spread_deg": 2.0}})
+    assert Verifier.from_config(config.estimator).unroll_spread_deg == 2.0
+    assert Verifier.from_config(Config().estimator).unroll_spread_deg == 1.0  # the default

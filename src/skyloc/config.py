@@ -176,10 +176,12 @@ class EstimatorConfig:
     # in every null map) and Brighton's line 2; no simulated or NAIP frame moves (docs/registration.md, "Eighth
     # round: tilt for shift").
     level_beyond_tilt: float = 0.0
-    # s > 0 (degrees): a sub-map flown one way whose fitted rolls spread less than s (a camera held level) has their
-    # common roll taken off at query time: its GPS tags cannot see such a roll (`camera.unrolled`; docs/registration.md,
-    # "Eighth round: the roll a one-way line cannot see"). 0: the poses as fitted.
-    unroll_spread_deg: float = 0.0
+    # Where a map's fitted rolls spread (pooled over its sub-maps) less than this (degrees: a camera held level, a
+    # gimbal), each sub-map flown one way has its common roll beyond that spread taken off at query time: its GPS tags
+    # cannot see such a roll (`camera.unrolled`). The three gimballed real rows gain 0.24-0.69 m a frame (median), in
+    # every null map; Seneca (3°), the simulated rows and NAIP move no frame (docs/registration.md, "Eighth round: the
+    # roll a one-way line cannot see"). 0: the poses as fitted (before).
+    unroll_spread_deg: float = 1.0
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
     # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.

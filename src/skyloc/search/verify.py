@@ -82,7 +82,7 @@ class Verifier:
     def __init__(self, registrar: register.Registrar, k: int = 4, submaps: int = 4, enough: int = 0,
                  placement: str = "camera", search: bool = True, fusion: str = "joint", correct: bool = False,
                  dense_features: int = 0, upright: bool = False, level_beyond_tilt: float = 0.0,
-                 unroll_spread_deg: float = 0.0) -> None:
+                 unroll_spread_deg: float = 1.0) -> None:
         self.recogniser = Recogniser("cnn")  # over the sub-maps' keyframes, whatever the plain search
         self.registrar = registrar
         self.k, self.n_submaps = k, submaps
