@@ -354,6 +354,14 @@ def unrolled(poses: Poses, beyond_deg: float) -> Poses:
     return Poses(out, poses.centres, poses.focal, poses.ground_z, poses.tilt_rms)
 
 
+def unroll_map(fitted: dict[int, Poses], limit_deg: float) -> dict[int, Poses]:
+    """A map's sub-maps' poses (by id) for the query: where their rolls spread (pooled, `roll_spread_deg`) less than
+    `limit_deg`, the camera is held level, and each sub-map flown one way whose common roll exceeds that spread has it
+    taken off (`unrolled`); else the poses as fitted (`estimator.unroll_spread_deg`)."""
+    spread = roll_spread_deg(list(fitted.values()))
+    return {k: unrolled(p, spread) if spread < limit_deg else p for k, p in fitted.items()}
+
+
 def factors(poses: Poses, sizes: np.ndarray) -> np.ndarray:
     """The similarity placement's pixel → ground factor (complex metres per east/north-positive pixel) that a
     frame's pose implies at its image centre, for a nadir camera: scale h / f, turned by the yaw."""

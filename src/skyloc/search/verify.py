@@ -96,8 +96,8 @@ class Verifier:
         self.upright = upright  # ORB: a query with a heading that registers nowhere steered to each candidate's
         self.level_beyond_tilt = level_beyond_tilt  # a pose tilted past this × its sub-maps' largest: held level
         self.unroll_spread_deg = unroll_spread_deg  # the camera rolling less: one-way sub-maps' common roll off
-        self.fitted: dict[int, camera.Poses] = {}  # the sub-maps' poses as fitted (`_unroll`)
-        self._unrolled = True
+        self.fitted: dict[int, camera.Poses] = {}  # the sub-maps' poses as fitted
+        self._unrolled = True  # the frames' poses are `camera.unroll_map`'s of `fitted`
         self.offset: offset.TagOffset | None = None  # the map's measured tag offset (`registration.offset`)
         self.frames: dict[int, FrameSet] = {}
 
@@ -127,9 +127,10 @@ class Verifier:
         turns = None if rotations is None else np.asarray(rotations, float)[::len(track)]
         self.frames[submap] = FrameSet(features if normalised else normalise(features), keypoints, factors, track,
                                        poses, turns)
+        self.fitted.pop(submap, None)
         if poses is not None:
             self.fitted[submap] = poses
-            self._unrolled = False
+        self._unrolled = False
 
     def remove(self, submap: int) -> None:
         """Drop a sub-map's frames (a cell's sub-map refitted: it is added again)."""
@@ -137,15 +138,6 @@ class Verifier:
         self.frames.pop(submap, None)
         self.fitted.pop(submap, None)
         self._unrolled = False
-
-    def _unroll(self) -> None:
-        """Where the map's fitted rolls spread (pooled, `camera.roll_spread_deg`) less than `unroll_spread_deg`, the
-        camera is held level: each sub-map flown one way whose common roll exceeds that spread, which its tags cannot
-        see, has it taken off (`camera.unrolled`); else the poses as fitted."""
-        spread = camera.roll_spread_deg(list(self.fitted.values()))
-        for k, poses in self.fitted.items():
-            self.frames[k].poses = camera.unrolled(poses, spread) if spread < self.unroll_spread_deg else poses
-        self._unrolled = True
 
     def candidates(self, feature: np.ndarray, widen: int = 1) -> list[Candidate]:
         """The k training frames most like the query, from the best sub-maps by keyframe, best first (`widen`:
@@ -195,8 +187,10 @@ class Verifier:
         (`registration.camera.locate`).
         `query` None (with `image`): its plain keypoints are detected only where a candidate needs them (a query
         turned to every candidate's heading never does)."""
-        if self.unroll_spread_deg and not self._unrolled:
-            self._unroll()
+        if self.unroll_spread_deg and not self._unrolled:  # one-way sub-maps' common roll off (`camera.unroll_map`)
+            for k, poses in camera.unroll_map(self.fitted, self.unroll_spread_deg).items():
+                self.frames[k].poses = poses
+            self._unrolled = True
         candidates = self.candidates(feature) if candidates is None else candidates
         placed: list[tuple[Candidate, register.Placement, register.Registration]] = []
         if image is None:
