@@ -371,5 +371,7 @@ def test_a_one_way_sub_maps_common_roll_is_taken_off_and_its_ground_lies_under_i
     both_ways = _line(rolls, np.tile([90.0, -90.0], 4))
     assert not camera.one_heading(both_ways) and camera.unrolled(both_ways, 0.2) is both_ways
     assert camera.unrolled(one_way, 2.0) is one_way  # a roll the camera's own rolling explains is kept
+    with_views = dataclasses.replace(one_way, fixed=np.arange(8) < 2)  # exact poses (a prior map's) pin the roll
+    assert camera.unrolled(with_views, 0.2) is with_views
     assert camera.roll_spread_deg([one_way, level]) < 0.3
     assert camera.roll_spread_deg([_line(rng.normal(0.0, 3.0, 8), np.full(8, 90.0))]) > 2.0

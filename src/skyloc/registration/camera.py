@@ -16,7 +16,7 @@ axis, image "up" is the nose; aerospace roll, pitch, yaw (ZYX, north-east-down),
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -75,6 +75,7 @@ class Poses:
     focal: np.ndarray  # (n,)
     ground_z: float
     tilt_rms: float = float("nan")
+    fixed: np.ndarray | None = None  # (n,) frames whose pose is exact, not fitted (a prior map's views)
 
     @property
     def tilt_max_deg(self) -> float:
@@ -309,7 +310,8 @@ def unpack(arrays: dict[str, np.ndarray]) -> Poses | None:
         return None
     return Poses(np.asarray(arrays["pose_angles"], float), np.asarray(arrays["pose_centres"], float),
                  np.asarray(arrays["pose_focal"], float), float(arrays["pose_ground_z"][0]),
-                 float(arrays["pose_tilt_rms"][0]))
+                 float(arrays["pose_tilt_rms"][0]),
+                 np.asarray(arrays["pose_fixed"], bool) if "pose_fixed" in arrays else None)
 
 
 def yaw_spread_deg(poses: Poses) -> float:
@@ -323,18 +325,22 @@ def yaw_spread_deg(poses: Poses) -> float:
 
 
 def one_heading(poses: Poses) -> bool:
-    """Whether a sub-map's fitted frames (at least two) were all flown one way (`ONE_HEADING_DEG`): a roll common to
-    them moves all their ground the same way, by h·tan(roll), which their GPS baselines cannot see. A turn, or lines
-    flown both ways, turns that shift with the heading, and the tags do see it."""
-    return bool(np.isfinite(poses.angles).all(axis=1).sum() >= 2 and yaw_spread_deg(poses) < ONE_HEADING_DEG)
+    """Whether a sub-map's fitted frames (at least two, none exact) were all flown one way (`ONE_HEADING_DEG`): a roll
+    common to them moves all their ground the same way, by h·tan(roll), which their GPS baselines cannot see. A turn,
+    or lines flown both ways, turns that shift with the heading, and the tags do see it; frames with exact poses (a
+    prior map's views, `Poses.fixed`) pin it."""
+    return bool(np.isfinite(poses.tilt_rms) and (poses.fixed is None or not poses.fixed.any())
+                and np.isfinite(poses.angles).all(axis=1).sum() >= 2 and yaw_spread_deg(poses) < ONE_HEADING_DEG)
 
 
 def roll_spread_deg(submaps: list[Poses]) -> float:
     """How much the camera really rolls (degrees): the fitted frames' roll about their own sub-map's mean, pooled over
-    the sub-maps with two fitted frames or more (a gimbal held level: under 1°; an aircraft without one: a few
-    degrees). NaN where no sub-map has two."""
+    the sub-maps with two fitted frames or more and none exact (a gimbal held level: under 1°; an aircraft without
+    one: a few degrees). NaN where no sub-map has two."""
     squares, dof = 0.0, 0
     for poses in submaps:
+        if not np.isfinite(poses.tilt_rms) or (poses.fixed is not None and poses.fixed.any()):
+            continue
         roll = poses.angles[np.isfinite(poses.angles).all(axis=1), 0]
         if len(roll) >= 2:
             squares, dof = squares + float(np.sum((roll - roll.mean()) ** 2)), dof + len(roll) - 1
@@ -351,7 +357,7 @@ def unrolled(poses: Poses, beyond_deg: float) -> Poses:
         return poses
     out = poses.angles.copy()
     out[known, 0] -= out[known, 0].mean()
-    return Poses(out, poses.centres, poses.focal, poses.ground_z, poses.tilt_rms)
+    return replace(poses, angles=out)
 
 
 def unroll_map(fitted: dict[int, Poses], limit_deg: float) -> dict[int, Poses]:
