@@ -54,7 +54,8 @@ def main() -> None:
             roll, pitch, _ = np.degrees(poses.angles[known]).T
             off = spread < args.spread and camera.unrolled(poses, spread) is not poses
             line = (f"{s['id']:>4}{known.sum():>4}{roll.mean():>+7.2f}{roll.std():>5.2f}"
-                    f"{roll.std() / np.sqrt(known.sum()):>6.2f}{pitch.mean():>+7.2f}{camera.yaw_spread_deg(poses):>6.1f}"
+                    f"{roll.std() / np.sqrt(known.sum()):>6.2f}{pitch.mean():>+7.2f}"
+                    f"{camera.yaw_spread_deg(poses):>6.1f}"
                     f"{poses.centres[known, 2].std():>6.1f}{'yes' if camera.one_heading(poses) else 'no':>6}"
                     f"{'yes' if off else 'no':>5}")
             if truth:

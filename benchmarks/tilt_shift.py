@@ -175,7 +175,7 @@ def main() -> None:
     rec.install()
     if args.unroll:
         camera.unpack = unrolled
-    if args.unroll_spread is not None:  # set before the sub-maps join the verifier (`Verifier.add` applies it)
+    if args.unroll_spread is not None:  # on the verifier (`Verifier.verify` applies it)
         from_config = verify.Verifier.from_config.__func__
         verify.Verifier.from_config = classmethod(
             lambda cls, *a, **k: setattr(v := from_config(cls, *a, **k), "unroll_spread_deg", args.unroll_spread) or v)

@@ -135,7 +135,7 @@ BREAKS = {
     "level-setting-ignored": Break("estimator.level_beyond_tilt never reaches the verifier (always off)",
                                    ["tests/test_verify.py::test_a_pose_is_held_level_beyond_level_beyond_tilt_times_"
                                     "its_sub_maps_largest_fitted_tilt"]),
-    "roll-kept": Break("a one-way sub-map's common roll is never taken off (camera.unrolled returns the poses as fitted)",
+    "roll-kept": Break("a one-way sub-map's common roll never taken off (camera.unrolled: the poses as fitted)",
                        ["tests/test_camera.py::test_a_one_way_sub_maps_common_roll_is_taken_off_and_its_ground_lies_"
                         "under_its_tags_again",
                         "tests/test_verify.py::test_a_one_way_sub_maps_common_roll_is_taken_off_at_query_time_where_"

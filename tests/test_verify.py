@@ -402,8 +402,8 @@ def test_a_pose_is_held_level_beyond_level_beyond_tilt_times_its_sub_maps_larges
 
 def test_a_one_way_sub_maps_common_roll_is_taken_off_at_query_time_where_unroll_spread_deg_says_the_camera_is_level():
     """`estimator.unroll_spread_deg` reaches the verifier, which takes each one-way sub-map's common roll (−1.5°) off
-    before it registers a query, where the map's rolls spread (pooled) less than it (0.2° < 1°, the default); not where
-    it is 0, nor where the camera really rolls (3°); a sub-map added later counts too."""
+    before it registers a query, where the map's rolls spread (pooled) less than it (0.2° < 1°, the default); not
+    where it is 0, nor where the camera really rolls (3°); a sub-map added later counts too."""
     from skyloc.registration import camera
 
     rng = np.random.default_rng(1)
