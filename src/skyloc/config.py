@@ -176,6 +176,12 @@ class EstimatorConfig:
     # in every null map) and Brighton's line 2; no simulated or NAIP frame moves (docs/registration.md, "Eighth
     # round: tilt for shift").
     level_beyond_tilt: float = 0.0
+    # Where a map's fitted rolls spread (pooled over its sub-maps) less than this (degrees: a camera held level, a
+    # gimbal), each sub-map flown one way has its common roll beyond that spread taken off at query time: its GPS tags
+    # cannot see such a roll (`camera.unrolled`). The three gimballed real rows gain 0.24-0.69 m a frame (median), in
+    # every null map; Seneca (3°), the simulated rows and NAIP move no frame (docs/registration.md, "Eighth round: the
+    # roll a one-way line cannot see"). 0: the poses as fitted (before).
+    unroll_spread_deg: float = 1.0
     # Correct each candidate flown the other way by the GPS tags' offset from the images that `skyloc learn` measured
     # where the map holds ground flown both ways (`skyloc.registration.offset`; none significant: no correction). Off by
     # default: on Seneca's split it loses (median 5.9 -> 6.7 m), the offset being no larger than one frame's own error.
@@ -288,6 +294,8 @@ class Config:
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
         if not e.level_beyond_tilt >= 0:
             raise SkylocError(f"config: estimator.level_beyond_tilt must be >= 0 (got {e.level_beyond_tilt!r})")
+        if not e.unroll_spread_deg >= 0:
+            raise SkylocError(f"config: estimator.unroll_spread_deg must be >= 0 (got {e.unroll_spread_deg!r})")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")

@@ -16,7 +16,7 @@ axis, image "up" is the nose; aerospace roll, pitch, yaw (ZYX, north-east-down),
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -32,6 +32,7 @@ GROUP_SHARE = 0.5  # a training frame's matches enter a joint pose only if the c
 MAX_RMS_PX = 2.0  # a pose whose inliers reproject worse than this is not trusted (Seneca: 0.8–1.9 px)
 LEVEL_SIGMA_RAD = math.radians(0.01)  # a pose "held level": roll and pitch pinned to 0 (`locate`'s `tilt_limit_deg`)
 LEVEL_RMS_RATIO = 1.5  # ... taken where it reprojects the inliers within this factor of the tilted pose's RMS
+ONE_HEADING_DEG = 20.0  # a sub-map whose fitted yaws lie (median) closer to their mean: flown one way (`one_heading`)
 MAX_TILT_DEG = 20.0  # a query pose tilted more is not trusted (Seneca's fitted training frames: |tilt| p90 ~10°)
 HEIGHT_RANGE = (0.6, 1.6)  # the query's height over the training frames' (the same flight, about the same height)
 FD_STEP = np.finfo(np.float64).eps ** 0.5  # scipy's relative step for 2-point differences (`_level_prior`)
@@ -74,6 +75,7 @@ class Poses:
     focal: np.ndarray  # (n,)
     ground_z: float
     tilt_rms: float = float("nan")
+    fixed: np.ndarray | None = None  # (n,) frames whose pose is exact, not fitted (a prior map's views)
 
     @property
     def tilt_max_deg(self) -> float:
@@ -308,7 +310,62 @@ def unpack(arrays: dict[str, np.ndarray]) -> Poses | None:
         return None
     return Poses(np.asarray(arrays["pose_angles"], float), np.asarray(arrays["pose_centres"], float),
                  np.asarray(arrays["pose_focal"], float), float(arrays["pose_ground_z"][0]),
-                 float(arrays["pose_tilt_rms"][0]))
+                 float(arrays["pose_tilt_rms"][0]),
+                 np.asarray(arrays["pose_fixed"], bool) if "pose_fixed" in arrays else None)
+
+
+def yaw_spread_deg(poses: Poses) -> float:
+    """The fitted frames' median angle (degrees) off their mean yaw: small for a sub-map flown one way (the median:
+    a frame fitted at the turn does not make a line observe its roll)."""
+    yaw = poses.angles[np.isfinite(poses.angles).all(axis=1), 2]
+    if not len(yaw):
+        return float("nan")
+    turn = np.exp(1j * yaw)
+    return math.degrees(float(np.median(np.abs(np.angle(turn * np.conj(turn.mean()))))))
+
+
+def one_heading(poses: Poses) -> bool:
+    """Whether a sub-map's fitted frames (at least two, none exact) were all flown one way (`ONE_HEADING_DEG`): a roll
+    common to them moves all their ground the same way, by h·tan(roll), which their GPS baselines cannot see. A turn,
+    or lines flown both ways, turns that shift with the heading, and the tags do see it; frames with exact poses (a
+    prior map's views, `Poses.fixed`) pin it."""
+    return bool(np.isfinite(poses.tilt_rms) and (poses.fixed is None or not poses.fixed.any())
+                and np.isfinite(poses.angles).all(axis=1).sum() >= 2 and yaw_spread_deg(poses) < ONE_HEADING_DEG)
+
+
+def roll_spread_deg(submaps: list[Poses]) -> float:
+    """How much the camera really rolls (degrees): the fitted frames' roll about their own sub-map's mean, pooled over
+    the sub-maps with two fitted frames or more and none exact (a gimbal held level: under 1°; an aircraft without
+    one: a few degrees). NaN where no sub-map has two."""
+    squares, dof = 0.0, 0
+    for poses in submaps:
+        if not np.isfinite(poses.tilt_rms) or (poses.fixed is not None and poses.fixed.any()):
+            continue
+        roll = poses.angles[np.isfinite(poses.angles).all(axis=1), 0]
+        if len(roll) >= 2:
+            squares, dof = squares + float(np.sum((roll - roll.mean()) ** 2)), dof + len(roll) - 1
+    return math.degrees(math.sqrt(squares / dof)) if dof else float("nan")
+
+
+def unrolled(poses: Poses, beyond_deg: float) -> Poses:
+    """The poses with their fitted frames' common (mean) roll taken off where they were all flown one way
+    (`one_heading`) and it is larger than `beyond_deg`, else as they are. For a camera held level within
+    `beyond_deg` (`roll_spread_deg`), a whole line's common roll beyond it is not the camera's, and the tags cannot
+    have seen it (docs/registration.md, "Eighth round: the roll a one-way line cannot see")."""
+    known = np.isfinite(poses.angles).all(axis=1)
+    if not one_heading(poses) or not abs(math.degrees(float(poses.angles[known, 0].mean()))) > beyond_deg:
+        return poses
+    out = poses.angles.copy()
+    out[known, 0] -= out[known, 0].mean()
+    return replace(poses, angles=out)
+
+
+def unroll_map(fitted: dict[int, Poses], limit_deg: float) -> dict[int, Poses]:
+    """A map's sub-maps' poses (by id) for the query: where their rolls spread (pooled, `roll_spread_deg`) less than
+    `limit_deg`, the camera is held level, and each sub-map flown one way whose common roll exceeds that spread has it
+    taken off (`unrolled`); else the poses as fitted (`estimator.unroll_spread_deg`)."""
+    spread = roll_spread_deg(list(fitted.values()))
+    return {k: unrolled(p, spread) if spread < limit_deg else p for k, p in fitted.items()}
 
 
 def factors(poses: Poses, sizes: np.ndarray) -> np.ndarray:
