@@ -1,3 +1,3 @@
 """skyloc: a UAV's position from a single camera image, learnt in flight from GPS-tagged frames."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
