@@ -153,6 +153,11 @@ class EstimatorConfig:
     # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
     # docs/registration.md, "Large errors on the real flights".
     prior_straight_deg: float = 30.0
+    # Along the track, a closing sub-map's first frames registered to the last frames of the sub-map written before
+    # it tie its fit to that one's ground (`registration.posefit.Anchor`), weighing for a shift of the whole sub-map
+    # as many frames as that sub-map fitted (and its own anchors), at most this many; 0: each sub-map fitted alone
+    # (the way before). docs/registration.md, "Eighth round: why the sub-maps disagree".
+    pose_anchor_frames: float = 0.0
     # Along the track, a closing sub-map's frame whose tag its own registrations contradict and the map's earlier
     # passes flown the same way do not vouch for is left unposed, its registrations dropped
     # (`registration.tagcheck`; false: every tag trusted, the way before). docs/registration.md, "Wrong GPS tags".
@@ -276,6 +281,8 @@ class Config:
             raise SkylocError(f"config: estimator.fallback must be 'model' or 'candidates' (got {e.fallback!r})")
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
+        if not e.pose_anchor_frames >= 0:
+            raise SkylocError(f"config: estimator.pose_anchor_frames must be ≥ 0 (0: off), not {e.pose_anchor_frames!r}")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")

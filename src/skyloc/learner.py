@@ -118,7 +118,12 @@ class Learner:
         if self.estimator.scope == "continual" and self.manifest.global_model is not None:
             self._state = mapstore.load_global_model(self.map_dir, self.manifest)
         self._camera = config.estimator.refine and config.estimator.placement == "camera"
-        self._posing = posefit.SessionPoses(config.estimator.check_fit, config.estimator.prior_straight_deg)
+        self._posing = posefit.SessionPoses(config.estimator.check_fit, config.estimator.prior_straight_deg,
+                                            anchor_cap=config.estimator.pose_anchor_frames)
+        # per frame the tag check remembers: its fitted camera (centre, rotation, intrinsics) or None; per sub-map
+        # there: what it weighs as anchors (`_anchored`)
+        self._earlier: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
+        self._weights: list[float] = []
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
         # along the track, each closing sub-map's tags checked against the earlier passes (`registration.tagcheck`)
         self._tags = tagcheck.TagCheck(self._registrar) \
@@ -235,13 +240,19 @@ class Learner:
             factors = factorfit.factors_from_pairs(track, group.offsets, group.relations)
             if self.config.estimator.check_fit and not factorfit.explains_gps(track, group.offsets, factors):
                 factors = factorfit.factors_from_pairs(track, group.offsets)  # frame by frame, not tied together
-            poses = self._poses(group, track, factors) if self._camera else None  # fills factors from prior poses
+            poses = self._poses(group, track, factors, wrong) if self._camera else None  # fills factors, prior poses
             factors[wrong] = np.nan  # a wrong tag places no query
             if poses is not None:
                 poses.angles[wrong] = np.nan
             if self._tags:
                 remembered = (track, keypoints, factors, courses)
             refine = packing.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
+            if self._tags:
+                fitted = self._posing.fitted if poses is not None else np.zeros(n, bool)
+                self._earlier += [(poses.centres[k].copy(), camera.rotation(*poses.angles[k]),
+                                   camera.matrix(poses.focal[k], tuple(keypoints[k].size)))
+                                  if fitted[k] and not wrong[k] else None for k in range(n)]
+                self._weights.append(self._posing.weight if poses is not None else 0.0)
             fixed = np.array([f.angles is not None for f in group.frames])
             if fixed.any():
                 refine["pose_fixed"] = fixed
@@ -274,14 +285,34 @@ class Learner:
             self._open = Group()
         return record
 
-    def _poses(self, group: Group, track: np.ndarray, factors: np.ndarray) -> camera.Poses:
+    def _poses(self, group: Group, track: np.ndarray, factors: np.ndarray, wrong: np.ndarray) -> camera.Poses:
         """The sub-map's fitted cameras (`posefit.SessionPoses`; fills `factors` from prior poses), and the next
         sub-maps lengthened to the fitted height's footprint."""
         focal = np.array([f.focal for f in group.frames])
         poses = self._posing.fit(track, group.pairs, np.array([f.keypoints.size for f in group.frames]), focal,
-                                 factors, [f.angles for f in group.frames], group.ground_z)
+                                 factors, [f.angles for f in group.frames], group.ground_z, self._anchored(wrong))
         self._lengthen(focal)
         return poses
+
+    def _anchored(self, wrong: np.ndarray) -> list[posefit.Anchor]:
+        """The tag check's registrations of the closing sub-map's frames (not `wrong`) to earlier frames flown the
+        same way (`tagcheck.TagCheck.found`), where those have a fitted pose, as anchors
+        (`estimator.pose_anchor_frames`): each earlier sub-map weighs what it weighed when written, shared among its
+        anchors."""
+        if self._posing.anchor_cap <= 0 or self._tags is None:
+            return []
+        kept = [(k, i, r) for k, i, r in self._tags.found if not wrong[k] and self._earlier[i] is not None]
+        per_submap = {}
+        for _, i, _ in kept:
+            s = int(self._tags.where[i, 0])
+            per_submap[s] = per_submap.get(s, 0) + 1
+        anchors = []
+        for k, i, r in kept:
+            centre, R, K = self._earlier[i]
+            s = int(self._tags.where[i, 0])
+            anchors.append(posefit.Anchor(k, centre, R, K, r.train_xy, r.query_xy,
+                                          self._weights[s] / per_submap[s]))
+        return anchors
 
     def _lengthen(self, focal: np.ndarray) -> None:
         """Along the track, the next sub-maps span at least `submap.footprints` footprint widths (the fitted heights

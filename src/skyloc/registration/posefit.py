@@ -26,8 +26,24 @@ LOSS_SCALE_PX = 5.0  # pair residuals beyond this (pixels) are down-weighted (so
 MIN_PRIOR_FRAMES = 5  # fitted frames (earlier sub-maps) needed before unregistered frames get a prior pose
 
 
+@dataclass
+class Anchor:
+    """A frame of an earlier sub-map, as that sub-map fixed it (never refitted): its camera centre (ENU), rotation
+    (camera → ENU), intrinsics, the inlier pixels it shares with frame `frame` of the closing sub-map (`pixels` in
+    the anchor, `partner` in that frame), and how many frames' tags it stands for (`frames`)."""
+
+    frame: int
+    centre: np.ndarray
+    R: np.ndarray
+    K: np.ndarray
+    pixels: np.ndarray
+    partner: np.ndarray
+    frames: float
+
+
 def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
-              sizes: np.ndarray, focal: np.ndarray, yaw0: np.ndarray, height0: float) -> camera.Poses:
+              sizes: np.ndarray, focal: np.ndarray, yaw0: np.ndarray, height0: float,
+              anchors: list[Anchor] = (), anchor_cap: float = 0.0) -> camera.Poses:
     """Attitudes, heights and the ground height of a sub-map's frames from the inlier pixel pairs of its
     registrations (`pairs[(i, j)] = (pixels in i, the same points' pixels in j)`).
 
@@ -37,6 +53,12 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
     it up), soft L1; plus weak priors (level camera, height near the GPS altitude), `LOSS_SCALE_PX` per
     standard deviation. `yaw0` (radians, from the similarity factors)
     and `height0` (a typical height above ground) start the fit. Frames in no pair keep NaN angles.
+
+    `anchors` (frames of earlier sub-maps, fixed) tie this sub-map's ground to theirs where they overlap, each
+    weighed so that for a shift of the whole sub-map it counts as much as the tilt priors of its `frames` frames
+    (all of them together at most `anchor_cap`): the earlier sub-maps' tags then average with this one's (which
+    a few frames' tilts cannot tell from a shift), where without them each sub-map's place is the mean of its own
+    few tags.
     """
     n = len(centres)
     used = sorted({i for pair in pairs for i in pair})
@@ -54,6 +76,20 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
         data.append((index[i], index[j], rays_i, rays_j, (focal[i] * sizes[i, 0] + focal[j] * sizes[j, 0]) / 2))
     m = len(used)
     base = np.array(centres, float)[used]
+    tied = []
+    anchors = [a for a in anchors if a.frame in index and a.frames > 0] if anchor_cap > 0 else []
+    scale = min(1.0, anchor_cap / sum(a.frames for a in anchors)) if anchors else 0.0
+    for a in anchors:
+        keep = np.sort(rng.choice(len(a.pixels), PAIR_POINTS, replace=False)) if len(a.pixels) > PAIR_POINTS \
+            else slice(None)
+        rays_j = camera.pixel_rays(np.asarray(a.partner, float)[keep], camera.matrix(focal[a.frame],
+                                                                                       tuple(sizes[a.frame])))
+        rays_a = camera.pixel_rays(np.asarray(a.pixels, float)[keep], a.K) @ a.R.T
+        # a common shift s costs the tilt priors of n frames n · (LOSS_SCALE_PX / TILT_PRIOR_RAD · s / h)², these
+        # rows points · (weight · s · f_px / h)²: equal at this weight
+        points = len(rays_j)
+        weight = math.sqrt(scale * a.frames / points) * LOSS_SCALE_PX / (TILT_PRIOR_RAD * focal[a.frame] * sizes[a.frame, 0])
+        tied.append((index[a.frame], a.centre, rays_a, rays_j, focal[a.frame] * sizes[a.frame, 0] * weight))
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         return x[:3 * m].reshape(m, 3), x[3 * m:4 * m], float(x[-1])
@@ -67,6 +103,10 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
             gb = _meet(base[b] + [0.0, 0.0, dz[b]], rb @ rots[b].T, g)
             height = max((base[a, 2] + dz[a] + base[b, 2] + dz[b]) / 2 - g, 1e-3)
             out.append((ga - gb).ravel() * (f_px / height))  # metres on the ground → pixels
+        for b, centre, ra, rb, f_px in tied:
+            height = max(base[b, 2] + dz[b] - g, 1e-3)
+            out.append((_meet(centre, ra, g) - _meet(base[b] + [0.0, 0.0, dz[b]], rb @ rots[b].T, g)).ravel()
+                       * (f_px / height))
         out.append(att[:, :2].ravel() * (LOSS_SCALE_PX / TILT_PRIOR_RAD))
         out.append(dz * (LOSS_SCALE_PX / HEIGHT_PRIOR_M))
         return np.concatenate(out)
@@ -74,7 +114,7 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
     x0 = np.concatenate([np.column_stack([np.zeros(m), np.zeros(m), yaw0[used]]).ravel(), np.zeros(m),
                          [poses.ground_z]])
     fit = least_squares(residuals, x0, loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac", max_nfev=100,
-                        jac_sparsity=_sparsity(data, m))
+                        jac_sparsity=_sparsity(data + [(b, b, rb, rb, 0.0) for b, _, _, rb, _ in tied], m))
     att, dz, g = unpack(fit.x)
     poses.angles[used] = att
     poses.centres[used, 2] += dz
@@ -110,7 +150,8 @@ def _meet(centre: np.ndarray, rays: np.ndarray, ground_z: float) -> np.ndarray:
 
 
 def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
-               sizes: np.ndarray, focal: np.ndarray, factors: np.ndarray) -> camera.Poses:
+               sizes: np.ndarray, focal: np.ndarray, factors: np.ndarray, anchors: list[Anchor] = (),
+               anchor_cap: float = 0.0) -> camera.Poses:
     """`fit_poses` started from the similarity fit: each frame's yaw from its pixel → ground factor (the compass
     azimuth of its image "up"), the height from the factors' scale (metres per pixel × focal length in pixels)."""
     up = factors * 1j  # image "up" (0, −1 px) is +1j in east/north-positive pixels
@@ -120,7 +161,7 @@ def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarra
     usable = {(i, j): p for (i, j), p in pairs.items() if known[i] and known[j]}
     if height0 <= 0:
         usable = {}
-    return fit_poses(centres, usable, sizes, focal, yaw0, height0)
+    return fit_poses(centres, usable, sizes, focal, yaw0, height0, anchors, anchor_cap)
 
 
 def track_azimuth(centres: np.ndarray, straight_deg: float = 0.0) -> np.ndarray:
@@ -187,15 +228,20 @@ class SessionPoses:
     straight_deg: float  # `estimator.prior_straight_deg` (`track_azimuth`)
     heights: list[float] = field(default_factory=list)  # fitted heights above ground of this session's posed frames
     yaw_offsets: list[float] = field(default_factory=list)  # their yaw less the flight direction (radians)
+    anchor_cap: float = 0.0  # `estimator.pose_anchor_frames`: the most frames an earlier sub-map's anchors weigh
+    weight: float = 0.0  # what the sub-map fitted last weighs as anchors (its fitted frames and its anchors', capped)
+    fitted: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # the last sub-map's fitted frames
 
     def fit(self, track: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], sizes: np.ndarray,
             focal: np.ndarray, factors: np.ndarray, exact: list[np.ndarray | None],
-            ground_z: float | None) -> camera.Poses:
+            ground_z: float | None, anchors: list[Anchor] = ()) -> camera.Poses:
         """A closing sub-map's cameras (`fit_submap` from its similarity `factors`); frames with an `exact` attitude
         (a prior map's rendered views, over the ground at `ground_z`) keep it; frames without a registration get a
-        prior pose from what earlier sub-maps fitted (`with_priors`), and then a factor from it (in `factors`)."""
+        prior pose from what earlier sub-maps fitted (`with_priors`), and then a factor from it (in `factors`).
+        `anchors` (earlier sub-maps' frames where they overlap) weigh their `frames`, up to `anchor_cap` in all."""
         fixed = np.array([a is not None for a in exact])
-        poses = fit_submap(track, pairs, sizes, focal, factors)
+        anchors = list(anchors) if self.anchor_cap > 0 else []
+        poses = fit_submap(track, pairs, sizes, focal, factors, anchors, self.anchor_cap)
         if fixed.any():  # rendered views: their exact poses, over the ground they were rendered on
             poses.angles[fixed] = np.array([a for a in exact if a is not None])
             poses.centres[fixed] = track[fixed]
@@ -215,6 +261,9 @@ class SessionPoses:
             offset = float(np.angle(np.mean(np.exp(1j * offsets)))) if len(offsets) else 0.0
             poses, prior = with_priors(poses, float(np.median(self.heights)), offset, self.straight_deg)
             factors[prior] = camera.factors(poses, sizes)[prior]
+        tied = sum(a.frames for a in anchors if fitted[a.frame])
+        self.weight = min(self.anchor_cap, float(fitted.sum()) + tied)
+        self.fitted = fitted
         self.heights.extend(poses.centres[fitted, 2] - poses.ground_z)
         self.yaw_offsets.extend(yaw_offsets(poses, fitted, self.straight_deg))
         return poses

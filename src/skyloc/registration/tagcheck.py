@@ -79,6 +79,7 @@ class TagCheck:
         self._reload: list[Callable[[], list[register.Keypoints]] | None] = []  # per sub-map remembered
         self._held: OrderedDict[int, list[register.Keypoints]] = OrderedDict()  # sub-map → keypoints, last used last
         self.reads = 0  # sub-maps read back
+        self.found: list[tuple[int, int, register.Registration]] = []  # the last `flag`'s: (its frame, earlier, r)
 
     def keypoints(self, i: int) -> register.Keypoints:
         """Earlier frame i's keypoints (its sub-map's read back where they are not held)."""
@@ -99,8 +100,10 @@ class TagCheck:
                 return
             del self._held[oldest]
 
-    def residuals(self, enu: np.ndarray, keypoints: register.Keypoints, course: float) -> list[float]:
-        """The frame's residuals against earlier frames flown the same way nearby (metres)."""
+    def residuals(self, enu: np.ndarray, keypoints: register.Keypoints, course: float,
+                  found: list[tuple[int, register.Registration]] | None = None) -> list[float]:
+        """The frame's residuals against earlier frames flown the same way nearby (metres); each registration
+        behind one is appended to `found` as (earlier frame, registration)."""
         if not np.isfinite(course) or not len(self.ground):
             return []
         widths = self.widths[np.isfinite(self.widths)]
@@ -115,6 +118,8 @@ class TagCheck:
             if r is None or r.inliers < 2 * register.MIN_INLIERS:
                 continue
             offset = register.relation(r, keypoints, earlier)[0]  # the frame's centre in the earlier one
+            if found is not None:
+                found.append((int(i), r))
             out.append(float(abs(complex(*self.ground[i]) + self.factors[i] * offset - complex(*enu[:2]))))
         return out
 
@@ -124,8 +129,11 @@ class TagCheck:
         bad = np.zeros(len(track), bool)
         vouch = float(np.median(self.history)) if len(self.history) >= MIN_HISTORY else float("nan")
         measured: list[float] = []
+        self.found = []
         for k in range(len(track)):
-            residuals = self.residuals(track[k], keypoints[k], float(courses[k]))
+            found: list[tuple[int, register.Registration]] = []
+            residuals = self.residuals(track[k], keypoints[k], float(courses[k]), found)
+            self.found += [(k, i, r) for i, r in found]
             measured += residuals
             bad[k] = bool(residuals) and np.isfinite(vouch) and min(residuals) > vouch and contradicted(track, offsets, k)
         self.history += measured
