@@ -23,19 +23,24 @@ PAIR_POINTS = 60  # inlier pairs per registration used by the pose fit (evenly s
 TILT_PRIOR_RAD = math.radians(5.0)  # roll and pitch are pulled towards level with this standard deviation
 HEIGHT_PRIOR_M = 3.0  # each frame's height may differ from its GPS altitude by about this much
 LOSS_SCALE_PX = 5.0  # pair residuals beyond this (pixels) are down-weighted (soft L1); a prior's σ weighs as much
+TAG_PRIOR_M = 2.5  # with anchors: each centre may leave its GPS tag by about this (the tags' white noise, Seneca)
 MIN_PRIOR_FRAMES = 5  # fitted frames (earlier sub-maps) needed before unregistered frames get a prior pose
 
 
 @dataclass
 class Anchor:
     """A frame of an earlier sub-map, as that sub-map fixed it (never refitted): its camera centre (ENU), rotation
-    (camera → ENU), intrinsics, the inlier pixels it shares with frame `frame` of the closing sub-map (`pixels` in
-    the anchor, `partner` in that frame), and how many frames' tags it stands for (`frames`)."""
+    (camera → ENU), intrinsics and ground height, the inlier pixels it shares with frame `frame` of the closing
+    sub-map (`pixels` in the anchor, `partner` in that frame), and how many frames' tags it stands for (`frames`).
+    Its pixels cast on its ground are fixed ground points for the closing fit (not cast on the closing sub-map's
+    ground: two rays from wrong tags would meet at a wrong height, and the fit would move its ground, not its
+    place)."""
 
     frame: int
     centre: np.ndarray
     R: np.ndarray
     K: np.ndarray
+    ground_z: float
     pixels: np.ndarray
     partner: np.ndarray
     frames: float
@@ -61,7 +66,8 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
     few tags.
     """
     n = len(centres)
-    used = sorted({i for pair in pairs for i in pair})
+    anchors = [a for a in anchors if a.frames > 0 and np.isfinite(yaw0[a.frame])] if anchor_cap > 0 else []
+    used = sorted({i for pair in pairs for i in pair} | {a.frame for a in anchors})
     poses = camera.Poses(np.full((n, 3), np.nan), np.array(centres, float), np.asarray(focal, float),
                   float(np.median(centres[:, 2]) - height0))
     if not used or not np.isfinite(yaw0[used]).all():
@@ -76,68 +82,79 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
         data.append((index[i], index[j], rays_i, rays_j, (focal[i] * sizes[i, 0] + focal[j] * sizes[j, 0]) / 2))
     m = len(used)
     base = np.array(centres, float)[used]
+    free = anchor_cap > 0  # each centre may leave its tag (σ TAG_PRIOR_M): what the anchors can move
     tied = []
-    anchors = [a for a in anchors if a.frame in index and a.frames > 0] if anchor_cap > 0 else []
     scale = min(1.0, anchor_cap / sum(a.frames for a in anchors)) if anchors else 0.0
     for a in anchors:
         keep = np.sort(rng.choice(len(a.pixels), PAIR_POINTS, replace=False)) if len(a.pixels) > PAIR_POINTS \
             else slice(None)
         rays_j = camera.pixel_rays(np.asarray(a.partner, float)[keep], camera.matrix(focal[a.frame],
                                                                                        tuple(sizes[a.frame])))
-        rays_a = camera.pixel_rays(np.asarray(a.pixels, float)[keep], a.K) @ a.R.T
-        # a common shift s costs the tilt priors of n frames n · (LOSS_SCALE_PX / TILT_PRIOR_RAD · s / h)², these
-        # rows points · (weight · s · f_px / h)²: equal at this weight
-        points = len(rays_j)
-        weight = math.sqrt(scale * a.frames / points) * LOSS_SCALE_PX / (TILT_PRIOR_RAD * focal[a.frame] * sizes[a.frame, 0])
-        tied.append((index[a.frame], a.centre, rays_a, rays_j, focal[a.frame] * sizes[a.frame, 0] * weight))
+        fixed = _meet(a.centre, camera.pixel_rays(np.asarray(a.pixels, float)[keep], a.K) @ a.R.T, a.ground_z)
+        # a common shift s of the sub-map costs the tag priors of n frames n · (LOSS_SCALE_PX / TAG_PRIOR_M · s)²,
+        # these rows points · (weight · s)²: equal at this weight (per metre)
+        weight = math.sqrt(scale * a.frames / len(rays_j)) * LOSS_SCALE_PX / TAG_PRIOR_M
+        tied.append((index[a.frame], fixed, a.ground_z, rays_j, weight))
 
-    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        return x[:3 * m].reshape(m, 3), x[3 * m:4 * m], float(x[-1])
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        shift = x[4 * m:6 * m].reshape(m, 2) if free else np.zeros((m, 2))
+        return x[:3 * m].reshape(m, 3), x[3 * m:4 * m], shift, float(x[-1])
 
     def residuals(x: np.ndarray) -> np.ndarray:
-        att, dz, g = unpack(x)
+        att, dz, shift, g = unpack(x)
         rots = [camera.rotation(*a) for a in att]
+        at = base + np.column_stack([shift, dz])
         out = []
         for a, b, ra, rb, f_px in data:
-            ga = _meet(base[a] + [0.0, 0.0, dz[a]], ra @ rots[a].T, g)
-            gb = _meet(base[b] + [0.0, 0.0, dz[b]], rb @ rots[b].T, g)
-            height = max((base[a, 2] + dz[a] + base[b, 2] + dz[b]) / 2 - g, 1e-3)
+            ga = _meet(at[a], ra @ rots[a].T, g)
+            gb = _meet(at[b], rb @ rots[b].T, g)
+            height = max((at[a, 2] + at[b, 2]) / 2 - g, 1e-3)
             out.append((ga - gb).ravel() * (f_px / height))  # metres on the ground → pixels
-        for b, centre, ra, rb, f_px in tied:
-            height = max(base[b, 2] + dz[b] - g, 1e-3)
-            out.append((_meet(centre, ra, g) - _meet(base[b] + [0.0, 0.0, dz[b]], rb @ rots[b].T, g)).ravel()
-                       * (f_px / height))
+        for b, points, z, rb, weight in tied:  # fixed ground points: this frame's rays meet their height there,
+            out.append((points - _meet(at[b], rb @ rots[b].T, z)).ravel() * weight)  # and the ground is theirs
+            out.append([(g - z) * weight * math.sqrt(len(rb)) * TAG_PRIOR_M / HEIGHT_PRIOR_M])
         out.append(att[:, :2].ravel() * (LOSS_SCALE_PX / TILT_PRIOR_RAD))
         out.append(dz * (LOSS_SCALE_PX / HEIGHT_PRIOR_M))
+        if free:
+            out.append(shift.ravel() * (LOSS_SCALE_PX / TAG_PRIOR_M))
         return np.concatenate(out)
 
     x0 = np.concatenate([np.column_stack([np.zeros(m), np.zeros(m), yaw0[used]]).ravel(), np.zeros(m),
-                         [poses.ground_z]])
+                         np.zeros(2 * m if free else 0), [poses.ground_z]])
     fit = least_squares(residuals, x0, loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac", max_nfev=100,
-                        jac_sparsity=_sparsity(data + [(b, b, rb, rb, 0.0) for b, _, _, rb, _ in tied], m))
-    att, dz, g = unpack(fit.x)
+                        jac_sparsity=_sparsity(data, m, free, [(b, len(rb)) for b, _, _, rb, _ in tied]))
+    att, dz, shift, g = unpack(fit.x)
     poses.angles[used] = att
+    poses.centres[used, :2] += shift
     poses.centres[used, 2] += dz
     poses.ground_z = g
     poses.tilt_rms = float(np.sqrt(np.mean(att[:, :2] ** 2)))
     return poses
 
 
-def _sparsity(data: list[tuple[int, int, np.ndarray, np.ndarray, float]], m: int) -> np.ndarray:
+def _sparsity(data: list[tuple[int, int, np.ndarray, np.ndarray, float]], m: int, free: bool = False,
+              tied: list[tuple[int, int]] = ()) -> np.ndarray:
     """Which unknowns each residual of `fit_poses` depends on: a pair's rows on its two frames and the ground
-    height, a prior's row on its one unknown (finite differences then take a few evaluations, not 4m + 1)."""
+    height, a prior's row on its one unknown (finite differences then take a few evaluations, not 4m + 1);
+    `free`: with each frame's east/north shift from its tag (2m more unknowns, before the ground height), and
+    `tied` (frame, points) the anchors' rows (2 per point and the ground's) on their frame and the ground."""
+    width = (6 if free else 4) * m + 1
     rows = []
-    for a, b, ra, _, _ in data:
-        block = np.zeros((2 * len(ra), 4 * m + 1), bool)
+    for a, b, count in [(a, b, 2 * len(ra)) for a, b, ra, _, _ in data] + [(b, b, 2 * k + 1) for b, k in tied]:
+        block = np.zeros((count, width), bool)
         for k in (a, b):
             block[:, 3 * k:3 * k + 3] = True
             block[:, 3 * m + k] = True
+            if free:
+                block[:, 4 * m + 2 * k:4 * m + 2 * k + 2] = True
         block[:, -1] = True
         rows.append(block)
-    priors = np.zeros((3 * m, 4 * m + 1), bool)
+    priors = np.zeros(((5 if free else 3) * m, width), bool)
     for k in range(m):
         priors[2 * k, 3 * k] = priors[2 * k + 1, 3 * k + 1] = True
         priors[2 * m + k, 3 * m + k] = True
+        if free:
+            priors[3 * m + 2 * k, 4 * m + 2 * k] = priors[3 * m + 2 * k + 1, 4 * m + 2 * k + 1] = True
     return np.concatenate(rows + [priors])
 
 
@@ -160,7 +177,7 @@ def fit_submap(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarra
     height0 = float(np.median(np.abs(factors[known]) * focal[known] * sizes[known, 0])) if known.any() else 0.0
     usable = {(i, j): p for (i, j), p in pairs.items() if known[i] and known[j]}
     if height0 <= 0:
-        usable = {}
+        usable, anchors = {}, ()
     return fit_poses(centres, usable, sizes, focal, yaw0, height0, anchors, anchor_cap)
 
 
