@@ -189,6 +189,8 @@ BREAKS = {
     "breakdown-2b-unturned": Break("benchmarks/error_breakdown.py predicts no tag offset for a query flown the other "
                                    "way (the training frame's heading taken as the query's)",
                                    ["tests/test_error_breakdown.py"]),
+    "anchors-ignored": Break("a closing sub-map's fit ignores the earlier sub-maps' frames it registered to "
+                             "(`posefit.Anchor`, `estimator.pose_anchor_frames`)", ["tests/test_pose_anchors.py"]),
     "tag-trusted": Break("every GPS tag of a closing sub-map is trusted (no frame is ever judged wrongly tagged)",
                          ["tests/test_prior_poses.py"]),
     "sequence-raw": Break("the sequence filter returns the raw fix", ["tests/test_sequence.py"]),
@@ -584,6 +586,13 @@ def _breakdown_2b_unturned() -> None:
     error_breakdown.two_b = lambda b, trained_deg, query_deg, *args, **kwargs: real(b, query_deg, query_deg)
 
 
+def _anchors_ignored() -> None:
+    from skyloc.registration import posefit
+
+    real = posefit.fit_poses
+    posefit.fit_poses = lambda c, p, s, f, y, h, anchors=(), anchor_cap=0.0: real(c, p, s, f, y, h, (), anchor_cap)
+
+
 def _fallback_spread_ignored() -> None:
     from skyloc import fallback
 
@@ -764,7 +773,7 @@ def apply(name: str) -> None:
          "fit-unchecked": _fit_unchecked, "prior-any-path": _prior_any_path,
          "tag-offset-never": _tag_offset_never, "tag-offset-uncorrected": _tag_offset_uncorrected,
          "tag-trusted": _tag_trusted, "fallback-model": _fallback_model,
-         "breakdown-2b-unturned": _breakdown_2b_unturned,
+         "breakdown-2b-unturned": _breakdown_2b_unturned, "anchors-ignored": _anchors_ignored,
          "fallback-spread-ignored": _fallback_spread_ignored, "outside-sigma-ignored": _outside_sigma_ignored,
          "outside-one-footprint": _outside_one_footprint, "offset-unturned": _offset_unturned,
          "rival-unexplained": _rival_unexplained, "offset-prior-unturned": _offset_prior_unturned,

@@ -2,7 +2,7 @@
 
 Synthetic geometry, no images: level cameras 100 m over flat ground, the closing sub-map's three tags all 5 m east
 of the truth (a shift its own tilt priors cannot tell from the truth), and an earlier frame with its exact pose
-overlapping its last frame. The anchors pull the sub-map's ground toward the earlier frame's as far as they weigh."""
+overlapping its last frame. The anchors pull the sub-map's ground toward the earlier frame's, the more the more they weigh."""
 
 import numpy as np
 
@@ -55,14 +55,15 @@ def _ground_error(poses: camera.Poses, truth: np.ndarray, i: int) -> float:
     return float(np.linalg.norm(poses.ground(i, centre, SIZE)[0, :2] - truth[i, :2]))
 
 
-def test_anchors_pull_the_sub_map_toward_the_earlier_ground_as_far_as_they_weigh():
+def test_anchors_pull_the_sub_map_toward_the_earlier_ground_by_their_weight():
     alone, truth = _fit(0.0)
     assert abs(_ground_error(alone, truth, 0) - 5.0) < 0.5  # each sub-map alone: where its tags say
-    even, _ = _fit(3.0)  # the earlier sub-map weighs as much as this one's three frames: about halfway
-    assert 1.5 < _ground_error(even, truth, 0) < 3.5
+    light, _ = _fit(1.0)  # one frame's worth against this sub-map's three: part of the way (the tilts help it
+    assert 0.5 < _ground_error(light, truth, 0) < 4.0  # along, so more than a quarter)
     heavy, _ = _fit(300.0)
-    assert _ground_error(heavy, truth, 0) < 1.0
-    assert _ground_error(heavy, truth, 2) < 1.0
+    assert _ground_error(heavy, truth, 0) < 0.5
+    assert _ground_error(heavy, truth, 2) < 0.5
+    assert abs(heavy.ground_z) < 0.5  # the ground held at the earlier sub-map's, not moved to meet wrong rays
 
 
 def test_a_frame_registered_only_to_the_earlier_sub_map_is_fitted_on_it():

@@ -153,10 +153,12 @@ class EstimatorConfig:
     # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
     # docs/registration.md, "Large errors on the real flights".
     prior_straight_deg: float = 30.0
-    # Along the track, a closing sub-map's first frames registered to the last frames of the sub-map written before
-    # it tie its fit to that one's ground (`registration.posefit.Anchor`), weighing for a shift of the whole sub-map
-    # as many frames as that sub-map fitted (and its own anchors), at most this many; 0: each sub-map fitted alone
-    # (the way before). docs/registration.md, "Eighth round: why the sub-maps disagree".
+    # Along the track, the earlier frames flown the same way that the tag check registered a closing sub-map's frames
+    # to are ground control points for its pose fit, its centres free to leave their tags by about 2.5 m
+    # (`registration.posefit.Anchor`): each earlier sub-map weighs as many frames as it fitted (and its own
+    # anchors'), at most this many in all; 0: each sub-map fitted alone on its tags (the way before, the default:
+    # the sub-maps then agree, 9.4 → 4.2 m on Seneca, but the real rows' errors do not follow).
+    # docs/registration.md, "Eighth round: why the sub-maps disagree".
     pose_anchor_frames: float = 0.0
     # Along the track, a closing sub-map's frame whose tag its own registrations contradict and the map's earlier
     # passes flown the same way do not vouch for is left unposed, its registrations dropped

@@ -5,8 +5,9 @@ ground height are fitted when the sub-map closes, so that every inlier pair of t
 casts its two rays onto one ground point (`fit_poses`, started from the similarity fit by `fit_submap`). A training
 frame that registered with no neighbour (little overlap, a turn, water) gets a prior pose: level, yawed along the
 flight direction as the fitted frames are, at their typical height (`with_priors`, the direction by
-`track_azimuth`), so a query that registers to it is placed too. The poses themselves, and a query's pose from them,
-are `skyloc.registration.camera`'s.
+`track_azimuth`), so a query that registers to it is placed too. With `estimator.pose_anchor_frames` (off by default)
+the frames of earlier sub-maps the tag check registered the closing one to are ground control points for its fit
+(`Anchor`). The poses themselves, and a query's pose from them, are `skyloc.registration.camera`'s.
 """
 
 from __future__ import annotations
@@ -59,11 +60,13 @@ def fit_poses(centres: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray
     standard deviation. `yaw0` (radians, from the similarity factors)
     and `height0` (a typical height above ground) start the fit. Frames in no pair keep NaN angles.
 
-    `anchors` (frames of earlier sub-maps, fixed) tie this sub-map's ground to theirs where they overlap, each
-    weighed so that for a shift of the whole sub-map it counts as much as the tilt priors of its `frames` frames
-    (all of them together at most `anchor_cap`): the earlier sub-maps' tags then average with this one's (which
-    a few frames' tilts cannot tell from a shift), where without them each sub-map's place is the mean of its own
-    few tags.
+    `anchors` (frames of earlier sub-maps, never refitted; `anchor_cap` > 0) are ground control points: the rays
+    of this sub-map's frame through their pixels must meet the earlier frame's ground points, and this sub-map's
+    ground height is tied to theirs. With them each centre may leave its tag (east/north, `TAG_PRIOR_M` per
+    standard deviation, soft L1 like the rest), so that the sub-map can move as a whole: each anchor weighs, for
+    such a shift, what the tag priors of its `frames` frames weigh (all together at most `anchor_cap`); the
+    frames' tilts let it move a little further. `anchor_cap` 0: centres fixed at the tags, no anchors (the fit
+    before). docs/registration.md, "Eighth round: why the sub-maps disagree".
     """
     n = len(centres)
     anchors = [a for a in anchors if a.frames > 0 and np.isfinite(yaw0[a.frame])] if anchor_cap > 0 else []
