@@ -2,7 +2,8 @@
 
 Synthetic geometry, no images: level cameras 100 m over flat ground, the closing sub-map's three tags all 5 m east
 of the truth (a shift its own tilt priors cannot tell from the truth), and an earlier frame with its exact pose
-overlapping its last frame. The anchors pull the sub-map's ground toward the earlier frame's, the more the more they weigh."""
+overlapping its last frame. The anchors pull the sub-map's ground toward the earlier frame's, the further the more
+they weigh."""
 
 import numpy as np
 

@@ -284,7 +284,8 @@ class Config:
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
         if not e.pose_anchor_frames >= 0:
-            raise SkylocError(f"config: estimator.pose_anchor_frames must be ≥ 0 (0: off), not {e.pose_anchor_frames!r}")
+            raise SkylocError(f"config: estimator.pose_anchor_frames must be ≥ 0 (0: off), "
+                              f"not {e.pose_anchor_frames!r}")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")

@@ -120,8 +120,8 @@ class Learner:
         self._camera = config.estimator.refine and config.estimator.placement == "camera"
         self._posing = posefit.SessionPoses(config.estimator.check_fit, config.estimator.prior_straight_deg,
                                             anchor_cap=config.estimator.pose_anchor_frames)
-        # per frame the tag check remembers: its fitted camera (centre, rotation, intrinsics, ground) or None; per sub-map
-        # there: what it weighs as anchors (`_anchored`)
+        # with pose anchors, per frame the tag check remembers: its fitted camera (centre, rotation, intrinsics,
+        # ground) or None; per sub-map there: what it weighs as anchors (`_anchored`)
         self._earlier: list[tuple[np.ndarray, np.ndarray, np.ndarray, float] | None] = []
         self._weights: list[float] = []
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
@@ -247,7 +247,7 @@ class Learner:
             if self._tags:
                 remembered = (track, keypoints, factors, courses)
             refine = packing.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
-            if self._tags:
+            if self._tags and self._posing.anchor_cap > 0:
                 fitted = self._posing.fitted if poses is not None else np.zeros(n, bool)
                 self._earlier += [(poses.centres[k].copy(), camera.rotation(*poses.angles[k]),
                                    camera.matrix(poses.focal[k], tuple(keypoints[k].size)), poses.ground_z)
