@@ -153,6 +153,13 @@ class EstimatorConfig:
     # neighbouring frames can lie on another line (frames left out, a turn). 0: any path (the way before).
     # docs/registration.md, "Large errors on the real flights".
     prior_straight_deg: float = 30.0
+    # Along the track, the earlier frames flown the same way that the tag check registered a closing sub-map's frames
+    # to are ground control points for its pose fit, its centres free to leave their tags by about 2.5 m
+    # (`registration.posefit.Anchor`): each earlier sub-map weighs as many frames as it fitted (and its own
+    # anchors'), at most this many in all; 0: each sub-map fitted alone on its tags (the way before, the default:
+    # the sub-maps then agree, 9.4 → 4.2 m on Seneca, but the real rows' errors do not follow).
+    # docs/registration.md, "Eighth round: why the sub-maps disagree".
+    pose_anchor_frames: float = 0.0
     # Along the track, a closing sub-map's frame whose tag its own registrations contradict and the map's earlier
     # passes flown the same way do not vouch for is left unposed, its registrations dropped
     # (`registration.tagcheck`; false: every tag trusted, the way before). docs/registration.md, "Wrong GPS tags".
@@ -292,10 +299,9 @@ class Config:
             raise SkylocError(f"config: estimator.fallback must be 'model' or 'candidates' (got {e.fallback!r})")
         if e.pose_fusion not in ("joint", "median"):
             raise SkylocError(f"config: estimator.pose_fusion must be 'joint' or 'median' (got {e.pose_fusion!r})")
-        if not e.level_beyond_tilt >= 0:
-            raise SkylocError(f"config: estimator.level_beyond_tilt must be >= 0 (got {e.level_beyond_tilt!r})")
-        if not e.unroll_spread_deg >= 0:
-            raise SkylocError(f"config: estimator.unroll_spread_deg must be >= 0 (got {e.unroll_spread_deg!r})")
+        for name in ("level_beyond_tilt", "unroll_spread_deg", "pose_anchor_frames"):  # 0: off
+            if not getattr(e, name) >= 0:
+                raise SkylocError(f"config: estimator.{name} must be >= 0 (0: off), not {getattr(e, name)!r}")
         if not 0 <= e.prior_straight_deg <= 180:
             raise SkylocError(f"config: estimator.prior_straight_deg must be in [0, 180] (0: any path), "
                               f"not {e.prior_straight_deg!r}")
