@@ -120,10 +120,6 @@ class Learner:
         self._camera = config.estimator.refine and config.estimator.placement == "camera"
         self._posing = posefit.SessionPoses(config.estimator.check_fit, config.estimator.prior_straight_deg,
                                             anchor_cap=config.estimator.pose_anchor_frames)
-        # with pose anchors, per frame the tag check remembers: its fitted camera (centre, rotation, intrinsics,
-        # ground) or None; per sub-map there: what it weighs as anchors (`_anchored`)
-        self._earlier: list[tuple[np.ndarray, np.ndarray, np.ndarray, float] | None] = []
-        self._weights: list[float] = []
         self._registrar = register.make_registrar(config.estimator, clahe=self.estimator.inputs != "keypoints")
         # along the track, each closing sub-map's tags checked against the earlier passes (`registration.tagcheck`)
         self._tags = tagcheck.TagCheck(self._registrar) \
@@ -248,11 +244,7 @@ class Learner:
                 remembered = (track, keypoints, factors, courses)
             refine = packing.pack(keypoints, factors) | (camera.pack(poses) if poses else {})
             if self._tags and self._posing.anchor_cap > 0:
-                fitted = self._posing.fitted if poses is not None else np.zeros(n, bool)
-                self._earlier += [(poses.centres[k].copy(), camera.rotation(*poses.angles[k]),
-                                   camera.matrix(poses.focal[k], tuple(keypoints[k].size)), poses.ground_z)
-                                  if fitted[k] and not wrong[k] else None for k in range(n)]
-                self._weights.append(self._posing.weight if poses is not None else 0.0)
+                self._posing.remember(poses, wrong, keypoints)
             fixed = np.array([f.angles is not None for f in group.frames])
             if fixed.any():
                 refine["pose_fixed"] = fixed
@@ -297,27 +289,11 @@ class Learner:
 
     def _anchored(self, wrong: np.ndarray, factors: np.ndarray,
                   keypoints: list[register.Keypoints]) -> list[posefit.Anchor]:
-        """The tag check's registrations of the closing sub-map's frames (not `wrong`) to earlier frames flown the
-        same way (`tagcheck.TagCheck.found`), where those have a fitted pose, as anchors
-        (`estimator.pose_anchor_frames`): each earlier sub-map weighs what it weighed when written, shared among its
-        anchors. A frame that registered with none of its own sub-map gets its factor (in `factors`) from the
-        earlier frame's, and so its pose is fitted on the anchors, not a level prior."""
+        """The closing sub-map's anchors on earlier sub-maps (`posefit.SessionPoses.anchors`), from the tag check's
+        registrations of its frames to earlier frames flown the same way (`estimator.pose_anchor_frames`)."""
         if self._posing.anchor_cap <= 0 or self._tags is None:
             return []
-        kept = [(k, i, r) for k, i, r in self._tags.found if not wrong[k] and self._earlier[i] is not None]
-        per_submap = {}
-        for _, i, _ in kept:
-            s = int(self._tags.where[i, 0])
-            per_submap[s] = per_submap.get(s, 0) + 1
-        anchors = []
-        for k, i, r in kept:
-            centre, R, K, ground_z = self._earlier[i]
-            s = int(self._tags.where[i, 0])
-            anchors.append(posefit.Anchor(k, centre, R, K, ground_z, r.train_xy, r.query_xy,
-                                          self._weights[s] / per_submap[s]))
-            if not np.isfinite(factors[k]) and np.isfinite(self._tags.factors[i]):
-                factors[k] = self._tags.factors[i] * register.relation(r, keypoints[k], self._tags.keypoints(i))[2]
-        return anchors
+        return self._posing.anchors(self._tags, wrong, factors, keypoints)
 
     def _lengthen(self, focal: np.ndarray) -> None:
         """Along the track, the next sub-maps span at least `submap.footprints` footprint widths (the fitted heights

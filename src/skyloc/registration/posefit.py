@@ -14,11 +14,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from skyloc.registration import camera
+from skyloc.registration import camera, register
+
+if TYPE_CHECKING:
+    from skyloc.registration.tagcheck import TagCheck
 
 PAIR_POINTS = 60  # inlier pairs per registration used by the pose fit (evenly subsampled)
 TILT_PRIOR_RAD = math.radians(5.0)  # roll and pitch are pulled towards level with this standard deviation
@@ -251,6 +255,10 @@ class SessionPoses:
     anchor_cap: float = 0.0  # `estimator.pose_anchor_frames`: the most frames an earlier sub-map's anchors weigh
     weight: float = 0.0  # what the sub-map fitted last weighs as anchors (its fitted frames and its anchors', capped)
     fitted: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # the last sub-map's fitted frames
+    # with anchors, per frame written: its fitted camera (centre, rotation, intrinsics, ground height) or None; per
+    # sub-map written: what it weighs as anchors (`remember`, `anchors`)
+    earlier: list[tuple[np.ndarray, np.ndarray, np.ndarray, float] | None] = field(default_factory=list)
+    earlier_weights: list[float] = field(default_factory=list)
 
     def fit(self, track: np.ndarray, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], sizes: np.ndarray,
             focal: np.ndarray, factors: np.ndarray, exact: list[np.ndarray | None],
@@ -287,3 +295,32 @@ class SessionPoses:
         self.heights.extend(poses.centres[fitted, 2] - poses.ground_z)
         self.yaw_offsets.extend(yaw_offsets(poses, fitted, self.straight_deg))
         return poses
+
+    def remember(self, poses: camera.Poses | None, wrong: np.ndarray, keypoints: list[register.Keypoints]) -> None:
+        """The sub-map just written (its poses as stored; `wrong` tags none): its fitted frames' cameras and its
+        weight, for the anchors of the sub-maps that close after it."""
+        fitted = self.fitted & ~wrong if poses is not None else np.zeros(len(wrong), bool)
+        self.earlier += [(poses.centres[k].copy(), camera.rotation(*poses.angles[k]),
+                          camera.matrix(poses.focal[k], tuple(keypoints[k].size)), poses.ground_z)
+                         if fitted[k] else None for k in range(len(wrong))]
+        self.earlier_weights.append(self.weight if poses is not None else 0.0)
+
+    def anchors(self, tags: TagCheck, wrong: np.ndarray, factors: np.ndarray,
+                keypoints: list[register.Keypoints]) -> list[Anchor]:
+        """The tag check's registrations of the closing sub-map's frames (not `wrong`) to earlier frames flown the
+        same way (`TagCheck.found`), where those have a fitted pose, as anchors: each earlier sub-map weighs what it
+        weighed when written, shared among its anchors. A frame that registered with none of its own sub-map gets its
+        factor (in `factors`) from the earlier frame's, and so its pose is fitted on the anchors, not a level prior."""
+        kept = [(k, i, r) for k, i, r in tags.found if not wrong[k] and self.earlier[i] is not None]
+        per_submap: dict[int, int] = {}
+        for _, i, _ in kept:
+            per_submap[int(tags.where[i, 0])] = per_submap.get(int(tags.where[i, 0]), 0) + 1
+        anchors = []
+        for k, i, r in kept:
+            centre, R, K, ground_z = self.earlier[i]
+            s = int(tags.where[i, 0])
+            anchors.append(Anchor(k, centre, R, K, ground_z, r.train_xy, r.query_xy,
+                                  self.earlier_weights[s] / per_submap[s]))
+            if not np.isfinite(factors[k]) and np.isfinite(tags.factors[i]):
+                factors[k] = tags.factors[i] * register.relation(r, keypoints[k], tags.keypoints(i))[2]
+        return anchors
