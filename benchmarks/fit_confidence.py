@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/fit_confidence.py results.json [--evaluate NAME=FILE …] [--formal-k 1.5,2,…]
         [--misfit-k …] [--georef-k 2,3,…] [--resolution-px 0,1] [--floor-px 1] [--outside-footprints 1,2,…]
         [--rival-sigmas 3,…] [--offset-prior-m 0,2,4,…] [--lever-px 0,1,…] [--config NAME]
+        [--setting misfit_k=1.25,georef_k=6 …] [--unseen NAME=FILE …]
 
 Reads every frame's evidence (`docs/confidence.md`) from a `bench_robustness.py --json` file and recomputes
 every frame's `sigma_m` (`skyloc.confidence.sigma_m`, the "georef" method; registered or not, flagged
@@ -20,7 +21,10 @@ its coverage under them (figures on data the constants were not chosen on). With
 `--lever-px` values, each scenario's coverage under each (the other constants at their defaults). Then, for the
 defaults (and each of those values), what `skyloc fly --max-sigma T` would send: the share of frames placed, not
 `outside_map`, with `sigma_m` ≤ T, and their p90 / max horizontal error, on the real flights, on naip-years and on
-the simulated flights, and the rank correlation of σ with the registered frames' errors.
+the simulated flights, and the rank correlation of σ with the registered frames' errors. `--setting K=V,…`: for
+the defaults and each such change of them, every scenario's 1σ / 2σ coverage (unrounded), how many are on both
+targets, the `--unseen NAME=FILE` flights' coverage (`sigma_unseen.py --out`'s JSONs: neither fitted nor counted)
+and its `fly` line.
 """
 
 from __future__ import annotations
@@ -123,6 +127,10 @@ def main() -> None:
     parser.add_argument("--rival-sigmas", default="3")
     parser.add_argument("--offset-prior-m", default="0")
     parser.add_argument("--lever-px", default="0")
+    parser.add_argument("--setting", action="append", default=[], metavar="K=V,…",
+                        help="ConfidenceConfig fields changed from the defaults, compared row by row")
+    parser.add_argument("--unseen", action="append", default=[], metavar="NAME=FILE",
+                        help="with --setting: a flight shown under each setting, neither fitted nor counted")
     args = parser.parse_args()
     rows, maps = load(args.results, args.evaluate, args.config)
     diagnose(rows)
@@ -187,6 +195,28 @@ def main() -> None:
     for i, config in enumerate(configs):  # each once, the defaults first
         if config not in configs[:i]:
             fly(rows, config)
+    if args.setting:
+        unseen = load(args.results, args.unseen, config="")[0] if args.unseen else {}  # no table row is named ""
+        compare(rows, unseen, args.setting)
+
+
+def compare(rows: dict[str, list[tuple[float, dict]]], unseen: dict[str, list[tuple[float, dict]]],
+            settings: list[str]) -> None:
+    """Each scenario's 1σ / 2σ coverage under the defaults and under each setting (fields changed from them), the
+    count on both targets, the unseen flights' coverage (not counted) and the setting's `fly` line."""
+    configs = {"the defaults": ConfidenceConfig()}
+    for text in settings:
+        change = {k: float(v) for k, v in (item.split("=") for item in text.split(","))}
+        configs[text] = replace(ConfidenceConfig(), **change)
+    for text, config in configs.items():
+        table = {n: coverage(r, config)[:2] for n, r in rows.items()}
+        on = [n for n, (c1, c2) in table.items() if 0.6 <= c1 <= 0.8 and c2 >= 0.9]
+        print(f"{text}: {len(on)} of {len(table)} scenarios on both targets (* below)")
+        print("  " + "; ".join(f"{n}{'*' if n in on else ''} {c1:.1%} / {c2:.1%}" for n, (c1, c2) in table.items()))
+        if unseen:
+            print("  unseen: " + "; ".join(f"{n} {c1:.1%} / {c2:.1%}" for n, (c1, c2, _) in (
+                (n, coverage(r, config)) for n, r in unseen.items())))
+        fly(rows, config, text)
 
 
 def sweep(rows: dict[str, list[tuple[float, dict]]], setting: str, values: list[float]) -> None:
@@ -203,12 +233,13 @@ def sweep(rows: dict[str, list[tuple[float, dict]]], setting: str, values: list[
         for i in range(len(values))))
 
 
-def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig) -> None:
+def fly(rows: dict[str, list[tuple[float, dict]]], config: ConfidenceConfig, label: str = "") -> None:
     """What `skyloc fly --max-sigma T` would send under `config`: the share of frames placed, not `outside_map`,
     with σ ≤ T, their p90 / max error, on the real and the simulated flights; and how well σ ranks the registered
     frames' errors (Spearman's rank correlation)."""
-    print(f"skyloc fly --max-sigma T, offset_prior_m {config.offset_prior_m:g}, lever_px {config.lever_px:g} (the "
-          "other constants at their defaults): sent (placed, not outside_map, σ ≤ T), p90 / max error (m)")
+    label = label or f"offset_prior_m {config.offset_prior_m:g}, lever_px {config.lever_px:g}"
+    print(f"skyloc fly --max-sigma T, {label} (the other constants at their defaults): sent (placed, not "
+          "outside_map, σ ≤ T), p90 / max error (m)")
     for kind, names in (("real", [n for n in rows if ":" not in n and n != "naip-years"]),
                         ("naip-years", [n for n in rows if n == "naip-years"]),
                         ("simulated, mapped", [n for n in rows if ":" in n and not n.endswith("no-common")])):

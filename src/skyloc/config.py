@@ -215,10 +215,11 @@ class ConfidenceConfig:
     method: str = "georef"  # "georef" | "tilt" (the σ before the map's georeferencing error was measured)
     # formal_k, misfit_k, georef_k: refitted with ORB's keypoints at their pixel's centre (1.5, 1, 6 before: sized
     # on OpenCV's positions, which maps learnt before keep with them; docs/confidence.md "Seventh round"), and
-    # misfit_k, georef_k again with lever_px (1.25, 7 before; "Eighth round")
+    # misfit_k, georef_k again with lever_px (1.25, 7 before; "Eighth round") and once more on the estimates
+    # estimator.unroll_spread_deg moved (1.5, 5 before; "Eighth round, third part")
     formal_k: float = 1.0  # × the PnP centre's formal 1-σ (matches are not independent), where the model fits
-    misfit_k: float = 1.5  # georef: … and in quadrature this × the map's height disagreement in ground pixels
-    georef_k: float = 5.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags')
+    misfit_k: float = 1.25  # georef: … and in quadrature this × the map's height disagreement in ground pixels
+    georef_k: float = 6.0  # georef: × that disagreement beyond a ground pixel (metres: its images' and tags')
     georef_floor_px: float = 1.0  # georef: a registered estimate's floor, in ground pixels of the registered frame
     georef_resolution_px: float = 1.0  # georef: a height disagreement within this many ground pixels is resolution
     rival_sigmas: float = 3.0  # georef: a rival within this × the registration's other terms is the same ground
