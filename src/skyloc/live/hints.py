@@ -12,7 +12,8 @@ thirds of the resolution. Sources, the first one known is taken:
 - heading: the autopilot's ATTITUDE yaw; else the source's own per-frame heading (a manifest's `yaw_deg`, DJI's
   GimbalYawDegree); else, with `track_heading`, the filter's direction of travel when it moves faster than
   `min_track_speed_mps` (the nose of a UAV flying forward; `--no-track-heading` for one that flies sideways).
-  ORB and SIFT are rotation-invariant: only learned features (XFeat) are turned by it;
+  ORB and SIFT are rotation-invariant: learned features (XFeat) are turned by it, and ORB's upright retry steered
+  by it;
 - attitude (roll and pitch, which the query's PnP is pulled to): the autopilot's ATTITUDE, only with
   `camera_mount = "fixed"` (`--camera-mount fixed`: a camera fixed to the airframe looking down, image "up" to the
   nose, so the body's attitude is the camera's). Behind a gimbal (the default) the body's attitude is not the
