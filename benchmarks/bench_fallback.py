@@ -160,16 +160,21 @@ def xfeat_most(image: np.ndarray, near: list[np.ndarray], n: int) -> int | None:
     return most
 
 
+def ranked_frames(v: verify.Verifier, feature: np.ndarray, truth: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
+    """Every training frame of the verifier as (sub-map, index), its tag's distance from the truth (m) and the
+    query's CNN rank of it (0: the most alike, at its best learnt rotation)."""
+    frames = [(s, i) for s, f in v.frames.items() for i in range(len(f.track))]
+    tags = np.array([v.frames[s].track[i, :2] for s, i in frames])
+    q = normalise(feature)
+    similarity = np.array([(v.frames[s].features[i::len(v.frames[s].track)] @ q).max() for s, i in frames])
+    return frames, np.linalg.norm(tags - truth, axis=1), np.argsort(np.argsort(-similarity))
+
+
 def diagnose(localiser: Localiser, image: np.ndarray, feature: np.ndarray, truth: np.ndarray) -> tuple:
     """(nearest m, CNN rank and dense inliers of the best frame the dense query registers to within a footprint, the
     query's own most inliers there and what rejects them, and the footprint)."""
     v = localiser.verifier
-    frames = [(s, i) for s, f in v.frames.items() for i in range(len(f.track))]
-    tags = np.array([v.frames[s].track[i, :2] for s, i in frames])
-    gaps = np.linalg.norm(tags - truth, axis=1)
-    q = normalise(feature)
-    similarity = np.array([(v.frames[s].features[i::len(v.frames[s].track)] @ q).max() for s, i in frames])
-    rank = np.argsort(np.argsort(-similarity))
+    frames, gaps, rank = ranked_frames(v, feature, truth)
     _, footprint = candidate_places(v, [verify.Candidate(s, i, 0.0) for s, i in frames])
     dense = register.Registrar(v.registrar.method, v.dense_features, v.registrar.matching, v.registrar.model)
     query_dense = dense.detect(prepare.stretched(image), first_only=True)

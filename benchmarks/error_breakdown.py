@@ -43,12 +43,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_fallback import own_rejection  # noqa: E402
+from bench_fallback import own_rejection, ranked_frames  # noqa: E402
 
 from skyloc.config import Config  # noqa: E402
 from skyloc.confidence import candidate_places  # noqa: E402
 from skyloc.describe import make_describer  # noqa: E402
-from skyloc.descriptor import normalise  # noqa: E402
 from skyloc.errors import SkylocError  # noqa: E402
 from skyloc.hint import Hint  # noqa: E402
 from skyloc.io.manifest import read_manifest  # noqa: E402
@@ -195,12 +194,7 @@ def heading_frame(error: np.ndarray, course_deg: float) -> tuple[float, float]:
 def unregistered(localiser: Localiser, image: np.ndarray, feature: np.ndarray, truth: np.ndarray) -> dict:
     """Why a frame registers nowhere, and where its fallback and its best candidate lie."""
     v = localiser.verifier
-    frames = [(s, i) for s, f in v.frames.items() for i in range(len(f.track))]
-    tags = np.array([v.frames[s].track[i, :2] for s, i in frames])
-    gaps = np.linalg.norm(tags - truth, axis=1)
-    q = normalise(feature)
-    similarity = np.array([(v.frames[s].features[i::len(v.frames[s].track)] @ q).max() for s, i in frames])
-    rank = np.argsort(np.argsort(-similarity))
+    frames, gaps, rank = ranked_frames(v, feature, truth)
     nearest = int(np.argmin(gaps))
     candidates = v.candidates(feature)
     points, footprint = candidate_places(v, candidates)

@@ -159,12 +159,8 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
     for (figure, measure), formal, lever, k in itertools.product(
             figures.items(), (0.625, 0.75, 0.875, 1.0), (1.5, 2.0), (0.0, 0.5, 1.0, 1.5, 2.0)):
         fit_confidence.sigma_m = term(measure, k)
-        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
-        cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
-        on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
-        print(f"  {figure} k {k:g}, formal_k {formal:g}, lever_px {lever:g}: {len(on)} / {len(rows)}; "
-              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
-              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+        grid_line(f"{figure} k {k:g}, formal_k {formal:g}, lever_px {lever:g}", rows, unseen,
+                  replace(ConfidenceConfig(), formal_k=formal, lever_px=lever))
     fit_confidence.sigma_m = real
     lever_3d(rows, maps, unseen)
     edge(rows, unseen)
@@ -192,6 +188,17 @@ def attitude(rows: dict, maps: dict, unseen: dict, oracle: dict[str, float]) -> 
         print(f"  {n[7:]:<24}{a:5.0%} | {b:4.0%}  z {(b - a) / se if se > 0 else float('nan'):+5.1f}")
 
 
+def grid_line(label: str, rows: dict, unseen: dict, config: ConfidenceConfig) -> None:
+    """One grid point of `--attitude`: the rows on both coverage targets (of `rows`), the unseen flights' 1σ / 2σ
+    (not counted) and the rows missed, under `config` and whatever `fit_confidence.sigma_m` is now."""
+    from fit_confidence import coverage
+
+    cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
+    on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
+    print(f"  {label}: {len(on)} / {len(rows)}; " + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen)
+          + "; missed: " + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+
+
 def focal(folder: str) -> float:
     """A map's median training focal length (image widths) from its sub-maps' fitted cameras (NaN without)."""
     values = [np.load(p)["refine.pose_focal"] for p in sorted(Path(folder).glob("submaps/*.npz"))
@@ -204,8 +211,6 @@ def lever_3d(rows: dict, maps: dict, unseen: dict) -> None:
     attitude error is absorbed by a query at the frame's own camera (the same rays), and grows with the distance from
     it in height as across. The vertical part is 2 |r − 1| H / w = 2 |r − 1| × gsd × focal (r the query's height over
     the frame's, H the frame's height, w its width: H = gsd × focal × w)."""
-    from fit_confidence import coverage
-
     import fit_confidence
     real = confidence.sigma_m
     focals = {m: focal(m) for m in set(maps.values())}
@@ -228,12 +233,8 @@ def lever_3d(rows: dict, maps: dict, unseen: dict) -> None:
     print("the lever in 3-D (the query's height off its frame's as well): rows on both targets, the unseen flights, "
           "the rows missed")
     for formal, lever in itertools.product((0.875, 1.0), (1.0, 1.25, 1.5, 2.0)):
-        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
-        cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
-        on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
-        print(f"  formal_k {formal:g}, lever_px {lever:g}: {len(on)} / {len(rows)}; "
-              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
-              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+        grid_line(f"formal_k {formal:g}, lever_px {lever:g}", rows, unseen,
+                  replace(ConfidenceConfig(), formal_k=formal, lever_px=lever))
     fit_confidence.sigma_m = real
 
 
@@ -245,7 +246,7 @@ def edge(rows: dict, unseen: dict) -> None:
     correlation with their errors."""
     from scipy.stats import spearmanr
 
-    from fit_confidence import coverage, frame_sigma
+    from fit_confidence import frame_sigma
 
     import fit_confidence
     real = confidence.sigma_m
@@ -261,12 +262,8 @@ def edge(rows: dict, unseen: dict) -> None:
     print("the frame's own attitude noise (edge_px × √(4 / p − 1) ground pixels): rows on both targets, the unseen "
           "flights, the rows missed")
     for formal, lever, k[0] in itertools.product((0.75, 0.875, 1.0), (1.5, 2.0), (0.0, 0.5, 1.0, 1.5, 2.0)):
-        config = replace(ConfidenceConfig(), formal_k=formal, lever_px=lever)
-        cov = {n: coverage(r, config)[:2] for n, r in {**rows, **unseen}.items()}
-        on = [n for n in rows if 0.6 <= cov[n][0] <= 0.8 and cov[n][1] >= 0.9]
-        print(f"  formal_k {formal:g}, lever_px {lever:g}, edge_px {k[0]:g}: {len(on)} / {len(rows)}; "
-              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in unseen) + "; missed: "
-              + ", ".join(f"{n} {cov[n][0]:.0%}/{cov[n][1]:.0%}" for n in rows if n not in on))
+        grid_line(f"formal_k {formal:g}, lever_px {lever:g}, edge_px {k[0]:g}", rows, unseen,
+                  replace(ConfidenceConfig(), formal_k=formal, lever_px=lever))
     exact = [f for n, r in {**rows, **unseen}.items() if (":" in n or n in unseen) and "no-common" not in n
              for f in r if f[1]["evidence"] and f[1]["evidence"].get("tag_m", np.nan) < 0.5]  # simulated, exact GPS
     print("the exact simulated returns' registered frames by posed neighbours p: n, 1σ / 2σ; rank correlation")
