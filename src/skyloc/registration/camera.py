@@ -78,12 +78,16 @@ class Poses:
     fixed: np.ndarray | None = None  # (n,) frames whose pose is exact, not fitted (a prior map's views)
 
     @property
+    def tilts_deg(self) -> np.ndarray:
+        """Each frame's tilt off nadir (degrees, from its roll and pitch; NaN where its pose is unknown)."""
+        return np.degrees(np.arccos(np.clip(np.cos(self.angles[:, 0]) * np.cos(self.angles[:, 1]), -1.0, 1.0)))
+
+    @property
     def tilt_max_deg(self) -> float:
         """The largest tilt off nadir (degrees) of the frames whose poses were fitted (NaN where none was)."""
         if not np.isfinite(self.tilt_rms):
             return float("nan")
-        a = self.angles[np.isfinite(self.angles).all(axis=1)]
-        return float(np.degrees(np.arccos(np.clip(np.cos(a[:, 0]) * np.cos(a[:, 1]), -1.0, 1.0))).max())
+        return float(self.tilts_deg[np.isfinite(self.angles).all(axis=1)].max())
 
     def known(self, i: int) -> bool:
         return bool(np.isfinite(self.angles[i]).all())
@@ -280,7 +284,7 @@ def sane(poses: Poses, typical_height: float) -> np.ndarray:
     ground within HEIGHT_RANGE of `typical_height` (the earlier sub-maps'). A sub-map whose registrations contradict
     its GPS (chance or banked-turn registrations) can fit a frame 20° tilted at four times the flight's height."""
     height = poses.centres[:, 2] - poses.ground_z
-    tilt = np.degrees(np.arccos(np.clip(np.cos(poses.angles[:, 0]) * np.cos(poses.angles[:, 1]), -1.0, 1.0)))
+    tilt = poses.tilts_deg
     with np.errstate(invalid="ignore"):
         return ((tilt <= MAX_TILT_DEG) & (height >= HEIGHT_RANGE[0] * typical_height)
                 & (height <= HEIGHT_RANGE[1] * typical_height))
